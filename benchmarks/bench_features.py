@@ -45,11 +45,12 @@ Protocol (Mikolajczyk & Schmid, PAMI 2005; Mikolajczyk et al., IJCV 2005):
   with features.type orb / sift / surf, features.grid off and on, loop closure off (odometry
   only): ATE RMSE, lost frames, fps and the median feature-stage time per frame.
 
-Usage: python benchmarks/bench_features.py [--grid] [--upright] [--frames 20] [--real 3]
-                                           [--synthetic 2] [--no-odometry]
+Usage: python benchmarks/bench_features.py [--grid] [--upright] [--paper-filters] [--frames 20]
+                                           [--real 3] [--synthetic 2] [--no-odometry]
 --grid spreads the features evenly (kinect_slam.features.select_grid, 8 x 6 cells): each method
 detects three times as many, then the grid keeps 1000 (SURF describes only those).
---upright adds upright SURF (no orientation) as a fourth method.
+--upright adds upright SURF (no orientation) as a fourth method; --paper-filters adds SURF with
+the paper's upright box filters alone (Surf(isotropic=False), the detector of OpenCV's SURF).
 SIFT keeps fewer than 1000 on the teddy frames: its contrast threshold stops it first.
 """
 from __future__ import annotations
@@ -136,8 +137,9 @@ def surf_method(grid: bool, **options) -> Method:
             keypoints, descriptors = surf.detect_and_compute_arrays(gray)
         return Features(keypoints.xy, keypoints.size, keypoints.response, descriptors)
 
-    return Method('SURF' + ('-upright' if options.get('upright') else ''), cv2.NORM_L2, extract,
-                  SUPPORT_RADIUS['SURF'])
+    name = ('SURF' + ('-upright' if options.get('upright') else '')
+            + ('-paper' if options.get('isotropic') is False else ''))
+    return Method(name, cv2.NORM_L2, extract, SUPPORT_RADIUS['SURF'])
 
 
 def _limit(features: Features, shape, grid: bool) -> Features:
@@ -380,6 +382,9 @@ def main(argv=None) -> None:
     parser.add_argument('--real', type=int, default=3, help='teddy frames as base images')
     parser.add_argument('--synthetic', type=int, default=2, help='synthetic base images')
     parser.add_argument('--upright', action='store_true', help='also run upright SURF')
+    parser.add_argument('--paper-filters', action='store_true',
+                        help="also run SURF with the paper's upright box filters alone "
+                             '(isotropic=False)')
     parser.add_argument('--no-odometry', action='store_true', help='skip the odometry runs')
     args = parser.parse_args(argv)
 
@@ -390,6 +395,8 @@ def main(argv=None) -> None:
                surf_method(args.grid)]
     if args.upright:
         methods.append(surf_method(args.grid, upright=True))
+    if args.paper_filters:
+        methods.append(surf_method(args.grid, isotropic=False))
     bases, frames = load_bases(args.real, args.synthetic)
     if not frames:
         print(f'(no teddy frames at {TEDDY}: synthetic images only)\n')

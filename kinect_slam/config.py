@@ -33,6 +33,7 @@ class FeaturesConfig:
     orb_levels: int = 8
     orb_fast_threshold: int = 20
     surf_hessian_threshold: float = 100.0
+    surf_isotropic: bool = True  # own SURF: Hessian also from the image turned 45 degrees
     ratio: float = 0.8  # Lowe's ratio test
     mutual: bool = True  # keep only mutual nearest neighbours
     min_depth_m: float = 0.3

@@ -96,7 +96,7 @@ class FeatureExtractor:
         else:
             from kinect_slam.surf import create_surf
             self._detector = create_surf(hessian_threshold=config.surf_hessian_threshold,
-                                         max_features=budget)
+                                         max_features=budget, isotropic=config.surf_isotropic)
 
     def detect(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(uv Nx2 float64, descriptors, level scale N) of one grayscale image."""

@@ -5,6 +5,14 @@ The OpenCV wheels on PyPI compile the patented `xfeatures2d.SURF` out; `create_s
 when it is there and this module's `Surf` otherwise. Both offer
 `detect_and_compute(gray, mask) -> (keypoints, descriptors)`.
 
+Detector: the paper's Fast-Hessian (box filters on an integral image over octaves and scales,
+3x3x3 non-maximum suppression, quadratic sub-sample interpolation). By default (`isotropic`)
+det(H) is that of the mean of two box-filter Hessians, the image's and that of the image turned
+by 45 degrees (_DiagonalHessian): the paper's filters alone are only 4-fold symmetric, and their
+maxima wander when the image turns off the pixel axes. Feature benchmark, 45-degree pairs:
+matching score 0.67 instead of 0.48 (0.81 and 0.82 at 0 degrees). `isotropic=False` is the
+paper's (and OpenCV's) detector. Filter maps and descriptor chunks run on a small thread pool.
+
 Conventions (shared with OpenCV's SURF and cv2.KeyPoint where stated):
 - Pixel coordinates: (x, y) = (column, row), pixel centres at integers, y down.
 - Filter size L (pixels) of the box-filter approximation to the Gaussian second derivatives;
@@ -35,6 +43,9 @@ Conventions (shared with OpenCV's SURF and cv2.KeyPoint where stated):
 from __future__ import annotations
 
 import logging
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -72,6 +83,35 @@ DESCRIPTOR_SIGMA = 3.3          # Gaussian weight over the 20s window, in units 
 
 # cv2.remap asserts that the map dimensions stay below SHRT_MAX.
 _REMAP_MAX_ROWS = 32000
+# Keypoints oriented and described per task of the thread pool.
+_DESCRIBE_CHUNK = 256
+# Threads for the filter maps and the descriptor chunks: numpy's array operations and OpenCV
+# release the GIL, so on two cores detection plus description takes ~0.6 of the serial time.
+_WORKERS = max(1, min(4, os.cpu_count() or 1))
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _forget_pool() -> None:
+    """A forked child has none of the parent's pool threads: it makes its own pool."""
+    global _POOL
+    _POOL = None
+
+
+if hasattr(os, 'register_at_fork'):
+    os.register_at_fork(after_in_child=_forget_pool)
+
+
+def _parallel_map(function, items) -> list:
+    """[function(item) for item in items], on a small shared thread pool when it helps."""
+    global _POOL
+    items = list(items)
+    if len(items) < 2 or _WORKERS < 2:
+        return [function(item) for item in items]
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(_WORKERS, thread_name_prefix='surf')
+    return list(_POOL.map(function, items))
 
 
 @dataclass
@@ -128,11 +168,15 @@ class Surf:
     extended: 128-dimensional descriptor instead of 64.
     upright: skip the orientation (U-SURF); descriptors are then not rotation invariant.
     max_features: keep the strongest keypoints by response; 0 or None keeps all.
+    isotropic: det(H) from the box filters on the image and on the image turned by 45 degrees
+      (averaged Hessians, see _DiagonalHessian), so that keypoints stay put when the image
+      turns; False is the paper's (and OpenCV's) upright box filters alone, ~1.4x faster
+      detection.
     """
 
     def __init__(self, hessian_threshold: float = 100.0, n_octaves: int = 4, n_scales: int = 4,
                  extended: bool = False, upright: bool = False,
-                 max_features: int | None = 1000) -> None:
+                 max_features: int | None = 1000, isotropic: bool = True) -> None:
         if not np.isfinite(hessian_threshold) or hessian_threshold < 0:
             raise ConfigError(f'surf.hessian_threshold: must be >= 0, got {hessian_threshold}')
         if int(n_octaves) < 1:
@@ -148,6 +192,7 @@ class Surf:
         self.extended = bool(extended)
         self.upright = bool(upright)
         self.max_features = int(max_features) if max_features else 0
+        self.isotropic = bool(isotropic)
 
     @property
     def descriptor_size(self) -> int:
@@ -166,13 +211,13 @@ class Surf:
                                   ) -> tuple[SurfKeypoints, np.ndarray]:
         """As detect_and_compute, with the keypoints as arrays (SurfKeypoints)."""
         gray = _check_image(gray, mask)
-        keypoints = self._detect(_integral(gray), gray.shape, mask)
+        keypoints = self._detect(gray, mask)
         return self.describe(gray, keypoints)
 
     def detect(self, gray: np.ndarray, mask: np.ndarray | None = None) -> SurfKeypoints:
         """Fast-Hessian keypoints only (angle 0), strongest first."""
         gray = _check_image(gray, mask)
-        return self._detect(_integral(gray), gray.shape, mask)
+        return self._detect(gray, mask)
 
     def describe(self, gray: np.ndarray, keypoints: SurfKeypoints
                  ) -> tuple[SurfKeypoints, np.ndarray]:
@@ -181,35 +226,62 @@ class Surf:
         gray = _check_image(gray, None)
         integral = _centred_integral(gray)
         scale = keypoints.scale
-        if self.upright or len(keypoints) == 0:
-            angle = np.zeros(len(keypoints))
-        else:
-            angle = _orientation(integral, keypoints.xy, scale)
-        described = keypoints.subset(slice(None))
-        described.angle_deg = np.mod(np.degrees(angle), 360.0)
-        return described, _descriptor(integral, keypoints.xy, scale, angle, self.extended)
 
-    def _detect(self, integral: np.ndarray, shape: tuple[int, int],
-                mask: np.ndarray | None) -> SurfKeypoints:
+        def chunk(rows: slice) -> tuple[np.ndarray, np.ndarray]:
+            if self.upright:
+                angle = np.zeros(rows.stop - rows.start)
+            else:
+                angle = _orientation(integral, keypoints.xy[rows], scale[rows])
+            return angle, _descriptor(integral, keypoints.xy[rows], scale[rows], angle,
+                                      self.extended)
+
+        n = len(keypoints)
+        # Chunks keep the per-keypoint sample arrays in cache, and run on the thread pool.
+        parts = _parallel_map(chunk, [slice(i, min(n, i + _DESCRIBE_CHUNK))
+                                      for i in range(0, n, _DESCRIBE_CHUNK)])
+        described = keypoints.subset(slice(None))
+        if not parts:
+            described.angle_deg = np.zeros(0)
+            return described, np.zeros((0, self.descriptor_size), np.float32)
+        described.angle_deg = np.mod(np.degrees(np.concatenate([a for a, _ in parts])), 360.0)
+        return described, np.concatenate([d for _, d in parts])
+
+    def _detect(self, gray: np.ndarray, mask: np.ndarray | None) -> SurfKeypoints:
+        shape = gray.shape
         height, width = shape
-        found = []
-        previous: dict[int, np.ndarray] = {}
+        integral = _integral(gray)
+        diagonal = (_DiagonalHessian(gray, 1 << (self.n_octaves - 1)) if self.isotropic
+                    else None)
+        octaves = []
         for octave in range(self.n_octaves):
-            step = 1 << octave
             sizes = [filter_size(octave, i) for i in range(self.n_scales)]
             if sizes[2] > min(height, width):
                 break
-            stack = np.empty((self.n_scales, (height - 1) // step + 1, (width - 1) // step + 1),
-                             np.float32)
-            for layer, size in zip(stack, sizes):
-                if size in previous:
-                    # Octave o+1 samples every other point of octave o's grid, so the maps of
-                    # the filter sizes the two share are subsampled rather than recomputed.
-                    layer[...] = previous[size][::2, ::2]
-                else:
-                    _hessian_determinant(integral, size, step, shape, out=layer)
-            found.append(self._maxima(stack, sizes, octave, step, shape))
-            previous = dict(zip(sizes, stack))
+            octaves.append(sizes)
+        # Each filter size is computed once, at the first octave that has it: octave o+1
+        # samples every other point of octave o's grid, so the maps of the sizes two octaves
+        # share are subsampled rather than recomputed. The maps are independent: thread pool.
+        first_octave: dict[int, int] = {}
+        for octave, sizes in enumerate(octaves):
+            for size in sizes:
+                first_octave.setdefault(size, octave)
+        jobs = list(first_octave.items())              # (size, octave)
+        computed = _parallel_map(
+            lambda job: _hessian_determinant(integral, job[0], 1 << job[1], shape,
+                                             diagonal=diagonal), jobs)
+        maps = {size: layer for (size, _), layer in zip(jobs, computed)}
+        stacks = []
+        for octave, sizes in enumerate(octaves):
+            layers = []
+            for size in sizes:
+                layer = maps[size]
+                for _ in range(octave - first_octave[size]):
+                    layer = layer[::2, ::2]
+                layers.append(layer)
+            stacks.append(np.stack(layers))
+        found = _parallel_map(
+            lambda octave: self._maxima(stacks[octave], octaves[octave], octave, 1 << octave,
+                                        shape), range(len(octaves)))
         if not found:
             return SurfKeypoints(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0),
                                  np.zeros(0, dtype=int))
@@ -265,20 +337,23 @@ class Surf:
 
 
 def create_surf(hessian_threshold: float = 100.0, n_octaves: int = 4, n_scales: int = 4,
-                extended: bool = False, upright: bool = False, max_features: int | None = 1000):
+                extended: bool = False, upright: bool = False, max_features: int | None = 1000,
+                isotropic: bool = True):
     """OpenCV's non-free SURF when the installed build has it, else this module's Surf.
 
     Both returned objects offer detect_and_compute(gray, mask) -> (keypoints, descriptors)
     with keypoints strongest first and float32 descriptors. hessian_threshold is passed
     through unchanged: the two scale det(H) alike at the first filter and within a factor
-    of about 1.5 at larger ones (see the module docstring).
+    of about 1.5 at larger ones (see the module docstring). `isotropic` is this module's option
+    (OpenCV's SURF has the paper's upright filters only).
     """
     try:
         detector = cv2.xfeatures2d.SURF_create(
             hessianThreshold=hessian_threshold, nOctaves=n_octaves,
             nOctaveLayers=n_scales - 2, extended=extended, upright=upright)
     except (cv2.error, AttributeError):
-        return Surf(hessian_threshold, n_octaves, n_scales, extended, upright, max_features)
+        return Surf(hessian_threshold, n_octaves, n_scales, extended, upright, max_features,
+                    isotropic)
     log.debug('using OpenCV non-free SURF')
     return OpenCvSurf(detector, max_features)
 
@@ -323,29 +398,26 @@ def _integral(gray: np.ndarray) -> np.ndarray:
     return cv2.integral(gray, sdepth=cv2.CV_64F)
 
 
-def _hessian_determinant(integral: np.ndarray, size: int, step: int, shape: tuple[int, int],
-                         out: np.ndarray | None = None) -> np.ndarray:
-    """det(H) of filter size L at every step-th pixel; 0 where the filter leaves the image.
+def _hessian_components(integral: np.ndarray, size: int, step: int, shape: tuple[int, int],
+                        weight: float = 1.0):
+    """Box-filter Dxx, Dyy and DXY_WEIGHT * Dxy of filter size L at every step-th pixel.
 
-    Result[k, j] belongs to pixel (x, y) = (j * step, k * step); shape
-    ((H - 1) // step + 1, (W - 1) // step + 1), float32, written into `out` when given.
-    Box sums come from integral-image lookups done as whole-array strided slices.
+    Returns (window, dxx, dyy, dxy): `window` is the (rows, cols) slice pair of the sample grid
+    ((H - 1) // step + 1, (W - 1) // step + 1) where the filter fits in the image (None if
+    nowhere), and the three float32 maps over that window, each divided by the filter area L^2
+    and multiplied by sqrt(RESPONSE_SCALE) (and by `weight`), so det(H) = dxx * dyy - dxy^2 in
+    the module's unit.
+    Grid sample [k, j] belongs to pixel (x, y) = (j * step, k * step). Box sums come from
+    integral-image lookups done as whole-array strided slices.
     """
     height, width = shape
-    if out is None:
-        out = np.empty(((height - 1) // step + 1, (width - 1) // step + 1), np.float32)
     lobe = size // 3                    # l: lobe length; the filters are 3l = L long
     half = (size - 1) // 2
     first = -(-half // step)            # first sample whose filter fits
     last_row = (height - 1 - half) // step
     last_col = (width - 1 - half) // step
     if last_row < first or last_col < first:
-        out[...] = 0
-        return out
-    out[:first] = 0
-    out[last_row + 1:] = 0
-    out[:, :first] = 0
-    out[:, last_col + 1:] = 0
+        return None, None, None, None
     start = first * step
     n_rows, n_cols = last_row - first + 1, last_col - first + 1
 
@@ -365,23 +437,117 @@ def _hessian_determinant(integral: np.ndarray, size: int, step: int, shape: tupl
         whole -= middle
         return whole
 
+    norm = np.float32(weight * np.sqrt(RESPONSE_SCALE) / float(size) ** 2)
     # Dyy: column bands 2l - 1 wide, differenced along rows; Dxx the transpose.
     dyy = second_derivative(cols(integral, lobe) - cols(integral, 1 - lobe), rows)
+    dyy *= norm
     dxx = second_derivative(rows(integral, lobe) - rows(integral, 1 - lobe), cols)
+    dxx *= norm
     # Dxy: four l x l squares around the centre, one pixel apart, signs + - / - +.
     band = ((cols(integral, 0) - cols(integral, -lobe))
             - (cols(integral, lobe + 1) - cols(integral, 1))).astype(np.float32)
     dxy = rows(band, 0) + rows(band, 1)
     dxy -= rows(band, -lobe)
     dxy -= rows(band, lobe + 1)
+    dxy *= np.float32(DXY_WEIGHT) * norm
+    window = (slice(first, last_row + 1), slice(first, last_col + 1))
+    return window, dxx, dyy, dxy
 
-    det = out[first:last_row + 1, first:last_col + 1]
+
+def _hessian_determinant(integral: np.ndarray, size: int, step: int, shape: tuple[int, int],
+                         out: np.ndarray | None = None,
+                         diagonal: '_DiagonalHessian | None' = None) -> np.ndarray:
+    """det(H) of filter size L at every step-th pixel; 0 where the filter leaves the image.
+
+    Result[k, j] belongs to pixel (x, y) = (j * step, k * step); shape
+    ((H - 1) // step + 1, (W - 1) // step + 1), float32, written into `out` when given.
+    With `diagonal`, H is the mean of the upright box-filter Hessian and the one measured on the
+    image turned by 45 degrees (see _DiagonalHessian).
+    """
+    height, width = shape
+    grid = ((height - 1) // step + 1, (width - 1) // step + 1)
+    if out is None:
+        out = np.empty(grid, np.float32)
+    out[...] = 0
+    # With the turned estimate each of the two is weighted 1/2: their mean.
+    weight = 1.0 if diagonal is None else 0.5
+    window, dxx, dyy, dxy = _hessian_components(integral, size, step, shape, weight)
+    if window is None:
+        return out
+    if diagonal is not None:
+        turned_xx, turned_yy, turned_xy = diagonal.components(size, step, window, weight)
+        dxx += turned_xx
+        dyy += turned_yy
+        dxy += turned_xy
+    det = out[window]
     np.multiply(dxx, dyy, out=det)
     dxy *= dxy
-    dxy *= np.float32(DXY_WEIGHT ** 2)
     det -= dxy
-    det *= np.float32(RESPONSE_SCALE / float(size) ** 4)
     return out
+
+
+class _DiagonalHessian:
+    """The box-filter Hessian measured on the image turned by 45 degrees, in the image's frame.
+
+    The box filters are only 4-fold symmetric, so their det(H) does not turn with the image:
+    at 45 degrees of image rotation the maxima move by about half the keypoint scale (median,
+    measured on the feature benchmark's pairs), which costs most of the matching score there.
+    Here the image is turned by 45 degrees about its centre onto a larger canvas (bilinear,
+    border reflected), the same box filters give Hessians H' on that canvas, sampled every
+    2 * step canvas pixels, and each is brought back as H = R^T H' R (R the 45-degree
+    rotation) at the image's grid by bilinear interpolation. Averaged with the upright
+    estimate, the filter set is 8-fold symmetric. The canvas is sampled twice as coarsely as
+    the image: that keeps the extra cost near half of the upright filters' and loses little
+    (feature benchmark, 45-degree pairs: matching score 0.67 instead of 0.70, at 0.6 of the cost).
+    The canvas centre lies on every canvas sample lattice, so a quarter turn of the image maps
+    the canvas samples onto themselves; with cubic interpolation of the turned image the
+    response then turns exactly with the image at right angles, as the upright one does.
+    """
+
+    def __init__(self, gray: np.ndarray, coarsest_step: int) -> None:
+        height, width = gray.shape
+        # The canvas centre, where the image centre lands, sits on every canvas sample lattice
+        # (multiples of the canvas steps, up to 2 * coarsest_step): then a 90-degree turn of
+        # the image about its centre turns the canvas samples onto themselves, and the
+        # detector keeps the upright filters' exact covariance at right angles.
+        period = 2 * (2 * coarsest_step)
+        side = int(np.ceil((np.ceil((height + width) / np.sqrt(2.0)) + 4) / period)) * period + 1
+        centre = ((width - 1) / 2, (height - 1) / 2)
+        M = cv2.getRotationMatrix2D(centre, 45.0, 1.0)
+        M[:, 2] += ((side - 1) / 2 - centre[0], (side - 1) / 2 - centre[1])
+        self.M = M
+        self.shape = (side, side)
+        turned = cv2.warpAffine(gray, M, (side, side), flags=cv2.INTER_CUBIC,
+                                borderMode=cv2.BORDER_REFLECT_101)
+        self.integral = _integral(turned)
+
+    def components(self, size: int, step: int, window: tuple[slice, slice], weight: float = 1.0
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(Hxx, Hyy, Hxy) in the image frame over `window` of the image's step grid, in
+        _hessian_components' unit (times `weight`)."""
+        canvas_step = 2 * step
+        canvas_window, a, b, d = _hessian_components(self.integral, size, canvas_step,
+                                                     self.shape, weight)
+        rows, cols = window
+        if canvas_window is None:
+            empty = np.zeros((rows.stop - rows.start, cols.stop - cols.start), np.float32)
+            return empty, empty, empty
+        # Image grid index (j, k) -> canvas grid index, offset to the canvas window's origin.
+        to_canvas = self.M.copy()
+        to_canvas[:, :2] *= step
+        to_canvas[:, 2] += to_canvas[:, :2] @ np.array([cols.start, rows.start], float)
+        to_canvas /= canvas_step
+        to_canvas[:, 2] -= (canvas_window[1].start, canvas_window[0].start)
+        size_out = (cols.stop - cols.start, rows.stop - rows.start)
+        # H = R^T H' R for R = [[c, s], [-s, c]], c = s = 1/sqrt(2):
+        # Hxx = (a + b) / 2 - d, Hyy = (a + b) / 2 + d, Hxy = (a - b) / 2, where the d of
+        # H' carries the DXY_WEIGHT and Hxy (from Dxx and Dyy lobes) does not need it.
+        mean = (a + b) * np.float32(0.5)
+        maps = [mean - d, mean + d, (a - b) * np.float32(0.5)]
+        return tuple(cv2.warpAffine(m, to_canvas, size_out,
+                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                     for m in maps)
 
 
 def _interpolate_maximum(stack: np.ndarray, layer: int, rows: np.ndarray, cols: np.ndarray):
