@@ -543,11 +543,12 @@ class _DiagonalHessian:
         # Hxx = (a + b) / 2 - d, Hyy = (a + b) / 2 + d, Hxy = (a - b) / 2, where the d of
         # H' carries the DXY_WEIGHT and Hxy (from Dxx and Dyy lobes) does not need it.
         mean = (a + b) * np.float32(0.5)
-        maps = [mean - d, mean + d, (a - b) * np.float32(0.5)]
-        return tuple(cv2.warpAffine(m, to_canvas, size_out,
-                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-                     for m in maps)
+        # One 3-channel warp shares the coordinate work of the three maps.
+        maps = cv2.merge([mean - d, mean + d, (a - b) * np.float32(0.5)])
+        turned = cv2.warpAffine(maps, to_canvas, size_out,
+                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return turned[..., 0], turned[..., 1], turned[..., 2]
 
 
 def _interpolate_maximum(stack: np.ndarray, layer: int, rows: np.ndarray, cols: np.ndarray):
