@@ -67,14 +67,21 @@ class Vocabulary:
 
 
 class PlaceIndex:
-    """tf-idf BoW index of keyframes with cosine-similarity queries."""
+    """tf-idf BoW index of keyframes with cosine-similarity queries.
+
+    Keyframe i's vector is c_i * idf / |c_i * idf| (c_i its word counts), the query's likewise;
+    the score is their dot product. The idf changes with every keyframe added, so instead of
+    re-weighting every stored vector, a query takes two sparse matrix-vector products over the
+    stacked raw counts: (C @ (idf^2 * q)) / (sqrt(C^2 @ idf^2) |q * idf|).
+    """
 
     def __init__(self, vocabulary: Vocabulary):
         self.vocabulary = vocabulary
         self.keys: list[int] = []
-        self._counts: list[sparse.csr_matrix] = []  # raw word counts per keyframe
+        self._pending: list[sparse.csr_matrix] = []  # raw word counts not stacked yet
+        self._counts: sparse.csr_matrix | None = None  # stacked raw counts, one row per key
+        self._squared: sparse.csr_matrix | None = None  # the same, squared
         self._document_frequency = np.zeros(len(vocabulary))
-        self._matrix: sparse.csr_matrix | None = None  # weighted, normalised; rebuilt lazily
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -87,28 +94,35 @@ class PlaceIndex:
     def add(self, key: int, descriptors: np.ndarray) -> None:
         counts = self.histogram(descriptors)
         self.keys.append(key)
-        self._counts.append(counts)
+        self._pending.append(counts)
         self._document_frequency[counts.indices] += 1
-        self._matrix = None
 
     def _idf(self) -> np.ndarray:
         return np.log((len(self.keys) + 1) / (self._document_frequency + 1))
 
-    def _weighted(self, counts: sparse.csr_matrix, idf: np.ndarray) -> sparse.csr_matrix:
-        weighted = counts.multiply(idf).tocsr()
-        norms = np.sqrt(weighted.multiply(weighted).sum(axis=1)).A.ravel()
-        return sparse.diags(1.0 / np.maximum(norms, 1e-12)) @ weighted
+    def _stacked(self) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
+        if self._pending:
+            rows = sparse.vstack(self._pending, format='csr')
+            squared = rows.multiply(rows).tocsr()
+            if self._counts is None:
+                self._counts, self._squared = rows, squared
+            else:
+                self._counts = sparse.vstack([self._counts, rows], format='csr')
+                self._squared = sparse.vstack([self._squared, squared], format='csr')
+            self._pending = []
+        return self._counts, self._squared
 
     def query(self, descriptors: np.ndarray, top_k: int = 5,
               exclude: set[int] | None = None) -> list[tuple[int, float]]:
         """(key, cosine score) of the best keyframes, best first."""
         if not self.keys:
             return []
+        counts, squared = self._stacked()
         idf = self._idf()
-        if self._matrix is None:
-            self._matrix = self._weighted(sparse.vstack(self._counts).tocsr(), idf)
-        scores = (self._matrix
-                  @ self._weighted(self.histogram(descriptors), idf).T).toarray().ravel()
+        query = self.histogram(descriptors).toarray().ravel() * idf
+        query_norm = max(float(np.linalg.norm(query)), 1e-12)
+        norms = np.sqrt(squared @ (idf * idf))
+        scores = (counts @ (idf * query)) / (np.maximum(norms, 1e-12) * query_norm)
         order = np.argsort(-scores)
         exclude = exclude or set()
         return [(self.keys[i], float(scores[i])) for i in order

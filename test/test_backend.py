@@ -97,6 +97,32 @@ def test_place_index_ranks_the_same_place_first():
     assert all(key != 7 for key, _ in index.query(query, top_k=3, exclude={7}))
 
 
+def test_place_index_scores_are_tf_idf_cosines():
+    """Scores equal the textbook tf-idf cosine, recomputed densely, also after further adds
+    change the idf of the keyframes already in the index."""
+    rng = np.random.default_rng(2)
+    descriptors = rng.integers(0, 256, (3000, 32), dtype=np.uint8)
+    vocabulary = Vocabulary.train(descriptors, 100, binary=True)
+    index = PlaceIndex(vocabulary)
+    counts = []
+    for key in range(12):
+        sample = descriptors[rng.integers(0, len(descriptors), int(rng.integers(50, 300)))]
+        index.add(key, sample)
+        counts.append(np.bincount(vocabulary.assign(sample), minlength=len(vocabulary)))
+        if key in (3, 11):
+            query = descriptors[rng.integers(0, len(descriptors), 200)]
+            q = np.bincount(vocabulary.assign(query), minlength=len(vocabulary))
+            C = np.array(counts, float)
+            idf = np.log((len(C) + 1) / ((C > 0).sum(axis=0) + 1))
+            rows = C * idf / np.linalg.norm(C * idf, axis=1, keepdims=True)
+            expected = rows @ (q * idf) / np.linalg.norm(q * idf)
+            ranked = index.query(query, top_k=len(C))
+            np.testing.assert_allclose([score for _, score in ranked],
+                                       expected[[k for k, _ in ranked]], atol=1e-12)
+            np.testing.assert_allclose([score for _, score in ranked],
+                                       np.sort(expected)[::-1], atol=1e-12)
+
+
 def loop_errors(slam, groundtruth):
     """(translation m, rotation deg) of every accepted loop edge against ground truth."""
     frame_of = {k.id: k.frame_index for k in slam.keyframes}
