@@ -2,14 +2,16 @@
 
 Everything here is in the z-up `map` frame (see MappingConfig): T_map_world turns the SLAM world
 (the first camera's optical frame) into it. Each keyframe's sampled depth points are kept in its
-camera frame, so after a loop closure the octree is rebuilt from the keyframes' optimised poses,
-on a background thread while tracking goes on.
+camera frame, so after a loop closure the octree is rebuilt from the keyframes' optimised poses.
+Neither waits for OctoMap: keyframes are inserted by a background worker in arrival order, and a
+rebuild runs on its own thread and is swapped in when done, so tracking goes on meanwhile.
 """
 from __future__ import annotations
 
 import logging
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +33,12 @@ def level_map_frame(camera_height_m: float) -> np.ndarray:
 
 
 class Mapper:
-    """Maintains the octree from keyframes and writes map outputs."""
+    """Maintains the octree from keyframes and writes map outputs.
+
+    Thread use: add_keyframe and rebuild return at once; `octree`, metrics() and write() wait
+    for the pending work first. occupied_centers() and grid() read the map as it is, under the
+    map's lock, for readers that must not wait (a ROS node publishing while tracking goes on).
+    """
 
     def __init__(self, config: Config, T_map_world: np.ndarray | None = None):
         """T_map_world: the map frame (default: level_map_frame(mapping.camera_height_m)); a
@@ -39,30 +46,64 @@ class Mapper:
         self.config = config
         self.T_map_world = (level_map_frame(config.mapping.camera_height_m) if T_map_world is None
                             else np.asarray(T_map_world, dtype=np.float64))
-        self.octree = OctreeMap(config.octree)
+        self._octree = OctreeMap(config.octree)
         self.points_cam: dict[int, np.ndarray] = {}  # keyframe id -> Nx3 float32, optical frame
         self.images: dict[int, tuple[np.ndarray, np.ndarray, object]] = {}
         self.insert_ms: list[float] = []
         self.rebuild_ms: list[float] = []
+        self.insert_errors = 0
+        # _lock guards the octree (and the rebuild bookkeeping); _queue_lock the insertion
+        # queue. Whoever needs both takes _lock first.
         self._lock = threading.Lock()
+        self._queue_lock = threading.Lock()
+        self._queue: deque = deque()  # (keyframe, T_map_cam at arrival) not yet in the octree
+        self._worker: threading.Thread | None = None
         self._generation = 0
         self._rebuilding: threading.Thread | None = None
+        self._rebuild_ids: set[int] = set()  # keyframes the running rebuild's snapshot holds
         self._arrived: list = []
         self.version = 0  # bumped whenever the octree changes (insert or swapped-in rebuild)
 
+    @property
+    def octree(self) -> OctreeMap:
+        """The occupancy octree with every keyframe added so far (waits for pending work)."""
+        self.wait()
+        return self._octree
+
     def add_keyframe(self, keyframe, frame: RgbdFrame) -> None:
+        """Keep the keyframe's depth points and queue its insertion into the octree."""
         cfg = self.config.mapping
         points = depth_to_points(frame.depth_m, frame.intrinsics.K, cfg.depth_stride)
         self.points_cam[keyframe.id] = points.astype(np.float32)
         if cfg.keep_images:
             self.images[keyframe.id] = (frame.rgb, frame.depth_m, frame.intrinsics)
-        start = time.perf_counter()
-        with self._lock:
-            self.octree.insert_keyframe(points, self.T_map_world @ keyframe.T_world_cam)
-            self.version += 1
-            if self._rebuilding is not None:
-                self._arrived.append(keyframe)  # the map being rebuilt must get it too
-        self.insert_ms.append((time.perf_counter() - start) * 1e3)
+        with self._queue_lock:
+            self._queue.append((keyframe, self.T_map_world @ keyframe.T_world_cam))
+            if self._worker is None:
+                self._worker = threading.Thread(target=self._insert_queued, daemon=True,
+                                                name='kinect_slam-octree-insert')
+                self._worker.start()
+
+    def _insert_queued(self) -> None:
+        """Worker: insert queued keyframes in arrival order until the queue is empty."""
+        while True:
+            with self._lock:
+                with self._queue_lock:
+                    if not self._queue:
+                        self._worker = None
+                        return
+                    keyframe, T_map_cam = self._queue.popleft()
+                start = time.perf_counter()
+                try:
+                    self._octree.insert_keyframe(self.points_cam[keyframe.id], T_map_cam)
+                except Exception:  # a worker thread: report, keep the map, go on
+                    self.insert_errors += 1
+                    log.exception('keyframe %s not inserted into the octree', keyframe.id)
+                    continue
+                self.version += 1
+                if self._rebuilding is not None and keyframe.id not in self._rebuild_ids:
+                    self._arrived.append(keyframe)  # the map being rebuilt must get it too
+            self.insert_ms.append((time.perf_counter() - start) * 1e3)
 
     def rebuild(self, keyframes, wait: bool = False) -> None:
         """Re-insert every keyframe at its current pose into a new octree, then swap it in.
@@ -71,12 +112,13 @@ class Mapper:
         often enough that tracking goes on); keyframes added meanwhile enter both trees. A newer
         rebuild supersedes a running one. wait=True returns when the new map is in place.
         """
-        snapshot = [(self.points_cam[k.id], self.T_map_world @ k.T_world_cam)
+        snapshot = [(k.id, self.points_cam[k.id], self.T_map_world @ k.T_world_cam)
                     for k in keyframes if k.id in self.points_cam]
         with self._lock:
             self._generation += 1
             generation = self._generation
             self._arrived = []
+            self._rebuild_ids = {key for key, _, _ in snapshot}
             thread = threading.Thread(target=self._rebuild, args=(snapshot, generation),
                                       name='kinect_slam-octree-rebuild', daemon=True)
             self._rebuilding = thread
@@ -87,7 +129,7 @@ class Mapper:
     def _rebuild(self, snapshot, generation: int) -> None:
         start = time.perf_counter()
         octree = OctreeMap(self.config.octree)
-        for points_cam, T_map_cam in snapshot:
+        for _, points_cam, T_map_cam in snapshot:
             if generation != self._generation:
                 return  # superseded by a newer rebuild
             octree.insert_keyframe(points_cam, T_map_cam)
@@ -97,27 +139,44 @@ class Mapper:
             for keyframe in self._arrived:
                 octree.insert_keyframe(self.points_cam[keyframe.id],
                                        self.T_map_world @ keyframe.T_world_cam)
-            self.octree, self._arrived, self._rebuilding = octree, [], None
+            # Queued keyframes that the snapshot already holds must not enter the new map twice.
+            with self._queue_lock:
+                self._queue = deque(item for item in self._queue
+                                    if item[0].id not in self._rebuild_ids)
+            self._octree, self._arrived, self._rebuilding = octree, [], None
             self.version += 1
         self.rebuild_ms.append((time.perf_counter() - start) * 1e3)
         log.info('octree rebuilt from %d keyframes in %.0f ms', len(snapshot),
                  self.rebuild_ms[-1])
 
     def wait(self) -> None:
-        """Until no rebuild is running (the octree then reflects every keyframe's pose)."""
+        """Until no insertion or rebuild is pending (the octree then holds every keyframe at
+        its latest pose)."""
         while True:
-            thread = self._rebuilding
-            if thread is None:
+            rebuilding, worker = self._rebuilding, self._worker
+            if rebuilding is None and worker is None:
                 return
-            thread.join()
-            if self._rebuilding is thread:  # it ended without swapping (an error): drop it
-                with self._lock:
-                    if self._rebuilding is thread:
-                        self._rebuilding = None
+            for thread in (rebuilding, worker):
+                if thread is not None:
+                    thread.join()
+            # a thread that ended without clearing its slot (an error): drop it
+            with self._lock:
+                if self._rebuilding is rebuilding and rebuilding is not None:
+                    self._rebuilding = None
+                with self._queue_lock:
+                    if self._worker is worker and worker is not None:
+                        self._worker = None
+
+    def occupied_centers(self) -> np.ndarray:
+        """Nx3 occupied voxel centres of the map as it is now (no waiting for pending work)."""
+        with self._lock:
+            return self._octree.occupied_centers()
 
     def grid(self):
+        """The 2D occupancy grid of the map as it is now (no waiting for pending work)."""
         from kinect_slam.planning import OccupancyGrid2D
-        return OccupancyGrid2D.from_octree(self.octree, self.config.grid)
+        with self._lock:
+            return OccupancyGrid2D.from_octree(self._octree, self.config.grid)
 
     def metrics(self) -> dict:
         self.wait()
@@ -125,16 +184,18 @@ class Mapper:
                    if self.insert_ms else None,
                    'octree_rebuilds': len(self.rebuild_ms),
                    'octree_rebuild_ms_max': max(self.rebuild_ms) if self.rebuild_ms else None,
-                   'octree_memory_bytes': self.octree.memory_bytes(),
-                   'octree_nodes': self.octree.num_nodes()}
+                   'octree_memory_bytes': self._octree.memory_bytes(),
+                   'octree_nodes': self._octree.num_nodes()}
+        if self.insert_errors:
+            metrics['octree_insert_errors'] = self.insert_errors
         return metrics
 
     def write(self, out: Path, keyframes) -> dict[str, Path]:
         """map.bt, map.pgm/map.yaml/map.png (2D grid), cloud.ply and mesh.ply into out."""
         from kinect_slam import dense
         self.wait()
-        written = {'octree': self.octree.save(out / 'map.bt')}
-        if self.octree.bounds() is not None:
+        written = {'octree': self._octree.save(out / 'map.bt')}
+        if self._octree.bounds() is not None:
             written.update(self.grid().save_map_server(out, 'map'))
         items = [(rgb, depth, intrinsics, self.T_map_world @ k.T_world_cam)
                  for k in keyframes if k.id in self.images

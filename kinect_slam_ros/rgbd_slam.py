@@ -157,7 +157,7 @@ class RgbdSlamNode(RgbdTrackerNode):
         self._map_version = mapper.version
         stamp = stamp or self.get_clock().now().to_msg()
         header = Header(stamp=stamp, frame_id=self.map_frame)
-        centers = mapper.octree.occupied_centers()
+        centers = mapper.occupied_centers()
         self.cloud_pub.publish(point_cloud_msg(header, centers))
         if len(centers):
             try:
@@ -168,7 +168,8 @@ class RgbdSlamNode(RgbdTrackerNode):
             else:
                 self.grid_pub.publish(occupancy_grid_msg(header, grid))
         if self.marker_pub is not None:
-            self.marker_pub.publish(self._markers(header, centers, mapper.octree.resolution))
+            self.marker_pub.publish(self._markers(header, centers,
+                                                  mapper.config.octree.resolution))
         self._map_published = time.monotonic()
         self.map_publications += 1
 

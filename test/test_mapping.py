@@ -3,6 +3,8 @@
 The SLAM world is the first camera; T_map_world = the first ground-truth pose puts the maps in
 the scene's frame (z up, floor at 0), so they can be compared with the analytic geometry.
 """
+import threading
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -133,3 +135,63 @@ def test_rebuild_in_background_equals_a_fresh_map():
     assert key(mapper.octree.occupied_centers()) == key(fresh.octree.occupied_centers())
     assert key(mapper.octree.free_centers()) == key(fresh.octree.free_centers())
     assert len(mapper.rebuild_ms) == 1
+
+
+def _moved(keyframes):
+    from kinect_slam.geometry import exp_so3, make_pose
+    for keyframe in keyframes:  # a loop closure moves the keyframes
+        keyframe.T_world_cam = make_pose(exp_so3([0, 0, 0.05]), [0.1, 0, 0]) @ keyframe.T_world_cam
+
+
+@pytest.mark.parametrize('attempt, held', [(0, True), (1, False), (2, False)])
+def test_queued_inserts_and_a_rebuild_give_each_keyframe_once(attempt, held):
+    """Keyframes still queued for the insertion worker when a rebuild starts, and one arriving
+    during it, end up exactly once at their final poses. held: the worker is kept from
+    inserting until the rebuild has been swapped in; otherwise the threads race freely."""
+    from types import SimpleNamespace
+
+    from kinect_slam.mapping import Mapper
+    sequence = SyntheticSequence(num_frames=40, width=160, height=120)
+    frames = [sequence.render(i) for i in range(attempt, 40, 8)]
+    keyframes = [SimpleNamespace(id=i, T_world_cam=sequence.groundtruth.poses[f.index])
+                 for i, f in enumerate(frames)]
+    mapper = Mapper(Config())
+    if held:
+        mapper._worker = threading.current_thread()  # a busy worker: nothing gets inserted
+    for keyframe, frame in zip(keyframes[:4], frames[:4]):
+        mapper.add_keyframe(keyframe, frame)
+    _moved(keyframes[:4])
+    mapper.rebuild(keyframes[:4])
+    if held:
+        assert len(mapper._queue) == 4
+        rebuilding = mapper._rebuilding
+        rebuilding.join()
+        assert not mapper._queue  # the new map holds them: dropped from the queue
+        mapper._worker = None
+    mapper.add_keyframe(keyframes[4], frames[4])
+    mapper.wait()
+    assert not mapper._queue and mapper.insert_errors == 0
+    fresh = Mapper(Config())
+    for keyframe, frame in zip(keyframes, frames):
+        fresh.add_keyframe(keyframe, frame)
+    key = lambda centres: set(map(tuple, np.round(centres / 0.05).astype(int)))  # noqa: E731
+    assert key(mapper.octree.occupied_centers()) == key(fresh.octree.occupied_centers())
+    # one insertion per keyframe: the log-odds equal the fresh map's, not just the labels
+    np.testing.assert_allclose(np.sort(mapper.octree.leaves()[2]),
+                               np.sort(fresh.octree.leaves()[2]))
+
+
+def test_insertion_worker_reports_a_bad_keyframe_and_goes_on():
+    from types import SimpleNamespace
+
+    from kinect_slam.mapping import Mapper
+    sequence = SyntheticSequence(num_frames=10, width=160, height=120)
+    frames = [sequence.render(i) for i in (0, 5)]
+    bad = np.full((4, 4), np.nan)
+    mapper = Mapper(Config())
+    mapper.add_keyframe(SimpleNamespace(id=0, T_world_cam=bad), frames[0])
+    mapper.add_keyframe(SimpleNamespace(id=1, T_world_cam=sequence.groundtruth.poses[5]),
+                        frames[1])
+    octree = mapper.octree
+    assert mapper.insert_errors == 1 and len(octree.occupied_centers()) > 0
+    assert mapper.metrics()['octree_insert_errors'] == 1
