@@ -168,13 +168,18 @@ class GridConfig:
 class MappingConfig:
     """The occupancy octree, 2D grid and dense outputs built from keyframes.
 
-    The map frame is z-up: its origin is on the floor camera_height_m below the first camera,
-    x along that camera's viewing direction, y to its left (the first camera is taken as level).
+    The map frame is z-up: its origin is on the floor below the first camera, x along that
+    camera's viewing direction, y to its left. While mapping, the first camera is taken as level
+    and camera_height_m above the floor; offline runs then level the frame on the floor seen in
+    the keyframes (level_floor) and rebuild the map in it. A robot passes its camera mounting
+    instead (the ROS node), and that frame is kept.
     """
 
     enabled: bool = True
     depth_stride: int = 4  # depth pixels sampled per keyframe for the octree
-    camera_height_m: float = 1.0  # first camera above the floor
+    camera_height_m: float = 1.0  # first camera above the floor, until the floor is found
+    level_floor: bool = True  # at the end of a run, put the map frame on the floor plane
+    floor_max_tilt_deg: float = 35.0  # floor normals sought within this of the first camera's up
     rebuild_on_loop: bool = True  # re-insert keyframes at their optimised poses after a loop
     keep_images: bool = True  # keyframe images for cloud.ply / mesh.ply
     cloud_voxel_m: float = 0.01

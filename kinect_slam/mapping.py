@@ -15,6 +15,7 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from kinect_slam.config import Config
 from kinect_slam.geometry import depth_to_points, make_pose
@@ -32,6 +33,85 @@ def level_map_frame(camera_height_m: float) -> np.ndarray:
     return make_pose(R_BODY_OPTICAL, [0.0, 0.0, camera_height_m])
 
 
+def estimate_floor(points: np.ndarray, up: np.ndarray, cameras: np.ndarray | None = None,
+                   max_tilt_deg: float = 35.0, inlier_m: float = 0.03,
+                   min_fraction: float = 0.05, hypotheses: int = 300, max_points: int = 10000,
+                   seed: int = 0) -> tuple[np.ndarray, float, float] | None:
+    """The floor among Nx3 points (world frame, metres): (unit normal n pointing up, offset d
+    with n . p + d = 0 on the floor, inlier fraction), or None when there is none.
+
+    Sequential RANSAC for planes whose normal is within max_tilt_deg of the `up` guess, largest
+    first, each refined by least squares on its inliers. Each hypothesis takes a random point
+    and two of its nearest neighbours, so a surface holding a tenth of the points is still
+    sampled often. A plane is the floor when at least min_fraction of the points lie on it,
+    hardly any below it (a table top has the floor under it), and every camera centre in
+    `cameras` (Kx3) is at least 0.2 m above it.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    rng = np.random.default_rng(seed)
+    if len(points) > max_points:
+        points = points[rng.choice(len(points), max_points, replace=False)]
+    if len(points) < 100:
+        return None
+    up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    min_cos = np.cos(np.radians(max_tilt_deg))
+    remaining = np.ones(len(points), bool)
+    for _ in range(4):
+        candidates = points[remaining]
+        if len(candidates) < min_fraction * len(points):
+            return None
+        neighbours = min(48, len(candidates))
+        seeds = rng.integers(0, len(candidates), hypotheses)
+        _, near = cKDTree(candidates).query(candidates[seeds], k=neighbours)
+        pick = np.argsort(rng.random((hypotheses, neighbours - 1)), axis=1)[:, :2] + 1
+        rows = np.arange(hypotheses)[:, None]
+        sample = candidates[np.concatenate([seeds[:, None], near[rows, pick]], axis=1)]
+        normals = np.cross(sample[:, 1] - sample[:, 0], sample[:, 2] - sample[:, 0])
+        length = np.linalg.norm(normals, axis=1)
+        normals = normals / np.maximum(length, 1e-12)[:, None]
+        normals *= np.sign(normals @ up)[:, None]       # pointing up
+        keep = (length > 1e-6) & (normals @ up >= min_cos)
+        if not keep.any():
+            return None
+        normals = normals[keep]
+        offsets = -np.einsum('ij,ij->i', normals, sample[keep, 0])
+        counts = (np.abs(candidates @ normals.T + offsets) < inlier_m).sum(axis=0)
+        best = int(np.argmax(counts))
+        normal, offset = normals[best], offsets[best]
+        for _ in range(2):                              # least squares on the inliers
+            on_plane = np.abs(candidates @ normal + offset) < inlier_m
+            centre = candidates[on_plane].mean(axis=0)
+            spread = candidates[on_plane] - centre
+            normal = np.linalg.eigh(spread.T @ spread)[1][:, 0]  # least-variance direction
+            normal *= np.sign(normal @ up)
+            offset = -float(normal @ centre)
+        distance = points @ normal + offset
+        fraction = float(np.mean(np.abs(distance) < inlier_m))
+        if fraction < min_fraction:
+            return None
+        above_cameras = cameras is None or bool(np.all(
+            np.asarray(cameras, float).reshape(-1, 3) @ normal + offset > 0.2))
+        if normal @ up >= min_cos and np.mean(distance < -3 * inlier_m) < 0.02 and above_cameras:
+            return normal, offset, fraction
+        remaining &= np.abs(distance) >= inlier_m       # not the floor: look further
+    return None
+
+
+def floor_map_frame(normal: np.ndarray, offset: float) -> np.ndarray:
+    """T_map_world of the z-up map frame on a floor plane n . p + d = 0 (world frame = the
+    first camera's optical frame): origin on the floor below the first camera, x along that
+    camera's viewing direction projected onto the floor, y to its left."""
+    z = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
+    forward = np.array([0.0, 0.0, 1.0]) - z[2] * z
+    if np.linalg.norm(forward) < 1e-3:                   # looking straight down: x to the right
+        forward = np.array([1.0, 0.0, 0.0]) - z[0] * z
+    x = forward / np.linalg.norm(forward)
+    R = np.stack([x, np.cross(z, x), z])                 # rows: map axes in world coordinates
+    origin = -offset * z                                 # the first camera's foot on the floor
+    return make_pose(R, -R @ origin)
+
+
 class Mapper:
     """Maintains the octree from keyframes and writes map outputs.
 
@@ -44,8 +124,10 @@ class Mapper:
         """T_map_world: the map frame (default: level_map_frame(mapping.camera_height_m)); a
         robot passes its base-to-camera mounting so the map is the first base pose."""
         self.config = config
+        self.frame_given = T_map_world is not None
         self.T_map_world = (level_map_frame(config.mapping.camera_height_m) if T_map_world is None
                             else np.asarray(T_map_world, dtype=np.float64))
+        self.floor: dict | None = None  # the floor the map frame was levelled on, if any
         self._octree = OctreeMap(config.octree)
         self.points_cam: dict[int, np.ndarray] = {}  # keyframe id -> Nx3 float32, optical frame
         self.images: dict[int, tuple[np.ndarray, np.ndarray, object]] = {}
@@ -167,6 +249,40 @@ class Mapper:
                     if self._worker is worker and worker is not None:
                         self._worker = None
 
+    def level_to_floor(self, keyframes, wait: bool = False) -> bool:
+        """Put the map frame on the floor seen in the keyframes' depth (offline runs, where the
+        first camera's tilt and height are unknown), and rebuild the octree in it (on the
+        rebuild thread; wait=True returns when it is in place).
+
+        The floor is sought within mapping.floor_max_tilt_deg of the current frame's up.
+        Returns False (frame unchanged) when no floor is found. Until the rebuild is swapped
+        in, the old map may hold keyframes inserted in either frame.
+        """
+        cfg = self.config.mapping
+        keyframes = [k for k in keyframes if k.id in self.points_cam]
+        if not keyframes:
+            return False
+        step = max(1, sum(len(self.points_cam[k.id]) for k in keyframes) // 30000)
+        points = np.concatenate([self.points_cam[k.id][::step].astype(np.float64)
+                                 @ k.T_world_cam[:3, :3].T + k.T_world_cam[:3, 3]
+                                 for k in keyframes])
+        up = self.T_map_world[2, :3]                    # the map's z axis in world coordinates
+        cameras = np.array([k.T_world_cam[:3, 3] for k in keyframes])
+        floor = estimate_floor(points, up, cameras, cfg.floor_max_tilt_deg)
+        if floor is None:
+            log.debug('no floor in %d keyframes yet', len(keyframes))
+            return False
+        normal, offset, fraction = floor
+        self.T_map_world = floor_map_frame(normal, offset)
+        # the first camera's optical axis against the floor: 0 when it looks level
+        pitch = float(np.degrees(np.arcsin(np.clip(-normal[2], -1.0, 1.0))))
+        self.floor = {'camera_height_m': float(offset), 'camera_pitch_down_deg': pitch,
+                      'inlier_fraction': fraction, 'keyframes': len(keyframes)}
+        log.info('map frame levelled on the floor (%d keyframes): first camera %.2f m above '
+                 'it, looking %.1f degrees down', len(keyframes), offset, pitch)
+        self.rebuild(keyframes, wait=wait)
+        return True
+
     def occupied_centers(self) -> np.ndarray:
         """Nx3 occupied voxel centres of the map as it is now (no waiting for pending work)."""
         with self._lock:
@@ -188,6 +304,8 @@ class Mapper:
                    'octree_nodes': self._octree.num_nodes()}
         if self.insert_errors:
             metrics['octree_insert_errors'] = self.insert_errors
+        if self.floor is not None:
+            metrics['floor'] = self.floor
         return metrics
 
     def write(self, out: Path, keyframes) -> dict[str, Path]:

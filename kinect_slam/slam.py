@@ -24,6 +24,11 @@ log = logging.getLogger(__name__)
 RECOVERED = 'recovered'
 
 
+# Keyframe counts at which an offline run looks for the floor to level its map frame on, until it
+# is found (and once more at finish()).
+LEVEL_AFTER_KEYFRAMES = (3, 6, 10, 15, 25, 40)
+
+
 @dataclass
 class SlamCounters:
     frames: int = 0
@@ -127,6 +132,14 @@ class Slam:
                 self.mapper.rebuild(self.keyframes)  # the map follows the corrected keyframes
         if self.mapper is not None:
             self.mapper.add_keyframe(keyframe, frame)
+            if self._levelling() and len(self.keyframes) in LEVEL_AFTER_KEYFRAMES:
+                self.mapper.level_to_floor(self.keyframes)
+
+    def _levelling(self) -> bool:
+        """The map frame is still to be put on the floor (offline: no camera mounting given)."""
+        mapper = self.mapper
+        return (mapper is not None and self.config.mapping.level_floor
+                and not mapper.frame_given and mapper.floor is None)
 
     def _close_loops(self, result: TrackingResult, keyframe, previous) -> list:
         from kinect_slam.pose_graph import LOOP, left_to_right_information
@@ -158,17 +171,22 @@ class Slam:
         self.odometry.keyframes_moved()
 
     def finish(self) -> None:
-        """Final batch optimisation; loop edges that still disagree are removed."""
-        if self.graph is None or len(self.graph) < 2:
-            return
-        start = time.perf_counter()
-        cfg = self.config.loop_closure
-        removed = self.graph.optimize_batch(cfg.max_loop_residual_m, cfg.max_loop_residual_deg)
-        self.counters.loops_rejected += len(removed)
-        self.counters.loop_closures -= len(removed)
-        self._sync_keyframes()
-        self.counters.optimisation_ms += (time.perf_counter() - start) * 1e3
-        if self.mapper is not None and (self.counters.loop_closures or removed):
+        """Final batch optimisation (loop edges that still disagree are removed); then the map
+        frame is levelled on the floor if that has not happened while mapping."""
+        moved = False
+        if self.graph is not None and len(self.graph) >= 2:
+            start = time.perf_counter()
+            cfg = self.config.loop_closure
+            removed = self.graph.optimize_batch(cfg.max_loop_residual_m,
+                                                cfg.max_loop_residual_deg)
+            self.counters.loops_rejected += len(removed)
+            self.counters.loop_closures -= len(removed)
+            self._sync_keyframes()
+            self.counters.optimisation_ms += (time.perf_counter() - start) * 1e3
+            moved = bool(self.counters.loop_closures or removed)
+        if self._levelling() and self.mapper.level_to_floor(self.keyframes, wait=True):
+            return  # the last chance to find the floor; that rebuilt the map at the final poses
+        if moved:
             self.mapper.rebuild(self.keyframes, wait=True)
 
     # --- relocalisation ----------------------------------------------------------------

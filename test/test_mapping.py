@@ -195,3 +195,90 @@ def test_insertion_worker_reports_a_bad_keyframe_and_goes_on():
     octree = mapper.octree
     assert mapper.insert_errors == 1 and len(octree.occupied_centers()) > 0
     assert mapper.metrics()['octree_insert_errors'] == 1
+
+
+# --- the map frame on the floor -------------------------------------------------------------
+
+def _plane_points(rng, n, centre, u, v, extent):
+    a, b = rng.uniform(-extent, extent, (2, n))
+    return np.asarray(centre) + a[:, None] * np.asarray(u) + b[:, None] * np.asarray(v)
+
+
+def test_floor_is_the_lowest_level_plane_not_the_largest():
+    """A table top holding four times the floor's points, and walls, around a floor at z = 0;
+    the up guess is 15 degrees off (a camera looking down)."""
+    from kinect_slam.geometry import exp_so3
+    from kinect_slam.mapping import estimate_floor
+    rng = np.random.default_rng(0)
+    floor = _plane_points(rng, 1000, [0, 0, 0], [1, 0, 0], [0, 1, 0], 2.0)
+    table = _plane_points(rng, 4000, [0.5, 0, 0.72], [1, 0, 0], [0, 1, 0], 0.6)
+    walls = np.concatenate([_plane_points(rng, 2500, [2.5, 0, 1.2], [0, 1, 0], [0, 0, 1], 1.2),
+                            _plane_points(rng, 2500, [0, 2.5, 1.2], [1, 0, 0], [0, 0, 1], 1.2)])
+    points = np.concatenate([floor, table, walls]) + rng.normal(0, 0.005, (10000, 3))
+    up = exp_so3([np.radians(15), 0, 0]) @ [0, 0, 1]
+    normal, offset, fraction = estimate_floor(points, up, cameras=[[0, 0, 1.5]])
+    assert np.degrees(np.arccos(normal[2])) < 0.5 and abs(offset) < 0.01
+    assert fraction == pytest.approx(0.1, abs=0.01)
+    assert estimate_floor(walls, up) is None                # no level surface at all
+    assert estimate_floor(points, up, cameras=[[0, 0, 0.1]]) is None   # camera not above it
+
+
+def test_offline_map_frame_is_levelled_on_the_floor():
+    """The synthetic sweep's first camera looks 9 degrees down from 1.33 m: after a few
+    keyframes the map frame's z is the scene's up and its z = 0 the scene's floor."""
+    from kinect_slam.geometry import invert
+    sequence = SyntheticSequence(num_frames=40, width=320, height=240)
+    config = Config()
+    config.loop_closure.enabled = False
+    slam = Slam(config)
+    for index in range(len(sequence)):
+        slam.process(sequence.render(index))
+    slam.finish()
+    mapper = slam.mapper
+    assert mapper.floor is not None and not mapper.frame_given
+    T_map_scene = mapper.T_map_world @ invert(sequence.groundtruth.poses[0])
+    assert np.degrees(np.arccos(np.clip(T_map_scene[2, 2], -1, 1))) < 1.0
+    assert abs(T_map_scene[2, 3]) < 0.03      # the scene's floor (z = 0) is the map's
+    true_height = sequence.groundtruth.poses[0][2, 3]
+    assert mapper.floor['camera_height_m'] == pytest.approx(true_height, abs=0.03)
+    assert slam.metrics()['floor'] == mapper.floor
+    # the octree was rebuilt in the levelled frame: its fullest layer of occupied voxels is the
+    # floor, on one side or the other of z = 0
+    layers, counts = np.unique(np.round(mapper.octree.occupied_centers()[:, 2], 3),
+                               return_counts=True)
+    assert abs(layers[np.argmax(counts)]) < 0.03
+
+
+def test_given_map_frame_is_kept():
+    sequence = SyntheticSequence(num_frames=25, width=160, height=120)
+    config = Config()
+    config.loop_closure.enabled = False
+    T_map_world = sequence.groundtruth.poses[0]
+    slam = Slam(config, T_map_world=T_map_world)
+    for index in range(len(sequence)):
+        slam.process(sequence.render(index))
+    slam.finish()
+    np.testing.assert_array_equal(slam.mapper.T_map_world, T_map_world)
+    assert slam.mapper.floor is None
+
+
+def test_teddy_map_frame_up_agrees_with_the_motion_capture(teddy_folder):
+    """Handheld, looking ~20 degrees down at a floor: the floor's normal is the motion-capture
+    frame's up (z) within a few degrees."""
+    from kinect_slam.datasets import open_sequence
+    from kinect_slam.io.trajectory import read_tum_trajectory
+    config = Config()
+    config.loop_closure.enabled = False
+    config.mapping.keep_images = False
+    slam = Slam(config)
+    for index, frame in enumerate(open_sequence(teddy_folder)):
+        if index == 40:
+            break
+        slam.process(frame)
+    slam.finish()
+    assert slam.mapper.floor is not None
+    groundtruth = read_tum_trajectory(teddy_folder / 'groundtruth.txt')
+    first = int(np.argmin(np.abs(groundtruth.stamps - slam.trajectory().stamps[0])))
+    up_world = groundtruth.poses[first][:3, :3].T @ [0.0, 0.0, 1.0]   # in the first camera
+    map_up_world = slam.mapper.T_map_world[2, :3]
+    assert np.degrees(np.arccos(np.clip(map_up_world @ up_world, -1, 1))) < 4.0
