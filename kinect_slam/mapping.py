@@ -59,7 +59,7 @@ def estimate_floor(points: np.ndarray, up: np.ndarray, cameras: np.ndarray | Non
     remaining = np.ones(len(points), bool)
     for _ in range(4):
         candidates = points[remaining]
-        if len(candidates) < min_fraction * len(points):
+        if len(candidates) < max(3, min_fraction * len(points)):
             return None
         neighbours = min(48, len(candidates))
         seeds = rng.integers(0, len(candidates), hypotheses)
@@ -204,17 +204,25 @@ class Mapper:
             thread = threading.Thread(target=self._rebuild, args=(snapshot, generation),
                                       name='kinect_slam-octree-rebuild', daemon=True)
             self._rebuilding = thread
-        thread.start()
+            thread.start()  # under the lock: a wait() elsewhere never sees it unstarted
         if wait:
             self.wait()
 
     def _rebuild(self, snapshot, generation: int) -> None:
         start = time.perf_counter()
-        octree = OctreeMap(self.config.octree)
-        for _, points_cam, T_map_cam in snapshot:
-            if generation != self._generation:
-                return  # superseded by a newer rebuild
-            octree.insert_keyframe(points_cam, T_map_cam)
+        try:
+            octree = OctreeMap(self.config.octree)
+            for _, points_cam, T_map_cam in snapshot:
+                if generation != self._generation:
+                    return  # superseded by a newer rebuild
+                octree.insert_keyframe(points_cam, T_map_cam)
+        except Exception:  # a worker thread: report, keep the current map
+            log.exception('octree rebuild failed; the map keeps its previous poses')
+            with self._lock:
+                self.insert_errors += 1
+                if generation == self._generation:
+                    self._rebuilding, self._arrived, self._rebuild_ids = None, [], set()
+            return
         with self._lock:
             if generation != self._generation:
                 return
@@ -225,9 +233,10 @@ class Mapper:
             with self._queue_lock:
                 self._queue = deque(item for item in self._queue
                                     if item[0].id not in self._rebuild_ids)
+            self.rebuild_ms.append((time.perf_counter() - start) * 1e3)
             self._octree, self._arrived, self._rebuilding = octree, [], None
+            self._rebuild_ids = set()
             self.version += 1
-        self.rebuild_ms.append((time.perf_counter() - start) * 1e3)
         log.info('octree rebuilt from %d keyframes in %.0f ms', len(snapshot),
                  self.rebuild_ms[-1])
 
@@ -249,14 +258,17 @@ class Mapper:
                     if self._worker is worker and worker is not None:
                         self._worker = None
 
-    def level_to_floor(self, keyframes, wait: bool = False) -> bool:
+    def level_to_floor(self, keyframes, wait: bool = False,
+                       lower_by_m: float | None = None) -> bool:
         """Put the map frame on the floor seen in the keyframes' depth (offline runs, where the
         first camera's tilt and height are unknown), and rebuild the octree in it (on the
         rebuild thread; wait=True returns when it is in place).
 
         The floor is sought within mapping.floor_max_tilt_deg of the current frame's up.
-        Returns False (frame unchanged) when no floor is found. Until the rebuild is swapped
-        in, the old map may hold keyframes inserted in either frame.
+        lower_by_m: only move to a floor at least that far below the current one (a second
+        look with more keyframes: the first "floor" may have been a table top). Returns False
+        (frame unchanged) when no (such) floor is found. Until the rebuild is swapped in, the
+        old map may hold keyframes inserted in either frame.
         """
         cfg = self.config.mapping
         keyframes = [k for k in keyframes if k.id in self.points_cam]
@@ -273,6 +285,11 @@ class Mapper:
             log.debug('no floor in %d keyframes yet', len(keyframes))
             return False
         normal, offset, fraction = floor
+        if lower_by_m is not None:
+            # height of the new floor's point below the first camera, in the current map frame
+            foot = -offset * normal
+            if (self.T_map_world[:3, :3] @ foot + self.T_map_world[:3, 3])[2] > -lower_by_m:
+                return False
         self.T_map_world = floor_map_frame(normal, offset)
         # the first camera's optical axis against the floor: 0 when it looks level
         pitch = float(np.degrees(np.arcsin(np.clip(-normal[2], -1.0, 1.0))))

@@ -132,14 +132,15 @@ class Slam:
                 self.mapper.rebuild(self.keyframes)  # the map follows the corrected keyframes
         if self.mapper is not None:
             self.mapper.add_keyframe(keyframe, frame)
-            if self._levelling() and len(self.keyframes) in LEVEL_AFTER_KEYFRAMES:
+            if (self._levels_floor() and self.mapper.floor is None
+                    and len(self.keyframes) in LEVEL_AFTER_KEYFRAMES):
                 self.mapper.level_to_floor(self.keyframes)
 
-    def _levelling(self) -> bool:
-        """The map frame is still to be put on the floor (offline: no camera mounting given)."""
+    def _levels_floor(self) -> bool:
+        """The map frame is put on the floor (offline: no camera mounting was given)."""
         mapper = self.mapper
         return (mapper is not None and self.config.mapping.level_floor
-                and not mapper.frame_given and mapper.floor is None)
+                and not mapper.frame_given)
 
     def _close_loops(self, result: TrackingResult, keyframe, previous) -> list:
         from kinect_slam.pose_graph import LOOP, left_to_right_information
@@ -184,9 +185,13 @@ class Slam:
             self._sync_keyframes()
             self.counters.optimisation_ms += (time.perf_counter() - start) * 1e3
             moved = bool(self.counters.loop_closures or removed)
-        if self._levelling() and self.mapper.level_to_floor(self.keyframes, wait=True):
-            return  # the last chance to find the floor; that rebuilt the map at the final poses
-        if moved:
+        if self._levels_floor():
+            # the last chance to find the floor, or a second look with every keyframe: the
+            # "floor" found early may have been a table top
+            lower_by_m = None if self.mapper.floor is None else 0.1
+            if self.mapper.level_to_floor(self.keyframes, wait=True, lower_by_m=lower_by_m):
+                return  # that rebuilt the map at the final poses
+        if moved and self.mapper is not None:
             self.mapper.rebuild(self.keyframes, wait=True)
 
     # --- relocalisation ----------------------------------------------------------------

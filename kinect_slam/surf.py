@@ -93,9 +93,10 @@ _POOL_LOCK = threading.Lock()
 
 
 def _forget_pool() -> None:
-    """A forked child has none of the parent's pool threads: it makes its own pool."""
-    global _POOL
-    _POOL = None
+    """A forked child has none of the parent's pool threads (nor a lock one of them held): it
+    makes its own pool."""
+    global _POOL, _POOL_LOCK
+    _POOL, _POOL_LOCK = None, threading.Lock()
 
 
 if hasattr(os, 'register_at_fork'):
@@ -111,7 +112,10 @@ def _parallel_map(function, items) -> list:
     with _POOL_LOCK:
         if _POOL is None:
             _POOL = ThreadPoolExecutor(_WORKERS, thread_name_prefix='surf')
-    return list(_POOL.map(function, items))
+    try:
+        return list(_POOL.map(function, items))
+    except RuntimeError:                 # the interpreter is shutting down: no new threads
+        return [function(item) for item in items]
 
 
 @dataclass
@@ -250,14 +254,14 @@ class Surf:
         shape = gray.shape
         height, width = shape
         integral = _integral(gray)
-        diagonal = (_DiagonalHessian(gray, 1 << (self.n_octaves - 1)) if self.isotropic
-                    else None)
         octaves = []
         for octave in range(self.n_octaves):
             sizes = [filter_size(octave, i) for i in range(self.n_scales)]
             if sizes[2] > min(height, width):
                 break
             octaves.append(sizes)
+        diagonal = (_DiagonalHessian(gray, 1 << (len(octaves) - 1))
+                    if self.isotropic and octaves else None)
         # Each filter size is computed once, at the first octave that has it: octave o+1
         # samples every other point of octave o's grid, so the maps of the sizes two octaves
         # share are subsampled rather than recomputed. The maps are independent: thread pool.

@@ -162,7 +162,9 @@ def test_no_false_loop_on_repeated_textures():
     loop edge agrees with ground truth (the repeated patches must not close loops)."""
     sequence = SyntheticSequence(num_frames=300, trajectory='loop', scene='repeated', width=320,
                                  height=240, seed=3)
-    result = run(sequence, Config())
+    config = Config()
+    config.set('mapping.enabled', False)  # also: loops close and finish() runs without a map
+    result = run(sequence, config)
     errors = loop_errors(result.slam, sequence.groundtruth)
     assert len(errors) >= 1  # the true closing loop is still found
     assert errors[:, 0].max() < 0.05 and errors[:, 1].max() < 2.0

@@ -282,3 +282,29 @@ def test_teddy_map_frame_up_agrees_with_the_motion_capture(teddy_folder):
     up_world = groundtruth.poses[first][:3, :3].T @ [0.0, 0.0, 1.0]   # in the first camera
     map_up_world = slam.mapper.T_map_world[2, :3]
     assert np.degrees(np.arccos(np.clip(map_up_world @ up_world, -1, 1))) < 4.0
+
+
+def test_a_table_taken_for_the_floor_early_is_corrected_at_the_end():
+    """The first keyframes see a table top 0.8 m below the camera (and walls), later ones the
+    floor 1.5 m below: the second look, with every keyframe, moves the map frame down to it."""
+    from types import SimpleNamespace
+
+    from kinect_slam.mapping import Mapper
+    rng = np.random.default_rng(4)
+    # optical frame of the (level) first camera: x right, y down, z forward
+    table = _plane_points(rng, 3000, [0, 0.8, 1.5], [1, 0, 0], [0, 0, 1], 0.5)
+    floor = _plane_points(rng, 3000, [0, 1.5, 2.5], [1, 0, 0], [0, 0, 1], 1.5)
+    wall = _plane_points(rng, 3000, [0, -0.35, 3.5], [1, 0, 0], [0, 1, 0], 1.0)  # above it
+    floor = floor[np.abs(floor[:, 0]) > 0.6]          # the floor is not seen under the table
+    mapper = Mapper(Config())
+    keyframes = [SimpleNamespace(id=i, T_world_cam=np.eye(4)) for i in range(6)]
+    for keyframe in keyframes:
+        seen = [table, wall] + ([floor] if keyframe.id >= 3 else [])
+        mapper.points_cam[keyframe.id] = np.concatenate(seen).astype(np.float32)
+    assert mapper.level_to_floor(keyframes[:3], wait=True)
+    assert mapper.floor['camera_height_m'] == pytest.approx(0.8, abs=0.01)
+    assert not mapper.level_to_floor(keyframes[:3], wait=True, lower_by_m=0.1)
+    assert mapper.level_to_floor(keyframes, wait=True, lower_by_m=0.1)
+    assert mapper.floor['camera_height_m'] == pytest.approx(1.5, abs=0.01)
+    assert not mapper.level_to_floor(keyframes, wait=True, lower_by_m=0.1)   # nothing lower
+    np.testing.assert_allclose(mapper.T_map_world[:3, :3] @ [0, -1, 0], [0, 0, 1], atol=1e-3)
