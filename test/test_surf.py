@@ -465,3 +465,34 @@ def test_real_teddy_frames():
     motion = [np.hypot(*np.subtract(keypoints_1[m.queryIdx].pt, keypoints_2[m.trainIdx].pt))
               for m in good]
     assert np.mean(np.array(motion) < 20.0) > 0.9
+
+
+def test_concurrent_callers_get_the_serial_results():
+    """Two threads detecting at once share the module's thread pool: each gets exactly what a
+    lone serial call gives."""
+    import threading
+
+    import kinect_slam.surf as surf_module
+    images = [textured_image(size=200, seed=seed).astype(np.uint8) for seed in (6, 7)]
+    surf = Surf(hessian_threshold=100.0)
+    workers = surf_module._WORKERS
+    surf_module._WORKERS = 1
+    try:
+        expected = [surf.detect_and_compute_arrays(image) for image in images]
+    finally:
+        surf_module._WORKERS = workers
+    results = [None, None]
+
+    def work(index):
+        results[index] = [surf.detect_and_compute_arrays(images[index]) for _ in range(3)]
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for (keypoints, descriptors), runs in zip(expected, results):
+        for got_keypoints, got_descriptors in runs:
+            np.testing.assert_array_equal(got_keypoints.xy, keypoints.xy)
+            np.testing.assert_array_equal(got_keypoints.angle_deg, keypoints.angle_deg)
+            np.testing.assert_array_equal(got_descriptors, descriptors)
