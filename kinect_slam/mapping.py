@@ -305,6 +305,20 @@ class Mapper:
         with self._lock:
             return self._octree.occupied_centers()
 
+    def snapshot(self):
+        """(occupied voxel centres Nx3, 2D grid or None, why there is no grid or None) of the
+        map as it is now, both from the same octree (no waiting for pending work)."""
+        from kinect_slam.errors import KinectSlamError
+        from kinect_slam.planning import OccupancyGrid2D
+        with self._lock:
+            centers = self._octree.occupied_centers()
+            if not len(centers):
+                return centers, None, 'the map has no occupied voxels yet'
+            try:
+                return centers, OccupancyGrid2D.from_octree(self._octree, self.config.grid), None
+            except KinectSlamError as error:
+                return centers, None, str(error)
+
     def grid(self):
         """The 2D occupancy grid of the map as it is now (no waiting for pending work)."""
         from kinect_slam.planning import OccupancyGrid2D

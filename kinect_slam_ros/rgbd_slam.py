@@ -157,16 +157,12 @@ class RgbdSlamNode(RgbdTrackerNode):
         self._map_version = mapper.version
         stamp = stamp or self.get_clock().now().to_msg()
         header = Header(stamp=stamp, frame_id=self.map_frame)
-        centers = mapper.occupied_centers()
+        centers, grid, no_grid = mapper.snapshot()   # both from the same octree
         self.cloud_pub.publish(point_cloud_msg(header, centers))
-        if len(centers):
-            try:
-                grid = mapper.grid()
-            except KinectSlamError as error:
-                self.get_logger().warning(f'no occupancy grid: {error}',
-                                          throttle_duration_sec=30.0)
-            else:
-                self.grid_pub.publish(occupancy_grid_msg(header, grid))
+        if grid is not None:
+            self.grid_pub.publish(occupancy_grid_msg(header, grid))
+        elif len(centers):
+            self.get_logger().warning(f'no occupancy grid: {no_grid}', throttle_duration_sec=30.0)
         if self.marker_pub is not None:
             self.marker_pub.publish(self._markers(header, centers,
                                                   mapper.config.octree.resolution))

@@ -308,3 +308,22 @@ def test_a_table_taken_for_the_floor_early_is_corrected_at_the_end():
     assert mapper.floor['camera_height_m'] == pytest.approx(1.5, abs=0.01)
     assert not mapper.level_to_floor(keyframes, wait=True, lower_by_m=0.1)   # nothing lower
     np.testing.assert_allclose(mapper.T_map_world[:3, :3] @ [0, -1, 0], [0, 0, 1], atol=1e-3)
+
+
+def test_snapshot_gives_the_cloud_and_grid_of_one_octree():
+    from types import SimpleNamespace
+
+    from kinect_slam.mapping import Mapper
+    sequence = SyntheticSequence(num_frames=20, width=160, height=120)
+    mapper = Mapper(Config(), T_map_world=sequence.groundtruth.poses[0])
+    centers, grid, why = mapper.snapshot()
+    assert len(centers) == 0 and grid is None and 'no occupied' in why
+    for index in (0, 10):
+        keyframe = SimpleNamespace(id=index, T_world_cam=sequence.groundtruth.poses[index])
+        mapper.add_keyframe(keyframe, sequence.render(index))
+    mapper.wait()
+    centers, grid, why = mapper.snapshot()
+    assert why is None
+    np.testing.assert_array_equal(centers, mapper.octree.occupied_centers())
+    np.testing.assert_array_equal(grid.cells, mapper.grid().cells)
+    np.testing.assert_array_equal(grid.origin, mapper.grid().origin)
