@@ -319,14 +319,16 @@ class Surf:
             if last_row < first or last_col < first:
                 continue
             window = (slice(first, last_row + 1), slice(first, last_col + 1))
-            centre = stack[i][window]
-            neighbourhood = np.maximum(np.maximum(dilated[i - 1][window], dilated[i][window]),
-                                       dilated[i + 1][window])
-            rows, cols = np.nonzero((centre >= neighbourhood) & (centre > self.hessian_threshold))
-            if len(rows) == 0:
-                continue
+            # Above the threshold first (few samples), then no smaller than any 3x3x3 neighbour.
+            rows, cols = np.nonzero(stack[i][window] > self.hessian_threshold)
             rows += first
             cols += first
+            value = stack[i][rows, cols]
+            maximum = ((value >= dilated[i][rows, cols]) & (value >= dilated[i - 1][rows, cols])
+                       & (value >= dilated[i + 1][rows, cols]))
+            rows, cols = rows[maximum], cols[maximum]
+            if len(rows) == 0:
+                continue
             offset, ok = _interpolate_maximum(stack, i, rows, cols)
             rows, cols, offset = rows[ok], cols[ok], offset[ok]
             xy_parts.append(np.stack([(cols + offset[:, 0]) * step,
@@ -547,12 +549,11 @@ class _DiagonalHessian:
         # Hxx = (a + b) / 2 - d, Hyy = (a + b) / 2 + d, Hxy = (a - b) / 2, where the d of
         # H' carries the DXY_WEIGHT and Hxy (from Dxx and Dyy lobes) does not need it.
         mean = (a + b) * np.float32(0.5)
-        # One 3-channel warp shares the coordinate work of the three maps.
-        maps = cv2.merge([mean - d, mean + d, (a - b) * np.float32(0.5)])
-        turned = cv2.warpAffine(maps, to_canvas, size_out,
-                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return turned[..., 0], turned[..., 1], turned[..., 2]
+        maps = (mean - d, mean + d, (a - b) * np.float32(0.5))
+        return tuple(cv2.warpAffine(m, to_canvas, size_out,
+                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                     for m in maps)
 
 
 def _interpolate_maximum(stack: np.ndarray, layer: int, rows: np.ndarray, cols: np.ndarray):
