@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from kinect_slam.config import Config
-from kinect_slam.geometry import depth_to_points, make_pose
+from kinect_slam.geometry import depth_to_points, make_pose, transform_points
 from kinect_slam.octree_map import OctreeMap
 from kinect_slam.types import RgbdFrame
 
@@ -116,8 +116,8 @@ class Mapper:
     """Maintains the octree from keyframes and writes map outputs.
 
     Thread use: add_keyframe and rebuild return at once; `octree`, metrics() and write() wait
-    for the pending work first. occupied_centers() and grid() read the map as it is, under the
-    map's lock, for readers that must not wait (a ROS node publishing while tracking goes on).
+    for the pending work first. snapshot() and grid() read the map as it is, under the map's
+    lock, for readers that must not wait (a ROS node publishing while tracking goes on).
     """
 
     def __init__(self, config: Config, T_map_world: np.ndarray | None = None):
@@ -275,8 +275,8 @@ class Mapper:
         if not keyframes:
             return False
         step = max(1, sum(len(self.points_cam[k.id]) for k in keyframes) // 30000)
-        points = np.concatenate([self.points_cam[k.id][::step].astype(np.float64)
-                                 @ k.T_world_cam[:3, :3].T + k.T_world_cam[:3, 3]
+        points = np.concatenate([transform_points(k.T_world_cam,
+                                                  self.points_cam[k.id][::step].astype(np.float64))
                                  for k in keyframes])
         up = self.T_map_world[2, :3]                    # the map's z axis in world coordinates
         cameras = np.array([k.T_world_cam[:3, 3] for k in keyframes])
@@ -299,11 +299,6 @@ class Mapper:
                  'it, looking %.1f degrees down', len(keyframes), offset, pitch)
         self.rebuild(keyframes, wait=wait)
         return True
-
-    def occupied_centers(self) -> np.ndarray:
-        """Nx3 occupied voxel centres of the map as it is now (no waiting for pending work)."""
-        with self._lock:
-            return self._octree.occupied_centers()
 
     def snapshot(self):
         """(occupied voxel centres Nx3, 2D grid or None, why there is no grid or None) of the

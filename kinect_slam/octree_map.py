@@ -28,6 +28,7 @@ import pyoctomap
 
 from kinect_slam.config import OctreeConfig
 from kinect_slam.errors import DataError
+from kinect_slam.geometry import transform_points
 
 log = logging.getLogger(__name__)
 
@@ -106,8 +107,7 @@ class OctreeMap:
     def insert_keyframe(self, points_cam: np.ndarray, T_world_cam: np.ndarray) -> int:
         """Insert Nx3 points given in the camera frame, seen from the camera at T_world_cam."""
         T = np.asarray(T_world_cam, dtype=float)
-        points_world = np.asarray(points_cam, dtype=float) @ T[:3, :3].T + T[:3, 3]
-        return self.insert(points_world, T[:3, 3])
+        return self.insert(transform_points(T, np.asarray(points_cam, dtype=float)), T[:3, 3])
 
     def rebuild(self, keyframes: Iterable[tuple[np.ndarray, np.ndarray]]) -> float:
         """Rebuild the map from (points_cam Nx3, T_world_cam 4x4) pairs, e.g. after a loop closure.
@@ -120,8 +120,7 @@ class OctreeMap:
         count = 0
         for points_cam, T_world_cam in keyframes:
             T = np.asarray(T_world_cam, dtype=float)
-            points_world = np.asarray(points_cam, dtype=float) @ T[:3, :3].T + T[:3, 3]
-            self._insert(tree, points_world, T[:3, 3])
+            self._insert(tree, transform_points(T, np.asarray(points_cam, dtype=float)), T[:3, 3])
             count += 1
         self._tree = tree
         self._leaf_cache = None

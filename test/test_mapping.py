@@ -109,12 +109,17 @@ def test_planned_path_is_safe_and_near_optimal(mapped):
     assert plan.length_m <= 1.05 * optimal.length_m, (plan.length_m, optimal.length_m)
 
 
+def _moved(keyframes):
+    from kinect_slam.geometry import exp_so3, make_pose
+    for keyframe in keyframes:  # a loop closure moves the keyframes
+        keyframe.T_world_cam = make_pose(exp_so3([0, 0, 0.05]), [0.1, 0, 0]) @ keyframe.T_world_cam
+
+
 def test_rebuild_in_background_equals_a_fresh_map():
     """A rebuild after poses moved, with a keyframe arriving meanwhile, gives the same octree as
     inserting every keyframe at its final pose into a new map."""
     from types import SimpleNamespace
 
-    from kinect_slam.geometry import exp_so3, make_pose
     from kinect_slam.mapping import Mapper
     sequence = SyntheticSequence(num_frames=40, width=160, height=120)
     frames = [sequence.render(i) for i in range(0, 40, 8)]
@@ -123,8 +128,7 @@ def test_rebuild_in_background_equals_a_fresh_map():
     mapper = Mapper(Config())
     for keyframe, frame in zip(keyframes[:4], frames[:4]):
         mapper.add_keyframe(keyframe, frame)
-    for keyframe in keyframes[:4]:  # a loop closure moves the keyframes
-        keyframe.T_world_cam = make_pose(exp_so3([0, 0, 0.05]), [0.1, 0, 0]) @ keyframe.T_world_cam
+    _moved(keyframes[:4])
     mapper.rebuild(keyframes[:4])
     mapper.add_keyframe(keyframes[4], frames[4])  # tracking goes on during the rebuild
     mapper.wait()
@@ -135,12 +139,6 @@ def test_rebuild_in_background_equals_a_fresh_map():
     assert key(mapper.octree.occupied_centers()) == key(fresh.octree.occupied_centers())
     assert key(mapper.octree.free_centers()) == key(fresh.octree.free_centers())
     assert len(mapper.rebuild_ms) == 1
-
-
-def _moved(keyframes):
-    from kinect_slam.geometry import exp_so3, make_pose
-    for keyframe in keyframes:  # a loop closure moves the keyframes
-        keyframe.T_world_cam = make_pose(exp_so3([0, 0, 0.05]), [0.1, 0, 0]) @ keyframe.T_world_cam
 
 
 @pytest.mark.parametrize('attempt, held', [(0, True), (1, False), (2, False)])
