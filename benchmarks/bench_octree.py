@@ -5,9 +5,11 @@ What is inserted: each keyframe's 640x480 depth image, back-projected every `str
 inserted with ray casting from the camera centre. OctreeMap's prefilter keeps one endpoint per
 voxel first (rays longer than max_range are merged by direction), so the ray count depends on
 the scene's surface area in voxels, not on the stride. The time is per keyframe, back-projection
-excluded, prefilter and OctoMap's insertPointCloud included: CPU time of this process, and
-since the machine is shared, the sequence is built `--repeat` times and each keyframe keeps its
-fastest time; median and 90th percentile over the keyframes.
+excluded, prefilter and OctoMap's insertPointCloud included: CPU time of the inserting thread
+(OctoMap is single-threaded; process time would also count OpenBLAS's idle worker threads, which
+spin after each numpy product and doubled the figure in one run). Since the machine is shared,
+the sequence is built `--repeat` times and each keyframe keeps its fastest time; median and
+90th percentile over the keyframes.
 
 Sequences:
 - synthetic: kinect_slam.datasets.synthetic room, 'sweep' trajectory with Kinect noise, every
@@ -74,9 +76,9 @@ def run(keyframes, config: OctreeConfig, stride: int, repeat: int) -> dict:
         rays = []
         for i, (points_cam, T_world_cam) in enumerate(clouds):
             points_world = transform_points(T_world_cam, points_cam)
-            start = time.process_time()
+            start = time.thread_time()
             rays.append(octree_map.insert(points_world, T_world_cam[:3, 3]))
-            times[i] = min(times[i], time.process_time() - start)
+            times[i] = min(times[i], time.thread_time() - start)
     rebuild_s = octree_map.rebuild(clouds)
     with tempfile.TemporaryDirectory() as directory:
         bt_bytes = octree_map.save(Path(directory) / 'map.bt').stat().st_size
