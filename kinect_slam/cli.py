@@ -12,7 +12,7 @@ from pathlib import Path
 
 from kinect_slam.config import Config, load_config
 from kinect_slam.errors import ConfigError, KinectSlamError
-from kinect_slam.types import Intrinsics
+from kinect_slam.types import Intrinsics, depth_to_metres
 
 log = logging.getLogger('kinect_slam')
 
@@ -197,20 +197,31 @@ def cmd_localize(args: argparse.Namespace) -> int:
     from kinect_slam.localization import Localizer
     from kinect_slam.slam import Slam
 
-    slam = Slam.load(args.map)
+    localizer = Localizer(Slam.load(args.map))
+    slam = localizer.slam
     rgb = cv2.cvtColor(_read_image(args.image, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     height, width = rgb.shape[:2]
-    intrinsics = (Intrinsics.parse(args.intrinsics, width, height) if args.intrinsics
-                  else slam.keyframes[0].intrinsics.with_size(width, height).validate(
-                      str(args.map)))
+    if args.intrinsics:
+        intrinsics = Intrinsics.parse(args.intrinsics, width, height)
+    else:
+        camera = slam.keyframes[0].intrinsics
+        if (camera.width, camera.height) != (width, height):
+            raise DataError(f'{args.image}: {width}x{height} differs from the map camera\'s '
+                            f'{camera.width}x{camera.height}; give --intrinsics fx,fy,cx,cy')
+        intrinsics = camera
     depth = None
     if args.depth is not None:
+        if not args.depth_scale > 0:
+            raise DataError(f'--depth-scale must be positive, got {args.depth_scale}')
         raw = _read_image(args.depth, cv2.IMREAD_UNCHANGED)
-        if raw.shape[:2] != rgb.shape[:2] or raw.ndim != 2:
+        if raw.ndim != 2 or raw.dtype not in (np.uint16, np.float32):
+            raise DataError(f'{args.depth}: depth must be a single-channel 16-bit (or 32-bit '
+                            f'float, metres) image, got {raw.dtype} with shape {raw.shape}')
+        if raw.shape != rgb.shape[:2]:
             raise DataError(f'{args.depth}: depth {raw.shape[1]}x{raw.shape[0]} does not match '
                             f'the colour image {width}x{height}')
-        depth = raw.astype(np.float32) / np.float32(args.depth_scale)
-    result = Localizer(slam).localise(rgb, intrinsics, depth)
+        depth = depth_to_metres(raw, args.depth_scale)
+    result = localizer.localise(rgb, intrinsics, depth)
     summary = {'localised': result.localised, 'inliers': result.inliers,
                'correspondences': result.correspondences,
                'confidence': round(result.confidence, 3),

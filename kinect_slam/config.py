@@ -288,9 +288,11 @@ def load_config(path: str | Path | None = None) -> Config:
     import yaml
     path = Path(path)
     try:
-        values = yaml.safe_load(path.read_text())
+        values = yaml.safe_load(path.read_text(encoding='utf-8'))
     except OSError as error:
         raise ConfigError(f'{path}: cannot read config ({error.strerror})') from None
+    except UnicodeDecodeError:
+        raise ConfigError(f'{path}: not a UTF-8 text file') from None
     except yaml.YAMLError as error:
         raise ConfigError(f'{path}: not valid YAML ({error})') from None
     if values is not None and not isinstance(values, dict):

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from kinect_slam.config import Config
+from kinect_slam.errors import DataError
 from kinect_slam.geometry import invert, make_pose, transform_points
 from kinect_slam.types import Intrinsics, RgbdFrame
 
@@ -47,6 +48,8 @@ class Localizer:
     """Localises images in the keyframe database of a Slam (loaded with Slam.load)."""
 
     def __init__(self, slam, config: LocalisationConfig | None = None):
+        if not slam.keyframes:
+            raise DataError('the map has no keyframes to localise in')
         self.slam = slam
         self.config = config or LocalisationConfig()
         if slam.loop_closer is not None and slam.loop_closer.index is not None:
@@ -157,10 +160,16 @@ class Localizer:
 def localise_image(map_path, rgb: np.ndarray, intrinsics: Intrinsics | None = None,
                    depth_m: np.ndarray | None = None, config: Config | None = None
                    ) -> Localisation:
-    """Load the map at map_path and localise one image (intrinsics default to the map's)."""
+    """Load the map at map_path and localise one image.
+
+    `intrinsics` default to the map camera's, which needs the image to have its size.
+    """
     from kinect_slam.slam import Slam
-    slam = Slam.load(map_path, config)
+    localizer = Localizer(Slam.load(map_path, config))
+    height, width = rgb.shape[:2]
     if intrinsics is None:
-        intrinsics = slam.keyframes[0].intrinsics
-    return Localizer(slam).localise(rgb, intrinsics.with_size(rgb.shape[1], rgb.shape[0]),
-                                    depth_m)
+        intrinsics = localizer.slam.keyframes[0].intrinsics
+        if (intrinsics.width, intrinsics.height) != (width, height):
+            raise DataError(f'image {width}x{height} differs from the map camera\'s '
+                            f'{intrinsics.width}x{intrinsics.height}: pass its intrinsics')
+    return localizer.localise(rgb, intrinsics.with_size(width, height).validate(), depth_m)

@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import json
 import logging
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from kinect_slam.config import Config
-from kinect_slam.errors import DataError
+from kinect_slam.errors import ConfigError, DataError
 from kinect_slam.features import Features
 from kinect_slam.odometry import Keyframe
 from kinect_slam.types import Intrinsics
@@ -59,7 +60,8 @@ def save_map(slam, path: str | Path) -> Path:
         keyframes.append({'id': k.id, 'frame_index': k.frame_index, 'stamp': k.stamp,
                           'T_world_cam': k.T_world_cam.tolist(),
                           'intrinsics': [i.fx, i.fy, i.cx, i.cy, i.width, i.height]})
-    np.savez_compressed(out / 'keyframes.npz', **arrays)
+    written = {'keyframes.npz': _write_aside(out / 'keyframes.npz',
+                                             lambda f: np.savez_compressed(f, **arrays))}
     document = {
         'format': FORMAT, 'version': VERSION,
         'config': slam.config.to_dict(),
@@ -94,11 +96,32 @@ def save_map(slam, path: str | Path) -> Path:
         document['vocabulary_trained_on'] = closer._trained_on
         if closer.index is not None:
             vocabulary = closer.index.vocabulary
-            np.savez_compressed(out / 'vocabulary.npz', words=vocabulary.words,
-                                binary=vocabulary.binary)
-    (out / 'map.json').write_text(json.dumps(document))
+            written['vocabulary.npz'] = _write_aside(
+                out / 'vocabulary.npz',
+                lambda f: np.savez_compressed(f, words=vocabulary.words, binary=vocabulary.binary))
+    text = json.dumps(document)
+    written['map.json'] = _write_aside(out / 'map.json', lambda f: f.write(text.encode()))
+    # Every file is complete before any is replaced; map.json goes last, and a vocabulary of
+    # an earlier save that this map does not have is removed.
+    for name in ('keyframes.npz', 'vocabulary.npz', 'map.json'):
+        if name in written:
+            written[name].replace(out / name)
+        else:
+            (out / name).unlink(missing_ok=True)
     log.info('map with %d keyframes saved to %s', len(keyframes), out)
     return out
+
+
+def _write_aside(path: Path, write) -> Path:
+    """Run write(binary file) on a temporary file beside `path`; returns the temporary path."""
+    aside = path.with_name(path.name + '.partial')
+    try:
+        with open(aside, 'wb') as handle:
+            write(handle)
+    except BaseException:
+        aside.unlink(missing_ok=True)
+        raise
+    return aside
 
 
 def _match_to_dict(m) -> dict:
@@ -134,38 +157,60 @@ def read_map_document(path: str | Path) -> tuple[Path, dict]:
 
 def load_keyframes(folder: Path, document: dict, with_clouds: bool = True) -> list[Keyframe]:
     import open3d as o3d
-    try:
-        arrays = np.load(folder / 'keyframes.npz')
-    except (OSError, ValueError) as error:
-        raise DataError(f'{folder / "keyframes.npz"}: unreadable ({error})') from None
-    binary = document['descriptor']['binary']
-    keyframes = []
-    for entry in document['keyframes']:
-        key = entry['id']
-        features = Features(arrays[f'k{key}_uv'], arrays[f'k{key}_descriptors'],
-                            arrays[f'k{key}_points'], binary, arrays[f'k{key}_level_scale'])
-        cloud = None
-        if with_clouds and f'k{key}_cloud' in arrays:
-            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(arrays[f'k{key}_cloud']))
-            if f'k{key}_covariances' in arrays:
-                cloud.covariances = o3d.utility.Matrix3dVector(arrays[f'k{key}_covariances'])
-            if f'k{key}_normals' in arrays:
-                cloud.normals = o3d.utility.Vector3dVector(arrays[f'k{key}_normals'])
-        fx, fy, cx, cy, width, height = entry['intrinsics']
-        keyframes.append(Keyframe(key, entry['frame_index'], entry['stamp'],
-                                  _matrix(entry['T_world_cam']), features, cloud,
-                                  Intrinsics(fx, fy, cx, cy, int(width), int(height))))
+    with _open_arrays(folder / 'keyframes.npz') as arrays:
+        binary = document['descriptor']['binary']
+        keyframes = []
+        for entry in document['keyframes']:
+            key = entry['id']
+            features = Features(arrays[f'k{key}_uv'], arrays[f'k{key}_descriptors'],
+                                arrays[f'k{key}_points'], binary, arrays[f'k{key}_level_scale'])
+            cloud = None
+            if with_clouds and f'k{key}_cloud' in arrays:
+                cloud = o3d.geometry.PointCloud(
+                    o3d.utility.Vector3dVector(arrays[f'k{key}_cloud']))
+                if f'k{key}_covariances' in arrays:
+                    cloud.covariances = o3d.utility.Matrix3dVector(
+                        arrays[f'k{key}_covariances'])
+                if f'k{key}_normals' in arrays:
+                    cloud.normals = o3d.utility.Vector3dVector(arrays[f'k{key}_normals'])
+            fx, fy, cx, cy, width, height = entry['intrinsics']
+            keyframes.append(Keyframe(key, entry['frame_index'], entry['stamp'],
+                                      _matrix(entry['T_world_cam']), features, cloud,
+                                      Intrinsics(fx, fy, cx, cy, int(width), int(height))))
     return keyframes
+
+
+def _open_arrays(path: Path):
+    try:
+        return np.load(path)
+    except (OSError, ValueError, zipfile.BadZipFile) as error:
+        raise DataError(f'{path}: unreadable ({error})') from None
 
 
 def load_map(path: str | Path, config: Config | None = None,
              T_map_world: np.ndarray | None = None):
-    """A Slam restored from a saved map, ready to continue mapping or to localise against."""
+    """A Slam restored from a saved map, ready to continue mapping or to localise against.
+
+    Raises DataError naming the folder when the map cannot be read, ConfigError when `config`
+    asks for other descriptors than the map holds."""
+    folder, document = read_map_document(path)
+    try:
+        return _restore(folder, document, config, T_map_world)
+    except (KeyError, IndexError, TypeError, ValueError, EOFError, zipfile.BadZipFile) as error:
+        # a map.json or keyframes.npz that lacks a field, or holds one of the wrong shape
+        raise DataError(f'{folder}: incomplete or corrupt map ({type(error).__name__}: '
+                        f'{error})') from None
+
+
+def _restore(folder: Path, document: dict, config: Config | None, T_map_world):
     from kinect_slam.place_recognition import PlaceIndex, Vocabulary
     from kinect_slam.pose_graph import Edge
     from kinect_slam.slam import Slam
 
-    folder, document = read_map_document(path)
+    saved = document['descriptor']['type']
+    if config is not None and config.features.type != saved:
+        raise ConfigError(f'features.type is {config.features.type!r} but the map at {folder} '
+                          f'holds {saved!r} descriptors')
     slam = Slam(config or Config.from_dict(document['config'], source=str(folder / 'map.json')),
                 T_map_world if T_map_world is not None else document.get('T_map_world'))
     odometry = slam.odometry
@@ -194,10 +239,10 @@ def load_map(path: str | Path, config: Config | None = None,
         if slam.graph.poses:
             slam.graph.rebuild()
     if slam.mapper is not None:
-        arrays = np.load(folder / 'keyframes.npz')
-        for k in odometry.keyframes:
-            if f'k{k.id}_map_points' in arrays:
-                slam.mapper.points_cam[k.id] = arrays[f'k{k.id}_map_points']
+        with _open_arrays(folder / 'keyframes.npz') as arrays:
+            for k in odometry.keyframes:
+                if f'k{k.id}_map_points' in arrays:
+                    slam.mapper.points_cam[k.id] = arrays[f'k{k.id}_map_points']
         slam.mapper.rebuild(odometry.keyframes, wait=True)
     closer = slam.loop_closer
     if closer is not None:
@@ -205,8 +250,9 @@ def load_map(path: str | Path, config: Config | None = None,
         closer._pending = [_match_from_dict(d) for d in document.get('pending_loops', [])]
         closer._trained_on = document.get('vocabulary_trained_on', 0)
         if (folder / 'vocabulary.npz').is_file():
-            words = np.load(folder / 'vocabulary.npz')
-            closer.index = PlaceIndex(Vocabulary(words['words'], bool(words['binary'])))
+            with _open_arrays(folder / 'vocabulary.npz') as words:
+                vocabulary = Vocabulary(words['words'], bool(words['binary']))
+            closer.index = PlaceIndex(vocabulary)
             for k in odometry.keyframes:
                 closer.index.add(k.id, k.features.descriptors)
     return slam

@@ -175,9 +175,11 @@ class OccupancyGrid2D:
         import yaml
         yaml_path = Path(yaml_path)
         try:
-            meta = yaml.safe_load(yaml_path.read_text())
+            meta = yaml.safe_load(yaml_path.read_text(encoding='utf-8'))
         except OSError as error:
             raise DataError(f'{yaml_path}: cannot read map ({error.strerror})') from None
+        except UnicodeDecodeError:
+            raise DataError(f'{yaml_path}: not a UTF-8 text file') from None
         except yaml.YAMLError as error:
             raise DataError(f'{yaml_path}: not valid YAML ({error})') from None
         if not isinstance(meta, dict):
@@ -185,7 +187,17 @@ class OccupancyGrid2D:
         for key in ('image', 'resolution', 'origin'):
             if key not in meta:
                 raise DataError(f'{yaml_path}: missing key {key!r}')
-        origin = [float(v) for v in meta['origin']]
+        try:
+            origin = [float(v) for v in meta['origin']]
+            resolution = float(meta['resolution'])
+            thresholds = (float(meta.get('occupied_thresh', OCCUPIED_THRESH)),
+                          float(meta.get('free_thresh', FREE_THRESH)))
+            negate = int(meta.get('negate', 0))
+        except (TypeError, ValueError):
+            raise DataError(f'{yaml_path}: resolution, origin [x, y, yaw], negate and the '
+                            f'thresholds must be numbers') from None
+        if not (np.isfinite(resolution) and resolution > 0):
+            raise DataError(f'{yaml_path}: resolution must be positive, got {resolution}')
         if len(origin) != 3 or abs(origin[2]) > 1e-9:
             raise DataError(f'{yaml_path}: origin must be [x, y, 0] (rotated maps are not '
                             f'supported), got {meta["origin"]}')
@@ -196,12 +208,12 @@ class OccupancyGrid2D:
         if image is None:
             raise DataError(f'{yaml_path}: cannot read map image {image_path}')
         occupancy = image.astype(float) / 255.0
-        if not int(meta.get('negate', 0)):
+        if not negate:
             occupancy = 1.0 - occupancy
         cells = np.full(image.shape, UNKNOWN, dtype=np.int8)
-        cells[occupancy > float(meta.get('occupied_thresh', OCCUPIED_THRESH))] = OCCUPIED
-        cells[occupancy < float(meta.get('free_thresh', FREE_THRESH))] = FREE
-        return cls(cells[::-1].copy(), float(meta['resolution']), origin[:2], robot_radius)
+        cells[occupancy > thresholds[0]] = OCCUPIED
+        cells[occupancy < thresholds[1]] = FREE
+        return cls(cells[::-1].copy(), resolution, origin[:2], robot_radius)
 
 
 # ---- inflation ---------------------------------------------------------------------------------

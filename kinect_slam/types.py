@@ -24,14 +24,22 @@ class Intrinsics:
         """3x3 camera matrix."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    def validate(self, source: str = 'intrinsics') -> 'Intrinsics':
-        """Raise DataError naming `source` when the values cannot describe a camera."""
+    def validate(self, source: str = 'intrinsics', image_size: bool = True) -> 'Intrinsics':
+        """Raise DataError naming `source` when the values cannot describe a camera.
+
+        image_size=False checks the values only, for intrinsics whose image size is not known yet.
+        """
         values = (self.fx, self.fy, self.cx, self.cy)
         if not all(np.isfinite(v) for v in values):
             raise DataError(f'{source}: intrinsics must be finite, got {values}')
         if self.fx <= 0 or self.fy <= 0:
             raise DataError(f'{source}: focal lengths must be positive, '
                             f'got fx={self.fx} fy={self.fy}')
+        if not image_size:
+            if self.cx <= 0 or self.cy <= 0:
+                raise DataError(f'{source}: principal point ({self.cx}, {self.cy}) must be '
+                                f'positive')
+            return self
         if self.width <= 0 or self.height <= 0:
             raise DataError(f'{source}: image size must be positive, '
                             f'got {self.width}x{self.height}')
@@ -44,12 +52,19 @@ class Intrinsics:
         return Intrinsics(self.fx, self.fy, self.cx, self.cy, int(width), int(height))
 
     @classmethod
-    def parse(cls, text: str, width: int = 640, height: int = 480) -> 'Intrinsics':
-        """Parse 'fx,fy,cx,cy' (the CLI's --intrinsics)."""
+    def parse(cls, text: str, width: int | None = None, height: int | None = None
+              ) -> 'Intrinsics':
+        """Parse 'fx,fy,cx,cy' (the CLI's --intrinsics).
+
+        Without an image size the principal point is checked against the image later, by the
+        source that knows it (`with_size(...).validate()`).
+        """
         try:
             fx, fy, cx, cy = (float(v) for v in text.split(','))
         except ValueError:
             raise DataError(f'--intrinsics: expected fx,fy,cx,cy, got {text!r}') from None
+        if width is None or height is None:
+            return cls(fx, fy, cx, cy).validate('--intrinsics', image_size=False)
         return cls(fx, fy, cx, cy, width, height).validate('--intrinsics')
 
 
@@ -61,6 +76,16 @@ TUM_INTRINSICS = {
 }
 # The benchmark's default when a folder name names no sensor (ROS's default Kinect calibration).
 DEFAULT_INTRINSICS = Intrinsics(525.0, 525.0, 319.5, 239.5)
+
+
+def depth_to_metres(raw: np.ndarray, units_per_metre: float) -> np.ndarray:
+    """A depth image as RgbdFrame.depth_m: integer images hold `units_per_metre` units per
+    metre; float images hold metres already. Zero, negative and non-finite depths become 0."""
+    depth = raw.astype(np.float32)  # a native-endian copy we may write into
+    if raw.dtype.kind in 'ui':
+        depth /= np.float32(units_per_metre)  # correctly rounded, as TUM's 32FC1 bags hold it
+    depth[~((depth > 0) & (depth < np.inf))] = 0.0
+    return depth
 
 
 @dataclass

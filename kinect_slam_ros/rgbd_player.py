@@ -30,7 +30,7 @@ from rclpy.task import Future
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
-from kinect_slam.datasets import open_sequence
+from kinect_slam.datasets import names_synthetic, open_sequence
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import ConfigError, DataError
 from kinect_slam.pipeline import prefetch
@@ -118,7 +118,7 @@ class RgbdPlayerNode(Node):
 
     def _open(self, source: str, synthetic: dict) -> Sequence:
         data = self.config.data
-        if source.startswith('synthetic'):
+        if names_synthetic(source):
             from kinect_slam.datasets.synthetic import SyntheticSequence
             kind = source.partition(':')[2]
             if kind not in SYNTHETIC_KINDS:

@@ -129,3 +129,110 @@ def test_demo_command(tmp_path, capsys):
     assert 'ate_rmse_m' in out
     metrics = json.loads((tmp_path / 'demo' / 'run' / 'metrics.json').read_text())
     assert metrics['frames'] == 12 and metrics['ate_rmse_m'] < 0.02
+
+
+@pytest.fixture(scope='module')
+def small_run(tmp_path_factory, small_synthetic_folder):
+    """A run folder (with its saved map) of the small synthetic sequence."""
+    out = tmp_path_factory.mktemp('small_run')
+    assert main(['run', str(small_synthetic_folder), '--out', str(out), '--intrinsics',
+                 SMALL_INTRINSICS, '--no-loop-closure']) == 0
+    return out
+
+
+def _copy_run(small_run, target):
+    import shutil
+    return shutil.copytree(small_run, target)
+
+
+def _drop_array(path, name):
+    with np.load(path) as arrays:
+        kept = {key: arrays[key] for key in arrays.files if key != name}
+    np.savez(path, **kept)
+
+
+def test_map_save_leaves_no_partial_files_and_no_stale_vocabulary(tmp_path, small_run):
+    from kinect_slam.slam import Slam
+    slam = Slam.load(small_run)
+    (tmp_path / 'vocabulary.npz').write_bytes(b'from an earlier save with loop closure')
+    slam.save(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['keyframes.npz', 'map.json']
+    assert len(Slam.load(tmp_path).keyframes) == len(slam.keyframes)
+
+
+@pytest.mark.parametrize('damage, message', [
+    (lambda m: (m / 'keyframes.npz').write_bytes((m / 'keyframes.npz').read_bytes()[:200]),
+     'keyframes.npz: unreadable'),
+    (lambda m: (m / 'map.json').write_text(json.dumps(
+        {k: v for k, v in json.loads((m / 'map.json').read_text()).items() if k != 'odometry'})),
+     "incomplete or corrupt map (KeyError: 'odometry')"),
+    (lambda m: _drop_array(m / 'keyframes.npz', 'k0_points'),
+     'incomplete or corrupt map (KeyError'),
+])
+def test_damaged_map_is_one_line_and_exit_1(tmp_path, small_run, small_synthetic_folder,
+                                            damage, message, capsys):
+    run = _copy_run(small_run, tmp_path / 'run')
+    damage(run / 'map')
+    image = sorted((small_synthetic_folder / 'rgb').iterdir())[3]
+    assert main(['localize', str(run), str(image)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+
+
+def test_map_loaded_with_other_descriptors_is_a_config_error(small_run):
+    from kinect_slam.config import Config
+    from kinect_slam.errors import ConfigError
+    from kinect_slam.slam import Slam
+    config = Config()
+    config.set('features.type', 'sift')
+    with pytest.raises(ConfigError, match="'sift' but the map .* holds 'orb'"):
+        Slam.load(small_run, config)
+
+
+def test_localize_image_of_another_size_needs_intrinsics(tmp_path, small_run,
+                                                         small_synthetic_folder, capsys):
+    import cv2
+    image = cv2.imread(str(sorted((small_synthetic_folder / 'rgb').iterdir())[3]))
+    big = tmp_path / 'big.png'
+    cv2.imwrite(str(big), cv2.resize(image, (640, 480)))
+    assert main(['localize', str(small_run), str(big)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "640x480 differs from the map camera's 320x240" in err and '--intrinsics' in err
+    status = main(['localize', str(small_run), str(big), '--json',
+                   '--intrinsics', '525,525,319.5,239.5'])
+    summary = json.loads(capsys.readouterr().out)
+    assert status == 0 and summary['localised'], summary
+
+
+def test_intrinsics_of_a_camera_larger_than_640x480(tmp_path):
+    from kinect_slam.datasets import open_sequence
+    from kinect_slam.datasets.synthetic import write_tum_folder
+    from kinect_slam.errors import DataError
+    from kinect_slam.types import Intrinsics
+    folder = tmp_path / 'hd'
+    write_tum_folder(SyntheticSequence(num_frames=2, width=1280, height=720), folder)
+    sequence = open_sequence(folder, intrinsics=Intrinsics.parse('1000,1000,639.5,359.5'))
+    assert (sequence.intrinsics.width, sequence.intrinsics.height) == (1280, 720)
+    with pytest.raises(DataError, match='principal point'):
+        open_sequence(folder, intrinsics=Intrinsics.parse('1000,1000,1500,359.5'))
+
+
+def test_folder_named_like_synthetic_is_opened_as_a_folder(tmp_path, small_synthetic_folder,
+                                                          monkeypatch):
+    import shutil
+    from kinect_slam.datasets import open_sequence
+    from kinect_slam.datasets.tum import TumSequence
+    monkeypatch.chdir(tmp_path)
+    shutil.copytree(small_synthetic_folder, 'synthetic_room')
+    shutil.copytree(small_synthetic_folder, 'synthetic')
+    assert isinstance(open_sequence('synthetic_room'), TumSequence)
+    assert isinstance(open_sequence('synthetic'), TumSequence)
+    assert isinstance(open_sequence('synthetic:loop'), SyntheticSequence)
+
+
+def test_non_utf8_text_files_are_one_line(tmp_path, capsys):
+    bad = tmp_path / 'gt.txt'
+    bad.write_bytes(b'\xff\xfe1 2 3\n')
+    assert main(['eval', str(bad), str(bad)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and 'gt.txt: not a UTF-8 text file' in err[0], err

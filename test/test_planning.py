@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from kinect_slam.errors import PlanningError
+from kinect_slam.errors import DataError, PlanningError
 from kinect_slam.octree_map import OctreeConfig, OctreeMap
 from kinect_slam.planning import (FREE, OCCUPIED, UNKNOWN, GridConfig, OccupancyGrid2D, PlanResult,
                                   astar_2d, astar_3d, footprint_kernel, inflate,
@@ -174,6 +174,21 @@ def test_map_server_files(tmp_path):
     assert np.array_equal(loaded.cells, cells)
     assert loaded.resolution == 0.05 and np.allclose(loaded.origin, (-1.5, 2.25))
     assert loaded.robot_radius == 0.1
+
+
+@pytest.mark.parametrize('field, value, message', [
+    ('origin', 5, 'must be numbers'), ('resolution', 'abc', 'must be numbers'),
+    ('resolution', 0, 'resolution must be positive'), ('origin', [0, 0, 0.5], 'rotated maps'),
+])
+def test_map_server_yaml_with_a_bad_field_is_one_clear_error(tmp_path, field, value, message):
+    grid = OccupancyGrid2D(np.full((4, 6), FREE, np.int8), 0.05, (-1.5, 2.25))
+    path = grid.save_map_server(tmp_path, name='map')['yaml']
+    meta = yaml.safe_load(path.read_text())
+    meta[field] = value
+    path.write_text(yaml.safe_dump(meta))
+    with pytest.raises(DataError, match=message) as raised:
+        OccupancyGrid2D.load_map_server(path)
+    assert str(path) in str(raised.value)
 
 
 def test_world_cell_conversions_round_trip():

@@ -69,12 +69,22 @@ def test_bad_frames_are_skipped_and_counted(tmp_path, small_synthetic_folder):
     assert 'differs' in sequence.skipped[2]
 
 
-def test_non_monotonic_rows_dropped(tmp_path, small_synthetic_folder):
+def test_rows_out_of_order_are_sorted_and_repeated_stamps_dropped(tmp_path,
+                                                                   small_synthetic_folder):
+    reference = TumSequence(small_synthetic_folder)
     folder = copy_folder(small_synthetic_folder, tmp_path / 'shuffled')
-    lines = (folder / 'rgb.txt').read_text().splitlines()
-    lines[5], lines[6] = lines[6], lines[5]
+    lines = [line for line in (folder / 'rgb.txt').read_text().splitlines()
+             if not line.startswith('#')]
+    lines[5], lines[6] = lines[6], lines[5]  # two rows swapped
+    lines.insert(2, lines[15])  # one row far out of order (as from a clock jump)
+    del lines[16]
+    lines.append(lines[9].split()[0] + ' rgb/duplicate.png')  # a stamp seen before
     (folder / 'rgb.txt').write_text('\n'.join(lines) + '\n')
-    assert len(TumSequence(folder)) == 19
+    sequence = TumSequence(folder)
+    # only the repeated stamp costs a frame, and it is counted as a skip
+    assert len(sequence) == len(reference) == 20
+    assert [pair[1] for pair in sequence._pairs] == [pair[1] for pair in reference._pairs]
+    assert len(sequence.skipped) == 1 and 'seen before' in sequence.skipped[0]
 
 
 @pytest.mark.parametrize('damage, message', [

@@ -10,15 +10,23 @@ from kinect_slam.types import Intrinsics
 BAG_SUFFIXES = ('.bag', '.mcap', '.db3')
 
 
+def names_synthetic(source: str | Path) -> bool:
+    """Whether `source` asks for a generated sequence: `synthetic` or `synthetic:KIND`, unless a
+    file or folder of that very name exists."""
+    text = str(source)
+    return (text == 'synthetic' or text.startswith('synthetic:')) and not Path(text).exists()
+
+
 def open_sequence(path: str | Path, *, max_diff: float = 0.02, depth_scale: float | None = None,
                   intrinsics: Intrinsics | None = None, rgb_topic: str | None = None,
                   depth_topic: str | None = None, info_topic: str | None = None) -> Sequence:
     """Open a TUM folder, a bag (ROS 1 .bag, ROS 2 folder, .db3 or .mcap) or `synthetic[:kind]`.
 
-    `synthetic`, `synthetic:loop` and `synthetic:repeated` generate a sequence on the fly.
+    `synthetic`, `synthetic:loop` and `synthetic:repeated` generate a sequence on the fly (a
+    file or folder of that very name is opened instead).
     """
     text = str(path)
-    if text.startswith('synthetic'):
+    if names_synthetic(text):
         from kinect_slam.datasets.synthetic import SyntheticSequence
         kind = text.partition(':')[2] or 'sweep'
         if kind == 'repeated':
@@ -43,4 +51,4 @@ def open_sequence(path: str | Path, *, max_diff: float = 0.02, depth_scale: floa
     raise DataError(f'{path}: not a TUM folder or a bag (.bag, .mcap, .db3 or a ROS 2 bag folder)')
 
 
-__all__ = ['Sequence', 'open_sequence']
+__all__ = ['Sequence', 'names_synthetic', 'open_sequence']

@@ -92,6 +92,7 @@ class _ImageTopic:
     height: int = 0
     stamps: list[float] = field(default_factory=list)
     keys: list[tuple[int, int]] = field(default_factory=list)
+    unreadable: list[str] = field(default_factory=list)
 
 
 class BagSequence(Sequence):
@@ -131,6 +132,8 @@ class BagSequence(Sequence):
         self.rgb_topic = self._choose_image('colour', '--rgb-topic', rgb_topic, images)
         self.depth_topic = self._choose_image('depth', '--depth-topic', depth_topic, images)
         rgb, depth = images[self.rgb_topic], images[self.depth_topic]
+        for message in rgb.unreadable + depth.unreadable:
+            self.skip(message)
 
         if intrinsics is not None:
             self.info_topic = None
@@ -190,9 +193,12 @@ class BagSequence(Sequence):
             try:
                 msg = reader.deserialize(raw, msgtype)
             except AnyReaderError as error:
-                if msgtype == IMAGE_TYPE:
+                message = f'{self.path.name}: unreadable {topic} message ({error})'
+                if msgtype == IMAGE_TYPE:  # a skipped frame once the topic is chosen
                     scan.stamps.append(np.nan)
-                self.skip(f'{self.path.name}: unreadable {topic} message ({error})')
+                    scan.unreadable.append(message)
+                else:
+                    log.warning('%s', message)
                 continue
             if msgtype == IMAGE_TYPE:
                 if scan.encoding is None:

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from kinect_slam.datasets.base import Sequence
-from kinect_slam.errors import ConfigError
+from kinect_slam.errors import ConfigError, DataError
 from kinect_slam.geometry import invert, make_pose, pose_to_tum
 from kinect_slam.types import DEFAULT_INTRINSICS, Intrinsics, RgbdFrame, Trajectory
 
@@ -557,9 +557,11 @@ def write_tum_folder(sequence: Sequence, out_dir, depth_scale: float = 5000.0) -
     for frame in sequence:
         rgb_name, depth_stamp = f'rgb/{frame.stamp:.6f}.png', frame.stamp + DEPTH_DELAY_S
         depth_name = f'depth/{depth_stamp:.6f}.png'
-        cv2.imwrite(str(out / rgb_name), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
         depth = np.clip(np.round(frame.depth_m * depth_scale), 0, 65535).astype(np.uint16)
-        cv2.imwrite(str(out / depth_name), depth)
+        for name, image in ((rgb_name, cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)),
+                            (depth_name, depth)):
+            if not cv2.imwrite(str(out / name), image):
+                raise DataError(f'{out / name}: could not be written')
         rgb_lines.append(f'{frame.stamp:.6f} {rgb_name}')
         depth_lines.append(f'{depth_stamp:.6f} {depth_name}')
     (out / 'rgb.txt').write_text('\n'.join(rgb_lines) + '\n')

@@ -1,4 +1,5 @@
-"""TUM RGB-D benchmark folders: rgb.txt / depth.txt lists, PNG or JPEG colour, 16-bit depth."""
+"""TUM RGB-D benchmark folders: rgb.txt / depth.txt lists, PNG or JPEG colour, 16-bit depth
+(or 32-bit float depth in metres)."""
 from __future__ import annotations
 
 import logging
@@ -12,24 +13,28 @@ import numpy as np
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import DataError, FrameError
 from kinect_slam.evaluation import associate
-from kinect_slam.types import DEFAULT_INTRINSICS, TUM_INTRINSICS, Intrinsics, RgbdFrame
+from kinect_slam.types import (DEFAULT_INTRINSICS, TUM_INTRINSICS, Intrinsics, RgbdFrame,
+                               depth_to_metres)
 
 log = logging.getLogger(__name__)
 
 TUM_DEPTH_SCALE = 5000.0  # depth PNG units per metre
 
 
-def read_file_list(path: Path) -> tuple[np.ndarray, list[str]]:
-    """(stamps, relative file names) of a TUM `timestamp filename` list, in file order.
+def read_file_list(path: Path) -> tuple[np.ndarray, list[str], list[str]]:
+    """(stamps, relative file names, dropped rows) of a TUM `timestamp filename` list.
 
-    Rows whose stamp does not increase are dropped with a warning (one bad row should not end
-    a replay); malformed rows raise DataError naming the file and line.
+    Entries are sorted by time, as the benchmark's associate.py does, so that one row out of
+    order costs that row only. A row whose stamp was seen before is dropped (the first wins) and
+    described in `dropped`; malformed rows raise DataError naming the file and line.
     """
     try:
-        lines = path.read_text().splitlines()
+        lines = path.read_text(encoding='utf-8').splitlines()
     except OSError as error:
         raise DataError(f'{path}: cannot read ({error.strerror})') from None
-    stamps, names = [], []
+    except UnicodeDecodeError:
+        raise DataError(f'{path}: not a UTF-8 text file') from None
+    rows = []
     for number, line in enumerate(lines, 1):
         line = line.strip()
         if not line or line.startswith('#'):
@@ -41,15 +46,20 @@ def read_file_list(path: Path) -> tuple[np.ndarray, list[str]]:
         except (ValueError, IndexError):
             raise DataError(f'{path}:{number}: expected "timestamp filename", '
                             f'got {line!r}') from None
-        if stamps and stamp <= stamps[-1]:
-            log.warning('%s:%d: timestamp %.6f does not increase, row skipped',
-                        path, number, stamp)
+        if not np.isfinite(stamp):
+            raise DataError(f'{path}:{number}: timestamp {parts[0]!r} is not finite')
+        rows.append((stamp, number, name))
+    if not rows:
+        raise DataError(f'{path}: no entries')
+    rows.sort(key=lambda row: row[:2])
+    stamps, names, dropped = [], [], []
+    for stamp, number, name in rows:
+        if stamps and stamp == stamps[-1]:
+            dropped.append(f'{path}:{number}: timestamp {stamp:.6f} seen before, row dropped')
             continue
         stamps.append(stamp)
         names.append(name)
-    if not stamps:
-        raise DataError(f'{path}: no entries')
-    return np.array(stamps), names
+    return np.array(stamps), names, dropped
 
 
 def intrinsics_for_folder(path: Path) -> Intrinsics:
@@ -74,11 +84,13 @@ class TumSequence(Sequence):
             if not (self.path / required).is_file():
                 raise DataError(f'{self.path / required}: missing (not a TUM RGB-D folder?)')
         self.name = self.path.resolve().name
-        self.depth_scale = depth_scale or TUM_DEPTH_SCALE
+        self.depth_scale = TUM_DEPTH_SCALE if depth_scale is None else float(depth_scale)
         if self.depth_scale <= 0:
             raise DataError(f'--depth-scale must be positive, got {self.depth_scale}')
-        rgb_stamps, rgb_names = read_file_list(self.path / 'rgb.txt')
-        depth_stamps, depth_names = read_file_list(self.path / 'depth.txt')
+        rgb_stamps, rgb_names, dropped = read_file_list(self.path / 'rgb.txt')
+        depth_stamps, depth_names, dropped_depth = read_file_list(self.path / 'depth.txt')
+        for message in dropped + dropped_depth:
+            self.skip(message)
         rgb_idx, depth_idx = associate(rgb_stamps, depth_stamps, max_diff)
         if len(rgb_idx) == 0:
             raise DataError(f'{self.path}: no colour/depth pair within {max_diff} s '
@@ -122,8 +134,9 @@ class TumSequence(Sequence):
         if raw_depth is None:
             raise FrameError(f'{depth_path}: missing or not a readable image')
         if raw_depth.ndim != 2 or raw_depth.dtype not in (np.uint16, np.float32):
-            raise FrameError(f'{depth_path}: depth must be a single-channel 16-bit image, got '
-                             f'{raw_depth.dtype} with shape {raw_depth.shape}')
+            raise FrameError(f'{depth_path}: depth must be a single-channel 16-bit (or 32-bit '
+                             f'float, metres) image, got {raw_depth.dtype} with shape '
+                             f'{raw_depth.shape}')
         if raw_depth.shape != bgr.shape[:2]:
             raise FrameError(f'{depth_path}: size '
                              f'{raw_depth.shape[1]}x{raw_depth.shape[0]} differs'
@@ -131,7 +144,7 @@ class TumSequence(Sequence):
         if (bgr.shape[1], bgr.shape[0]) != (self.intrinsics.width, self.intrinsics.height):
             raise FrameError(f'{rgb_path}: size {bgr.shape[1]}x{bgr.shape[0]} differs from the '
                              f'sequence ({self.intrinsics.width}x{self.intrinsics.height})')
-        depth_m = raw_depth.astype(np.float32) / np.float32(self.depth_scale)
+        depth_m = depth_to_metres(raw_depth, self.depth_scale)
         return RgbdFrame(float(rgb_stamp), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth_m,
                          self.intrinsics, index=index, source=str(rgb_path),
                          depth_stamp=float(depth_stamp))

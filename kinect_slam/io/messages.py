@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from kinect_slam.errors import DataError, FrameError
-from kinect_slam.types import Intrinsics
+from kinect_slam.types import Intrinsics, depth_to_metres
 
 log = logging.getLogger(__name__)
 
@@ -93,13 +93,7 @@ def image_to_depth(msg, topic: str, depth_scale_16u: float = 1000.0) -> np.ndarr
     if dtype is None:
         raise FrameError(f'{topic}: unsupported encoding {msg.encoding!r} for a depth image '
                          f'(expected 16UC1 or 32FC1)')
-    raw = _pixels(msg, topic, 1, dtype)[:, :, 0]
-    depth = raw.astype(np.float32)  # a native-endian copy we may write into
-    if dtype.kind == 'u':
-        depth /= np.float32(depth_scale_16u)  # correctly rounded, as TUM's 32FC1 bags hold it
-    else:
-        depth[~((depth > 0) & (depth < np.inf))] = 0.0
-    return depth
+    return depth_to_metres(_pixels(msg, topic, 1, dtype)[:, :, 0], depth_scale_16u)
 
 
 def camera_info_to_intrinsics(msg, topic: str) -> Intrinsics:

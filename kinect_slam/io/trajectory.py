@@ -70,10 +70,13 @@ def read_tum_trajectory(path_or_file: PathOrFile) -> Trajectory:
     """
     rows = []
     with open_text(path_or_file, 'r') as (handle, name):
-        for line_number, line in enumerate(handle, start=1):
-            values = parse_tum_row(line, f'{name}:{line_number}')
-            if values is not None:
-                rows.append(values)
+        try:
+            for line_number, line in enumerate(handle, start=1):
+                values = parse_tum_row(line, f'{name}:{line_number}')
+                if values is not None:
+                    rows.append(values)
+        except UnicodeDecodeError:
+            raise DataError(f'{name}: not a UTF-8 text file') from None
     table = np.array(rows).reshape(-1, 8)
     table = table[np.argsort(table[:, 0], kind='stable')]
     unique = np.concatenate([[True], np.diff(table[:, 0]) != 0])
