@@ -144,6 +144,8 @@ class Mapper:
         self._rebuilding: threading.Thread | None = None
         self._rebuild_ids: set[int] = set()  # keyframes the running rebuild's snapshot holds
         self._arrived: list = []
+        self._rebuild_requested = False
+        self._keyframes: dict = {}  # id -> keyframe, for rebuilds at their current poses
         self.version = 0  # bumped whenever the octree changes (insert or swapped-in rebuild)
 
     @property
@@ -157,14 +159,19 @@ class Mapper:
         cfg = self.config.mapping
         points = depth_to_points(frame.depth_m, frame.intrinsics.K, cfg.depth_stride)
         self.points_cam[keyframe.id] = points.astype(np.float32)
+        self._keyframes[keyframe.id] = keyframe
         if cfg.keep_images:
             self.images[keyframe.id] = (frame.rgb, frame.depth_m, frame.intrinsics)
         with self._queue_lock:
             self._queue.append((keyframe, self.T_map_world @ keyframe.T_world_cam))
             if self._worker is None:
-                self._worker = threading.Thread(target=self._insert_queued, daemon=True,
-                                                name='kinect_slam-octree-insert')
-                self._worker.start()
+                self._start_worker()
+
+    def _start_worker(self) -> None:
+        """Start the insertion worker (caller holds _queue_lock)."""
+        self._worker = threading.Thread(target=self._insert_queued, daemon=True,
+                                        name='kinect_slam-octree-insert')
+        self._worker.start()
 
     def _insert_queued(self) -> None:
         """Worker: insert queued keyframes in arrival order until the queue is empty."""
@@ -176,69 +183,97 @@ class Mapper:
                         return
                     keyframe, T_map_cam = self._queue.popleft()
                 start = time.perf_counter()
-                try:
-                    self._octree.insert_keyframe(self.points_cam[keyframe.id], T_map_cam)
-                except Exception:  # a worker thread: report, keep the map, go on
-                    self.insert_errors += 1
-                    log.exception('keyframe %s not inserted into the octree', keyframe.id)
+                if not self._insert_counted(self._octree, keyframe.id,
+                                            self.points_cam[keyframe.id], T_map_cam):
                     continue
                 self.version += 1
                 if self._rebuilding is not None and keyframe.id not in self._rebuild_ids:
                     self._arrived.append(keyframe)  # the map being rebuilt must get it too
             self.insert_ms.append((time.perf_counter() - start) * 1e3)
 
-    def rebuild(self, keyframes, wait: bool = False) -> None:
+    def rebuild(self, keyframes=(), wait: bool = False, supersede: bool = False) -> None:
         """Re-insert every keyframe at its current pose into a new octree, then swap it in.
 
+        `keyframes`: keyframes to include besides those added with add_keyframe (a loaded map's).
         The new tree is built on a background thread (OctoMap's insertion releases the GIL
-        often enough that tracking goes on); keyframes added meanwhile enter both trees. A newer
-        rebuild supersedes a running one. wait=True returns when the new map is in place.
+        often enough that tracking goes on); keyframes added meanwhile enter both trees. A
+        rebuild asked for while one runs starts when that one is swapped in, from the poses of
+        then (requests in between merge into it), so a burst of loop closures cannot keep every
+        rebuild from finishing. supersede=True abandons the running one instead (the map frame
+        changed). wait=True returns when the latest map is in place.
         """
-        snapshot = [(k.id, self.points_cam[k.id], self.T_map_world @ k.T_world_cam)
-                    for k in keyframes if k.id in self.points_cam]
         with self._lock:
-            self._generation += 1
-            generation = self._generation
-            self._arrived = []
-            self._rebuild_ids = {key for key, _, _ in snapshot}
-            thread = threading.Thread(target=self._rebuild, args=(snapshot, generation),
-                                      name='kinect_slam-octree-rebuild', daemon=True)
-            self._rebuilding = thread
-            thread.start()  # under the lock: a wait() elsewhere never sees it unstarted
+            for keyframe in keyframes:
+                self._keyframes.setdefault(keyframe.id, keyframe)
+            if self._rebuilding is None or supersede:
+                self._start_rebuild()
+            else:
+                self._rebuild_requested = True
         if wait:
             self.wait()
 
-    def _rebuild(self, snapshot, generation: int) -> None:
+    def _start_rebuild(self) -> None:
+        """Start a rebuild thread from every keyframe's current pose (caller holds _lock)."""
+        T_map_world = self.T_map_world
+        snapshot = [(key, self.points_cam[key], T_map_world @ keyframe.T_world_cam)
+                    for key, keyframe in list(self._keyframes.items()) if key in self.points_cam]
+        self._generation += 1
+        self._arrived = []
+        self._rebuild_ids = {key for key, _, _ in snapshot}
+        self._rebuild_requested = False
+        thread = threading.Thread(target=self._rebuild,
+                                  args=(snapshot, T_map_world, self._generation),
+                                  name='kinect_slam-octree-rebuild', daemon=True)
+        self._rebuilding = thread
+        thread.start()  # under the lock: a wait() elsewhere never sees it unstarted
+
+    def _insert_counted(self, octree: OctreeMap, key: int, points_cam, T_map_cam) -> bool:
+        """Insert one keyframe; an error is logged and counted and the map goes on without it."""
+        try:
+            octree.insert_keyframe(points_cam, T_map_cam)
+            return True
+        except Exception:  # worker threads: report, keep the map, go on
+            self.insert_errors += 1
+            log.exception('keyframe %s not inserted into the octree', key)
+            return False
+
+    def _rebuild(self, snapshot, T_map_world: np.ndarray, generation: int) -> None:
         start = time.perf_counter()
         try:
             octree = OctreeMap(self.config.octree)
-            for _, points_cam, T_map_cam in snapshot:
+            for key, points_cam, T_map_cam in snapshot:
                 if generation != self._generation:
                     return  # superseded by a newer rebuild
-                octree.insert_keyframe(points_cam, T_map_cam)
+                self._insert_counted(octree, key, points_cam, T_map_cam)
         except Exception:  # a worker thread: report, keep the current map
             log.exception('octree rebuild failed; the map keeps its previous poses')
             with self._lock:
                 self.insert_errors += 1
                 if generation == self._generation:
-                    self._rebuilding, self._arrived, self._rebuild_ids = None, [], set()
+                    self._finish_rebuild()
             return
         with self._lock:
             if generation != self._generation:
                 return
             for keyframe in self._arrived:
-                octree.insert_keyframe(self.points_cam[keyframe.id],
-                                       self.T_map_world @ keyframe.T_world_cam)
+                self._insert_counted(octree, keyframe.id, self.points_cam[keyframe.id],
+                                     T_map_world @ keyframe.T_world_cam)
             # Queued keyframes that the snapshot already holds must not enter the new map twice.
             with self._queue_lock:
                 self._queue = deque(item for item in self._queue
                                     if item[0].id not in self._rebuild_ids)
             self.rebuild_ms.append((time.perf_counter() - start) * 1e3)
-            self._octree, self._arrived, self._rebuilding = octree, [], None
-            self._rebuild_ids = set()
+            self._octree = octree
             self.version += 1
+            self._finish_rebuild()
         log.info('octree rebuilt from %d keyframes in %.0f ms', len(snapshot),
                  self.rebuild_ms[-1])
+
+    def _finish_rebuild(self) -> None:
+        """The running rebuild is over: start the one asked for meanwhile (caller holds _lock)."""
+        self._rebuilding, self._arrived, self._rebuild_ids = None, [], set()
+        if self._rebuild_requested:
+            self._start_rebuild()
 
     def wait(self) -> None:
         """Until no insertion or rebuild is pending (the octree then holds every keyframe at
@@ -257,6 +292,8 @@ class Mapper:
                 with self._queue_lock:
                     if self._worker is worker and worker is not None:
                         self._worker = None
+                        if self._queue:  # keyframes it left: a new worker inserts them
+                            self._start_worker()
 
     def level_to_floor(self, keyframes, wait: bool = False,
                        lower_by_m: float | None = None) -> bool:
@@ -271,7 +308,8 @@ class Mapper:
         old map may hold keyframes inserted in either frame.
         """
         cfg = self.config.mapping
-        keyframes = [k for k in keyframes if k.id in self.points_cam]
+        keyframes = [k for k in keyframes
+                     if k.id in self.points_cam and np.all(np.isfinite(k.T_world_cam))]
         if not keyframes:
             return False
         step = max(1, sum(len(self.points_cam[k.id]) for k in keyframes) // 30000)
@@ -297,7 +335,7 @@ class Mapper:
                       'inlier_fraction': fraction, 'keyframes': len(keyframes)}
         log.info('map frame levelled on the floor (%d keyframes): first camera %.2f m above '
                  'it, looking %.1f degrees down', len(keyframes), offset, pitch)
-        self.rebuild(keyframes, wait=wait)
+        self.rebuild(keyframes, wait=wait, supersede=True)
         return True
 
     def snapshot(self):

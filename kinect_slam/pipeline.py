@@ -108,10 +108,17 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         error = str(failure)
         log.error('%s: stopping, writing the %d frames processed so far', error,
                   slam.counters.frames)
+    except Exception as failure:  # a library below (GTSAM, Open3D, OpenCV): keep what we have
+        error = _one_line(failure)
+        log.exception('unexpected error: stopping, writing the %d frames processed so far',
+                      slam.counters.frames)
     try:
         slam.finish()
     except KeyboardInterrupt:
         interrupted = True
+    except Exception as failure:  # the trajectory so far is still written
+        error = error or f'final optimisation failed: {_one_line(failure)}'
+        log.exception('final optimisation failed; writing the results as they are')
     elapsed = time.perf_counter() - start
     metrics = _metrics(sequence, slam, stage_ms, elapsed, evaluate)
     metrics['interrupted'] = interrupted
@@ -121,6 +128,12 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     if out is not None:
         write_results(out, slam, config, metrics, sequence)
     return RunResult(out, metrics, slam, interrupted, error, stage_ms)
+
+
+def _one_line(failure: Exception) -> str:
+    """`Type: first line of the message` (GTSAM's messages run over several lines)."""
+    text = str(failure).strip()
+    return f'{type(failure).__name__}: {text.splitlines()[0]}' if text else type(failure).__name__
 
 
 def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], elapsed: float,

@@ -74,7 +74,11 @@ class PoseGraph:
 
     def add_edge(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray,
                  kind: str = ODOMETRY) -> Edge:
-        """Add T_i_j with its (right-perturbation, rotation-first) information."""
+        """Add T_i_j with its (right-perturbation, rotation-first) information.
+
+        Raises ValueError (and adds nothing) when either holds a non-finite value."""
+        if not (np.all(np.isfinite(T_i_j)) and np.all(np.isfinite(information))):
+            raise ValueError(f'edge {i}-{j}: non-finite transform or information')
         edge = Edge(i, j, T_i_j.copy(), information.copy(), kind)
         self.edges.append(edge)
         self._pending_graph.add(self._factor(edge))
@@ -82,7 +86,12 @@ class PoseGraph:
 
     def _factor(self, edge: Edge, robust: bool = True) -> gtsam.BetweenFactorPose3:
         information = 0.5 * (edge.information + edge.information.T) * self.information_scale
-        information += np.eye(6) * 1e-6  # keep degenerate directions solvable
+        # positive semi-definite (rounding can leave tiny negative eigenvalues, which make
+        # iSAM2's system indeterminate), and degenerate directions kept solvable
+        values, vectors = np.linalg.eigh(information)
+        if values[0] < 0:
+            information = (vectors * np.maximum(values, 0.0)) @ vectors.T
+        information += np.eye(6) * 1e-6
         noise = gtsam.noiseModel.Gaussian.Information(information)
         if edge.kind == LOOP and robust:
             noise = gtsam.noiseModel.Robust.Create(
@@ -92,11 +101,13 @@ class PoseGraph:
     def update(self, extra_iterations: int = 0) -> None:
         """One iSAM2 step with what was added since the last one."""
         start = time.perf_counter()
-        self.isam.update(self._pending_graph, self._pending_values)
-        for _ in range(extra_iterations):
-            self.isam.update()
-        self._pending_graph = gtsam.NonlinearFactorGraph()
-        self._pending_values = gtsam.Values()
+        try:
+            self.isam.update(self._pending_graph, self._pending_values)
+            for _ in range(extra_iterations):
+                self.isam.update()
+        finally:  # what failed is not offered again with every later keyframe
+            self._pending_graph = gtsam.NonlinearFactorGraph()
+            self._pending_values = gtsam.Values()
         estimate = self.isam.calculateEstimate()
         for key in self.poses:
             self.poses[key] = estimate.atPose3(key).matrix()

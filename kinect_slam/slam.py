@@ -152,14 +152,34 @@ class Slam:
                                                           result.information))
         self.loop_closer.add_keyframe(keyframe)
         loops = self.loop_closer.detect(keyframe, self.graph.poses, self._path_length)
+        loop_edges, kept = [], []
         for loop in loops:
             # the edge runs match -> query: T_match_query, information in the match frame
-            self.graph.add_edge(loop.match, loop.query, loop.T_match_query,
-                                left_to_right_information(loop.T_match_query, loop.information),
-                                LOOP)
+            try:
+                loop_edges.append(self.graph.add_edge(
+                    loop.match, loop.query, loop.T_match_query,
+                    left_to_right_information(loop.T_match_query, loop.information), LOOP))
+            except ValueError as error:
+                log.warning('loop closure %d -> %d dropped: %s', loop.query, loop.match, error)
+                continue
+            kept.append(loop)
             log.info('loop closure: keyframe %d -> %d (%d inliers)', loop.query, loop.match,
                      loop.inliers)
-        self.graph.update(extra_iterations=2 if loops else 0)
+        try:
+            self.graph.update(extra_iterations=2 if kept else 0)
+        except RuntimeError as error:  # GTSAM: e.g. an indeterminate linear system
+            log.warning('pose-graph update at keyframe %d failed (%s); its %d loop edges are '
+                        'dropped and the graph is rebuilt', keyframe.id,
+                        str(error).strip().split('\n')[0], len(loop_edges))
+            for edge in loop_edges:
+                edge.active = False
+            kept = []
+            self.graph.rebuild()
+        dropped = [loop for loop in loops if all(loop is not k for k in kept)]
+        if dropped:  # the loop closer must not build on them
+            self.loop_closer.accepted = [m for m in self.loop_closer.accepted
+                                         if all(m is not d for d in dropped)]
+        loops = kept
         self.counters.loop_closures += len(loops)
         self._sync_keyframes()
         self.counters.optimisation_ms += (time.perf_counter() - start) * 1e3

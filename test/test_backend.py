@@ -80,6 +80,73 @@ def test_pose_graph_removes_a_wrong_loop_edge():
     np.testing.assert_allclose(graph.poses[0], truth[0], atol=1e-6)
 
 
+def test_a_failed_graph_update_is_not_offered_again():
+    """A factor GTSAM refuses (a non-finite transform: indeterminate system) is not sent again
+    with later updates; after a rebuild from the edges the graph optimises again. add_edge
+    itself refuses non-finite edges."""
+    import gtsam
+    graph, truth = square_loop_graph(bad_loop=False)
+    graph.update()
+    T_bad = np.eye(4)
+    T_bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match='edge 0-39: non-finite'):
+        graph.add_edge(0, 39, T_bad, np.diag([1e6] * 6), LOOP)
+    graph._pending_graph.add(gtsam.BetweenFactorPose3(
+        0, 39, gtsam.Pose3(T_bad), gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+    with pytest.raises(RuntimeError, match='Indeterminate'):
+        graph.update()
+    assert graph._pending_graph.size() == 0 and graph._pending_values.size() == 0
+    graph.rebuild()
+    graph.add_edge(0, 39, invert(truth[0]) @ truth[39], np.diag([1e6] * 6), LOOP)
+    graph.update()
+    assert all(np.all(np.isfinite(pose)) for pose in graph.poses.values())
+    graph.optimize_batch()
+    assert position_rmse(graph, truth) < 0.05
+
+
+def test_slam_drops_a_loop_the_graph_refuses_and_goes_on():
+    """A loop hypothesis GTSAM cannot use (non-finite) is dropped with a warning; tracking and
+    the graph go on, and the trajectory stays as good as without it."""
+    from kinect_slam.loop_closure import Match
+    sequence = SyntheticSequence(num_frames=40, width=320, height=240)
+    config = Config()
+    config.mapping.enabled = False
+    slam = Slam(config)
+    detect = slam.loop_closer.detect
+    T_bad = np.eye(4)
+    T_bad[0, 3] = np.nan
+
+    def detect_with_one_bad_loop(keyframe, poses, path_length):
+        found = detect(keyframe, poses, path_length)
+        if keyframe.id == 2:
+            bad = Match(2, 0, T_bad, np.diag([1e4] * 6), 100, 120)
+            slam.loop_closer.accepted.append(bad)
+            found = found + [bad]
+        return found
+
+    slam.loop_closer.detect = detect_with_one_bad_loop
+    for index in range(len(sequence)):
+        slam.process(sequence.render(index))
+    slam.finish()
+    assert len(slam.keyframes) >= 4 and slam.counters.loop_closures == 0
+    assert not slam.loop_closer.accepted
+    assert not any(e.active and e.kind == LOOP for e in slam.graph.edges)
+    trajectory = slam.trajectory()
+    assert np.all(np.isfinite(trajectory.poses))
+    from kinect_slam.evaluation import evaluate
+    assert evaluate(sequence.groundtruth, trajectory)['ate_rmse_m'] < 0.02
+
+
+def test_slightly_indefinite_information_is_made_solvable():
+    """Rounding can leave an information matrix with a tiny negative eigenvalue; the factor
+    uses its positive semi-definite part."""
+    graph, truth = square_loop_graph(bad_loop=False)
+    information = np.diag([1e6] * 5 + [-1e-3])
+    graph.add_edge(0, 39, invert(truth[0]) @ truth[39], information, LOOP)
+    graph.update()
+    assert all(np.all(np.isfinite(pose)) for pose in graph.poses.values())
+
+
 def test_place_index_ranks_the_same_place_first():
     rng = np.random.default_rng(1)
     places = [rng.integers(0, 256, (400, 32), dtype=np.uint8) for _ in range(10)]

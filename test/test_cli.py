@@ -80,10 +80,12 @@ def test_python_m_entry_point(tmp_path):
 
 
 class InterruptedSequence(Sequence):
-    """Yields some frames of a synthetic sequence, then raises KeyboardInterrupt (a Ctrl-C)."""
+    """Yields some frames of a synthetic sequence, then raises KeyboardInterrupt (a Ctrl-C) or
+    another exception."""
 
-    def __init__(self, frames):
+    def __init__(self, frames, exception=KeyboardInterrupt):
         super().__init__()
+        self.exception = exception
         self.inner = SyntheticSequence(num_frames=20, width=320, height=240)
         self.intrinsics, self.groundtruth, self.name = (self.inner.intrinsics,
                                                         self.inner.groundtruth, 'interrupted')
@@ -95,7 +97,7 @@ class InterruptedSequence(Sequence):
     def __iter__(self):
         for i in range(self.frames):
             yield self.inner.render(i)
-        raise KeyboardInterrupt
+        raise self.exception
 
 
 def test_results_written_after_ctrl_c(tmp_path):
@@ -106,6 +108,19 @@ def test_results_written_after_ctrl_c(tmp_path):
     assert len(read_tum_trajectory(tmp_path / 'out' / 'trajectory.tum')) == 8
     metrics = json.loads((tmp_path / 'out' / 'metrics.json').read_text())
     assert metrics['interrupted'] and metrics['frames'] == 8
+
+
+def test_results_written_after_an_unexpected_error(tmp_path):
+    """An error from below the library (here a RuntimeError, as GTSAM or Open3D raise) ends the
+    run, but what was computed is written and the error is reported."""
+    from kinect_slam.config import Config
+    from kinect_slam.pipeline import run
+    result = run(InterruptedSequence(8, RuntimeError('Indeterminate linear system')), Config(),
+                 tmp_path / 'out')
+    assert result.error == 'RuntimeError: Indeterminate linear system'
+    assert len(read_tum_trajectory(tmp_path / 'out' / 'trajectory.tum')) == 8
+    metrics = json.loads((tmp_path / 'out' / 'metrics.json').read_text())
+    assert metrics['error'] == result.error and metrics['frames'] == 8
 
 
 def test_bad_frames_inside_a_sequence_are_counted(tmp_path, small_synthetic_folder):

@@ -195,6 +195,68 @@ def test_insertion_worker_reports_a_bad_keyframe_and_goes_on():
     assert mapper.metrics()['octree_insert_errors'] == 1
 
 
+def _keyframes_and_frames(count: int):
+    """Keyframes (poses in the first camera's frame, as SLAM's world) and their frames."""
+    from types import SimpleNamespace
+
+    from kinect_slam.geometry import invert
+    sequence = SyntheticSequence(num_frames=8 * count, width=160, height=120)
+    frames = [sequence.render(i) for i in range(0, 8 * count, 8)]
+    T_first = invert(sequence.groundtruth.poses[0])
+    keyframes = [SimpleNamespace(id=i, T_world_cam=T_first @ sequence.groundtruth.poses[f.index])
+                 for i, f in enumerate(frames)]
+    return keyframes, frames
+
+
+def test_loop_closures_faster_than_a_rebuild_do_not_starve_it():
+    """Rebuilds asked for while one runs do not cancel it: it is swapped in, and one more
+    follows from the poses of then, which equals a fresh map at the final poses."""
+    from kinect_slam.mapping import Mapper
+    keyframes, frames = _keyframes_and_frames(4)
+    mapper = Mapper(Config())
+    for keyframe, frame in zip(keyframes, frames):
+        mapper.add_keyframe(keyframe, frame)
+    mapper.wait()
+    gate = threading.Event()
+    insert = mapper._insert_counted
+
+    def held_while_rebuilding(*args):
+        if threading.current_thread().name == 'kinect_slam-octree-rebuild':
+            assert gate.wait(10)
+        return insert(*args)
+
+    mapper._insert_counted = held_while_rebuilding
+    _moved(keyframes)
+    mapper.rebuild()
+    for _ in range(3):  # three more loop closures while the first rebuild runs
+        _moved(keyframes)
+        mapper.rebuild()
+    assert mapper.rebuild_ms == [] and mapper._rebuild_requested
+    gate.set()
+    mapper.wait()
+    assert len(mapper.rebuild_ms) == 2 and mapper.version == len(keyframes) + 2
+    fresh = Mapper(Config())
+    for keyframe, frame in zip(keyframes, frames):
+        fresh.add_keyframe(keyframe, frame)
+    np.testing.assert_allclose(np.sort(mapper.octree.leaves()[2]),
+                               np.sort(fresh.octree.leaves()[2]))
+
+
+def test_a_bad_keyframe_does_not_stop_rebuilds_or_levelling():
+    from kinect_slam.mapping import Mapper
+    keyframes, frames = _keyframes_and_frames(4)
+    keyframes[1].T_world_cam = np.full((4, 4), np.nan)
+    mapper = Mapper(Config())
+    for keyframe, frame in zip(keyframes, frames):
+        mapper.add_keyframe(keyframe, frame)
+    mapper.wait()
+    assert mapper.insert_errors == 1
+    mapper.rebuild(wait=True)
+    assert len(mapper.rebuild_ms) == 1 and mapper.insert_errors == 2
+    assert mapper.level_to_floor(keyframes, wait=True)
+    assert len(mapper.rebuild_ms) == 2 and mapper.floor['keyframes'] == 3
+
+
 # --- the map frame on the floor -------------------------------------------------------------
 
 def _plane_points(rng, n, centre, u, v, extent):
