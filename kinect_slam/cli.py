@@ -12,7 +12,7 @@ from pathlib import Path
 
 from kinect_slam.config import Config, load_config
 from kinect_slam.errors import ConfigError, KinectSlamError
-from kinect_slam.types import Intrinsics, depth_to_metres
+from kinect_slam.types import Intrinsics
 
 log = logging.getLogger('kinect_slam')
 
@@ -194,6 +194,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
     import numpy as np
     from kinect_slam.errors import DataError
     from kinect_slam.geometry import pose_to_tum
+    from kinect_slam.io.messages import depth_to_metres
     from kinect_slam.localization import Localizer
     from kinect_slam.slam import Slam
 

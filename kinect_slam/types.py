@@ -78,16 +78,6 @@ TUM_INTRINSICS = {
 DEFAULT_INTRINSICS = Intrinsics(525.0, 525.0, 319.5, 239.5)
 
 
-def depth_to_metres(raw: np.ndarray, units_per_metre: float) -> np.ndarray:
-    """A depth image as RgbdFrame.depth_m: integer images hold `units_per_metre` units per
-    metre; float images hold metres already. Zero, negative and non-finite depths become 0."""
-    depth = raw.astype(np.float32)  # a native-endian copy we may write into
-    if raw.dtype.kind in 'ui':
-        depth /= np.float32(units_per_metre)  # correctly rounded, as TUM's 32FC1 bags hold it
-    depth[~((depth > 0) & (depth < np.inf))] = 0.0
-    return depth
-
-
 @dataclass
 class RgbdFrame:
     """One registered colour + depth pair.

@@ -13,8 +13,8 @@ import numpy as np
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import DataError, FrameError
 from kinect_slam.evaluation import associate
-from kinect_slam.types import (DEFAULT_INTRINSICS, TUM_INTRINSICS, Intrinsics, RgbdFrame,
-                               depth_to_metres)
+from kinect_slam.io.messages import depth_to_metres
+from kinect_slam.types import DEFAULT_INTRINSICS, TUM_INTRINSICS, Intrinsics, RgbdFrame
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""Converters from ROS message fields to library arrays.
+"""Converters from ROS message fields (and raw depth images) to library arrays.
 
 They read only plain fields (`height`, `width`, `encoding`, `step`, `is_bigendian`, `data`,
 `k`/`K`, `header.stamp`), so the same code serves rosbags' deserialised messages (ROS 1 and
@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from kinect_slam.errors import DataError, FrameError
-from kinect_slam.types import Intrinsics, depth_to_metres
+from kinect_slam.types import Intrinsics
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +81,16 @@ def image_to_rgb(msg, topic: str) -> np.ndarray:
     if conversion is None:
         return pixels
     return cv2.cvtColor(pixels, conversion)
+
+
+def depth_to_metres(raw: np.ndarray, units_per_metre: float) -> np.ndarray:
+    """A depth image as RgbdFrame.depth_m: integer images hold `units_per_metre` units per
+    metre; float images hold metres already. Zero, negative and non-finite depths become 0."""
+    depth = raw.astype(np.float32)  # a native-endian copy we may write into
+    if raw.dtype.kind in 'ui':
+        depth /= np.float32(units_per_metre)  # correctly rounded, as TUM's 32FC1 bags hold it
+    depth[~((depth > 0) & (depth < np.inf))] = 0.0
+    return depth
 
 
 def image_to_depth(msg, topic: str, depth_scale_16u: float = 1000.0) -> np.ndarray:
