@@ -82,7 +82,9 @@ def save_map(slam, path: str | Path) -> Path:
         'path_length': {str(k): v for k, v in slam._path_length.items()},
         'counters': {'frames': slam.counters.frames, 'lost': slam.counters.lost,
                      'recovered': slam.counters.recovered,
-                     'loop_closures': slam.counters.loop_closures},
+                     'loop_closures': slam.counters.loop_closures,
+                     'skipped': slam.counters.skipped,
+                     'skip_reasons': slam.counters.skip_reasons},
         'edges': [], 'loops': [],
     }
     if slam.graph is not None:
@@ -231,6 +233,8 @@ def _restore(folder: Path, document: dict, config: Config | None, T_map_world):
     slam.counters.frames, slam.counters.lost = counters['frames'], counters['lost']
     slam.counters.recovered = counters['recovered']
     slam.counters.loop_closures = counters['loop_closures']
+    slam.counters.skipped = counters.get('skipped', 0)  # absent in maps saved before 2026-12
+    slam.counters.skip_reasons = list(counters.get('skip_reasons', []))
     if slam.graph is not None:
         for k in odometry.keyframes:
             slam.graph.poses[k.id] = k.T_world_cam.copy()

@@ -169,10 +169,14 @@ def _drop_array(path, name):
 def test_map_save_leaves_no_partial_files_and_no_stale_vocabulary(tmp_path, small_run):
     from kinect_slam.slam import Slam
     slam = Slam.load(small_run)
+    slam.counters.skipped, slam.counters.skip_reasons = 1, ['frame 7: unreadable depth']
     (tmp_path / 'vocabulary.npz').write_bytes(b'from an earlier save with loop closure')
     slam.save(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ['keyframes.npz', 'map.json']
-    assert len(Slam.load(tmp_path).keyframes) == len(slam.keyframes)
+    loaded = Slam.load(tmp_path)
+    assert len(loaded.keyframes) == len(slam.keyframes)
+    assert loaded.counters.skipped == 1
+    assert loaded.counters.skip_reasons == slam.counters.skip_reasons
 
 
 @pytest.mark.parametrize('damage, message', [
