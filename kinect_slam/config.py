@@ -101,6 +101,10 @@ class OdometryConfig:
     constant_velocity: bool = True
     max_translation_per_frame_m: float = 0.3  # larger jumps are treated as tracking failures
     max_rotation_per_frame_deg: float = 30.0
+    # 0: every keyframe keeps its features and cloud. N > 0: only the last N do, older ones keep
+    # their pose (bounded memory for odometry running for hours, as in the rgbd_odometry node);
+    # needs loop_closure and mapping off, and such a Slam cannot be saved.
+    keep_keyframes: int = 0
 
 
 @dataclass

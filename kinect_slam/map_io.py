@@ -39,6 +39,9 @@ def _matrix(values) -> np.ndarray:
 
 def save_map(slam, path: str | Path) -> Path:
     """Write `slam`'s map into the folder `path` (created); returns it."""
+    if slam.config.odometry.keep_keyframes:
+        raise ConfigError('a map cannot be saved with odometry.keep_keyframes set: older '
+                          'keyframes keep their pose only')
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
     odometry = slam.odometry
@@ -84,7 +87,7 @@ def save_map(slam, path: str | Path) -> Path:
                      'recovered': slam.counters.recovered,
                      'loop_closures': slam.counters.loop_closures,
                      'skipped': slam.counters.skipped,
-                     'skip_reasons': slam.counters.skip_reasons},
+                     'skip_reasons': list(slam.counters.skip_reasons)},
         'edges': [], 'loops': [],
     }
     if slam.graph is not None:
@@ -226,15 +229,15 @@ def _restore(folder: Path, document: dict, config: Config | None, T_map_world):
     odometry.velocity = _matrix(state['velocity'])
     odometry.last_stamp = state['last_stamp']
     odometry.ransac.rng.bit_generator.state = state['ransac_rng']
-    slam._stamps = [f[0] for f in document['frames']]
-    slam._anchors = [(f[1], _matrix(f[2])) for f in document['frames']]
+    slam._stamps.extend(f[0] for f in document['frames'])
+    slam._anchors.extend((f[1], _matrix(f[2])) for f in document['frames'])
     slam._path_length = {int(k): v for k, v in document['path_length'].items()}
     counters = document['counters']
     slam.counters.frames, slam.counters.lost = counters['frames'], counters['lost']
     slam.counters.recovered = counters['recovered']
     slam.counters.loop_closures = counters['loop_closures']
     slam.counters.skipped = counters.get('skipped', 0)  # absent in maps saved before 2026-12
-    slam.counters.skip_reasons = list(counters.get('skip_reasons', []))
+    slam.counters.skip_reasons.extend(counters.get('skip_reasons', []))
     if slam.graph is not None:
         for k in odometry.keyframes:
             slam.graph.poses[k.id] = k.T_world_cam.copy()

@@ -144,7 +144,7 @@ def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], e
         'sequence': sequence.name,
         'frames': counters.frames,
         'skipped_frames': skipped,
-        'skip_reasons': list(sequence.skipped) + counters.skip_reasons,
+        'skip_reasons': list(sequence.skipped) + list(counters.skip_reasons),
         **slam.metrics(),
         'fps': counters.frames / elapsed if elapsed > 0 else 0.0,
         'elapsed_s': elapsed,
@@ -169,7 +169,7 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     write_tum_trajectory(out / 'trajectory.tum', trajectory)
     write_tum_trajectory(out / 'keyframes.tum', slam.keyframe_trajectory())
     save_config(config, out / 'config.yaml')
-    if slam.keyframes:
+    if slam.keyframes and not slam.config.odometry.keep_keyframes:  # else not savable
         slam.save(out / 'map')
     if slam.mapper is not None:
         slam.mapper.write(out, slam.keyframes)

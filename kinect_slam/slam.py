@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from kinect_slam.config import Config
-from kinect_slam.errors import FrameError
+from kinect_slam.errors import ConfigError, FrameError
 from kinect_slam.odometry import LOST, Odometry, TrackingResult
 from kinect_slam.types import RgbdFrame, Trajectory
 
@@ -27,6 +28,8 @@ RECOVERED = 'recovered'
 # Keyframe counts at which an offline run looks for the floor to level its map frame on, until it
 # is found (and once more at finish()).
 LEVEL_AFTER_KEYFRAMES = (3, 6, 10, 15, 25, 40)
+SKIP_REASONS_KEPT = 1000  # the counters keep the latest reasons of skipped frames
+FRAMES_KEPT = 10000  # frames in trajectory() when odometry.keep_keyframes bounds the memory
 
 
 @dataclass
@@ -38,7 +41,8 @@ class SlamCounters:
     loop_closures: int = 0
     loops_rejected: int = 0
     optimisation_ms: float = 0.0
-    skip_reasons: list[str] = field(default_factory=list)
+    # the latest SKIP_REASONS_KEPT reasons (`skipped` counts them all)
+    skip_reasons: deque = field(default_factory=lambda: deque(maxlen=SKIP_REASONS_KEPT))
 
 
 class Slam:
@@ -56,8 +60,18 @@ class Slam:
         self.config = config or Config()
         self.odometry = Odometry(self.config)
         self.counters = SlamCounters()
-        self._stamps: list[float] = []
-        self._anchors: list[tuple[int, np.ndarray]] = []  # (keyframe id, T_keyframe_cam)
+        keep = self.config.odometry.keep_keyframes
+        if keep < 0:
+            raise ConfigError(f'odometry.keep_keyframes must be >= 0, got {keep}')
+        if keep and (self.config.loop_closure.enabled or self.config.mapping.enabled):
+            raise ConfigError('odometry.keep_keyframes needs loop_closure.enabled and '
+                              'mapping.enabled false: both use every keyframe')
+        # (keyframe id, T_keyframe_cam) and stamp of each frame; with keep_keyframes, of the
+        # latest FRAMES_KEPT only
+        frames_kept = FRAMES_KEPT if keep else None
+        self._stamps: deque[float] = deque(maxlen=frames_kept)
+        self._anchors: deque[tuple[int, np.ndarray]] = deque(maxlen=frames_kept)
+        self._released_below, self._outside_window = 0, []
         self._lost_streak = 0
         self._path_length: dict[int, float] = {}
         self.last_result: TrackingResult | None = None
@@ -106,6 +120,7 @@ class Slam:
         self.counters.recovered += result.status == RECOVERED
         if result.is_keyframe:
             self._add_keyframe(result, frame)
+            self._release_old_keyframes()
             self._anchors.append((self.odometry.keyframe.id, np.eye(4)))
         else:
             self._anchors.append((self.odometry.keyframe.id if result.status == RECOVERED
@@ -135,6 +150,24 @@ class Slam:
             if (self._levels_floor() and self.mapper.floor is None
                     and len(self.keyframes) in LEVEL_AFTER_KEYFRAMES):
                 self.mapper.level_to_floor(self.keyframes)
+
+    def _release_old_keyframes(self) -> None:
+        """With odometry.keep_keyframes = N, keyframes older than the last N keep their pose
+        only (their features and cloud are what cost memory); the tracking reference is kept
+        whole until it is not the reference any more."""
+        keep = self.config.odometry.keep_keyframes
+        if not keep:
+            return
+        while self._released_below < len(self.keyframes) - keep:
+            self._outside_window.append(self.keyframes[self._released_below])
+            self._released_below += 1
+        held = []
+        for keyframe in self._outside_window:
+            if keyframe is self.odometry.reference:
+                held.append(keyframe)
+            else:
+                keyframe.features = keyframe.cloud = None
+        self._outside_window = held
 
     def _levels_floor(self) -> bool:
         """The map frame is put on the floor (offline: no camera mounting was given)."""
@@ -225,7 +258,8 @@ class Slam:
             ranked = [k for k, _ in self.loop_closer.index.query(features.descriptors, 5)]
             candidates = ranked + [k for k in candidates[-3:] if k not in ranked]
         else:
-            candidates = candidates[::-1][:8]
+            candidates = [k for k in candidates[::-1][:8]
+                          if self.keyframes[k].features is not None]
         best = self._verifier.best(features, None, frame.intrinsics.K,
                                    [self.keyframes[key] for key in candidates])
         if best is None:

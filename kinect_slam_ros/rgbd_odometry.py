@@ -8,7 +8,8 @@ Publishes: odom (nav_msgs/Odometry, frame odom_frame -> child base_frame or the 
   TF odom -> child when tf2_ros is installed.
 Service: ~/reset (std_srvs/Trigger): the next frame becomes the origin again.
 Every kinect_slam config key is a parameter of the same dotted name (loop closure and mapping
-  are off here: rgbd_slam runs the back-end and builds the map).
+  are off here: rgbd_slam runs the back-end and builds the map; odometry.keep_keyframes is 30,
+  which bounds the memory of long runs).
 
     python -m kinect_slam_ros.rgbd_odometry --ros-args -p features.type:=sift
 """
@@ -37,6 +38,12 @@ NAME = 'rgbd_odometry'
 
 class RgbdOdometryNode(RgbdTrackerNode):
     """Frame-to-keyframe visual odometry on ROS topics."""
+
+    CONFIG_DEFAULTS = {
+        'odometry.keep_keyframes': (30, 'rgbd_odometry defaults it to 30 (the library to 0, '
+                                        'all): only the last 30 keyframes keep their features '
+                                        'and cloud, so memory stays bounded on long runs'),
+    }
 
     def __init__(self, node_name: str = NAME, **kwargs):
         super().__init__(node_name, **kwargs)

@@ -242,8 +242,15 @@ class RgbdSlamNode(RgbdTrackerNode):
         return response
 
     def clear_outputs(self) -> None:
+        """After a reset: the latched topics must not keep showing the old map and path."""
+        from kinect_slam.planning import UNKNOWN, OccupancyGrid2D
         self._start_map()
-        self.publish_map()
+        header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self.map_frame)
+        self.path_pub.publish(PathMsg(header=header))
+        unknown = OccupancyGrid2D(np.full((1, 1), UNKNOWN, np.int8),
+                                  self.config.octree.resolution, (0.0, 0.0))
+        self.grid_pub.publish(occupancy_grid_msg(header, unknown))
+        self.publish_map(header.stamp)  # the empty cloud (and markers deleted)
 
     def _in_background(self, function: Callable[[], Any]) -> Future:
         """Run function on a new thread; the returned Future (awaitable in a callback) gets its

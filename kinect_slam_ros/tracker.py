@@ -40,6 +40,10 @@ STAMP_ORDER = 'stamp not increasing'
 REJECTED = 'rejected by the tracker'
 INTERNAL_ERROR = 'internal error'
 
+# A stamp this far before the previous frame's is a clock jump (a bag played again, a simulator
+# reset): tracking starts over instead of skipping every frame until time passes the old one.
+TIME_JUMP_BACK_S = 1.0
+
 DEFAULT_TOPICS = {'rgb_topic': 'camera/rgb/image_color', 'depth_topic': 'camera/depth/image',
                   'info_topic': 'camera/rgb/camera_info'}
 
@@ -172,8 +176,11 @@ class RgbdTrackerNode(Node):
         if self.queue_size < 1:
             raise ConfigError(f'parameter queue_size must be at least 1, got {self.queue_size}')
         self.odom_frame = node_parameter(self, 'odom_frame', 'odom', 'odometry frame')
-        self.base_frame = node_parameter(self, 'base_frame', '',
-                                         'child frame of the odometry; empty: the camera frame')
+        self.base_frame = node_parameter(
+            self, 'base_frame', 'base_link',
+            'child frame of the odometry, REP 105 (the camera driver\'s TF tree hangs below it '
+            'through the robot description); empty: the camera frame itself, only where no '
+            'driver publishes TF for it')
         self.camera_frame = node_parameter(self, 'camera_frame', '',
                                            'camera frame; empty: the colour images\' frame_id')
         mount = node_parameter(self, 'base_to_camera', list(OPTICAL_MOUNT),
@@ -202,9 +209,13 @@ class RgbdTrackerNode(Node):
         with self._slam_lock:
             self.queue.clear()
             self.sync.clear()
-            self.slam = self.make_slam(self.config)
-            self._last_stamp = None
-            self.clear_outputs()
+            self._start_over()
+
+    def _start_over(self) -> None:
+        """A new Slam and no published state of the old one (caller holds the tracker lock)."""
+        self.slam = self.make_slam(self.config)
+        self._last_stamp = None
+        self.clear_outputs()
 
     def clear_outputs(self) -> None:
         """Subclasses forget what they published about the old map (called under the lock)."""
@@ -238,6 +249,13 @@ class RgbdTrackerNode(Node):
         try:
             frame = self.to_frame(rgb_msg, depth_msg)
             with self._slam_lock:
+                if (self._last_stamp is not None
+                        and frame.stamp < self._last_stamp - TIME_JUMP_BACK_S):
+                    self.get_logger().warning(
+                        f'{self.topics["rgb_topic"]}: time jumped back by '
+                        f'{self._last_stamp - frame.stamp:.1f} s (a bag played again?): '
+                        f'starting over, this frame is the new origin')
+                    self._start_over()
                 if self._last_stamp is not None and frame.stamp <= self._last_stamp:
                     raise Skip(STAMP_ORDER, f'{self.topics["rgb_topic"]}: stamp '
                                             f'{frame.stamp:.6f} is not after the previous '

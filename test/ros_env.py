@@ -69,11 +69,12 @@ def odometry_config():
 
 
 def camera_poses_from_odometry(messages) -> tuple[np.ndarray, np.ndarray]:
-    """(stamps, T_world_cam) of rgbd_odometry messages with the default frames (camera child)."""
+    """(stamps, T_world_cam) of rgbd_odometry messages with the default frames (child
+    base_link, the camera at the default base_to_camera)."""
     from kinect_slam.io.messages import stamp_to_sec
     from kinect_slam_ros.frames import OPTICAL_MOUNT, FrameTree, pose_from_xyz_quat
     from kinect_slam_ros.messages import pose_matrix
-    tree = FrameTree(pose_from_xyz_quat(OPTICAL_MOUNT), child_is_base=False)
+    tree = FrameTree(pose_from_xyz_quat(OPTICAL_MOUNT), child_is_base=True)
     stamps = np.array([stamp_to_sec(m.header.stamp) for m in messages])
     poses = np.array([tree.camera_pose(pose_matrix(m.pose.pose)) for m in messages])
     return stamps, poses

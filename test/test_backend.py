@@ -137,6 +137,33 @@ def test_slam_drops_a_loop_the_graph_refuses_and_goes_on():
     assert evaluate(sequence.groundtruth, trajectory)['ate_rmse_m'] < 0.02
 
 
+def test_keep_keyframes_bounds_memory_and_tracks_the_same():
+    """odometry.keep_keyframes = 2: older keyframes drop their features and cloud, tracking
+    gives the same trajectory as keeping them all, and such a Slam refuses to be saved."""
+    from kinect_slam.errors import ConfigError
+    sequence = SyntheticSequence(num_frames=40, width=320, height=240)
+    frames = [sequence.render(i) for i in range(len(sequence))]
+    trajectories = []
+    for keep in (0, 2):
+        config = Config()
+        config.loop_closure.enabled = config.mapping.enabled = False
+        config.odometry.keep_keyframes = keep
+        slam = Slam(config)
+        for frame in frames:
+            slam.process(frame)
+        trajectories.append(slam.trajectory())
+    assert len(slam.keyframes) >= 4
+    assert all(k.features is None and k.cloud is None for k in slam.keyframes[:-2])
+    assert all(k.features is not None for k in slam.keyframes[-2:])
+    np.testing.assert_allclose(trajectories[1].poses, trajectories[0].poses, atol=1e-9)
+    with pytest.raises(ConfigError, match='keep_keyframes'):
+        slam.save('/nonexistent/never-written')
+    config = Config()
+    config.odometry.keep_keyframes = 3  # loop closure and mapping need every keyframe
+    with pytest.raises(ConfigError, match='keep_keyframes needs'):
+        Slam(config)
+
+
 def test_slightly_indefinite_information_is_made_solvable():
     """Rounding can leave an information matrix with a tiny negative eigenvalue; the factor
     uses its positive semi-definite part."""

@@ -176,7 +176,7 @@ def test_map_save_leaves_no_partial_files_and_no_stale_vocabulary(tmp_path, smal
     loaded = Slam.load(tmp_path)
     assert len(loaded.keyframes) == len(slam.keyframes)
     assert loaded.counters.skipped == 1
-    assert loaded.counters.skip_reasons == slam.counters.skip_reasons
+    assert list(loaded.counters.skip_reasons) == ['frame 7: unreadable depth']
 
 
 @pytest.mark.parametrize('damage, message', [

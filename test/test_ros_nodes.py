@@ -101,7 +101,7 @@ def test_lockstep_synthetic_equals_offline(executor, small_synthetic_folder, off
         # the path goes out every path_period (0.5 s) when it grew
         assert spin_until(executor, lambda: paths and len(paths[-1].poses) == len(received), 3)
     assert received[0].header.frame_id == 'odom'
-    assert received[0].child_frame_id == 'openni_rgb_optical_frame'
+    assert received[0].child_frame_id == 'base_link'
     covariance = np.array(received[-1].pose.covariance).reshape(6, 6)
     assert np.all(np.linalg.eigvalsh(covariance) > 0) and np.all(np.diag(covariance) < 1e-2)
     stamps, poses = camera_poses_from_odometry(received)
@@ -163,18 +163,21 @@ def test_slam_latched_map_late_subscriber_and_save(executor, small_synthetic_fol
             future = client.call_async(Trigger.Request())
             assert spin_until(executor, future.done, 30)
             assert future.result().success, future.result().message
-            saved_cloud = clouds[-1]
+            saved_cloud, saved_grid, saved_path = clouds[-1], grids[-1], paths[-1]
             reset = late.create_client(Trigger, 'rgbd_slam/reset')
             assert reset.wait_for_service(timeout_sec=5)
             future = reset.call_async(Trigger.Request())
             assert spin_until(executor, future.done, 30) and future.result().success
-            assert spin_until(executor, lambda: clouds[-1].width == 0, 5)  # the map is cleared
+            # the map is cleared: latched cloud, grid and path no longer show the old one
+            assert spin_until(executor, lambda: clouds[-1].width == 0 and grids[-1] is not
+                              saved_grid and paths[-1] is not saved_path, 5)
+            assert list(grids[-1].data) == [-1] and not paths[-1].poses
             assert len(slam.slam.keyframes) == 0
     cloud = messages.point_cloud_xyz(saved_cloud)
     assert saved_cloud.header.frame_id == 'map' and len(cloud) > 100
     assert np.all(np.isfinite(cloud))
-    assert grids[-1].info.width > 0 and (np.array(grids[-1].data) == 100).any()
-    assert len(paths[-1].poses) >= 2
+    assert saved_grid.info.width > 0 and (np.array(saved_grid.data) == 100).any()
+    assert len(saved_path.poses) >= 2
 
     from kinect_slam.io.trajectory import read_tum_trajectory
     from kinect_slam.octree_map import OctreeMap
@@ -400,6 +403,37 @@ def test_bad_message_is_logged_once_skipped_and_counted(executor, good_frames, c
               if 'skipped a frame' in line]
     assert len(logged) == 1 and f'({cause})' in logged[0], logged
     assert all(np.isfinite(m.pose.pose.position.x) for m in received)
+
+
+def test_time_jump_back_starts_a_new_trajectory(executor, good_frames):
+    """The same frames again with earlier stamps (a bag played a second time): the odometry
+    starts over from the origin instead of skipping every frame as out of order."""
+    topics = dict(rgb_topic='jump/rgb', depth_topic='jump/depth', info_topic='jump/info')
+    odometry = make(RgbdOdometryNode, executor, parameter_overrides=params(
+        reliable=True, **topics))
+    assert odometry.slam.config.odometry.keep_keyframes == 30  # bounded memory by default
+    ears, received = listener(executor, Odometry, 'odom')
+    source = rclpy.create_node('jump_source', context=executor.ros_context)
+    pubs = {name: source.create_publisher(Image if name != 'info_topic' else CameraInfo,
+                                          topic, 10) for name, topic in topics.items()}
+    with running(executor, odometry, ears, source):
+        wait_for_match(executor, pubs.values())
+        sent = 0
+        for start in (500.0, 100.0):
+            for frame in good_frames:
+                header = Header(stamp=messages.sec_to_stamp(start + frame.index / 30),
+                                frame_id='cam')
+                pubs['info_topic'].publish(messages.camera_info_msg(header, frame.intrinsics))
+                pubs['depth_topic'].publish(messages.depth_image_msg(header, frame.depth_m))
+                pubs['rgb_topic'].publish(messages.rgb_image_msg(header, frame.rgb))
+                sent += 1
+                assert spin_until(executor, lambda: len(received) >= sent, 20), odometry.stats()
+        stats = odometry.stats()
+    assert stats['skipped'] == {} and stats['tracked'] == len(good_frames)  # the second run
+    first, again = camera_poses_from_odometry(received[:len(good_frames)]), \
+        camera_poses_from_odometry(received[len(good_frames):])
+    np.testing.assert_allclose(again[1], first[1], atol=1e-6)  # the same trajectory again
+    assert again[0][0] == pytest.approx(100.0)
 
 
 # ---- parameters ----------------------------------------------------------------------------
