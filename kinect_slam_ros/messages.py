@@ -71,9 +71,11 @@ def odometry_msg(header: Header, child_frame: str, T_odom_child: np.ndarray,
 
 
 def path_msg(header: Header, stamps, poses) -> Path:
-    """nav_msgs/Path of (stamp seconds, 4x4) pairs in header.frame_id."""
+    """nav_msgs/Path of (stamp, 4x4) pairs in header.frame_id; a stamp is a Time (kept as it
+    is: the input message's) or float seconds."""
     return Path(header=header, poses=[
-        PoseStamped(header=Header(stamp=sec_to_stamp(s), frame_id=header.frame_id),
+        PoseStamped(header=Header(stamp=s if isinstance(s, Time) else sec_to_stamp(s),
+                                  frame_id=header.frame_id),
                     pose=pose_msg(T)) for s, T in zip(stamps, poses)])
 
 

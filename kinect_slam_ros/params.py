@@ -106,10 +106,12 @@ def node_parameter(node: Node, name: str, default: Any, description: str) -> Any
     """Declare one of the node's own parameters and return its value, of default's type.
 
     A float parameter accepts an integer override; a list parameter takes a list of numbers or
-    strings like its default. ConfigError names the parameter when the type is wrong.
+    strings like its default. ConfigError names the parameter when the type is wrong. The value
+    is read once, at start-up: the parameter is read-only, so `ros2 param set` is refused
+    rather than accepted and ignored.
     """
     value = node.declare_parameter(name, default, ParameterDescriptor(
-        description=description, dynamic_typing=True)).value
+        description=description, dynamic_typing=True, read_only=True)).value
     return coerce(name, value, default)
 
 

@@ -86,7 +86,7 @@ class RgbdOdometryNode(RgbdTrackerNode):
         self.odom_pub.publish(odometry_msg(odom_header, child, T_odom_child, covariance))
         self.tf.send([transform_stamped(odom_header, child, T_odom_child)])
         with self._path_lock:
-            self._path.append((frame.stamp, T_odom_child))
+            self._path.append((header.stamp, T_odom_child))  # the input stamp, exactly
             self._path_header = odom_header
         if self.path_period == 0:
             self._publish_path()

@@ -65,6 +65,7 @@ class RgbdPlayerNode(Node):
         self.depth_pub = self.create_publisher(Image, self.topics['depth_topic'], qos)
         self.info_pub = self.create_publisher(CameraInfo, self.topics['info_topic'], qos)
         self._acknowledged: set[tuple[int, int]] = set()
+        self._awaited: set[tuple[int, int]] = set()  # published, acknowledgement awaited
         self._ack_condition = threading.Condition()
         self.ack_sub = None
         if self.lockstep:
@@ -142,7 +143,12 @@ class RgbdPlayerNode(Node):
             self._wait_for_consumers()
             offset = 0.0
             while not self._stopping.is_set():
+                published = self.published
                 last_relative = self._play_once(offset)
+                if self.published == published and not self._stopping.is_set():
+                    self.get_logger().warning(f'nothing to play: start {self.start:g} s is past '
+                                              f'the end of the sequence (or max_frames is 0)')
+                    break
                 if not self.loop or last_relative is None:
                     break
                 offset += last_relative + 1.0 / 30.0  # stamps keep increasing across loops
@@ -196,14 +202,20 @@ class RgbdPlayerNode(Node):
                 delay = wall_start + (relative - self.start) / self.rate - time.monotonic()
                 if delay > 0 and self._stopping.wait(delay):
                     break
-            stamp = self.publish_frame(frame, offset)
             if self.lockstep:
-                self._wait_for_ack(stamp)
+                self._wait_for_ack(self.publish_frame(frame, offset, awaited=True))
+            else:
+                self.publish_frame(frame, offset)
         return relative
 
-    def publish_frame(self, frame: RgbdFrame, offset: float = 0.0) -> tuple[int, int]:
-        """Publish CameraInfo, depth and colour of one frame; returns the colour stamp key."""
+    def publish_frame(self, frame: RgbdFrame, offset: float = 0.0,
+                      awaited: bool = False) -> tuple[int, int]:
+        """Publish CameraInfo, depth and colour of one frame; returns the colour stamp key.
+        awaited: its acknowledgement will be waited for (lockstep)."""
         header = Header(stamp=sec_to_stamp(frame.stamp + offset), frame_id=self.camera_frame)
+        if awaited:
+            with self._ack_condition:
+                self._awaited.add(stamp_key(header.stamp))
         depth_stamp = frame.depth_stamp if frame.depth_stamp is not None else frame.stamp
         depth_header = Header(stamp=sec_to_stamp(depth_stamp + offset), frame_id=self.camera_frame)
         self.info_pub.publish(camera_info_msg(header, frame.intrinsics))
@@ -213,9 +225,11 @@ class RgbdPlayerNode(Node):
         return stamp_key(header.stamp)
 
     def _on_ack(self, msg: Odometry) -> None:
+        key = stamp_key(msg.header.stamp)
         with self._ack_condition:
-            self._acknowledged.add(stamp_key(msg.header.stamp))
-            self._ack_condition.notify_all()
+            if key in self._awaited:  # not other odometry on the topic, nor a late one
+                self._acknowledged.add(key)
+                self._ack_condition.notify_all()
 
     def _wait_for_ack(self, key: tuple[int, int]) -> None:
         deadline = time.monotonic() + self.lockstep_timeout
@@ -230,9 +244,10 @@ class RgbdPlayerNode(Node):
                         f'(a consumer in another process should subscribe with reliable QoS: '
                         f'best-effort images can be lost there)',
                         throttle_duration_sec=5.0)
-                    return
+                    break
                 self._ack_condition.wait(min(remaining, 0.1))
             self._acknowledged.discard(key)
+            self._awaited.discard(key)
 
     def destroy_node(self) -> None:
         self._stopping.set()

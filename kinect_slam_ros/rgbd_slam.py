@@ -128,16 +128,21 @@ class RgbdSlamNode(RgbdTrackerNode):
         odom_header = Header(stamp=header.stamp, frame_id=self.odom_frame)
         map_header = Header(stamp=header.stamp, frame_id=self.map_frame)
         T_odom_child = frames.child_pose(T_odom_cam)
-        covariance = frames.covariance(result.status, result.information, result.T_world_cam,
+        # in odom: the keyframe's orientation along the chain, not the loop-corrected one
+        covariance = frames.covariance(result.status, result.information, T_odom_cam,
                                        result.T_keyframe_cam)
         self.odom_pub.publish(odometry_msg(odom_header, child, T_odom_child, covariance))
         self.pose_pub.publish(pose_stamped(map_header, frames.child_pose(corrected)))
         T_map_odom = frames.T_odom_world @ self.chain.T_world_odom() @ invert(frames.T_odom_world)
         self.tf.send([transform_stamped(map_header, self.odom_frame, T_map_odom),
                       transform_stamped(odom_header, child, T_odom_child)])
+        self._last_stamp_msg = header.stamp
         if result.is_keyframe:
+            self._keyframe_stamps[slam.odometry.keyframe.id] = header.stamp
             keyframes = slam.keyframe_trajectory()
-            self.path_pub.publish(path_msg(map_header, keyframes.stamps,
+            stamps = [self._keyframe_stamps.get(key, stamp)  # the input stamps, exactly
+                      for key, stamp in enumerate(keyframes.stamps)]
+            self.path_pub.publish(path_msg(map_header, stamps,
                                            [frames.child_pose(T) for T in keyframes.poses]))
         if self._map_dirty and time.monotonic() - self._map_published >= self.map_period:
             self.publish_map(header.stamp)
@@ -155,7 +160,8 @@ class RgbdSlamNode(RgbdTrackerNode):
         if mapper is None:
             return
         self._map_version = mapper.version
-        stamp = stamp or self.get_clock().now().to_msg()
+        # the latest input stamp (a bag's time, not the wall clock), else now
+        stamp = stamp or self._last_stamp_msg or self.get_clock().now().to_msg()
         header = Header(stamp=stamp, frame_id=self.map_frame)
         centers, grid, no_grid = mapper.snapshot()   # both from the same octree
         self.cloud_pub.publish(point_cloud_msg(header, centers))
@@ -272,6 +278,8 @@ class RgbdSlamNode(RgbdTrackerNode):
 
     def _start_map(self) -> None:
         self.chain = OdometryChain()
+        self._keyframe_stamps: dict[int, Any] = {}  # keyframe id -> its image's header stamp
+        self._last_stamp_msg = None
         self._map_version = self.slam.mapper.version if self.slam.mapper is not None else 0
         self._map_published = 0.0
 

@@ -6,7 +6,7 @@ import sys
 from typing import Callable
 
 import rclpy
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import NameValidationException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
@@ -36,7 +36,8 @@ def run_node(name: str, factory: Callable[[], Node], args: list[str] | None = No
     try:
         try:
             node = factory()
-        except (KinectSlamError, ParameterException, ValueError) as error:
+        except (KinectSlamError, ParameterException, NameValidationException,
+                ValueError) as error:  # e.g. a topic parameter that is not a valid name
             print(f'{name}: error: {error}', file=sys.stderr, flush=True)
             return 1
         executor = SingleThreadedExecutor()
@@ -47,7 +48,10 @@ def run_node(name: str, factory: Callable[[], Node], args: list[str] | None = No
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_DFL)  # a second Ctrl-C ends at once
+        # a second Ctrl-C, or launch escalating to SIGTERM while the node shuts down, ends
+        # the process at once instead of raising inside the clean-up
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

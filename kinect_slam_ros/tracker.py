@@ -13,6 +13,7 @@ import time
 from typing import Any
 
 import numpy as np
+from rclpy.exceptions import NameValidationException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
@@ -137,26 +138,33 @@ class RgbdTrackerNode(Node):
             reject_unknown_overrides(self)
             self.configure(self.config)
             self.slam = self.make_slam(self.config)
+            self.skips = SkipLog()
+            self._slam_lock = threading.RLock()
+            self._info: CameraInfo | None = None
+            self._info_event = threading.Event()
+            self._intrinsics_cache: tuple[tuple, Intrinsics] | None = None
+            self._last_stamp: float | None = None
+            self._frame_index = 0
+            self.sync = ApproximateSync(self.config.data.association_max_diff)
+            self.queue = FrameQueue(self._process, self.queue_size, self._worker_error,
+                                    name=f'{node_name}-tracking')
+            qos = image_qos(self.reliable)
+            for name, msg_type, callback in (
+                    ('rgb_topic', Image, lambda msg: self._on_image('colour', msg)),
+                    ('depth_topic', Image, lambda msg: self._on_image('depth', msg)),
+                    ('info_topic', CameraInfo, self._on_info)):
+                try:
+                    self.create_subscription(msg_type, self.topics[name], callback, qos)
+                except NameValidationException as error:
+                    reason = str(error).splitlines()[0].rstrip(':')
+                    raise ConfigError(f'parameter {name}: {self.topics[name]!r}: {reason}'
+                                      ) from None
         except BaseException:
+            if self.queue is not None:
+                self.queue.stop()
             _LibraryLogging.detach(self._log_handler)
             Node.destroy_node(self)
             raise
-        self.skips = SkipLog()
-        self._slam_lock = threading.RLock()
-        self._info: CameraInfo | None = None
-        self._info_event = threading.Event()
-        self._intrinsics_cache: tuple[tuple, Intrinsics] | None = None
-        self._last_stamp: float | None = None
-        self._frame_index = 0
-        self.sync = ApproximateSync(self.config.data.association_max_diff)
-        self.queue = FrameQueue(self._process, self.queue_size, self._worker_error,
-                                name=f'{node_name}-tracking')
-        qos = image_qos(self.reliable)
-        self.create_subscription(Image, self.topics['rgb_topic'],
-                                 lambda msg: self._on_image('colour', msg), qos)
-        self.create_subscription(Image, self.topics['depth_topic'],
-                                 lambda msg: self._on_image('depth', msg), qos)
-        self.create_subscription(CameraInfo, self.topics['info_topic'], self._on_info, qos)
         self.get_logger().info(
             f'tracking {self.topics["rgb_topic"]} + {self.topics["depth_topic"]} '
             f'({self.topics["info_topic"]}), {"reliable" if self.reliable else "sensor-data"} '

@@ -304,6 +304,12 @@ def test_player_start_stop_rate_and_loop(executor, good_frames):
         assert not player.done.done()
     stamps = np.array([stamp_to_sec(m.header.stamp) for m in images])
     assert np.all(np.diff(stamps) > 0)  # stamps keep increasing across loops
+    # a start past the end with loop:=true: nothing to play, the player ends (no busy loop)
+    player = make(RgbdPlayerNode, executor, sequence=frames, parameter_overrides=params(
+        loop=True, rate=0.0, start=60.0))
+    with running(executor, player):
+        assert spin_until(executor, player.done.done, 10)
+    assert player.published == 0
 
 
 # ---- bad messages --------------------------------------------------------------------------
@@ -434,6 +440,34 @@ def test_time_jump_back_starts_a_new_trajectory(executor, good_frames):
         camera_poses_from_odometry(received[len(good_frames):])
     np.testing.assert_allclose(again[1], first[1], atol=1e-6)  # the same trajectory again
     assert again[0][0] == pytest.approx(100.0)
+
+
+def test_path_stamps_are_the_input_stamps_to_the_nanosecond(executor, good_frames):
+    """1700000000.123456789 s does not survive a round trip through float seconds; the path
+    keeps the image's stamp as it came."""
+    from builtin_interfaces.msg import Time
+
+    from kinect_slam.io.messages import stamp_to_sec
+    topics = dict(rgb_topic='ns/rgb', depth_topic='ns/depth', info_topic='ns/info')
+    odometry = make(RgbdOdometryNode, executor, parameter_overrides=params(
+        reliable=True, path_period=0.0, **topics))
+    path_ears, paths = listener(executor, Path, 'path')
+    source = rclpy.create_node('ns_source', context=executor.ros_context)
+    pubs = {name: source.create_publisher(Image if name != 'info_topic' else CameraInfo,
+                                          topic, 10) for name, topic in topics.items()}
+    sent = [Time(sec=1700000000, nanosec=123456789 + k * 33333333)
+            for k in range(len(good_frames))]
+    with running(executor, odometry, path_ears, source):
+        wait_for_match(executor, pubs.values())
+        for k, (stamp, frame) in enumerate(zip(sent, good_frames)):
+            header = Header(stamp=stamp, frame_id='cam')
+            pubs['info_topic'].publish(messages.camera_info_msg(header, frame.intrinsics))
+            pubs['depth_topic'].publish(messages.depth_image_msg(header, frame.depth_m))
+            pubs['rgb_topic'].publish(messages.rgb_image_msg(header, frame.rgb))
+            assert spin_until(executor, lambda: paths and len(paths[-1].poses) > k, 20), \
+                odometry.stats()
+    assert messages.sec_to_stamp(stamp_to_sec(sent[0])) != sent[0]  # float seconds lose it
+    assert [p.header.stamp for p in paths[-1].poses] == sent
 
 
 # ---- parameters ----------------------------------------------------------------------------

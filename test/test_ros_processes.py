@@ -132,6 +132,12 @@ def test_invalid_parameter_is_one_line_and_exit_1(ros2_run):
         [executable('rgbd_slam'), '--ros-args', '-p', 'gicp.max_iterations:=many'], env)
     assert rc == 1
     assert lines == ["rgbd_slam: error: gicp.max_iterations must be an integer, got 'many'"]
+    rc, lines, _ = _one_line_error(
+        [executable('rgbd_odometry'), '--ros-args', '-p', 'rgb_topic:=bad topic'], env)
+    errors = [line for line in lines if not line.startswith('[INFO]')]  # start-up log lines
+    assert rc == 1 and len(errors) == 1, lines
+    assert errors[0].startswith("rgbd_odometry: error: parameter rgb_topic: 'bad topic': "), \
+        errors
 
 
 def test_python_dash_m_without_ros2_run(tmp_path):
