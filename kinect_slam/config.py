@@ -103,7 +103,8 @@ class OdometryConfig:
     max_rotation_per_frame_deg: float = 30.0
     # 0: every keyframe keeps its features and cloud. N > 0: only the last N do, older ones keep
     # their pose (bounded memory for odometry running for hours, as in the rgbd_odometry node);
-    # needs loop_closure and mapping off, and such a Slam cannot be saved.
+    # needs loop_closure and mapping off; such a Slam cannot be saved, and its trajectory holds
+    # the latest 10 000 frames.
     keep_keyframes: int = 0
 
 

@@ -1,7 +1,8 @@
 """Saved maps: the keyframe database, pose graph and tracking state in a folder.
 
 Layout of a map folder (format `kinect_slam.map`, version 1):
-- `map.json`: format/version, the resolved config, keyframes (id, frame index, stamp,
+- `map.json`: format/version, a save token (keyframes.npz holds the same `save_token`), the
+  resolved config, keyframes (id, frame index, stamp,
   T_world_cam row-major, intrinsics), pose-graph edges (i, j, kind, active, T_i_j, 6x6
   information in GTSAM's right-perturbation, rotation-first convention), accepted loop closures,
   the odometry state needed to continue (reference keyframe, last relative pose, velocity, last
@@ -17,7 +18,9 @@ from __future__ import annotations
 
 import json
 import logging
+import uuid
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +34,7 @@ from kinect_slam.types import Intrinsics
 log = logging.getLogger(__name__)
 
 FORMAT, VERSION = 'kinect_slam.map', 1
+TOKEN_KEY = 'save_token'  # in keyframes.npz, equal to map.json's `token`
 
 
 def _matrix(values) -> np.ndarray:
@@ -63,10 +67,25 @@ def save_map(slam, path: str | Path) -> Path:
         keyframes.append({'id': k.id, 'frame_index': k.frame_index, 'stamp': k.stamp,
                           'T_world_cam': k.T_world_cam.tolist(),
                           'intrinsics': [i.fx, i.fy, i.cx, i.cy, i.width, i.height]})
-    written = {'keyframes.npz': _write_aside(out / 'keyframes.npz',
-                                             lambda f: np.savez_compressed(f, **arrays))}
+    # map.json and keyframes.npz carry the same token: a pair from two saves (one interrupted
+    # between its renames) is refused when loading
+    token = uuid.uuid4().hex
+    arrays[TOKEN_KEY] = np.array(token)
+    written: dict[str, Path] = {}
+    try:
+        written['keyframes.npz'] = _write_aside(out / 'keyframes.npz',
+                                                lambda f: np.savez_compressed(f, **arrays))
+        return _write_document(slam, out, keyframes, token, written)
+    finally:  # after an error, no temporary file stays behind
+        for aside in written.values():
+            aside.unlink(missing_ok=True)
+
+
+def _write_document(slam, out: Path, keyframes: list, token: str,
+                    written: dict[str, Path]) -> Path:
+    odometry = slam.odometry
     document = {
-        'format': FORMAT, 'version': VERSION,
+        'format': FORMAT, 'version': VERSION, 'token': token,
         'config': slam.config.to_dict(),
         'T_map_world': slam.mapper.T_map_world.tolist() if slam.mapper is not None else None,
         'descriptor': {'type': slam.config.features.type, 'binary': odometry.extractor.binary},
@@ -163,6 +182,10 @@ def read_map_document(path: str | Path) -> tuple[Path, dict]:
 def load_keyframes(folder: Path, document: dict, with_clouds: bool = True) -> list[Keyframe]:
     import open3d as o3d
     with _open_arrays(folder / 'keyframes.npz') as arrays:
+        if 'token' in document and (TOKEN_KEY not in arrays
+                                    or str(arrays[TOKEN_KEY]) != document['token']):
+            raise DataError(f'{folder}: keyframes.npz and map.json come from different saves '
+                            f'(one was interrupted?)')
         binary = document['descriptor']['binary']
         keyframes = []
         for entry in document['keyframes']:
@@ -188,7 +211,7 @@ def load_keyframes(folder: Path, document: dict, with_clouds: bool = True) -> li
 def _open_arrays(path: Path):
     try:
         return np.load(path)
-    except (OSError, ValueError, zipfile.BadZipFile) as error:
+    except (OSError, ValueError, zipfile.BadZipFile, zlib.error) as error:
         raise DataError(f'{path}: unreadable ({error})') from None
 
 
@@ -201,7 +224,8 @@ def load_map(path: str | Path, config: Config | None = None,
     folder, document = read_map_document(path)
     try:
         return _restore(folder, document, config, T_map_world)
-    except (KeyError, IndexError, TypeError, ValueError, EOFError, zipfile.BadZipFile) as error:
+    except (KeyError, IndexError, TypeError, ValueError, EOFError, zipfile.BadZipFile,
+            zlib.error) as error:
         # a map.json or keyframes.npz that lacks a field, or holds one of the wrong shape
         raise DataError(f'{folder}: incomplete or corrupt map ({type(error).__name__}: '
                         f'{error})') from None

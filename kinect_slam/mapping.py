@@ -138,6 +138,7 @@ class Mapper:
         # queue. Whoever needs both takes _lock first.
         self._lock = threading.Lock()
         self._queue_lock = threading.Lock()
+        self._count_lock = threading.Lock()  # insert_errors (taken last, held briefly)
         self._queue: deque = deque()  # (keyframe, T_map_cam at arrival) not yet in the octree
         self._worker: threading.Thread | None = None
         self._generation = 0
@@ -233,7 +234,8 @@ class Mapper:
             octree.insert_keyframe(points_cam, T_map_cam)
             return True
         except Exception:  # worker threads: report, keep the map, go on
-            self.insert_errors += 1
+            with self._count_lock:  # the worker and a rebuild thread may both count
+                self.insert_errors += 1
             log.exception('keyframe %s not inserted into the octree', key)
             return False
 
@@ -248,7 +250,8 @@ class Mapper:
         except Exception:  # a worker thread: report, keep the current map
             log.exception('octree rebuild failed; the map keeps its previous poses')
             with self._lock:
-                self.insert_errors += 1
+                with self._count_lock:
+                    self.insert_errors += 1
                 if generation == self._generation:
                     self._finish_rebuild()
             return

@@ -169,7 +169,10 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     write_tum_trajectory(out / 'trajectory.tum', trajectory)
     write_tum_trajectory(out / 'keyframes.tum', slam.keyframe_trajectory())
     save_config(config, out / 'config.yaml')
-    if slam.keyframes and not slam.config.odometry.keep_keyframes:  # else not savable
+    if slam.config.odometry.keep_keyframes:
+        log.warning('odometry.keep_keyframes is set: no map/ folder (older keyframes kept their '
+                    'pose only), trajectory.tum holds the latest frames')
+    elif slam.keyframes:
         slam.save(out / 'map')
     if slam.mapper is not None:
         slam.mapper.write(out, slam.keyframes)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from kinect_slam.config import Config
-from kinect_slam.errors import ConfigError, FrameError
+from kinect_slam.errors import ConfigError, FrameError, KinectSlamError
 from kinect_slam.odometry import LOST, Odometry, TrackingResult
 from kinect_slam.types import RgbdFrame, Trajectory
 
@@ -180,9 +180,13 @@ class Slam:
         start = time.perf_counter()
         self.graph.add_keyframe(keyframe.id, keyframe.T_world_cam)
         if previous is not None:
+            information = result.information
+            if not np.all(np.isfinite(information)):  # keep the graph connected, weakly
+                log.warning('keyframe %d: non-finite odometry information, a weak one is used',
+                            keyframe.id)
+                information = np.eye(6)
             self.graph.add_edge(previous.id, keyframe.id, result.T_keyframe_cam,
-                                left_to_right_information(result.T_keyframe_cam,
-                                                          result.information))
+                                left_to_right_information(result.T_keyframe_cam, information))
         self.loop_closer.add_keyframe(keyframe)
         loops = self.loop_closer.detect(keyframe, self.graph.poses, self._path_length)
         loop_edges, kept = [], []
@@ -207,7 +211,12 @@ class Slam:
             for edge in loop_edges:
                 edge.active = False
             kept = []
-            self.graph.rebuild()
+            try:
+                self.graph.rebuild()
+            except RuntimeError as again:
+                raise KinectSlamError(f'the pose graph cannot be solved any more at keyframe '
+                                      f'{keyframe.id} ({str(again).strip().splitlines()[0]})'
+                                      ) from None
         dropped = [loop for loop in loops if all(loop is not k for k in kept)]
         if dropped:  # the loop closer must not build on them
             self.loop_closer.accepted = [m for m in self.loop_closer.accepted
@@ -295,7 +304,8 @@ class Slam:
         return self.keyframes[key].T_world_cam @ T_keyframe_cam
 
     def trajectory(self) -> Trajectory:
-        """T_world_cam of every processed frame, re-anchored on the (optimised) keyframes."""
+        """T_world_cam of every processed frame, re-anchored on the (optimised) keyframes
+        (with odometry.keep_keyframes: of the latest FRAMES_KEPT frames)."""
         poses = [self.keyframes[k].T_world_cam @ T for k, T in self._anchors]
         return Trajectory(np.array(self._stamps), np.array(poses).reshape(-1, 4, 4))
 

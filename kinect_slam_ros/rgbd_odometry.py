@@ -105,7 +105,7 @@ class RgbdOdometryNode(RgbdTrackerNode):
         response.success, response.message = True, 'odometry reset: the next frame is the origin'
         return response
 
-    def clear_outputs(self) -> None:
+    def clear_outputs(self, stamp=None) -> None:
         with self._path_lock:
             self._path.clear()
             self._path_header = None

@@ -247,11 +247,11 @@ class RgbdSlamNode(RgbdTrackerNode):
         self.get_logger().info(response.message)
         return response
 
-    def clear_outputs(self) -> None:
+    def clear_outputs(self, stamp=None) -> None:
         """After a reset: the latched topics must not keep showing the old map and path."""
         from kinect_slam.planning import UNKNOWN, OccupancyGrid2D
         self._start_map()
-        header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self.map_frame)
+        header = Header(stamp=stamp or self.get_clock().now().to_msg(), frame_id=self.map_frame)
         self.path_pub.publish(PathMsg(header=header))
         unknown = OccupancyGrid2D(np.full((1, 1), UNKNOWN, np.int8),
                                   self.config.octree.resolution, (0.0, 0.0))

@@ -41,9 +41,11 @@ STAMP_ORDER = 'stamp not increasing'
 REJECTED = 'rejected by the tracker'
 INTERNAL_ERROR = 'internal error'
 
-# A stamp this far before the previous frame's is a clock jump (a bag played again, a simulator
-# reset): tracking starts over instead of skipping every frame until time passes the old one.
+# Stamps this far before the previous frame's, on TIME_JUMP_FRAMES pairs in a row, are a clock
+# jump (a bag played again, a simulator reset): tracking starts over instead of skipping every
+# frame until time passes the old one. A single stale pair (another publisher) is only skipped.
 TIME_JUMP_BACK_S = 1.0
+TIME_JUMP_FRAMES = 3
 
 DEFAULT_TOPICS = {'rgb_topic': 'camera/rgb/image_color', 'depth_topic': 'camera/depth/image',
                   'info_topic': 'camera/rgb/camera_info'}
@@ -144,6 +146,7 @@ class RgbdTrackerNode(Node):
             self._info_event = threading.Event()
             self._intrinsics_cache: tuple[tuple, Intrinsics] | None = None
             self._last_stamp: float | None = None
+            self._jumped_back = 0  # pairs in a row stamped well before the last tracked one
             self._frame_index = 0
             self.sync = ApproximateSync(self.config.data.association_max_diff)
             self.queue = FrameQueue(self._process, self.queue_size, self._worker_error,
@@ -219,14 +222,17 @@ class RgbdTrackerNode(Node):
             self.sync.clear()
             self._start_over()
 
-    def _start_over(self) -> None:
-        """A new Slam and no published state of the old one (caller holds the tracker lock)."""
+    def _start_over(self, stamp=None) -> None:
+        """A new Slam and no published state of the old one (caller holds the tracker lock);
+        stamp: of the frame that starts the new run, if any."""
         self.slam = self.make_slam(self.config)
         self._last_stamp = None
-        self.clear_outputs()
+        self._jumped_back = 0
+        self.clear_outputs(stamp)
 
-    def clear_outputs(self) -> None:
-        """Subclasses forget what they published about the old map (called under the lock)."""
+    def clear_outputs(self, stamp=None) -> None:
+        """Subclasses forget what they published about the old map (called under the lock);
+        stamp: for the messages that say so (default: now)."""
 
     @property
     def depth_scale_16u(self) -> float:
@@ -257,13 +263,15 @@ class RgbdTrackerNode(Node):
         try:
             frame = self.to_frame(rgb_msg, depth_msg)
             with self._slam_lock:
-                if (self._last_stamp is not None
-                        and frame.stamp < self._last_stamp - TIME_JUMP_BACK_S):
+                jumped = (self._last_stamp is not None
+                          and frame.stamp < self._last_stamp - TIME_JUMP_BACK_S)
+                self._jumped_back = self._jumped_back + 1 if jumped else 0
+                if self._jumped_back >= TIME_JUMP_FRAMES:
                     self.get_logger().warning(
                         f'{self.topics["rgb_topic"]}: time jumped back by '
-                        f'{self._last_stamp - frame.stamp:.1f} s (a bag played again?): '
-                        f'starting over, this frame is the new origin')
-                    self._start_over()
+                        f'{self._last_stamp - frame.stamp:.1f} s for {TIME_JUMP_FRAMES} frames '
+                        f'(a bag played again?): starting over, this frame is the new origin')
+                    self._start_over(rgb_msg.header.stamp)
                 if self._last_stamp is not None and frame.stamp <= self._last_stamp:
                     raise Skip(STAMP_ORDER, f'{self.topics["rgb_topic"]}: stamp '
                                             f'{frame.stamp:.6f} is not after the previous '

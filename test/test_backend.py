@@ -137,6 +137,48 @@ def test_slam_drops_a_loop_the_graph_refuses_and_goes_on():
     assert evaluate(sequence.groundtruth, trajectory)['ate_rmse_m'] < 0.02
 
 
+def test_slam_survives_a_failed_graph_update_with_a_loop():
+    """GTSAM raising in the update that holds a new loop edge (injected once): that loop is
+    dropped, the graph rebuilt from the other edges, and tracking goes on as before."""
+    from kinect_slam.evaluation import evaluate
+    from kinect_slam.loop_closure import Match
+    sequence = SyntheticSequence(num_frames=40, width=320, height=240)
+    config = Config()
+    config.mapping.enabled = False
+    slam = Slam(config)
+    detect, update = slam.loop_closer.detect, slam.graph.update
+    injected = []
+
+    def detect_with_one_loop(keyframe, poses, path_length):
+        found = detect(keyframe, poses, path_length)
+        if keyframe.id == 2:  # a plausible loop to keyframe 0, at the current estimate
+            T_0_2 = np.linalg.inv(poses[0]) @ poses[2]
+            loop = Match(2, 0, T_0_2, np.diag([1e4] * 6), 100, 120)
+            slam.loop_closer.accepted.append(loop)
+            injected.append(loop)
+            found = found + [loop]
+        return found
+
+    def update_failing_once(extra_iterations=0):
+        if injected and not getattr(update_failing_once, 'failed', False):
+            update_failing_once.failed = True
+            raise RuntimeError('Indeterminate linear system detected while working near '
+                               'variable 2\nmore text')
+        return update(extra_iterations)
+
+    slam.loop_closer.detect = detect_with_one_loop
+    slam.graph.update = update_failing_once
+    for index in range(len(sequence)):
+        slam.process(sequence.render(index))
+    slam.finish()
+    assert update_failing_once.failed and slam.counters.loop_closures == 0
+    assert all(loop is not injected[0] for loop in slam.loop_closer.accepted)
+    loop_edges = [e for e in slam.graph.edges if e.kind == LOOP]
+    assert len(loop_edges) == 1 and not loop_edges[0].active
+    assert len(slam.keyframes) >= 4
+    assert evaluate(sequence.groundtruth, slam.trajectory())['ate_rmse_m'] < 0.02
+
+
 def test_keep_keyframes_bounds_memory_and_tracks_the_same():
     """odometry.keep_keyframes = 2: older keyframes drop their features and cloud, tracking
     gives the same trajectory as keeping them all, and such a Slam refuses to be saved."""

@@ -198,6 +198,19 @@ def test_damaged_map_is_one_line_and_exit_1(tmp_path, small_run, small_synthetic
     assert len(err) == 1 and message in err[0], err
 
 
+def test_map_files_from_two_saves_are_refused(tmp_path, small_run):
+    """A save interrupted between its renames can leave keyframes.npz of one save beside
+    map.json of another: loading says so instead of mixing them."""
+    from kinect_slam.errors import DataError
+    from kinect_slam.slam import Slam
+    slam = Slam.load(small_run)
+    first, second = slam.save(tmp_path / 'first'), slam.save(tmp_path / 'second')
+    (first / 'keyframes.npz').write_bytes((second / 'keyframes.npz').read_bytes())
+    assert len(Slam.load(second).keyframes) == len(slam.keyframes)
+    with pytest.raises(DataError, match='come from different saves'):
+        Slam.load(first)
+
+
 def test_map_loaded_with_other_descriptors_is_a_config_error(small_run):
     from kinect_slam.config import Config
     from kinect_slam.errors import ConfigError

@@ -412,8 +412,10 @@ def test_bad_message_is_logged_once_skipped_and_counted(executor, good_frames, c
 
 
 def test_time_jump_back_starts_a_new_trajectory(executor, good_frames):
-    """The same frames again with earlier stamps (a bag played a second time): the odometry
-    starts over from the origin instead of skipping every frame as out of order."""
+    """The frames again with earlier stamps (a bag played a second time): after
+    TIME_JUMP_FRAMES such pairs (the first ones are skipped as out of order, as one stale pair
+    from another publisher would be) the odometry starts over from the origin, instead of
+    skipping every frame until time passes the old stamps."""
     topics = dict(rgb_topic='jump/rgb', depth_topic='jump/depth', info_topic='jump/info')
     odometry = make(RgbdOdometryNode, executor, parameter_overrides=params(
         reliable=True, **topics))
@@ -422,24 +424,25 @@ def test_time_jump_back_starts_a_new_trajectory(executor, good_frames):
     source = rclpy.create_node('jump_source', context=executor.ros_context)
     pubs = {name: source.create_publisher(Image if name != 'info_topic' else CameraInfo,
                                           topic, 10) for name, topic in topics.items()}
+    jumps = tracker.TIME_JUMP_FRAMES
     with running(executor, odometry, ears, source):
         wait_for_match(executor, pubs.values())
-        sent = 0
-        for start in (500.0, 100.0):
-            for frame in good_frames:
-                header = Header(stamp=messages.sec_to_stamp(start + frame.index / 30),
-                                frame_id='cam')
+        for start, count in ((500.0, len(good_frames)), (100.0, jumps + 1)):
+            for k in range(count):
+                frame = good_frames[k % len(good_frames)]
+                header = Header(stamp=messages.sec_to_stamp(start + k / 30), frame_id='cam')
                 pubs['info_topic'].publish(messages.camera_info_msg(header, frame.intrinsics))
                 pubs['depth_topic'].publish(messages.depth_image_msg(header, frame.depth_m))
                 pubs['rgb_topic'].publish(messages.rgb_image_msg(header, frame.rgb))
-                sent += 1
-                assert spin_until(executor, lambda: len(received) >= sent, 20), odometry.stats()
+                assert spin_until(executor, lambda: odometry.queue.stats.processed >= k + 1
+                                  + (len(good_frames) if start < 500 else 0), 20)
+        assert spin_until(executor, lambda: len(received) == len(good_frames) + 2, 5)
         stats = odometry.stats()
-    assert stats['skipped'] == {} and stats['tracked'] == len(good_frames)  # the second run
-    first, again = camera_poses_from_odometry(received[:len(good_frames)]), \
-        camera_poses_from_odometry(received[len(good_frames):])
-    np.testing.assert_allclose(again[1], first[1], atol=1e-6)  # the same trajectory again
-    assert again[0][0] == pytest.approx(100.0)
+    assert stats['skipped'] == {tracker.STAMP_ORDER: jumps - 1}
+    assert stats['tracked'] == 2  # the new trajectory: from the jump's third pair on
+    stamps, poses = camera_poses_from_odometry(received[len(good_frames):])
+    assert stamps[0] == pytest.approx(100.0 + (jumps - 1) / 30)
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-9)  # the new origin
 
 
 def test_path_stamps_are_the_input_stamps_to_the_nanosecond(executor, good_frames):

@@ -24,9 +24,9 @@ TUM_DEPTH_SCALE = 5000.0  # depth PNG units per metre
 def read_file_list(path: Path) -> tuple[np.ndarray, list[str], list[str]]:
     """(stamps, relative file names, dropped rows) of a TUM `timestamp filename` list.
 
-    Entries are sorted by time, as the benchmark's associate.py does, so that one row out of
-    order costs that row only. A row whose stamp was seen before is dropped (the first wins) and
-    described in `dropped`; malformed rows raise DataError naming the file and line.
+    Entries are sorted by time, so that rows out of order cost nothing. A row whose stamp was
+    seen before is dropped (the first row wins) and described in `dropped`; malformed rows raise
+    DataError naming the file and line.
     """
     try:
         lines = path.read_text(encoding='utf-8').splitlines()
@@ -89,8 +89,10 @@ class TumSequence(Sequence):
             raise DataError(f'--depth-scale must be positive, got {self.depth_scale}')
         rgb_stamps, rgb_names, dropped = read_file_list(self.path / 'rgb.txt')
         depth_stamps, depth_names, dropped_depth = read_file_list(self.path / 'depth.txt')
-        for message in dropped + dropped_depth:
+        for message in dropped:  # a colour frame that will not be processed
             self.skip(message)
+        for message in dropped_depth:  # its colour frame takes the nearest other depth image
+            log.warning('%s', message)
         rgb_idx, depth_idx = associate(rgb_stamps, depth_stamps, max_diff)
         if len(rgb_idx) == 0:
             raise DataError(f'{self.path}: no colour/depth pair within {max_diff} s '
