@@ -139,13 +139,14 @@ class Mapper:
         self._lock = threading.Lock()
         self._queue_lock = threading.Lock()
         self._count_lock = threading.Lock()  # insert_errors (taken last, held briefly)
-        self._queue: deque = deque()  # (keyframe, T_map_cam at arrival) not yet in the octree
+        self._queue: deque = deque()  # keyframes not yet in the octree, in arrival order
         self._worker: threading.Thread | None = None
         self._generation = 0
         self._rebuilding: threading.Thread | None = None
         self._rebuild_ids: set[int] = set()  # keyframes the running rebuild's snapshot holds
         self._arrived: list = []
         self._rebuild_requested = False
+        self._floor_pending: dict | None = None  # the floor of a rebuild in a new frame
         self._keyframes: dict = {}  # id -> keyframe, for rebuilds at their current poses
         self.version = 0  # bumped whenever the octree changes (insert or swapped-in rebuild)
 
@@ -164,7 +165,7 @@ class Mapper:
         if cfg.keep_images:
             self.images[keyframe.id] = (frame.rgb, frame.depth_m, frame.intrinsics)
         with self._queue_lock:
-            self._queue.append((keyframe, self.T_map_world @ keyframe.T_world_cam))
+            self._queue.append(keyframe)
             if self._worker is None:
                 self._start_worker()
 
@@ -182,8 +183,11 @@ class Mapper:
                     if not self._queue:
                         self._worker = None
                         return
-                    keyframe, T_map_cam = self._queue.popleft()
+                    keyframe = self._queue.popleft()
                 start = time.perf_counter()
+                # in the frame of the octree it enters (T_map_world changes with the swap of
+                # a rebuild in a new frame, under this lock)
+                T_map_cam = self.T_map_world @ keyframe.T_world_cam
                 if not self._insert_counted(self._octree, keyframe.id,
                                             self.points_cam[keyframe.id], T_map_cam):
                     continue
@@ -192,7 +196,8 @@ class Mapper:
                     self._arrived.append(keyframe)  # the map being rebuilt must get it too
             self.insert_ms.append((time.perf_counter() - start) * 1e3)
 
-    def rebuild(self, keyframes=(), wait: bool = False, supersede: bool = False) -> None:
+    def rebuild(self, keyframes=(), wait: bool = False, supersede: bool = False,
+                frame: np.ndarray | None = None, floor: dict | None = None) -> None:
         """Re-insert every keyframe at its current pose into a new octree, then swap it in.
 
         `keyframes`: keyframes to include besides those added with add_keyframe (a loaded map's).
@@ -200,22 +205,26 @@ class Mapper:
         often enough that tracking goes on); keyframes added meanwhile enter both trees. A
         rebuild asked for while one runs starts when that one is swapped in, from the poses of
         then (requests in between merge into it), so a burst of loop closures cannot keep every
-        rebuild from finishing. supersede=True abandons the running one instead (the map frame
-        changed). wait=True returns when the latest map is in place.
+        rebuild from finishing. supersede=True abandons the running one instead. frame: build in
+        this T_map_world, which (with `floor`) takes effect when the new octree is swapped in,
+        so the map and its frame change together. wait=True returns when the latest map is in
+        place.
         """
         with self._lock:
             for keyframe in keyframes:
                 self._keyframes.setdefault(keyframe.id, keyframe)
-            if self._rebuilding is None or supersede:
-                self._start_rebuild()
+            if self._rebuilding is None or supersede or frame is not None:
+                self._start_rebuild(frame, floor)
             else:
                 self._rebuild_requested = True
         if wait:
             self.wait()
 
-    def _start_rebuild(self) -> None:
-        """Start a rebuild thread from every keyframe's current pose (caller holds _lock)."""
-        T_map_world = self.T_map_world
+    def _start_rebuild(self, frame: np.ndarray | None = None, floor: dict | None = None) -> None:
+        """Start a rebuild thread from every keyframe's current pose, in `frame` (default: the
+        current T_map_world) (caller holds _lock)."""
+        T_map_world = self.T_map_world if frame is None else np.asarray(frame, dtype=np.float64)
+        self._floor_pending = floor
         snapshot = [(key, self.points_cam[key], T_map_world @ keyframe.T_world_cam)
                     for key, keyframe in list(self._keyframes.items()) if key in self.points_cam]
         self._generation += 1
@@ -263,10 +272,12 @@ class Mapper:
                                      T_map_world @ keyframe.T_world_cam)
             # Queued keyframes that the snapshot already holds must not enter the new map twice.
             with self._queue_lock:
-                self._queue = deque(item for item in self._queue
-                                    if item[0].id not in self._rebuild_ids)
+                self._queue = deque(keyframe for keyframe in self._queue
+                                    if keyframe.id not in self._rebuild_ids)
             self.rebuild_ms.append((time.perf_counter() - start) * 1e3)
-            self._octree = octree
+            self._octree, self.T_map_world = octree, T_map_world
+            if self._floor_pending is not None:
+                self.floor = self._floor_pending
             self.version += 1
             self._finish_rebuild()
         log.info('octree rebuilt from %d keyframes in %.0f ms', len(snapshot),
@@ -275,6 +286,7 @@ class Mapper:
     def _finish_rebuild(self) -> None:
         """The running rebuild is over: start the one asked for meanwhile (caller holds _lock)."""
         self._rebuilding, self._arrived, self._rebuild_ids = None, [], set()
+        self._floor_pending = None
         if self._rebuild_requested:
             self._start_rebuild()
 
@@ -306,9 +318,10 @@ class Mapper:
 
         The floor is sought within mapping.floor_max_tilt_deg of the current frame's up.
         lower_by_m: only move to a floor at least that far below the current one (a second
-        look with more keyframes: the first "floor" may have been a table top). Returns False
-        (frame unchanged) when no (such) floor is found. Until the rebuild is swapped in, the
-        old map may hold keyframes inserted in either frame.
+        look with more keyframes: the first "floor" may have been a table top), measured in
+        the frame in place now. Returns False (frame unchanged) when no (such) floor is found.
+        T_map_world and `floor` change when the rebuilt octree is swapped in, together with it;
+        if that rebuild fails, they stay as they were (`levelling` is False again).
         """
         cfg = self.config.mapping
         keyframes = [k for k in keyframes
@@ -331,15 +344,20 @@ class Mapper:
             foot = -offset * normal
             if (self.T_map_world[:3, :3] @ foot + self.T_map_world[:3, 3])[2] > -lower_by_m:
                 return False
-        self.T_map_world = floor_map_frame(normal, offset)
         # the first camera's optical axis against the floor: 0 when it looks level
         pitch = float(np.degrees(np.arcsin(np.clip(-normal[2], -1.0, 1.0))))
-        self.floor = {'camera_height_m': float(offset), 'camera_pitch_down_deg': pitch,
+        floor_info = {'camera_height_m': float(offset), 'camera_pitch_down_deg': pitch,
                       'inlier_fraction': fraction, 'keyframes': len(keyframes)}
-        log.info('map frame levelled on the floor (%d keyframes): first camera %.2f m above '
-                 'it, looking %.1f degrees down', len(keyframes), offset, pitch)
-        self.rebuild(keyframes, wait=wait, supersede=True)
+        log.info('floor found (%d keyframes): first camera %.2f m above it, looking %.1f '
+                 'degrees down; rebuilding the map in its frame', len(keyframes), offset, pitch)
+        self.rebuild(keyframes, wait=wait, frame=floor_map_frame(normal, offset),
+                     floor=floor_info)
         return True
+
+    @property
+    def levelling(self) -> bool:
+        """A rebuild in a floor-levelled frame is under way (not swapped in yet)."""
+        return self._floor_pending is not None
 
     def snapshot(self):
         """(occupied voxel centres Nx3, 2D grid or None, why there is no grid or None) of the

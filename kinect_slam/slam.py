@@ -147,7 +147,7 @@ class Slam:
                 self.mapper.rebuild(self.keyframes)  # the map follows the corrected keyframes
         if self.mapper is not None:
             self.mapper.add_keyframe(keyframe, frame)
-            if (self._levels_floor() and self.mapper.floor is None
+            if (self._levels_floor() and self.mapper.floor is None and not self.mapper.levelling
                     and len(self.keyframes) in LEVEL_AFTER_KEYFRAMES):
                 self.mapper.level_to_floor(self.keyframes)
 
@@ -250,6 +250,7 @@ class Slam:
         if self._levels_floor():
             # the last chance to find the floor, or a second look with every keyframe: the
             # "floor" found early may have been a table top
+            self.mapper.wait()  # a levelling under way is in place (or failed) first
             lower_by_m = None if self.mapper.floor is None else 0.1
             if self.mapper.level_to_floor(self.keyframes, wait=True, lower_by_m=lower_by_m):
                 return  # that rebuilt the map at the final poses

@@ -4,6 +4,7 @@ The SLAM world is the first camera; T_map_world = the first ground-truth pose pu
 the scene's frame (z up, floor at 0), so they can be compared with the analytic geometry.
 """
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -255,6 +256,70 @@ def test_a_bad_keyframe_does_not_stop_rebuilds_or_levelling():
     assert len(mapper.rebuild_ms) == 1 and mapper.insert_errors == 2
     assert mapper.level_to_floor(keyframes, wait=True)
     assert len(mapper.rebuild_ms) == 2 and mapper.floor['keyframes'] == 3
+
+
+def test_levelling_changes_the_frame_and_the_map_together(monkeypatch):
+    """While the octree is rebuilt in the floor's frame, the old map and its frame stay in
+    place (a keyframe arriving meanwhile enters the old map in the old frame and the new one in
+    the new frame); they change together at the swap. A levelling rebuild that fails leaves
+    both as they were."""
+    import kinect_slam.mapping as mapping
+    from kinect_slam.mapping import Mapper
+    keyframes, frames = _keyframes_and_frames(5)
+    mapper = Mapper(Config())
+    for keyframe, frame in zip(keyframes[:4], frames[:4]):
+        mapper.add_keyframe(keyframe, frame)
+    mapper.wait()
+    old_frame = mapper.T_map_world.copy()
+    gate = threading.Event()
+    insert = mapper._insert_counted
+
+    def held_while_rebuilding(*args):
+        if threading.current_thread().name == 'kinect_slam-octree-rebuild':
+            assert gate.wait(10)
+        return insert(*args)
+
+    mapper._insert_counted = held_while_rebuilding
+    assert mapper.level_to_floor(keyframes[:4])
+    assert mapper.levelling and mapper.floor is None
+    np.testing.assert_array_equal(mapper.T_map_world, old_frame)
+    mapper.add_keyframe(keyframes[4], frames[4])  # during the rebuild
+    assert spin_wait(lambda: not mapper._queue and mapper._worker is None)
+    np.testing.assert_array_equal(mapper.T_map_world, old_frame)  # the old map's frame
+    gate.set()
+    mapper.wait()
+    assert not mapper.levelling and mapper.floor['keyframes'] == 4
+    assert not np.allclose(mapper.T_map_world, old_frame)
+    fresh = Mapper(Config(), mapper.T_map_world)
+    for keyframe, frame in zip(keyframes, frames):
+        fresh.add_keyframe(keyframe, frame)
+    np.testing.assert_allclose(np.sort(mapper.octree.leaves()[2]),
+                               np.sort(fresh.octree.leaves()[2]))
+
+    failing = Mapper(Config())
+    for keyframe, frame in zip(keyframes, frames):
+        failing.add_keyframe(keyframe, frame)
+    failing.wait()
+    build = mapping.OctreeMap
+
+    def no_memory_on_the_rebuild_thread(*args, **kwargs):
+        if threading.current_thread().name == 'kinect_slam-octree-rebuild':
+            raise MemoryError('injected')
+        return build(*args, **kwargs)
+
+    monkeypatch.setattr(mapping, 'OctreeMap', no_memory_on_the_rebuild_thread)
+    assert failing.level_to_floor(keyframes, wait=True)
+    assert failing.floor is None and not failing.levelling and failing.insert_errors == 1
+    np.testing.assert_array_equal(failing.T_map_world, old_frame)
+
+
+def spin_wait(condition, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 # --- the map frame on the floor -------------------------------------------------------------
