@@ -196,8 +196,8 @@ class Mapper:
                     self._arrived.append(keyframe)  # the map being rebuilt must get it too
             self.insert_ms.append((time.perf_counter() - start) * 1e3)
 
-    def rebuild(self, keyframes=(), wait: bool = False, supersede: bool = False,
-                frame: np.ndarray | None = None, floor: dict | None = None) -> None:
+    def rebuild(self, keyframes=(), wait: bool = False, frame: np.ndarray | None = None,
+                floor: dict | None = None) -> None:
         """Re-insert every keyframe at its current pose into a new octree, then swap it in.
 
         `keyframes`: keyframes to include besides those added with add_keyframe (a loaded map's).
@@ -205,15 +205,15 @@ class Mapper:
         often enough that tracking goes on); keyframes added meanwhile enter both trees. A
         rebuild asked for while one runs starts when that one is swapped in, from the poses of
         then (requests in between merge into it), so a burst of loop closures cannot keep every
-        rebuild from finishing. supersede=True abandons the running one instead. frame: build in
-        this T_map_world, which (with `floor`) takes effect when the new octree is swapped in,
-        so the map and its frame change together. wait=True returns when the latest map is in
-        place.
+        rebuild from finishing. frame: build in this T_map_world instead, which (with `floor`)
+        takes effect when the new octree is swapped in, so the map and its frame change
+        together; such a rebuild abandons a running one. wait=True returns when the latest map
+        is in place.
         """
         with self._lock:
             for keyframe in keyframes:
                 self._keyframes.setdefault(keyframe.id, keyframe)
-            if self._rebuilding is None or supersede or frame is not None:
+            if self._rebuilding is None or frame is not None:
                 self._start_rebuild(frame, floor)
             else:
                 self._rebuild_requested = True
