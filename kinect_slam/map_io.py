@@ -1,13 +1,13 @@
 """Saved maps: the keyframe database, pose graph and tracking state in a folder.
 
 Layout of a map folder (format `kinect_slam.map`, version 1):
-- `map.json`: format/version, a save token (keyframes.npz holds the same `save_token`), the
-  resolved config, keyframes (id, frame index, stamp,
-  T_world_cam row-major, intrinsics), pose-graph edges (i, j, kind, active, T_i_j, 6x6
+- `map.json`: format/version, a save token, the resolved config, keyframes (id, frame index,
+  stamp, T_world_cam row-major, intrinsics), pose-graph edges (i, j, kind, active, T_i_j, 6x6
   information in GTSAM's right-perturbation, rotation-first convention), accepted loop closures,
   the odometry state needed to continue (reference keyframe, last relative pose, velocity, last
-  stamp, RANSAC generator state) and every processed frame's anchor (stamp, keyframe, T_kf_cam).
-- `keyframes.npz`: per keyframe `k<id>_uv` (Nx2 px), `k<id>_descriptors`, `k<id>_points`
+  stamp, RANSAC generator state), every processed frame's anchor (stamp, keyframe, T_kf_cam)
+  and the counters.
+- `keyframes.npz`: `save_token` (map.json's token: both files come from one save), per keyframe `k<id>_uv` (Nx2 px), `k<id>_descriptors`, `k<id>_points`
   (Nx3 m, optical frame), `k<id>_level_scale`, and its GICP cloud `k<id>_cloud` (Mx3 m) with
   `k<id>_covariances` (Mx3x3 m^2) and `k<id>_normals` (Mx3), when present, and the depth
   points the occupancy map was built from, `k<id>_map_points` (float32, optical frame).
