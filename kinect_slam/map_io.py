@@ -7,8 +7,9 @@ Layout of a map folder (format `kinect_slam.map`, version 1):
   the odometry state needed to continue (reference keyframe, last relative pose, velocity, last
   stamp, RANSAC generator state), every processed frame's anchor (stamp, keyframe, T_kf_cam)
   and the counters.
-- `keyframes.npz`: `save_token` (map.json's token: both files come from one save), per keyframe `k<id>_uv` (Nx2 px), `k<id>_descriptors`, `k<id>_points`
-  (Nx3 m, optical frame), `k<id>_level_scale`, and its GICP cloud `k<id>_cloud` (Mx3 m) with
+- `keyframes.npz`: `save_token` (map.json's token: both files come from one save), per
+  keyframe `k<id>_uv` (Nx2 px), `k<id>_descriptors`, `k<id>_points` (Nx3 m, optical frame),
+  `k<id>_level_scale`, and its GICP cloud `k<id>_cloud` (Mx3 m) with
   `k<id>_covariances` (Mx3x3 m^2) and `k<id>_normals` (Mx3), when present, and the depth
   points the occupancy map was built from, `k<id>_map_points` (float32, optical frame).
 - `vocabulary.npz`: the place-recognition words (`words`, `binary`) when one was trained.
