@@ -47,6 +47,8 @@ def save_map(slam, path: str | Path) -> Path:
     if slam.config.odometry.keep_keyframes:
         raise ConfigError('a map cannot be saved with odometry.keep_keyframes set: older '
                           'keyframes keep their pose only')
+    if slam.mapper is not None:
+        slam.mapper.wait()  # T_map_world saved with the map it belongs to (after a levelling)
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
     odometry = slam.odometry

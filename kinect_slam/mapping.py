@@ -303,7 +303,7 @@ class Mapper:
             # a thread that ended without clearing its slot (an error): drop it
             with self._lock:
                 if self._rebuilding is rebuilding and rebuilding is not None:
-                    self._rebuilding = None
+                    self._rebuilding, self._floor_pending = None, None
                 with self._queue_lock:
                     if self._worker is worker and worker is not None:
                         self._worker = None

@@ -147,7 +147,8 @@ class Slam:
                 self.mapper.rebuild(self.keyframes)  # the map follows the corrected keyframes
         if self.mapper is not None:
             self.mapper.add_keyframe(keyframe, frame)
-            if (self._levels_floor() and self.mapper.floor is None and not self.mapper.levelling
+            # `levelling` first: a swap sets `floor` before it ends `levelling`
+            if (self._levels_floor() and not self.mapper.levelling and self.mapper.floor is None
                     and len(self.keyframes) in LEVEL_AFTER_KEYFRAMES):
                 self.mapper.level_to_floor(self.keyframes)
 

@@ -258,12 +258,30 @@ def test_a_bad_keyframe_does_not_stop_rebuilds_or_levelling():
     assert len(mapper.rebuild_ms) == 2 and mapper.floor['keyframes'] == 3
 
 
-def test_levelling_changes_the_frame_and_the_map_together(monkeypatch):
+def _assert_same_map(octree, reference):
+    """The same leaves: centres and log-odds, in any order."""
+    def table(map_):
+        centres, _, log_odds = map_.leaves()
+        rows = np.column_stack([np.round(centres, 6), log_odds])
+        return rows[np.lexsort(rows.T[::-1])]
+    a, b = table(octree), table(reference)
+    assert a.shape == b.shape, (a.shape, b.shape)
+    np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def _fresh_map(T_map_world, keyframes, frames):
+    from kinect_slam.mapping import Mapper
+    fresh = Mapper(Config(), T_map_world)
+    for keyframe, frame in zip(keyframes, frames):
+        fresh.add_keyframe(keyframe, frame)
+    return fresh.octree
+
+
+@pytest.mark.parametrize('queued_across_swap', [False, True])
+def test_levelling_changes_the_frame_and_the_map_together(queued_across_swap):
     """While the octree is rebuilt in the floor's frame, the old map and its frame stay in
-    place (a keyframe arriving meanwhile enters the old map in the old frame and the new one in
-    the new frame); they change together at the swap. A levelling rebuild that fails leaves
-    both as they were."""
-    import kinect_slam.mapping as mapping
+    place: a keyframe arriving meanwhile enters the old map in the old frame (or stays queued
+    across the swap) and ends in the new map in the new frame; map and frame change together."""
     from kinect_slam.mapping import Mapper
     keyframes, frames = _keyframes_and_frames(5)
     mapper = Mapper(Config())
@@ -283,23 +301,34 @@ def test_levelling_changes_the_frame_and_the_map_together(monkeypatch):
     assert mapper.level_to_floor(keyframes[:4])
     assert mapper.levelling and mapper.floor is None
     np.testing.assert_array_equal(mapper.T_map_world, old_frame)
-    mapper.add_keyframe(keyframes[4], frames[4])  # during the rebuild
-    assert spin_wait(lambda: not mapper._queue and mapper._worker is None)
-    np.testing.assert_array_equal(mapper.T_map_world, old_frame)  # the old map's frame
+    if queued_across_swap:  # a busy worker: keyframe 4 waits in the queue until after the swap
+        finished = threading.Thread(target=lambda: None)
+        finished.start()
+        finished.join()
+        mapper._worker = finished
+    mapper.add_keyframe(keyframes[4], frames[4])
+    if not queued_across_swap:
+        assert spin_wait(lambda: not mapper._queue and mapper._worker is None)
+        with mapper._lock:  # the old map, in the old frame, with keyframe 4
+            _assert_same_map(mapper._octree, _fresh_map(old_frame, keyframes, frames))
     gate.set()
+    mapper._rebuilding.join()
+    assert len(mapper._queue) == int(queued_across_swap)
     mapper.wait()
     assert not mapper.levelling and mapper.floor['keyframes'] == 4
     assert not np.allclose(mapper.T_map_world, old_frame)
-    fresh = Mapper(Config(), mapper.T_map_world)
-    for keyframe, frame in zip(keyframes, frames):
-        fresh.add_keyframe(keyframe, frame)
-    np.testing.assert_allclose(np.sort(mapper.octree.leaves()[2]),
-                               np.sort(fresh.octree.leaves()[2]))
+    _assert_same_map(mapper.octree, _fresh_map(mapper.T_map_world, keyframes, frames))
 
-    failing = Mapper(Config())
+
+def test_a_failed_levelling_leaves_the_frame_as_it_was(monkeypatch):
+    import kinect_slam.mapping as mapping
+    from kinect_slam.mapping import Mapper
+    keyframes, frames = _keyframes_and_frames(5)
+    mapper = Mapper(Config())
     for keyframe, frame in zip(keyframes, frames):
-        failing.add_keyframe(keyframe, frame)
-    failing.wait()
+        mapper.add_keyframe(keyframe, frame)
+    mapper.wait()
+    old_frame = mapper.T_map_world.copy()
     build = mapping.OctreeMap
 
     def no_memory_on_the_rebuild_thread(*args, **kwargs):
@@ -308,9 +337,10 @@ def test_levelling_changes_the_frame_and_the_map_together(monkeypatch):
         return build(*args, **kwargs)
 
     monkeypatch.setattr(mapping, 'OctreeMap', no_memory_on_the_rebuild_thread)
-    assert failing.level_to_floor(keyframes, wait=True)
-    assert failing.floor is None and not failing.levelling and failing.insert_errors == 1
-    np.testing.assert_array_equal(failing.T_map_world, old_frame)
+    assert mapper.level_to_floor(keyframes, wait=True)
+    assert mapper.floor is None and not mapper.levelling and mapper.insert_errors == 1
+    np.testing.assert_array_equal(mapper.T_map_world, old_frame)
+    _assert_same_map(mapper.octree, _fresh_map(old_frame, keyframes, frames))
 
 
 def spin_wait(condition, timeout=10.0):
