@@ -491,6 +491,10 @@ def test_every_config_key_is_a_parameter(executor, tmp_path):
         assert node.config.loop_closure.enabled is False  # odometry only
         result = node.set_parameters([Parameter('features.max_features', value=5)])[0]
         assert not result.successful and 'start-up' in result.reason
+        # the node's own parameters too: refused, not accepted and ignored
+        for name, value in (('queue_size', 5), ('rgb_topic', 'other/rgb')):
+            result = node.set_parameters([Parameter(name, value=value)])[0]
+            assert not result.successful, name
         assert logging.getLogger('kinect_slam').propagate is False  # routed to the ROS logger
     finally:
         node.destroy_node()

@@ -87,6 +87,23 @@ def test_rows_out_of_order_are_sorted_and_repeated_stamps_dropped(tmp_path,
     assert len(sequence.skipped) == 1 and 'seen before' in sequence.skipped[0]
 
 
+def test_float_depth_images_are_metres(tmp_path, small_synthetic_folder):
+    """A 32-bit float depth image (TIFF) holds metres; NaN and negative depths become 0."""
+    folder = copy_folder(small_synthetic_folder, tmp_path / 'float')
+    reference = next(iter(TumSequence(small_synthetic_folder)))
+    lines = (folder / 'depth.txt').read_text().splitlines()
+    stamp, name = next(line.split() for line in lines if not line.startswith('#'))
+    depth = reference.depth_m.copy()
+    depth[0, :10], depth[1, :10] = np.nan, -1.0
+    cv2.imwrite(str(folder / 'depth' / 'float.tiff'), depth)
+    (folder / 'depth.txt').write_text('\n'.join(
+        f'{stamp} depth/float.tiff' if line.split()[1:] == [name] else line for line in lines))
+    frame = next(iter(TumSequence(folder)))
+    expected = reference.depth_m.copy()
+    expected[:2, :10] = 0
+    np.testing.assert_array_equal(frame.depth_m, expected)
+
+
 @pytest.mark.parametrize('damage, message', [
     (lambda f: (f / 'rgb.txt').unlink(), 'rgb.txt: missing'),
     (lambda f: (f / 'depth.txt').write_text('# only comments\n'), 'depth.txt: no entries'),
