@@ -306,7 +306,7 @@ def test_player_start_stop_rate_and_loop(executor, good_frames):
     assert np.all(np.diff(stamps) > 0)  # stamps keep increasing across loops
     # a start past the end with loop:=true: nothing to play, the player ends (no busy loop)
     player = make(RgbdPlayerNode, executor, sequence=frames, parameter_overrides=params(
-        loop=True, rate=0.0, start=60.0))
+        loop=True, rate=0.0, start=60.0, wait_for_subscribers=0.0))
     with running(executor, player):
         assert spin_until(executor, player.done.done, 10)
     assert player.published == 0
