@@ -199,17 +199,13 @@ def cmd_localize(args: argparse.Namespace) -> int:
     from kinect_slam.slam import Slam
 
     localizer = Localizer(Slam.load(args.map))
-    slam = localizer.slam
     rgb = cv2.cvtColor(_read_image(args.image, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     height, width = rgb.shape[:2]
     if args.intrinsics:
         intrinsics = Intrinsics.parse(args.intrinsics, width, height)
     else:
-        camera = slam.keyframes[0].intrinsics
-        if (camera.width, camera.height) != (width, height):
-            raise DataError(f'{args.image}: {width}x{height} differs from the map camera\'s '
-                            f'{camera.width}x{camera.height}; give --intrinsics fx,fy,cx,cy')
-        intrinsics = camera
+        intrinsics = localizer.map_camera(width, height, str(args.image),
+                                          'give --intrinsics fx,fy,cx,cy')
     depth = None
     if args.depth is not None:
         if not args.depth_scale > 0:

@@ -5,6 +5,12 @@ print them as one line.
 """
 
 
+def first_line(error: BaseException) -> str:
+    """The first line of an exception's message (GTSAM's and rclpy's run over several)."""
+    text = str(error).strip()
+    return text.splitlines()[0] if text else ''
+
+
 class KinectSlamError(Exception):
     """Base class of every error the library raises on purpose."""
 

@@ -63,6 +63,15 @@ class Localizer:
             for keyframe in slam.keyframes:
                 self._index.add(keyframe.id, keyframe.features.descriptors)
 
+    def map_camera(self, width: int, height: int, source: str, hint: str) -> Intrinsics:
+        """The map camera's intrinsics for an image of width x height; DataError naming
+        `source` (with `hint`: how to give intrinsics) when the sizes differ."""
+        camera = self.slam.keyframes[0].intrinsics
+        if (camera.width, camera.height) != (width, height):
+            raise DataError(f'{source}: {width}x{height} differs from the map camera\'s '
+                            f'{camera.width}x{camera.height}; {hint}')
+        return camera
+
     def _candidates(self, descriptors: np.ndarray) -> list[int]:
         return [k for k, _ in self._index.query(descriptors, self.config.top_k)]
 
@@ -168,8 +177,5 @@ def localise_image(map_path, rgb: np.ndarray, intrinsics: Intrinsics | None = No
     localizer = Localizer(Slam.load(map_path, config))
     height, width = rgb.shape[:2]
     if intrinsics is None:
-        intrinsics = localizer.slam.keyframes[0].intrinsics
-        if (intrinsics.width, intrinsics.height) != (width, height):
-            raise DataError(f'image {width}x{height} differs from the map camera\'s '
-                            f'{intrinsics.width}x{intrinsics.height}: pass its intrinsics')
+        intrinsics = localizer.map_camera(width, height, 'image', 'pass its intrinsics')
     return localizer.localise(rgb, intrinsics.with_size(width, height).validate(), depth_m)

@@ -18,7 +18,7 @@ import numpy as np
 
 from kinect_slam.config import Config, save_config
 from kinect_slam.datasets.base import Sequence
-from kinect_slam.errors import KinectSlamError
+from kinect_slam.errors import KinectSlamError, first_line
 from kinect_slam.io.trajectory import write_tum_trajectory
 from kinect_slam.odometry import TrackingResult
 from kinect_slam.slam import Slam
@@ -131,9 +131,9 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
 
 
 def _one_line(failure: Exception) -> str:
-    """`Type: first line of the message` (GTSAM's messages run over several lines)."""
-    text = str(failure).strip()
-    return f'{type(failure).__name__}: {text.splitlines()[0]}' if text else type(failure).__name__
+    """`Type: first line of the message`."""
+    text = first_line(failure)
+    return f'{type(failure).__name__}: {text}' if text else type(failure).__name__
 
 
 def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], elapsed: float,

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from kinect_slam.config import Config
-from kinect_slam.errors import ConfigError, FrameError, KinectSlamError
+from kinect_slam.errors import ConfigError, FrameError, KinectSlamError, first_line
 from kinect_slam.odometry import LOST, Odometry, TrackingResult
 from kinect_slam.types import RgbdFrame, Trajectory
 
@@ -208,7 +208,7 @@ class Slam:
         except RuntimeError as error:  # GTSAM: e.g. an indeterminate linear system
             log.warning('pose-graph update at keyframe %d failed (%s); its %d loop edges are '
                         'dropped and the graph is rebuilt', keyframe.id,
-                        str(error).strip().split('\n')[0], len(loop_edges))
+                        first_line(error), len(loop_edges))
             for edge in loop_edges:
                 edge.active = False
             kept = []
@@ -216,7 +216,7 @@ class Slam:
                 self.graph.rebuild()
             except RuntimeError as again:
                 raise KinectSlamError(f'the pose graph cannot be solved any more at keyframe '
-                                      f'{keyframe.id} ({str(again).strip().splitlines()[0]})'
+                                      f'{keyframe.id} ({first_line(again)})'
                                       ) from None
         dropped = [loop for loop in loops if all(loop is not k for k in kept)]
         if dropped:  # the loop closer must not build on them

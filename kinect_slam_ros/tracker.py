@@ -20,7 +20,8 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from kinect_slam.config import Config
-from kinect_slam.errors import ConfigError, DataError, FrameError, KinectSlamError
+from kinect_slam.errors import (ConfigError, DataError, FrameError, KinectSlamError,
+                                first_line)
 from kinect_slam.io.messages import (camera_info_to_intrinsics, encoding_kind, image_to_depth,
                                      image_to_rgb, stamp_to_sec)
 from kinect_slam.odometry import TrackingResult
@@ -159,7 +160,7 @@ class RgbdTrackerNode(Node):
                 try:
                     self.create_subscription(msg_type, self.topics[name], callback, qos)
                 except NameValidationException as error:
-                    reason = str(error).splitlines()[0].rstrip(':')
+                    reason = first_line(error).rstrip(':')
                     raise ConfigError(f'parameter {name}: {self.topics[name]!r}: {reason}'
                                       ) from None
         except BaseException:

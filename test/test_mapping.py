@@ -209,15 +209,8 @@ def _keyframes_and_frames(count: int):
     return keyframes, frames
 
 
-def test_loop_closures_faster_than_a_rebuild_do_not_starve_it():
-    """Rebuilds asked for while one runs do not cancel it: it is swapped in, and one more
-    follows from the poses of then, which equals a fresh map at the final poses."""
-    from kinect_slam.mapping import Mapper
-    keyframes, frames = _keyframes_and_frames(4)
-    mapper = Mapper(Config())
-    for keyframe, frame in zip(keyframes, frames):
-        mapper.add_keyframe(keyframe, frame)
-    mapper.wait()
+def _hold_rebuilds(mapper) -> threading.Event:
+    """Keep the mapper's rebuild threads from inserting until the returned event is set."""
     gate = threading.Event()
     insert = mapper._insert_counted
 
@@ -227,6 +220,19 @@ def test_loop_closures_faster_than_a_rebuild_do_not_starve_it():
         return insert(*args)
 
     mapper._insert_counted = held_while_rebuilding
+    return gate
+
+
+def test_loop_closures_faster_than_a_rebuild_do_not_starve_it():
+    """Rebuilds asked for while one runs do not cancel it: it is swapped in, and one more
+    follows from the poses of then, which equals a fresh map at the final poses."""
+    from kinect_slam.mapping import Mapper
+    keyframes, frames = _keyframes_and_frames(4)
+    mapper = Mapper(Config())
+    for keyframe, frame in zip(keyframes, frames):
+        mapper.add_keyframe(keyframe, frame)
+    mapper.wait()
+    gate = _hold_rebuilds(mapper)
     _moved(keyframes)
     mapper.rebuild()
     for _ in range(3):  # three more loop closures while the first rebuild runs
@@ -236,11 +242,8 @@ def test_loop_closures_faster_than_a_rebuild_do_not_starve_it():
     gate.set()
     mapper.wait()
     assert len(mapper.rebuild_ms) == 2 and mapper.version == len(keyframes) + 2
-    fresh = Mapper(Config())
-    for keyframe, frame in zip(keyframes, frames):
-        fresh.add_keyframe(keyframe, frame)
     np.testing.assert_allclose(np.sort(mapper.octree.leaves()[2]),
-                               np.sort(fresh.octree.leaves()[2]))
+                               np.sort(_fresh_map(None, keyframes, frames).leaves()[2]))
 
 
 def test_a_bad_keyframe_does_not_stop_rebuilds_or_levelling():
@@ -289,15 +292,7 @@ def test_levelling_changes_the_frame_and_the_map_together(queued_across_swap):
         mapper.add_keyframe(keyframe, frame)
     mapper.wait()
     old_frame = mapper.T_map_world.copy()
-    gate = threading.Event()
-    insert = mapper._insert_counted
-
-    def held_while_rebuilding(*args):
-        if threading.current_thread().name == 'kinect_slam-octree-rebuild':
-            assert gate.wait(10)
-        return insert(*args)
-
-    mapper._insert_counted = held_while_rebuilding
+    gate = _hold_rebuilds(mapper)
     assert mapper.level_to_floor(keyframes[:4])
     assert mapper.levelling and mapper.floor is None
     np.testing.assert_array_equal(mapper.T_map_world, old_frame)
