@@ -4,7 +4,8 @@
 #   ./run.sh test    set up, then run the whole test suite
 #   ./run.sh setup   set up only
 # Set-up is idempotent: Debian libraries only when missing, the virtual env (.venv) once, and
-# the Python packages again only when setup.py changes.
+# the Python packages again only when setup.py or the native octree helper's source changes
+# (the editable install builds the helper, kinect_slam/_octree_sorted*.so, in place).
 set -euo pipefail
 cd "$(dirname "$0")"
 ROOT=$PWD
@@ -14,8 +15,9 @@ PYTHON=${PYTHON:-python3}
 as_root() { if [ "$(id -u)" = 0 ]; then "$@"; else sudo "$@"; fi; }
 
 debian_libraries() {
-  # open3d's wheel links libusb, libGL and libgomp; venv needs python3-venv on Debian
-  local wanted=(libusb-1.0-0 libgl1 libgomp1) missing=()
+  # open3d's wheel links libusb, libGL and libgomp; g++ builds the native octree helper;
+  # venv needs python3-venv on Debian
+  local wanted=(libusb-1.0-0 libgl1 libgomp1 g++) missing=()
   command -v dpkg-query >/dev/null || return 0
   for package in "${wanted[@]}"; do
     dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q 'install ok installed' \
@@ -36,9 +38,10 @@ python_packages() {
     echo "creating virtual environment $VENV"
     "$PYTHON" -m venv "$VENV"
   fi
-  local stamp="$VENV/.kinect_slam-installed" want
-  want=$(cat setup.py | sha256sum | cut -d' ' -f1)
-  if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  local stamp="$VENV/.kinect_slam-installed" want helper
+  want=$(cat setup.py kinect_slam/_octree_sorted.cpp | sha256sum | cut -d' ' -f1)
+  helper=$(ls kinect_slam/_octree_sorted*.so 2>/dev/null || true)
+  if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ -z "$helper" ]; then
     echo "installing Python packages into $VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
     "$VENV/bin/python" -m pip install -q -e ".[test,ros]"

@@ -1,9 +1,11 @@
 """ament_python package `kinect_slam`: the library plus its ROS 2 nodes.
 
 Installs the ament index marker and package.xml under share/ so `ros2 run kinect_slam <node>`
-finds the console scripts that setup.cfg puts in lib/kinect_slam.
+finds the console scripts that setup.cfg puts in lib/kinect_slam. Builds the native octree
+helper (kinect_slam/_octree_sorted.cpp, loaded with ctypes) when a C++ compiler is there; without
+it the package still installs and the octree uses OctoMap's own insertion.
 """
-from setuptools import find_packages, setup
+from setuptools import Extension, find_packages, setup
 
 PACKAGE = 'kinect_slam'
 
@@ -16,6 +18,9 @@ setup(
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),
     ],
+    ext_modules=[Extension('kinect_slam._octree_sorted', ['kinect_slam/_octree_sorted.cpp'],
+                           language='c++', optional=True,
+                           extra_compile_args=['-O2', '-std=c++14', '-ffp-contract=off'])],
     python_requires='>=3.10',
     install_requires=[
         'numpy',
@@ -43,7 +48,7 @@ setup(
         ],
         'test': ['pytest', 'evo'],
     },
-    zip_safe=True,
+    zip_safe=False,
     maintainer='kinect_slam developers',
     maintainer_email='dev@kinect-slam.invalid',
     description='RGB-D SLAM for Kinect-class cameras with ROS 2 nodes',

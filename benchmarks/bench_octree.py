@@ -4,12 +4,17 @@ What is inserted: each keyframe's 640x480 depth image, back-projected every `str
 (stride 1, 2, 4 compared), moved into the world with its exact or ground-truth pose, and
 inserted with ray casting from the camera centre. OctreeMap's prefilter keeps one endpoint per
 voxel first (rays longer than max_range are merged by direction), so the ray count depends on
-the scene's surface area in voxels, not on the stride. The time is per keyframe, back-projection
-excluded, prefilter and OctoMap's insertPointCloud included: CPU time of the inserting thread
-(OctoMap is single-threaded; process time would also count OpenBLAS's idle worker threads, which
-spin after each numpy product and doubled the figure in one run). Since the machine is shared,
-the sequence is built `--repeat` times and each keyframe keeps its fastest time; median and
-90th percentile over the keyframes.
+the scene's surface area in voxels, not on the stride. Two ways to insert, each setting run with
+both: `sorted` (the default: the native helper, kinect_slam/octree_sorted.py, applying the
+updates in the tree's order) and `octomap` (OctoMap's insertPointCloud through pyoctomap); the
+`same` column says whether the two final trees serialise to the same bytes. The time is per
+keyframe, back-projection excluded, prefilter and insertion included: CPU time of the inserting
+thread (both ways are single-threaded; process time would also count OpenBLAS's idle worker
+threads, which spin after each numpy product and doubled the figure in one run). The very first
+keyframe of a map is left out (the helper leaves an empty tree to OctoMap; the first use also
+checks the helper). Since the machine is shared, the sequence is built `--repeat` times and each
+keyframe keeps its fastest time; median and 90th percentile over the keyframes, and for `sorted`
+the median split into rays / sort / tree (wall ms).
 
 Sequences:
 - synthetic: kinect_slam.datasets.synthetic room, 'sweep' trajectory with Kinect noise, every
@@ -32,6 +37,7 @@ import numpy as np
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.geometry import depth_to_points, interpolate_pose, transform_points
 from kinect_slam.io.trajectory import read_tum_trajectory
+from kinect_slam import octree_sorted
 from kinect_slam.octree_map import OctreeConfig, OctreeMap
 from kinect_slam.types import TUM_INTRINSICS
 
@@ -71,6 +77,7 @@ def run(keyframes, config: OctreeConfig, stride: int, repeat: int) -> dict:
     """Insert every keyframe into a fresh map, `repeat` times; timing, memory and sizes."""
     clouds = [(depth_to_points(depth, K, stride=stride), T) for depth, K, T in keyframes]
     times = np.full(len(clouds), np.inf)
+    phases = []
     for _ in range(repeat):
         octree_map = OctreeMap(config)
         rays = []
@@ -79,6 +86,10 @@ def run(keyframes, config: OctreeConfig, stride: int, repeat: int) -> dict:
             start = time.thread_time()
             rays.append(octree_map.insert(points_world, T_world_cam[:3, 3]))
             times[i] = min(times[i], time.thread_time() - start)
+            if octree_map.last_insert is not None:
+                phases.append(list(octree_map.last_insert.seconds.values()))
+    times = times[1:]  # the first keyframe meets an empty tree
+    tree_bytes = octree_map._tree.write()
     rebuild_s = octree_map.rebuild(clouds)
     with tempfile.TemporaryDirectory() as directory:
         bt_bytes = octree_map.save(Path(directory) / 'map.bt').stat().st_size
@@ -87,7 +98,9 @@ def run(keyframes, config: OctreeConfig, stride: int, repeat: int) -> dict:
             'median_ms': float(np.median(ms)), 'p90_ms': float(np.percentile(ms, 90)),
             'memory_mb': octree_map.memory_bytes() / 1e6, 'nodes': octree_map.num_nodes(),
             'leaves': octree_map.num_leaves(), 'occupied': len(octree_map.occupied_centers()),
-            'bt_kb': bt_bytes / 1e3, 'rebuild_s': rebuild_s, 'keyframes': len(clouds)}
+            'bt_kb': bt_bytes / 1e3, 'rebuild_s': rebuild_s, 'keyframes': len(clouds),
+            'tree': tree_bytes,
+            'phases_ms': np.median(1e3 * np.array(phases), axis=0) if phases else None}
 
 
 def main() -> None:
@@ -103,21 +116,34 @@ def main() -> None:
     settings = [(0.05, 4.0, 2)] if args.quick else [
         (0.05, 4.0, 1), (0.05, 4.0, 2), (0.05, 4.0, 4), (0.05, 3.0, 2), (0.05, 2.0, 2),
         (0.10, 4.0, 2)]
-    header = (f'{"sequence":<10} {"res m":>5} {"range":>5} {"stride":>6} {"kf":>3} {"points":>7} '
-              f'{"rays":>6} {"med ms":>7} {"p90 ms":>7} {"<=15":>4} {"MB":>6} {"nodes":>8} '
-              f'{"leaves":>8} {"occupied":>8} {"bt kB":>7} {"rebuild s":>9}')
+    if octree_sorted.inserter() is None:
+        print('sorted insertion unavailable (see the warning above): octomap rows only')
+    methods = ['sorted', 'octomap'] if octree_sorted.inserter() is not None else ['octomap']
+    header = (f'{"sequence":<10} {"res m":>5} {"range":>5} {"stride":>6} {"insert":>7} '
+              f'{"kf":>3} {"points":>7} {"rays":>6} {"med ms":>7} {"p90 ms":>7} {"<=15":>4} '
+              f'{"MB":>6} {"nodes":>8} {"leaves":>8} {"occupied":>8} {"bt kB":>7} '
+              f'{"rebuild s":>9} {"same":>4} {"rays/sort/tree ms":>17}')
     print(header)
     print('-' * len(header))
     for name, keyframes in sequences.items():
         for resolution, max_range, stride in settings:
-            config = OctreeConfig(resolution=resolution, max_range=max_range)
-            r = run(keyframes, config, stride, args.repeat)
-            ok = 'yes' if r['median_ms'] <= TARGET_MS else 'no'
-            print(f'{name:<10} {resolution:>5.2f} {max_range:>5.1f} {stride:>6} '
-                  f'{r["keyframes"]:>3} '
-                  f'{r["points"]:>7} {r["rays"]:>6} {r["median_ms"]:>7.1f} {r["p90_ms"]:>7.1f} '
-                  f'{ok:>4} {r["memory_mb"]:>6.2f} {r["nodes"]:>8} {r["leaves"]:>8} '
-                  f'{r["occupied"]:>8} {r["bt_kb"]:>7.0f} {r["rebuild_s"]:>9.2f}')
+            trees = {}
+            for method in methods:
+                config = OctreeConfig(resolution=resolution, max_range=max_range,
+                                      sorted_insert=method == 'sorted')
+                r = run(keyframes, config, stride, args.repeat)
+                trees[method] = r['tree']
+                ok = 'yes' if r['median_ms'] <= TARGET_MS else 'no'
+                same = '' if len(trees) < 2 else ('yes' if len(set(trees.values())) == 1
+                                                  else 'NO')
+                split = '' if r['phases_ms'] is None else '/'.join(
+                    f'{ms:.1f}' for ms in r['phases_ms'])
+                print(f'{name:<10} {resolution:>5.2f} {max_range:>5.1f} {stride:>6} '
+                      f'{method:>7} {r["keyframes"]:>3} {r["points"]:>7} {r["rays"]:>6} '
+                      f'{r["median_ms"]:>7.1f} {r["p90_ms"]:>7.1f} {ok:>4} '
+                      f'{r["memory_mb"]:>6.2f} {r["nodes"]:>8} {r["leaves"]:>8} '
+                      f'{r["occupied"]:>8} {r["bt_kb"]:>7.0f} {r["rebuild_s"]:>9.2f} {same:>4} '
+                      f'{split:>17}')
 
 
 if __name__ == '__main__':

@@ -158,6 +158,10 @@ class OctreeConfig:
     # One endpoint per voxel before ray casting (what OctoMap's `discretize` option does, done in
     # numpy): the same occupied voxels, and 3-10x fewer rays for a dense depth image.
     prefilter: bool = True
+    # Apply each cloud's voxel updates in the tree's order with OctoMap's own functions (the
+    # native helper, kinect_slam/octree_sorted.py): the same tree as OctoMap's insertPointCloud,
+    # about 3x faster. Falls back to insertPointCloud when the helper is not built.
+    sorted_insert: bool = True
 
 
 @dataclass

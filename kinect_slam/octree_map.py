@@ -15,9 +15,11 @@ leaves, so one leaf may stand for 2^n x 2^n x 2^n voxels.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import os
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +28,7 @@ from typing import Iterable
 import numpy as np
 import pyoctomap
 
+from kinect_slam import octree_sorted
 from kinect_slam.config import OctreeConfig
 from kinect_slam.errors import DataError
 from kinect_slam.geometry import transform_points
@@ -33,6 +36,15 @@ from kinect_slam.geometry import transform_points
 log = logging.getLogger(__name__)
 
 UNKNOWN, FREE, OCCUPIED = -1, 0, 1
+
+
+def _locked(method):
+    """Run the method holding the map's lock (the sorted insertion releases the GIL)."""
+    @functools.wraps(method)
+    def locked(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+    return locked
 
 
 @dataclass
@@ -64,8 +76,9 @@ class VoxelGrid:
 class OctreeMap:
     """OctoMap occupancy octree fed with keyframe depth clouds (world frame, metres).
 
-    Not thread-safe: one thread inserts and queries. Queries see every insert at once (inner
-    nodes are kept up to date after each insert).
+    Thread-safe: inserts and queries take the map's lock, so a query waits for an insert in
+    progress. Queries see every insert at once (inner nodes are kept up to date after each
+    insert).
     """
 
     def __init__(self, config: OctreeConfig | None = None):
@@ -74,6 +87,8 @@ class OctreeMap:
             raise ValueError(f'octree resolution must be positive, got {self.config.resolution}')
         self._tree = self._new_tree(self.config.resolution)
         self._leaf_cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._lock = threading.RLock()
+        self.last_insert: octree_sorted.InsertStats | None = None  # of the sorted insertion
 
     def _new_tree(self, resolution: float):
         tree = pyoctomap.OcTree(float(resolution))
@@ -88,12 +103,14 @@ class OctreeMap:
         tree.setClampingThresMax(cfg.clamp_max)
 
     @property
+    @_locked
     def resolution(self) -> float:
         """Edge of the finest voxel, metres."""
         return float(self._tree.getResolution())
 
     # ---- building -------------------------------------------------------------------------
 
+    @_locked
     def insert(self, points_world: np.ndarray, origin_world: np.ndarray) -> int:
         """Insert one depth cloud: Nx3 world points measured from the sensor at `origin_world`.
 
@@ -122,12 +139,14 @@ class OctreeMap:
             T = np.asarray(T_world_cam, dtype=float)
             self._insert(tree, transform_points(T, np.asarray(points_cam, dtype=float)), T[:3, 3])
             count += 1
-        self._tree = tree
-        self._leaf_cache = None
+        with self._lock:
+            self._tree = tree
+            self._leaf_cache = None
         seconds = time.perf_counter() - start
         log.info('octree rebuilt from %d keyframes in %.2f s', count, seconds)
         return seconds
 
+    @_locked
     def clear(self) -> None:
         """Forget everything (every voxel becomes unknown)."""
         self._tree.clear()
@@ -138,12 +157,19 @@ class OctreeMap:
         origin = np.asarray(origin_world, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(origin)):
             raise ValueError(f'sensor origin must be finite, got {origin}')
+        max_range = self.config.max_range if self.config.max_range > 0 else -1.0
+        helper = octree_sorted.inserter() if self.config.sorted_insert else None
+        stats = None if helper is None else helper.insert(tree, points, origin, max_range,
+                                                          prefilter=self.config.prefilter)
+        self.last_insert = stats
+        if stats is not None:
+            return stats.rays
+        # not built, or declined (an empty tree, or points over a huge box): OctoMap's insertion
         points = points[np.all(np.isfinite(points), axis=1)]
         if not len(points):
             return 0
         if self.config.prefilter:
             points = self._one_endpoint_per_voxel(points, origin)
-        max_range = self.config.max_range if self.config.max_range > 0 else -1.0
         tree.insertPointCloud(np.ascontiguousarray(points), origin, max_range=max_range)
         return len(points)
 
@@ -175,11 +201,13 @@ class OctreeMap:
 
     # ---- point queries ----------------------------------------------------------------------
 
+    @_locked
     def occupancy(self, point: np.ndarray) -> float | None:
         """Occupancy probability of the voxel holding a world point; None when unknown."""
         node = self._tree.search(np.asarray(point, dtype=np.float64).reshape(3))
         return None if node is None else float(node.getOccupancy())
 
+    @_locked
     def is_occupied(self, point: np.ndarray) -> bool | None:
         """True if the voxel holding a world point is occupied, False if free, None if unknown."""
         node = self._tree.search(np.asarray(point, dtype=np.float64).reshape(3))
@@ -187,6 +215,7 @@ class OctreeMap:
             return None
         return bool(node.getLogOdds() >= self._tree.getOccupancyThresLog())
 
+    @_locked
     def labels(self, points: np.ndarray) -> np.ndarray:
         """(N,) int8 states of Nx3 world points: -1 unknown, 0 free, 1 occupied."""
         threshold = self._tree.getOccupancyThresLog()
@@ -199,6 +228,7 @@ class OctreeMap:
 
     # ---- whole-map queries ------------------------------------------------------------------
 
+    @_locked
     def leaves(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every leaf: centres (N, 3) world metres, edge sizes (N,) metres, log-odds (N,).
 
@@ -216,6 +246,7 @@ class OctreeMap:
                                 np.asarray(sizes, dtype=float), np.asarray(log_odds, dtype=float))
         return self._leaf_cache
 
+    @_locked
     def _leaf_voxels(self) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) voxel indices of every known voxel (leaves expanded) and their (N,) states."""
         centers, sizes, log_odds = self.leaves()
@@ -245,6 +276,7 @@ class OctreeMap:
         """Nx3 world centres of the free voxels at the finest resolution."""
         return self._centers_with_state(FREE)
 
+    @_locked
     def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(min xyz, max xyz) world corners of the known (free or occupied) space, or None."""
         if self._tree.size() == 0:
@@ -253,6 +285,7 @@ class OctreeMap:
         half = sizes[:, None] / 2
         return (centers - half).min(axis=0), (centers + half).max(axis=0)
 
+    @_locked
     def voxel_grid(self, bounds: tuple[np.ndarray, np.ndarray] | None = None) -> VoxelGrid:
         """Dense VoxelGrid of the known space, or of the voxels overlapping world `bounds`."""
         resolution = self.resolution
@@ -270,19 +303,23 @@ class OctreeMap:
         state[tuple(local[inside].T)] = labels[inside]
         return VoxelGrid(state, low * resolution, resolution)
 
+    @_locked
     def memory_bytes(self) -> int:
         """Memory of the tree's nodes, bytes (OctoMap's own estimate)."""
         return int(self._tree.memoryUsage())
 
+    @_locked
     def num_nodes(self) -> int:
         """Nodes in the tree, inner nodes included."""
         return int(self._tree.size())
 
+    @_locked
     def num_leaves(self) -> int:
         return int(self._tree.getNumLeafNodes())
 
     # ---- files ------------------------------------------------------------------------------
 
+    @_locked
     def save(self, path: str | Path) -> Path:
         """Write the map. `.bt` (default): OctoMap binary, opens in octovis and octomap_server.
 

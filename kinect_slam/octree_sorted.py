@@ -1,0 +1,226 @@
+"""OctoMap insertion in octree order: the native helper `_octree_sorted.cpp`, through ctypes.
+
+OctoMap's `insertPointCloud` updates the voxels its rays cross in the random order of a hash set
+and keeps every inner node on every path up to date after each voxel. The helper makes the same
+change to the same pyoctomap tree with OctoMap's own `updateNode` and `pruneNode`: voxels sorted
+along the tree's depth-first (Morton) order, the no-op updates of clamped voxels left out, and
+one bottom-up pass over the inner nodes at the end. The tree it leaves is the one
+`insertPointCloud` leaves, bit for bit; on the teddy keyframes it takes about a third of the time
+(benchmarks/bench_octree.py). The call releases the GIL.
+
+The helper needs a C++ compiler at install time (setup.py builds it as an optional extension)
+and the OctoMap of pyoctomap's wheel, whose functions it calls by their C++ symbol names. Before
+first use, `inserter()` checks that it finds them, that OctoMap's node layout is the one the
+helper reads, and that it makes the tree insertPointCloud makes on a test scan. When any of this
+fails it says why once and returns None, and OctreeMap inserts with OctoMap's insertPointCloud.
+"""
+from __future__ import annotations
+
+import ctypes
+import importlib.machinery
+import logging
+import os
+import sys
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+LIBRARY = '_octree_sorted'
+# OctoMap 1.9-1.10, Itanium C++ ABI
+_IMPL = 'OcTreeBaseImplINS_10OcTreeNodeENS_23AbstractOccupancyOcTreeEE'
+SYMBOLS = {
+    'update_node':
+        '_ZN7octomap19OccupancyOcTreeBaseINS_10OcTreeNodeEE10updateNodeERKNS_9OcTreeKeyEfb',
+    'update_node_log_odds':
+        '_ZNK7octomap19OccupancyOcTreeBaseINS_10OcTreeNodeEE17updateNodeLogOddsEPS1_RKf',
+    'expand_node':
+        f'_ZN7octomap14{_IMPL}10expandNodeEPS1_',
+    'prune_node':
+        f'_ZN7octomap14{_IMPL}9pruneNodeEPS1_',
+    'max_child_log_odds': '_ZNK7octomap10OcTreeNode18getMaxChildLogOddsEv',
+}
+DONE, DECLINED, NO_MEMORY, FAILED_MIDWAY = 0, 1, 2, 3
+PHASES = ('rays', 'sort', 'tree')
+
+
+class _Request(ctypes.Structure):
+    _fields_ = [('tree', ctypes.c_void_p), ('root', ctypes.c_void_p),
+                ('update_node', ctypes.c_void_p), ('update_node_log_odds', ctypes.c_void_p),
+                ('expand_node', ctypes.c_void_p), ('prune_node', ctypes.c_void_p),
+                ('max_child_log_odds', ctypes.c_void_p),
+                ('points', ctypes.c_void_p), ('count', ctypes.c_int64),
+                ('prefilter', ctypes.c_int32),
+                ('origin', ctypes.c_double * 3), ('max_range', ctypes.c_double),
+                ('resolution', ctypes.c_double),
+                ('hit_log_odds', ctypes.c_float), ('miss_log_odds', ctypes.c_float),
+                ('clamp_min_log_odds', ctypes.c_float), ('clamp_max_log_odds', ctypes.c_float)]
+
+
+class _Stats(ctypes.Structure):
+    _fields_ = [('rays', ctypes.c_int64), ('free_voxels', ctypes.c_int64), ('occupied_voxels', ctypes.c_int64),
+                ('updated', ctypes.c_int64), ('seconds', ctypes.c_double * 3)]
+
+
+@dataclass
+class InsertStats:
+    """What one sorted insertion did: rays cast (points after the prefilter), voxels crossed
+    (free) and hit (occupied), voxels changed (the others were clamped already), seconds per
+    phase (see PHASES)."""
+
+    rays: int
+    free_voxels: int
+    occupied_voxels: int
+    updated: int
+    seconds: dict[str, float]
+
+
+class SortedInserter:
+    """The loaded helper, bound to the OctoMap functions of pyoctomap's OcTree module."""
+
+    def __init__(self, library: ctypes.CDLL, functions: dict[str, int]):
+        self._insert = library.ks_octree_insert
+        self._insert.restype = ctypes.c_int
+        self._insert.argtypes = [ctypes.POINTER(_Request), ctypes.POINTER(_Stats)]
+        self._functions = functions
+
+    def insert(self, tree, points: np.ndarray, origin: np.ndarray, max_range: float,
+               prefilter: bool = False) -> InsertStats | None:
+        """Insert Nx3 world points seen from `origin` into a pyoctomap OcTree, as
+        `tree.insertPointCloud(points, origin, max_range)` would (max_range < 0: unlimited).
+
+        Non-finite points are dropped. prefilter: keep one endpoint per voxel first, as
+        OctreeMap._one_endpoint_per_voxel does. None when the helper leaves this cloud to OctoMap
+        (an empty tree, or points or rays spanning more than 2^28 voxels); the tree is then
+        unchanged. MemoryError when memory ran out.
+        """
+        root = tree.getRoot()._get_ptr_addr()
+        if not root:
+            return None
+        points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        request = _Request(
+            tree=tree._get_ptr_addr(), root=root, points=points.ctypes.data, count=len(points),
+            prefilter=bool(prefilter),
+            origin=(ctypes.c_double * 3)(*np.asarray(origin, dtype=np.float64).reshape(3)),
+            max_range=float(max_range), resolution=float(tree.getResolution()),
+            hit_log_odds=tree.getProbHitLog(), miss_log_odds=tree.getProbMissLog(),
+            clamp_min_log_odds=tree.getClampingThresMinLog(),
+            clamp_max_log_odds=tree.getClampingThresMaxLog(), **self._functions)
+        stats = _Stats()
+        status = self._insert(ctypes.byref(request), ctypes.byref(stats))
+        if status == DECLINED:
+            return None
+        if status == NO_MEMORY:
+            raise MemoryError('octree: out of memory casting the rays')
+        if status == FAILED_MIDWAY:
+            tree.updateInnerOccupancy()  # the voxels updated so far stay; inner nodes made valid
+            raise MemoryError('octree: out of memory inserting the cloud (partly inserted)')
+        if status != DONE:
+            raise RuntimeError(f'octree: sorted insertion returned {status}')
+        return InsertStats(int(stats.rays), int(stats.free_voxels), int(stats.occupied_voxels),
+                           int(stats.updated), dict(zip(PHASES, stats.seconds)))
+
+
+_lock = threading.Lock()
+_loaded: list = []  # [SortedInserter or None], once loaded
+
+
+def inserter() -> SortedInserter | None:
+    """The helper, loaded and checked on first call; None (the reason logged once) when it is not
+    built or does not fit this pyoctomap."""
+    with _lock:
+        if not _loaded:
+            try:
+                _loaded.append(_load())
+            except _Unavailable as why:
+                log.warning("octree: sorted insertion unavailable (%s); using OctoMap's "
+                            'insertPointCloud', why)
+                _loaded.append(None)
+        return _loaded[0]
+
+
+class _Unavailable(Exception):
+    pass
+
+
+def library_path() -> Path | None:
+    """The built helper next to this module, or None."""
+    here = Path(__file__).parent
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        if (here / (LIBRARY + suffix)).is_file():
+            return here / (LIBRARY + suffix)
+    return None
+
+
+def _load() -> SortedInserter:
+    import pyoctomap
+    path = library_path()
+    if path is None:
+        raise _Unavailable(f'{LIBRARY} is not built (setup.py builds it with a C++ compiler)')
+    library = ctypes.CDLL(str(path))
+    module = sys.modules[type(pyoctomap.OcTree(0.1)).__module__]
+    try:
+        octomap = ctypes.CDLL(module.__file__, mode=os.RTLD_NOLOAD)
+        functions = {name: ctypes.cast(getattr(octomap, symbol), ctypes.c_void_p).value
+                     for name, symbol in SYMBOLS.items()}
+    except (OSError, AttributeError) as error:
+        raise _Unavailable(f'OctoMap functions not found in {module.__file__}: {error}')
+    helper = SortedInserter(library, functions)
+    _check(helper, pyoctomap)
+    return helper
+
+
+def _check(helper: SortedInserter, pyoctomap) -> None:
+    """Node layout as the helper reads it, and the same tree as insertPointCloud on test scans."""
+    resolution, max_range = 0.1, 2.0
+    scans = _test_scans()
+    reference, sorted_tree = pyoctomap.OcTree(resolution), pyoctomap.OcTree(resolution)
+    for tree in (reference, sorted_tree):
+        tree.insertPointCloud(*scans[0], max_range=max_range)
+    _check_layout(reference)
+    for points, origin in scans[1:]:
+        reference.insertPointCloud(points, origin, max_range=max_range)
+        if helper.insert(sorted_tree, points, origin, max_range) is None:
+            raise _Unavailable('the helper declined a test scan')
+    if reference.write() != sorted_tree.write():
+        raise _Unavailable('its tree differs from insertPointCloud on a test scan')
+
+
+def _check_layout(tree) -> None:
+    """A node holds its children array, then its float log-odds (OcTreeDataNode<float>)."""
+    pending, seen = [tree.getRoot()], 0
+    while pending and seen < 200:
+        node = pending.pop()
+        seen += 1
+        address = node._get_ptr_addr()
+        children = ctypes.c_void_p.from_address(address).value
+        log_odds = ctypes.c_float.from_address(address + 8).value
+        if log_odds != np.float32(node.getLogOdds()) or bool(children) != tree.nodeHasChildren(
+                node):
+            raise _Unavailable('OctoMap node layout is not the one the helper reads')
+        if children:
+            for i in range(8):
+                child = tree.getNodeChild(node, i)
+                if ctypes.c_void_p.from_address(children + 8 * i).value != (
+                        child._get_ptr_addr() or None):
+                    raise _Unavailable('OctoMap node layout is not the one the helper reads')
+                if child._get_ptr_addr():
+                    pending.append(child)
+
+
+def _test_scans() -> list[tuple[np.ndarray, np.ndarray]]:
+    """Seven scans of a 3 m room from three origins in turn: walls on voxel faces and off them,
+    a floor, points beyond max_range; the repeated views clamp and prune free space."""
+    rng = np.random.default_rng(7)
+    u, v = rng.uniform(-1.5, 1.5, (2, 400))
+    walls = np.concatenate([
+        np.stack([np.full_like(u, 1.5), u, v * 0.5 + 0.5], 1),         # x = 1.5: a voxel face
+        np.stack([u, np.full_like(u, -1.37), v * 0.5 + 0.5], 1),
+        np.stack([u, v, np.zeros_like(u)], 1),                          # floor, z = 0
+        np.stack([np.full_like(u, -4.0), u * 2, v + 1.0], 1)])          # beyond max_range
+    origins = [np.array([0.1, 0.2, 1.0]), np.array([0.3, -0.2, 1.1]), np.array([-0.4, 0.5, 0.9])]
+    return [(np.ascontiguousarray(walls + rng.normal(0, 0.005, walls.shape)), origins[i % 3])
+            for i in range(7)]

@@ -1,0 +1,173 @@
+"""The sorted octree insertion (native helper) against OctoMap's own insertPointCloud.
+
+The two must leave the same tree: `OcTree.write()` serialises every node (structure, pruning
+and log-odds of inner nodes and leaves), so equal bytes mean equal trees.
+"""
+import logging
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+from kinect_slam import octree_sorted
+from kinect_slam.datasets.synthetic import SyntheticSequence
+from kinect_slam.geometry import depth_to_points, interpolate_pose, transform_points
+from kinect_slam.io.trajectory import read_tum_trajectory
+from kinect_slam.octree_map import OctreeConfig, OctreeMap
+from kinect_slam.types import TUM_INTRINSICS
+
+
+def tree_bytes(octree_map: OctreeMap) -> bytes:
+    return octree_map._tree.write()
+
+
+def insert_both(config: OctreeConfig, clouds) -> tuple[OctreeMap, OctreeMap, list, list]:
+    """The clouds (world points, origin) into a sorted and an OctoMap-inserted map."""
+    fast = OctreeMap(config)
+    reference = OctreeMap(OctreeConfig(**{**config.__dict__, 'sorted_insert': False}))
+    fast_rays, reference_rays = [], []
+    for i, (points, origin) in enumerate(clouds):
+        fast_rays.append(fast.insert(points, origin))
+        assert (fast.last_insert is not None) == (i > 0)  # an empty tree is left to OctoMap
+        reference_rays.append(reference.insert(points, origin))
+        assert reference.last_insert is None
+    return fast, reference, fast_rays, reference_rays
+
+
+@pytest.fixture(scope='module')
+def synthetic_clouds():
+    """World clouds of a noisy synthetic sweep (320x240, every 12th of 96 frames)."""
+    sequence = SyntheticSequence(num_frames=96, noise=True, width=320, height=240)
+    clouds = []
+    for i in range(0, 96, 12):
+        frame, T = sequence.render(i), sequence.groundtruth.poses[i]
+        clouds.append((transform_points(T, depth_to_points(frame.depth_m, frame.intrinsics.K)),
+                       T[:3, 3]))
+    return clouds
+
+
+def test_the_helper_is_built_and_passes_its_checks():
+    assert octree_sorted.library_path() is not None, 'run ./run.sh setup (needs g++)'
+    assert octree_sorted.inserter() is not None
+
+
+@pytest.mark.parametrize('config', [
+    OctreeConfig(),
+    OctreeConfig(resolution=0.1, max_range=0.0, prefilter=False),  # unlimited range, raw rays
+    OctreeConfig(resolution=0.04, max_range=2.5, prob_hit=0.9, prob_miss=0.3, clamp_min=0.2,
+                 clamp_max=0.9),
+], ids=['defaults', 'unlimited-raw', 'other-probabilities'])
+def test_same_tree_as_octomap_on_a_synthetic_sweep(synthetic_clouds, config):
+    fast, reference, fast_rays, reference_rays = insert_both(config, synthetic_clouds)
+    assert fast_rays == reference_rays  # the C++ prefilter keeps the points numpy's keeps
+    assert tree_bytes(fast) == tree_bytes(reference)
+    stats = fast.last_insert
+    assert stats.updated <= stats.free_voxels + stats.occupied_voxels
+    assert fast.num_nodes() == reference.num_nodes() > 1000
+
+
+def test_same_tree_as_octomap_on_teddy(teddy_folder):
+    groundtruth = read_tum_trajectory(teddy_folder / 'groundtruth.txt')
+    rows = [line.split() for line in (teddy_folder / 'depth.txt').read_text().splitlines()
+            if line.strip() and not line.startswith('#')]
+    K = TUM_INTRINSICS['freiburg3'].K
+    clouds = []
+    for stamp_text, name in rows[5:150:20]:
+        stamp = float(stamp_text)
+        after = int(np.searchsorted(groundtruth.stamps, stamp))
+        t0, t1 = groundtruth.stamps[after - 1], groundtruth.stamps[after]
+        T = interpolate_pose(groundtruth.poses[after - 1], groundtruth.poses[after],
+                             (stamp - t0) / (t1 - t0))
+        depth = cv2.imread(str(teddy_folder / name), cv2.IMREAD_UNCHANGED) / 5000.0
+        clouds.append((transform_points(T, depth_to_points(depth, K, stride=2)), T[:3, 3]))
+    fast, reference, fast_rays, reference_rays = insert_both(OctreeConfig(), clouds)
+    assert fast_rays == reference_rays
+    assert tree_bytes(fast) == tree_bytes(reference)
+    assert fast.last_insert.updated < fast.last_insert.free_voxels  # clamped voxels skipped
+
+
+def test_non_finite_points_are_dropped(synthetic_clouds):
+    (points0, origin0), (points1, origin1) = synthetic_clouds[:2]
+    damaged = points1.copy()
+    damaged[::7, 0] = np.nan
+    damaged[::11, 2] = np.inf
+    fast = OctreeMap()
+    fast.insert(points0, origin0)
+    fast.insert(damaged, origin1)
+    reference = OctreeMap(OctreeConfig(sorted_insert=False))
+    reference.insert(points0, origin0)
+    reference.insert(damaged[np.all(np.isfinite(damaged), axis=1)], origin1)
+    assert fast.last_insert is not None
+    assert tree_bytes(fast) == tree_bytes(reference)
+
+
+def test_a_cloud_over_a_huge_box_is_left_to_octomap():
+    """Unlimited range at 1 cm over a 10 m cube: more voxels than the helper's bitmap takes."""
+    config = OctreeConfig(resolution=0.01, max_range=0.0)
+    rng = np.random.default_rng(3)
+    near = rng.uniform(-0.5, 0.5, (200, 3)) + [0, 0, 2]
+    far = rng.uniform(-5, 5, (20, 3)) + [0, 0, 6]
+    clouds = [(near, np.zeros(3)), (np.concatenate([near, far]), np.array([0.1, 0, 0]))]
+    fast = OctreeMap(config)
+    reference = OctreeMap(OctreeConfig(**{**config.__dict__, 'sorted_insert': False}))
+    for points, origin in clouds:
+        fast.insert(points, origin)
+        reference.insert(points, origin)
+        assert fast.last_insert is None
+    assert tree_bytes(fast) == tree_bytes(reference)
+
+
+def test_inserting_into_a_loaded_map(synthetic_clouds, tmp_path):
+    first = OctreeMap()
+    for points, origin in synthetic_clouds[:3]:
+        first.insert(points, origin)
+    path = first.save(tmp_path / 'map.ot')
+    fast, reference = OctreeMap.load(path), OctreeMap.load(path, OctreeConfig(sorted_insert=False))
+    for points, origin in synthetic_clouds[3:5]:
+        fast.insert(points, origin)
+        reference.insert(points, origin)
+    assert fast.last_insert is not None
+    assert tree_bytes(fast) == tree_bytes(reference)
+
+
+def test_the_insertion_lets_other_threads_run(synthetic_clouds):
+    """The helper releases the GIL: a Python thread keeps counting while a cloud goes in."""
+    octree_map = OctreeMap(OctreeConfig(prefilter=False))  # raw rays: a long insertion
+    octree_map.insert(*synthetic_clouds[0])
+    counted, stop = [0], threading.Event()
+
+    def count():
+        while not stop.is_set():
+            counted[0] += 1
+
+    thread = threading.Thread(target=count)
+    thread.start()
+    try:
+        points, origin = synthetic_clouds[1]
+        helper = octree_sorted.inserter()
+        before = counted[0]
+        stats = helper.insert(octree_map._tree, points, origin, 4.0)
+        during = counted[0] - before
+    finally:
+        stop.set()
+        thread.join()
+    assert stats is not None and sum(stats.seconds.values()) > 0.005
+    assert during > 1000
+
+
+def test_without_the_helper_the_map_uses_octomap(monkeypatch, caplog, synthetic_clouds):
+    """A helper that does not fit this pyoctomap (here: a symbol it cannot find) is refused
+    with one warning, and OctreeMap inserts with OctoMap."""
+    monkeypatch.setattr(octree_sorted, '_loaded', [])
+    monkeypatch.setitem(octree_sorted.SYMBOLS, 'expand_node', '_ZN7octomap_no_such_function')
+    with caplog.at_level(logging.WARNING, logger='kinect_slam.octree_sorted'):
+        assert octree_sorted.inserter() is None
+        assert octree_sorted.inserter() is None
+    warnings = [r.getMessage() for r in caplog.records if 'sorted insertion' in r.getMessage()]
+    assert len(warnings) == 1 and 'no_such_function' in warnings[0]
+    octree_map = OctreeMap()
+    for points, origin in synthetic_clouds[:2]:
+        octree_map.insert(points, origin)
+        assert octree_map.last_insert is None
+    assert len(octree_map.occupied_centers()) > 100
