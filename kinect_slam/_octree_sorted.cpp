@@ -139,8 +139,8 @@ class VoxelSet {
  public:
   VoxelSet(const int low[3], const int high[3]) {
     for (int i = 0; i < 3; ++i) {
-      low_[i] = low[i] - kPad;
-      high_[i] = high[i] + kPad;
+      low_[i] = std::max(low[i] - kPad, 0);
+      high_[i] = std::min(high[i] + kPad, 2 * kTreeMaxVal - 1);
       size_[i] = static_cast<uint64_t>(high_[i] - low_[i] + 1);
     }
     stride_[2] = 1;
@@ -153,16 +153,22 @@ class VoxelSet {
     for (int i = 0; i < 3; ++i) v *= static_cast<uint64_t>(high[i] - low[i] + 1 + 2 * kPad);
     return v;
   }
-  bool inside(int axis, int k) const { return k >= low_[axis] && k <= high_[axis]; }
-  uint64_t index(const uint16_t k[3]) const {
-    return (k[0] - low_[0]) * stride_[0] + (k[1] - low_[1]) * stride_[1] + (k[2] - low_[2]);
+  // Inside the box (which lies within the valid keys).
+  bool inside(int x, int y, int z) const {
+    return x >= low_[0] && x <= high_[0] && y >= low_[1] && y <= high_[1] && z >= low_[2] &&
+           z <= high_[2];
+  }
+  uint64_t index(int x, int y, int z) const {
+    return (x - low_[0]) * stride_[0] + (y - low_[1]) * stride_[1] + (z - low_[2]);
   }
   uint64_t stride(int axis) const { return stride_[axis]; }
-  void add(uint64_t index, const uint16_t k[3]) {
+  void add(uint64_t index, int x, int y, int z) {
     uint64_t& word = bits_[index >> 6];
     const uint64_t bit = uint64_t(1) << (index & 63);
     if (word & bit) return;
     word |= bit;
+    const uint16_t k[3] = {static_cast<uint16_t>(x), static_cast<uint16_t>(y),
+                           static_cast<uint16_t>(z)};
     codes_.push_back(morton(k));
   }
   std::vector<uint64_t>& codes() { return codes_; }
@@ -176,13 +182,15 @@ class VoxelSet {
 
 // OcTreeBaseImpl::computeRayKeys from `origin` (voxel `from`) to `end` (voxel `to`), into `set`:
 // the origin's voxel and every voxel up to the end's, the end's excluded. False when the walk
-// leaves the set's box (only through rounding; the caller then lets OctoMap do the cloud).
+// leaves the set's box (only through rounding, or at the edge of the key range; the caller then
+// lets OctoMap do the cloud). The walk keeps its state in scalars, not arrays indexed by the
+// axis, so that it stays in registers; the order of comparisons is OctoMap's.
 bool walk_ray(const Grid& grid, const Vec& origin, const Vec& end, const uint16_t from[3],
               const uint16_t to[3], VoxelSet& set) {
   if (from[0] == to[0] && from[1] == to[1] && from[2] == to[2]) return true;
-  uint16_t current[3] = {from[0], from[1], from[2]};
-  uint64_t index = set.index(current);
-  set.add(index, current);
+  int x = from[0], y = from[1], z = from[2];
+  uint64_t index = set.index(x, y, z);
+  set.add(index, x, y, z);
   const Vec offset = end - origin;
   const float length = static_cast<float>(norm(offset));
   const Vec direction = divided(offset, length);
@@ -195,7 +203,7 @@ bool walk_ray(const Grid& grid, const Vec& origin, const Vec& end, const uint16_
     step[i] = dir[i] > 0.0f ? 1 : (dir[i] < 0.0f ? -1 : 0);
     index_step[i] = step[i] * static_cast<int64_t>(set.stride(i));
     if (step[i] != 0) {
-      double border = grid.center(current[i]);
+      double border = grid.center(from[i]);
       border += static_cast<float>(step[i] * grid.resolution * 0.5);
       t_max[i] = (border - start[i]) / dir[i];
       t_delta[i] = grid.resolution / std::fabs(dir[i]);
@@ -204,19 +212,26 @@ bool walk_ray(const Grid& grid, const Vec& origin, const Vec& end, const uint16_
       t_delta[i] = std::numeric_limits<double>::max();
     }
   }
+  double tx = t_max[0], ty = t_max[1], tz = t_max[2];
+  const int to_x = to[0], to_y = to[1], to_z = to[2];
   while (true) {
-    int dim;
-    if (t_max[0] < t_max[1])
-      dim = t_max[0] < t_max[2] ? 0 : 2;
-    else
-      dim = t_max[1] < t_max[2] ? 1 : 2;
-    current[dim] = static_cast<uint16_t>(current[dim] + step[dim]);
-    t_max[dim] += t_delta[dim];
-    if (current[0] == to[0] && current[1] == to[1] && current[2] == to[2]) return true;
-    if (std::min(std::min(t_max[0], t_max[1]), t_max[2]) > length) return true;
-    if (!set.inside(dim, current[dim])) return false;
-    index += index_step[dim];
-    set.add(index, current);
+    if (tx < ty && tx < tz) {
+      x += step[0];
+      tx += t_delta[0];
+      index += index_step[0];
+    } else if (!(tx < ty) && ty < tz) {
+      y += step[1];
+      ty += t_delta[1];
+      index += index_step[1];
+    } else {
+      z += step[2];
+      tz += t_delta[2];
+      index += index_step[2];
+    }
+    if (x == to_x && y == to_y && z == to_z) return true;
+    if (std::min(std::min(tx, ty), tz) > length) return true;
+    if (!set.inside(x, y, z)) return false;
+    set.add(index, x, y, z);
   }
 }
 

@@ -201,8 +201,8 @@ class Mapper:
         """Re-insert every keyframe at its current pose into a new octree, then swap it in.
 
         `keyframes`: keyframes to include besides those added with add_keyframe (a loaded map's).
-        The new tree is built on a background thread (OctoMap's insertion releases the GIL
-        often enough that tracking goes on); keyframes added meanwhile enter both trees. A
+        The new tree is built on a background thread (the sorted insertion releases the GIL,
+        so tracking goes on); keyframes added meanwhile enter both trees. A
         rebuild asked for while one runs starts when that one is swapped in, from the poses of
         then (requests in between merge into it), so a burst of loop closures cannot keep every
         rebuild from finishing. frame: build in this T_map_world instead, which (with `floor`)

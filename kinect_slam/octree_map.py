@@ -1,4 +1,5 @@
-"""Occupancy octree of the map: the real OctoMap, through pyoctomap (the only module importing it).
+"""Occupancy octree of the map: the real OctoMap, through pyoctomap (only this module and its
+helper octree_sorted import it).
 
 Frames and units: every point, sensor origin, query and returned coordinate is in the world
 frame, in metres. Voxels are axis-aligned cubes of edge `resolution`; OctoMap's grid puts voxel
@@ -11,6 +12,10 @@ crosses (`prob_miss`) and raises that of the endpoint's voxel (`prob_hit`), clam
 [clamp_min, clamp_max]. A voxel is occupied when its probability is at least 0.5, free when below,
 unknown when no ray has touched it. Leaves whose eight children agree are pruned into coarser
 leaves, so one leaf may stand for 2^n x 2^n x 2^n voxels.
+
+Insertion goes through the native helper (octree_sorted: the same tree as OctoMap's
+insertPointCloud, about 3x faster) when it is built and `sorted_insert` is on, else through
+insertPointCloud.
 """
 from __future__ import annotations
 
