@@ -35,6 +35,7 @@ const int kTreeDepth = 16;
 const int kTreeMaxVal = 32768;       // OcTree's key of coordinate 0
 const uint64_t kMaxBitmapBits = uint64_t(1) << 28;  // 32 MiB; larger boxes go to OctoMap
 const int kPad = 2;                  // voxels around the rays' key box (rounding at faces)
+const double kMaxCoordinate = 1e6;   // m; points beyond are left to OctoMap (no float overflow)
 
 struct Key {
   uint16_t k[3];
@@ -119,10 +120,9 @@ struct Grid {
   double factor;  // 1 / resolution
 
   bool key(float coordinate, uint16_t& out) const {
-    const int scaled =
-        static_cast<int>(std::floor(factor * static_cast<double>(coordinate))) + kTreeMaxVal;
-    if (scaled < 0 || scaled >= 2 * kTreeMaxVal) return false;
-    out = static_cast<uint16_t>(scaled);
+    const double scaled = std::floor(factor * static_cast<double>(coordinate));
+    if (!(scaled >= -kTreeMaxVal && scaled < kTreeMaxVal)) return false;  // before any cast
+    out = static_cast<uint16_t>(static_cast<int>(scaled) + kTreeMaxVal);
     return true;
   }
   bool key(const Vec& p, uint16_t out[3]) const {
@@ -274,9 +274,17 @@ struct Apply {
     return (update >= 0 && log_odds >= clamp_max) || (update <= 0 && log_odds <= clamp_min);
   }
 
+  // OcTreeBaseImpl::nodeHasChildren: a children array whose entries were all deleted is none.
+  static bool is_leaf(const Node* node) {
+    if (node->children == nullptr) return true;
+    for (int i = 0; i < 8; ++i)
+      if (node->children[i] != nullptr) return false;
+    return true;
+  }
+
   // Updates codes[lo, hi), all below `node` at `depth`; true when the subtree changed.
   bool visit(Node* node, int depth, size_t lo, size_t hi) {
-    if (node->children == nullptr) {  // a voxel, or a pruned leaf standing for several
+    if (is_leaf(node)) {  // a voxel, or a pruned leaf standing for several
       if (codes[lo] & kDone) return true;
       size_t i = lo;
       while (i < hi && clamped(node->log_odds, update_of(codes[i]))) ++i;
@@ -320,6 +328,9 @@ bool select_points(const double* points, size_t count, const double origin[3], d
   for (size_t n = 0; n < count; ++n) {
     const double* p = points + 3 * n;
     if (!std::isfinite(p[0]) || !std::isfinite(p[1]) || !std::isfinite(p[2])) continue;
+    if (!(std::fabs(p[0]) < kMaxCoordinate && std::fabs(p[1]) < kMaxCoordinate &&
+          std::fabs(p[2]) < kMaxCoordinate))
+      return false;  // far outside the tree (its keys span +-1638 m at 5 cm): OctoMap's case
     double q[3] = {p[0], p[1], p[2]};
     if (prefilter && max_range > 0) {
       const double d[3] = {p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]};
@@ -342,7 +353,7 @@ bool select_points(const double* points, size_t count, const double origin[3], d
   for (size_t n = 0; n < finite; ++n) {
     for (int i = 0; i < 3; ++i) {
       const double c = static_cast<double>(static_cast<float>(moved[3 * n + i]));
-      const int64_t k = static_cast<int64_t>(std::floor(c * factor));
+      const int64_t k = static_cast<int64_t>(std::floor(c * factor));  // |c| bounded above
       keys[3 * n + i] = k;
       low[i] = n == 0 ? k : std::min(low[i], k);
       high[i] = n == 0 ? k : std::max(high[i], k);
@@ -414,11 +425,19 @@ struct KsOctreeInsertStats {
   double seconds[3];        // rays (prefilter included), sort, tree
 };
 
-// 0: inserted. 1: not done, let OctoMap insert it (the rays' box is too large, or a ray walked
-// out of it). 2: out of memory before the tree was touched. 3: failed while updating; the inner
-// nodes may be stale (call updateInnerOccupancy).
+// The version of KsOctreeInsert and KsOctreeInsertStats, checked by octree_sorted.py (a build
+// older than its Python side is refused).
+int ks_octree_abi() { return 2; }
+
+// 0: inserted. 1: not done, let OctoMap insert it (the points or the rays' box too large, a ray
+// walked out of the box, or a coordinate beyond 1e6 m). 2: out of memory before the tree was
+// touched. 3: out of memory while updating. 4: another error before the tree was touched.
+// 5: another error while updating. After 3 and 5 the inner nodes may be stale (call
+// updateInnerOccupancy).
 int ks_octree_insert(const KsOctreeInsert* in, KsOctreeInsertStats* stats) {
   bool touched = false;
+  for (int i = 0; i < 3; ++i)
+    if (!(std::fabs(in->origin[i]) < kMaxCoordinate)) return 1;
   try {
     auto mark = std::chrono::steady_clock::now();
     const Grid grid{in->resolution, 1.0 / in->resolution};
@@ -505,7 +524,7 @@ int ks_octree_insert(const KsOctreeInsert* in, KsOctreeInsertStats* stats) {
   } catch (const std::bad_alloc&) {
     return touched ? 3 : 2;
   } catch (...) {
-    return touched ? 3 : 2;
+    return touched ? 5 : 4;
   }
 }
 

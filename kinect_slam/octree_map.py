@@ -93,7 +93,8 @@ class OctreeMap:
         self._tree = self._new_tree(self.config.resolution)
         self._leaf_cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._lock = threading.RLock()
-        self.last_insert: octree_sorted.InsertStats | None = None  # of the sorted insertion
+        # what the last insert() did, when the sorted insertion made it (else None)
+        self.last_insert: octree_sorted.InsertStats | None = None
 
     def _new_tree(self, resolution: float):
         tree = pyoctomap.OcTree(float(resolution))
@@ -122,7 +123,7 @@ class OctreeMap:
         Rays longer than `max_range` are cut there and only mark free space. Non-finite points
         are dropped. Returns the number of rays cast (after the per-voxel prefilter).
         """
-        rays = self._insert(self._tree, points_world, origin_world)
+        rays, self.last_insert = self._insert(self._tree, points_world, origin_world)
         self._leaf_cache = None
         return rays
 
@@ -157,7 +158,9 @@ class OctreeMap:
         self._tree.clear()
         self._leaf_cache = None
 
-    def _insert(self, tree, points_world: np.ndarray, origin_world: np.ndarray) -> int:
+    def _insert(self, tree, points_world: np.ndarray, origin_world: np.ndarray
+                ) -> tuple[int, octree_sorted.InsertStats | None]:
+        """(rays cast, the sorted insertion's stats or None when OctoMap inserted)."""
         points = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
         origin = np.asarray(origin_world, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(origin)):
@@ -166,17 +169,16 @@ class OctreeMap:
         helper = octree_sorted.inserter() if self.config.sorted_insert else None
         stats = None if helper is None else helper.insert(tree, points, origin, max_range,
                                                           prefilter=self.config.prefilter)
-        self.last_insert = stats
         if stats is not None:
-            return stats.rays
+            return stats.rays, stats
         # not built, or declined (an empty tree, or points over a huge box): OctoMap's insertion
         points = points[np.all(np.isfinite(points), axis=1)]
         if not len(points):
-            return 0
+            return 0, None
         if self.config.prefilter:
             points = self._one_endpoint_per_voxel(points, origin)
         tree.insertPointCloud(np.ascontiguousarray(points), origin, max_range=max_range)
-        return len(points)
+        return len(points), None
 
     def _one_endpoint_per_voxel(self, points: np.ndarray, origin: np.ndarray) -> np.ndarray:
         """Keep the first point in each voxel.
@@ -369,5 +371,8 @@ class OctreeMap:
             config = dataclasses.replace(config, resolution=float(tree.getResolution()))
         octree_map = cls(config)
         octree_map._apply_probabilities(tree)
+        # A file may hold stale inner nodes (a .bt's are clamped, whatever their children hold);
+        # insertion expects them up to date, as it leaves them.
+        tree.updateInnerOccupancy()
         octree_map._tree = tree
         return octree_map

@@ -43,7 +43,8 @@ SYMBOLS = {
         f'_ZN7octomap14{_IMPL}9pruneNodeEPS1_',
     'max_child_log_odds': '_ZNK7octomap10OcTreeNode18getMaxChildLogOddsEv',
 }
-DONE, DECLINED, NO_MEMORY, FAILED_MIDWAY = 0, 1, 2, 3
+ABI = 2  # ks_octree_abi() of a build whose structs match _Request and _Stats
+DONE, DECLINED, NO_MEMORY, NO_MEMORY_MIDWAY, ERROR, ERROR_MIDWAY = range(6)
 PHASES = ('rays', 'sort', 'tree')
 
 
@@ -92,13 +93,16 @@ class SortedInserter:
         """Insert Nx3 world points seen from `origin` into a pyoctomap OcTree, as
         `tree.insertPointCloud(points, origin, max_range)` would (max_range < 0: unlimited).
 
-        Non-finite points are dropped. prefilter: keep one endpoint per voxel first, as
-        OctreeMap._one_endpoint_per_voxel does. None when the helper leaves this cloud to OctoMap
-        (an empty tree, or points or rays spanning more than 2^28 voxels); the tree is then
-        unchanged. MemoryError when memory ran out.
+        The tree's inner nodes must be up to date, as any insertion without lazy_eval leaves
+        them (OctreeMap.load refreshes a loaded tree's). Non-finite points are dropped.
+        prefilter: keep one endpoint per voxel first, as OctreeMap._one_endpoint_per_voxel does.
+        None when the helper leaves this cloud to OctoMap (an empty tree, a tree with a bounding
+        box limit, points or rays spanning more than 2^28 voxels, coordinates beyond 1e6 m); the
+        tree is then unchanged. MemoryError when memory ran out, RuntimeError on another error
+        (both after the tree is made consistent again if it was touched).
         """
         root = tree.getRoot()._get_ptr_addr()
-        if not root:
+        if not root or tree.bbxSet():
             return None
         points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         request = _Request(
@@ -113,13 +117,13 @@ class SortedInserter:
         status = self._insert(ctypes.byref(request), ctypes.byref(stats))
         if status == DECLINED:
             return None
-        if status == NO_MEMORY:
-            raise MemoryError('octree: out of memory casting the rays')
-        if status == FAILED_MIDWAY:
+        if status in (NO_MEMORY_MIDWAY, ERROR_MIDWAY):
             tree.updateInnerOccupancy()  # the voxels updated so far stay; inner nodes made valid
-            raise MemoryError('octree: out of memory inserting the cloud (partly inserted)')
+        if status in (NO_MEMORY, NO_MEMORY_MIDWAY):
+            raise MemoryError('octree: out of memory inserting the cloud'
+                              + (' (partly inserted)' if status == NO_MEMORY_MIDWAY else ''))
         if status != DONE:
-            raise RuntimeError(f'octree: sorted insertion returned {status}')
+            raise RuntimeError(f'octree: sorted insertion failed (status {status})')
         return InsertStats(int(stats.rays), int(stats.free_voxels), int(stats.occupied_voxels),
                            int(stats.updated), dict(zip(PHASES, stats.seconds)))
 
@@ -161,6 +165,13 @@ def _load() -> SortedInserter:
     if path is None:
         raise _Unavailable(f'{LIBRARY} is not built (setup.py builds it with a C++ compiler)')
     library = ctypes.CDLL(str(path))
+    try:
+        abi = library.ks_octree_abi()
+    except AttributeError:
+        abi = None
+    if abi != ABI:
+        raise _Unavailable(f'{path.name} is an older build (interface {abi}, expected {ABI}); '
+                           'run ./run.sh setup or pip install -e . again')
     module = sys.modules[type(pyoctomap.OcTree(0.1)).__module__]
     try:
         octomap = ctypes.CDLL(module.__file__, mode=os.RTLD_NOLOAD)

@@ -102,6 +102,40 @@ def test_non_finite_points_are_dropped(synthetic_clouds):
     assert tree_bytes(fast) == tree_bytes(reference)
 
 
+def test_a_node_whose_children_were_all_deleted_is_a_leaf():
+    """deleteNodeChild leaves the children array, empty: OctoMap then treats the node as a leaf
+    (nodeHasChildren), and so must the helper (here the root, clamped occupied)."""
+    import pyoctomap
+    trees = []
+    for _ in range(2):
+        tree = pyoctomap.OcTree(0.1)
+        for _ in range(10):
+            tree.insertPointCloud(np.array([[2.0, 2.0, 2.0]]), np.array([2.01, 2.01, 2.01]))
+        root = tree.getRoot()
+        for i in range(8):
+            if tree.getNodeChild(root, i)._get_ptr_addr():
+                tree.deleteNodeChild(root, i)
+        assert not tree.nodeHasChildren(root)
+        trees.append(tree)
+    points, origin = np.array([[2.02, 2.02, 2.02], [0.5, 0.2, 0.1]]), np.array([2.01, 2.01, 2.0])
+    assert octree_sorted.inserter().insert(trees[0], points, origin, -1.0) is not None
+    trees[1].insertPointCloud(points, origin)
+    assert trees[0].write() == trees[1].write()
+
+
+def test_a_tree_with_a_bounding_box_limit_is_left_to_octomap(synthetic_clouds):
+    """OctoMap's insertPointCloud clips rays to the tree's bounding box; the helper does not."""
+    octree_map = OctreeMap()
+    octree_map.insert(*synthetic_clouds[0])
+    tree = octree_map._tree
+    tree.setBBXMin(np.array([-1.0, -1.0, -1.0]))
+    tree.setBBXMax(np.array([1.0, 1.0, 1.0]))
+    tree.useBBXLimit(True)
+    assert octree_sorted.inserter().insert(tree, *synthetic_clouds[1], 4.0) is None
+    tree.useBBXLimit(False)
+    assert octree_sorted.inserter().insert(tree, *synthetic_clouds[1], 4.0) is not None
+
+
 def test_a_cloud_over_a_huge_box_is_left_to_octomap():
     """Unlimited range at 1 cm over a 10 m cube: more voxels than the helper's bitmap takes."""
     config = OctreeConfig(resolution=0.01, max_range=0.0)
@@ -118,17 +152,24 @@ def test_a_cloud_over_a_huge_box_is_left_to_octomap():
     assert tree_bytes(fast) == tree_bytes(reference)
 
 
-def test_inserting_into_a_loaded_map(synthetic_clouds, tmp_path):
-    first = OctreeMap()
+@pytest.mark.parametrize('suffix, max_range', [('.ot', 4.0), ('.bt', 4.0), ('.bt', 1.0)])
+def test_inserting_into_a_loaded_map(synthetic_clouds, tmp_path, suffix, max_range):
+    """Inserting goes on from a loaded map in both ways alike. A .bt file of free space only
+    (max_range 1 m: every ray is cut) loads with a stale root (occupied, above free leaves);
+    loading brings the inner nodes up to date, as insertion expects. Seen again, the first
+    cloud changes nothing (its voxels are clamped), so a stale root would stay."""
+    config = OctreeConfig(max_range=max_range)
+    first = OctreeMap(config)
     for points, origin in synthetic_clouds[:3]:
         first.insert(points, origin)
-    path = first.save(tmp_path / 'map.ot')
-    fast, reference = OctreeMap.load(path), OctreeMap.load(path, OctreeConfig(sorted_insert=False))
-    for points, origin in synthetic_clouds[3:5]:
+    path = first.save(tmp_path / f'map{suffix}')
+    fast = OctreeMap.load(path, config)
+    reference = OctreeMap.load(path, OctreeConfig(**{**config.__dict__, 'sorted_insert': False}))
+    for points, origin in synthetic_clouds[:1] + synthetic_clouds[3:5]:
         fast.insert(points, origin)
         reference.insert(points, origin)
-    assert fast.last_insert is not None
-    assert tree_bytes(fast) == tree_bytes(reference)
+        assert fast.last_insert is not None
+        assert tree_bytes(fast) == tree_bytes(reference)
 
 
 def test_the_insertion_lets_other_threads_run(synthetic_clouds):
@@ -156,16 +197,24 @@ def test_the_insertion_lets_other_threads_run(synthetic_clouds):
     assert during > 1000
 
 
-def test_without_the_helper_the_map_uses_octomap(monkeypatch, caplog, synthetic_clouds):
-    """A helper that does not fit this pyoctomap (here: a symbol it cannot find) is refused
-    with one warning, and OctreeMap inserts with OctoMap."""
+@pytest.mark.parametrize('mismatch', ['symbol', 'build'])
+def test_without_the_helper_the_map_uses_octomap(monkeypatch, caplog, synthetic_clouds,
+                                                 mismatch):
+    """A helper that does not fit this pyoctomap (a symbol it cannot find) or this Python side
+    (a build of another interface version) is refused with one warning, and OctreeMap inserts
+    with OctoMap."""
     monkeypatch.setattr(octree_sorted, '_loaded', [])
-    monkeypatch.setitem(octree_sorted.SYMBOLS, 'expand_node', '_ZN7octomap_no_such_function')
+    if mismatch == 'symbol':
+        monkeypatch.setitem(octree_sorted.SYMBOLS, 'expand_node', '_ZN7octomap_no_such_function')
+        expected = 'no_such_function'
+    else:
+        monkeypatch.setattr(octree_sorted, 'ABI', octree_sorted.ABI + 1)
+        expected = 'older build'
     with caplog.at_level(logging.WARNING, logger='kinect_slam.octree_sorted'):
         assert octree_sorted.inserter() is None
         assert octree_sorted.inserter() is None
     warnings = [r.getMessage() for r in caplog.records if 'sorted insertion' in r.getMessage()]
-    assert len(warnings) == 1 and 'no_such_function' in warnings[0]
+    assert len(warnings) == 1 and expected in warnings[0]
     octree_map = OctreeMap()
     for points, origin in synthetic_clouds[:2]:
         octree_map.insert(points, origin)
