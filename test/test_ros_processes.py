@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -65,6 +66,18 @@ def ros2_run(colcon_prefix):
         return path
 
     return executable, env
+
+
+def test_the_colcon_install_ships_the_native_octree_helper(ros2_run, colcon_prefix):
+    """The build step compiles kinect_slam/_octree_sorted.cpp into the installed package, and
+    the installed library loads and passes its checks there."""
+    _, env = ros2_run
+    code = ('from kinect_slam import octree_sorted; '
+            'print(octree_sorted.library_path()); assert octree_sorted.inserter() is not None')
+    done = subprocess.run([sys.executable, '-c', code], env=env, cwd=colcon_prefix,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert Path(done.stdout.strip()).is_relative_to(colcon_prefix)
 
 
 def test_console_scripts_end_to_end(ros2_run, small_synthetic_folder, tmp_path):
