@@ -5,7 +5,7 @@
 #   ./run.sh setup   set up only
 # Set-up is idempotent: Debian libraries only when missing, the virtual env (.venv) once, and
 # the Python packages again only when setup.py or the native octree helper's source changes
-# (the editable install builds the helper, kinect_slam/_octree_sorted*.so, in place).
+# (the editable install builds the helper, kinect_slam/_octree_native*.so, in place).
 set -euo pipefail
 cd "$(dirname "$0")"
 ROOT=$PWD
@@ -39,8 +39,8 @@ python_packages() {
     "$PYTHON" -m venv "$VENV"
   fi
   local stamp="$VENV/.kinect_slam-installed" want helper
-  want=$(cat setup.py kinect_slam/_octree_sorted.cpp | sha256sum | cut -d' ' -f1)
-  helper=$(ls kinect_slam/_octree_sorted*.so 2>/dev/null || true)
+  want=$(cat setup.py kinect_slam/_octree_native.cpp | sha256sum | cut -d' ' -f1)
+  helper=$(ls kinect_slam/_octree_native*.so 2>/dev/null || true)
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ -z "$helper" ]; then
     echo "installing Python packages into $VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip

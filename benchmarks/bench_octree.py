@@ -5,7 +5,7 @@ What is inserted: each keyframe's 640x480 depth image, back-projected every `str
 inserted with ray casting from the camera centre. OctreeMap's prefilter keeps one endpoint per
 voxel first (rays longer than max_range are merged by direction), so the ray count depends on
 the scene's surface area in voxels, not on the stride. Two ways to insert, each setting run with
-both: `sorted` (the default: the native helper, kinect_slam/octree_sorted.py, applying the
+both: `sorted` (the default: the native helper, kinect_slam/octree_native.py, applying the
 updates in the tree's order) and `octomap` (OctoMap's insertPointCloud through pyoctomap); the
 `same` column says whether the two final trees serialise to the same bytes. The time is per
 keyframe, back-projection excluded, prefilter and insertion included: CPU time of the inserting
@@ -37,7 +37,7 @@ import numpy as np
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.geometry import depth_to_points, interpolate_pose, transform_points
 from kinect_slam.io.trajectory import read_tum_trajectory
-from kinect_slam import octree_sorted
+from kinect_slam import octree_native
 from kinect_slam.octree_map import OctreeConfig, OctreeMap
 from kinect_slam.types import TUM_INTRINSICS
 
@@ -116,9 +116,9 @@ def main() -> None:
     settings = [(0.05, 4.0, 2)] if args.quick else [
         (0.05, 4.0, 1), (0.05, 4.0, 2), (0.05, 4.0, 4), (0.05, 3.0, 2), (0.05, 2.0, 2),
         (0.10, 4.0, 2)]
-    if octree_sorted.inserter() is None:
+    if octree_native.helper() is None:
         print('sorted insertion unavailable (see the warning above): octomap rows only')
-    methods = ['sorted', 'octomap'] if octree_sorted.inserter() is not None else ['octomap']
+    methods = ['sorted', 'octomap'] if octree_native.helper() is not None else ['octomap']
     header = (f'{"sequence":<10} {"res m":>5} {"range":>5} {"stride":>6} {"insert":>7} '
               f'{"kf":>3} {"points":>7} {"rays":>6} {"med ms":>7} {"p90 ms":>7} {"<=15":>4} '
               f'{"MB":>6} {"nodes":>8} {"leaves":>8} {"occupied":>8} {"bt kB":>7} '

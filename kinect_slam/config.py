@@ -159,7 +159,7 @@ class OctreeConfig:
     # numpy): the same occupied voxels, and 3-10x fewer rays for a dense depth image.
     prefilter: bool = True
     # Apply each cloud's voxel updates in the tree's order with OctoMap's own functions (the
-    # native helper, kinect_slam/octree_sorted.py): the same tree as OctoMap's insertPointCloud,
+    # native helper, kinect_slam/octree_native.py): the same tree as OctoMap's insertPointCloud,
     # about 3x faster. Falls back to insertPointCloud when the helper is not built.
     sorted_insert: bool = True
 

@@ -1,5 +1,5 @@
 """Occupancy octree of the map: the real OctoMap, through pyoctomap (only this module and its
-helper octree_sorted import it).
+helper octree_native import it).
 
 Frames and units: every point, sensor origin, query and returned coordinate is in the world
 frame, in metres. Voxels are axis-aligned cubes of edge `resolution`; OctoMap's grid puts voxel
@@ -13,7 +13,7 @@ crosses (`prob_miss`) and raises that of the endpoint's voxel (`prob_hit`), clam
 unknown when no ray has touched it. Leaves whose eight children agree are pruned into coarser
 leaves, so one leaf may stand for 2^n x 2^n x 2^n voxels.
 
-Insertion goes through the native helper (octree_sorted: the same tree as OctoMap's
+Insertion goes through the native helper (octree_native: the same tree as OctoMap's
 insertPointCloud, about 3x faster) when it is built and `sorted_insert` is on, else through
 insertPointCloud.
 """
@@ -33,7 +33,7 @@ from typing import Iterable
 import numpy as np
 import pyoctomap
 
-from kinect_slam import octree_sorted
+from kinect_slam import octree_native
 from kinect_slam.config import OctreeConfig
 from kinect_slam.errors import DataError
 from kinect_slam.geometry import transform_points
@@ -94,7 +94,7 @@ class OctreeMap:
         self._leaf_cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._lock = threading.RLock()
         # what the last insert() did, when the sorted insertion made it (else None)
-        self.last_insert: octree_sorted.InsertStats | None = None
+        self.last_insert: octree_native.InsertStats | None = None
 
     def _new_tree(self, resolution: float):
         tree = pyoctomap.OcTree(float(resolution))
@@ -159,14 +159,14 @@ class OctreeMap:
         self._leaf_cache = None
 
     def _insert(self, tree, points_world: np.ndarray, origin_world: np.ndarray
-                ) -> tuple[int, octree_sorted.InsertStats | None]:
+                ) -> tuple[int, octree_native.InsertStats | None]:
         """(rays cast, the sorted insertion's stats or None when OctoMap inserted)."""
         points = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
         origin = np.asarray(origin_world, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(origin)):
             raise ValueError(f'sensor origin must be finite, got {origin}')
         max_range = self.config.max_range if self.config.max_range > 0 else -1.0
-        helper = octree_sorted.inserter() if self.config.sorted_insert else None
+        helper = octree_native.helper() if self.config.sorted_insert else None
         stats = None if helper is None else helper.insert(tree, points, origin, max_range,
                                                           prefilter=self.config.prefilter)
         if stats is not None:
@@ -242,15 +242,9 @@ class OctreeMap:
         A pruned leaf is larger than the resolution and stands for all the voxels inside it.
         """
         if self._leaf_cache is None:
-            centers, sizes, log_odds = [], [], []
-            tree = self._tree
-            for leaf in tree.begin_leafs():
-                center = leaf.getCoordinate()
-                centers.append(center)
-                sizes.append(leaf.getSize())
-                log_odds.append(tree.search(center).getLogOdds())
-            self._leaf_cache = (np.asarray(centers, dtype=float).reshape(-1, 3),
-                                np.asarray(sizes, dtype=float), np.asarray(log_odds, dtype=float))
+            helper = octree_native.helper()
+            self._leaf_cache = (octree_native.iterated_leaves(self._tree) if helper is None
+                                else helper.leaves(self._tree))
         return self._leaf_cache
 
     @_locked

@@ -1,5 +1,6 @@
-// Sorted insertion of one depth cloud into a pyoctomap OcTree: a plain shared library that
-// kinect_slam/octree_sorted.py loads with ctypes (it is not a Python module).
+// Native helper for pyoctomap OcTrees: a plain shared library that kinect_slam/octree_native.py
+// loads with ctypes (it is not a Python module). Two entry points: ks_octree_insert, the sorted
+// insertion of one depth cloud (below), and ks_octree_leaves, the list of the tree's leaves.
 //
 // OctoMap's insertPointCloud gathers the voxels its rays cross in a hash set, then updates them
 // one by one in the set's order, which is random: each update walks down from the root and back
@@ -16,7 +17,7 @@
 // The result is the tree insertPointCloud makes, node for node and bit for bit
 // (test/test_octree_map.py compares the serialised trees).
 //
-// What this relies on, checked by octree_sorted.py before first use: OctoMap's functions, found
+// What this relies on, checked by octree_native.py before first use: OctoMap's functions, found
 // by their mangled names in pyoctomap's OcTree module (Itanium C++ ABI); an OcTreeKey is three
 // uint16; a node starts with its children array, followed by its float log-odds
 // (OcTreeDataNode<float>).
@@ -425,9 +426,9 @@ struct KsOctreeInsertStats {
   double seconds[3];        // rays (prefilter included), sort, tree
 };
 
-// The version of KsOctreeInsert and KsOctreeInsertStats, checked by octree_sorted.py (a build
-// older than its Python side is refused).
-int ks_octree_abi() { return 2; }
+// The version of the interface (KsOctreeInsert, KsOctreeInsertStats, ks_octree_leaves), checked
+// by octree_native.py: a build older than its Python side is refused.
+int ks_octree_abi() { return 3; }
 
 // 0: inserted. 1: not done, let OctoMap insert it (the points or the rays' box too large, a ray
 // walked out of the box, or a coordinate beyond 1e6 m). 2: out of memory before the tree was
@@ -526,6 +527,46 @@ int ks_octree_insert(const KsOctreeInsert* in, KsOctreeInsertStats* stats) {
   } catch (...) {
     return touched ? 5 : 4;
   }
+}
+
+// Every leaf of the tree below `root`, in depth-first order: the key of its lowest voxel, its
+// depth (16: one voxel; less: a pruned leaf standing for 8^(16 - depth) voxels) and log-odds.
+// Writes at most `capacity` leaves; returns how many there are (call again with more room when
+// that is larger). A node whose children were all deleted is a leaf (nodeHasChildren).
+int64_t ks_octree_leaves(const Node* root, int64_t capacity, uint16_t* keys, uint8_t* depths,
+                         float* log_odds) {
+  struct Walk {
+    int64_t capacity, count = 0;
+    uint16_t* keys;
+    uint8_t* depths;
+    float* log_odds;
+    void visit(const Node* node, int depth, unsigned x, unsigned y, unsigned z) {
+      bool leaf = true;
+      if (node->children != nullptr && depth < kTreeDepth) {
+        const unsigned bit = 1u << (kTreeDepth - 1 - depth);
+        for (unsigned i = 0; i < 8; ++i) {
+          const Node* child = node->children[i];
+          if (child == nullptr) continue;
+          leaf = false;
+          visit(child, depth + 1, x | ((i & 1) ? bit : 0), y | ((i & 2) ? bit : 0),
+                z | ((i & 4) ? bit : 0));
+        }
+      }
+      if (!leaf) return;
+      if (count < capacity) {
+        keys[3 * count] = static_cast<uint16_t>(x);
+        keys[3 * count + 1] = static_cast<uint16_t>(y);
+        keys[3 * count + 2] = static_cast<uint16_t>(z);
+        depths[count] = static_cast<uint8_t>(depth);
+        log_odds[count] = node->log_odds;
+      }
+      ++count;
+    }
+  };
+  if (root == nullptr) return 0;
+  Walk walk{capacity, 0, keys, depths, log_odds};
+  walk.visit(root, 0, 0, 0, 0);
+  return walk.count;
 }
 
 }  // extern "C"

@@ -1,7 +1,8 @@
-"""The sorted octree insertion (native helper) against OctoMap's own insertPointCloud.
+"""The native octree helper against pyoctomap: the sorted insertion against OctoMap's own
+insertPointCloud, the leaf listing against pyoctomap's leaf iterator.
 
-The two must leave the same tree: `OcTree.write()` serialises every node (structure, pruning
-and log-odds of inner nodes and leaves), so equal bytes mean equal trees.
+The insertions must leave the same tree: `OcTree.write()` serialises every node (structure,
+pruning and log-odds of inner nodes and leaves), so equal bytes mean equal trees.
 """
 import logging
 import threading
@@ -10,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from kinect_slam import octree_sorted
+from kinect_slam import octree_native
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.geometry import depth_to_points, interpolate_pose, transform_points
 from kinect_slam.io.trajectory import read_tum_trajectory
@@ -48,8 +49,8 @@ def synthetic_clouds():
 
 
 def test_the_helper_is_built_and_passes_its_checks():
-    assert octree_sorted.library_path() is not None, 'run ./run.sh setup (needs g++)'
-    assert octree_sorted.inserter() is not None
+    assert octree_native.library_path() is not None, 'run ./run.sh setup (needs g++)'
+    assert octree_native.helper() is not None
 
 
 @pytest.mark.parametrize('config', [
@@ -87,6 +88,20 @@ def test_same_tree_as_octomap_on_teddy(teddy_folder):
     assert fast.last_insert.updated < fast.last_insert.free_voxels  # clamped voxels skipped
 
 
+def test_leaves_are_those_of_pyoctomaps_iterator(synthetic_clouds):
+    octree_map = OctreeMap(OctreeConfig(resolution=0.04))
+    for points, origin in synthetic_clouds:
+        octree_map.insert(points, origin)
+    native = octree_native.helper().leaves(octree_map._tree)
+    iterated = octree_native.iterated_leaves(octree_map._tree)
+    assert len(native[0]) == octree_map.num_leaves() > 10000
+    assert octree_native._same_leaves(native, iterated)
+    sizes = native[1]
+    assert sizes.min() == pytest.approx(0.04) and sizes.max() > 0.04  # voxels and pruned leaves
+    assert octree_native._same_leaves(octree_native.helper().leaves(OctreeMap()._tree),
+                                      octree_native.iterated_leaves(OctreeMap()._tree))
+
+
 def test_non_finite_points_are_dropped(synthetic_clouds):
     (points0, origin0), (points1, origin1) = synthetic_clouds[:2]
     damaged = points1.copy()
@@ -118,7 +133,7 @@ def test_a_node_whose_children_were_all_deleted_is_a_leaf():
         assert not tree.nodeHasChildren(root)
         trees.append(tree)
     points, origin = np.array([[2.02, 2.02, 2.02], [0.5, 0.2, 0.1]]), np.array([2.01, 2.01, 2.0])
-    assert octree_sorted.inserter().insert(trees[0], points, origin, -1.0) is not None
+    assert octree_native.helper().insert(trees[0], points, origin, -1.0) is not None
     trees[1].insertPointCloud(points, origin)
     assert trees[0].write() == trees[1].write()
 
@@ -131,9 +146,9 @@ def test_a_tree_with_a_bounding_box_limit_is_left_to_octomap(synthetic_clouds):
     tree.setBBXMin(np.array([-1.0, -1.0, -1.0]))
     tree.setBBXMax(np.array([1.0, 1.0, 1.0]))
     tree.useBBXLimit(True)
-    assert octree_sorted.inserter().insert(tree, *synthetic_clouds[1], 4.0) is None
+    assert octree_native.helper().insert(tree, *synthetic_clouds[1], 4.0) is None
     tree.useBBXLimit(False)
-    assert octree_sorted.inserter().insert(tree, *synthetic_clouds[1], 4.0) is not None
+    assert octree_native.helper().insert(tree, *synthetic_clouds[1], 4.0) is not None
 
 
 def test_a_cloud_over_a_huge_box_is_left_to_octomap():
@@ -186,7 +201,7 @@ def test_the_insertion_lets_other_threads_run(synthetic_clouds):
     thread.start()
     try:
         points, origin = synthetic_clouds[1]
-        helper = octree_sorted.inserter()
+        helper = octree_native.helper()
         before = counted[0]
         stats = helper.insert(octree_map._tree, points, origin, 4.0)
         during = counted[0] - before
@@ -203,16 +218,16 @@ def test_without_the_helper_the_map_uses_octomap(monkeypatch, caplog, synthetic_
     """A helper that does not fit this pyoctomap (a symbol it cannot find) or this Python side
     (a build of another interface version) is refused with one warning, and OctreeMap inserts
     with OctoMap."""
-    monkeypatch.setattr(octree_sorted, '_loaded', [])
+    monkeypatch.setattr(octree_native, '_loaded', [])
     if mismatch == 'symbol':
-        monkeypatch.setitem(octree_sorted.SYMBOLS, 'expand_node', '_ZN7octomap_no_such_function')
+        monkeypatch.setitem(octree_native.SYMBOLS, 'expand_node', '_ZN7octomap_no_such_function')
         expected = 'no_such_function'
     else:
-        monkeypatch.setattr(octree_sorted, 'ABI', octree_sorted.ABI + 1)
+        monkeypatch.setattr(octree_native, 'ABI', octree_native.ABI + 1)
         expected = 'older build'
-    with caplog.at_level(logging.WARNING, logger='kinect_slam.octree_sorted'):
-        assert octree_sorted.inserter() is None
-        assert octree_sorted.inserter() is None
+    with caplog.at_level(logging.WARNING, logger='kinect_slam.octree_native'):
+        assert octree_native.helper() is None
+        assert octree_native.helper() is None
     warnings = [r.getMessage() for r in caplog.records if 'sorted insertion' in r.getMessage()]
     assert len(warnings) == 1 and expected in warnings[0]
     octree_map = OctreeMap()

@@ -1,18 +1,23 @@
-"""OctoMap insertion in octree order: the native helper `_octree_sorted.cpp`, through ctypes.
+"""The native octree helper `_octree_native.cpp`, through ctypes: fast insertion and leaf listing
+for pyoctomap OcTrees.
 
-OctoMap's `insertPointCloud` updates the voxels its rays cross in the random order of a hash set
-and keeps every inner node on every path up to date after each voxel. The helper makes the same
-change to the same pyoctomap tree with OctoMap's own `updateNode` and `pruneNode`: voxels sorted
-along the tree's depth-first (Morton) order, the no-op updates of clamped voxels left out, and
-one bottom-up pass over the inner nodes at the end. The tree it leaves is the one
-`insertPointCloud` leaves, bit for bit; on the teddy keyframes it takes about a third of the time
-(benchmarks/bench_octree.py). The call releases the GIL.
+Insertion: OctoMap's `insertPointCloud` updates the voxels its rays cross in the random order of
+a hash set and keeps every inner node on every path up to date after each voxel. The helper
+makes the same change to the same pyoctomap tree with OctoMap's own `updateNode`,
+`updateNodeLogOdds`, `expandNode` and `pruneNode`: voxels sorted along the tree's depth-first
+(Morton) order, the no-op updates of clamped voxels left out, and each inner node above a change
+brought up to date once. The tree it leaves is the one `insertPointCloud` leaves, bit for bit;
+on the teddy keyframes it takes less than a quarter of the time (benchmarks/bench_octree.py).
 
-The helper needs a C++ compiler at install time (setup.py builds it as an optional extension)
-and the OctoMap of pyoctomap's wheel, whose functions it calls by their C++ symbol names. Before
-first use, `inserter()` checks that it finds them, that OctoMap's node layout is the one the
-helper reads, and that it makes the tree insertPointCloud makes on a test scan. When any of this
-fails it says why once and returns None, and OctreeMap inserts with OctoMap's insertPointCloud.
+Leaves: the tree's leaves (key, depth, log-odds) in one walk over its nodes, instead of
+pyoctomap's leaf iterator and a search per leaf from Python (OctreeMap.leaves).
+
+Both calls release the GIL. The helper needs a C++ compiler at install time (setup.py builds it
+as an optional extension) and the OctoMap of pyoctomap's wheel, whose functions it calls by their
+C++ symbol names. Before first use, `helper()` checks that it finds them, that OctoMap's node
+layout is the one the helper reads, and that it makes the tree insertPointCloud makes on test
+scans. When any of this fails it says why once and returns None, and OctreeMap uses pyoctomap's
+own insertPointCloud and leaf iterator.
 """
 from __future__ import annotations
 
@@ -29,7 +34,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-LIBRARY = '_octree_sorted'
+LIBRARY = '_octree_native'
 # OctoMap 1.9-1.10, Itanium C++ ABI
 _IMPL = 'OcTreeBaseImplINS_10OcTreeNodeENS_23AbstractOccupancyOcTreeEE'
 SYMBOLS = {
@@ -43,8 +48,9 @@ SYMBOLS = {
         f'_ZN7octomap14{_IMPL}9pruneNodeEPS1_',
     'max_child_log_odds': '_ZNK7octomap10OcTreeNode18getMaxChildLogOddsEv',
 }
-ABI = 2  # ks_octree_abi() of a build whose structs match _Request and _Stats
+ABI = 3  # ks_octree_abi() of a build whose interface matches this module
 DONE, DECLINED, NO_MEMORY, NO_MEMORY_MIDWAY, ERROR, ERROR_MIDWAY = range(6)
+TREE_DEPTH, TREE_MAX_VAL = 16, 32768  # OcTree's depth and the key of coordinate 0
 PHASES = ('rays', 'sort', 'tree')
 
 
@@ -62,8 +68,9 @@ class _Request(ctypes.Structure):
 
 
 class _Stats(ctypes.Structure):
-    _fields_ = [('rays', ctypes.c_int64), ('free_voxels', ctypes.c_int64), ('occupied_voxels', ctypes.c_int64),
-                ('updated', ctypes.c_int64), ('seconds', ctypes.c_double * 3)]
+    _fields_ = [('rays', ctypes.c_int64), ('free_voxels', ctypes.c_int64),
+                ('occupied_voxels', ctypes.c_int64), ('updated', ctypes.c_int64),
+                ('seconds', ctypes.c_double * 3)]
 
 
 @dataclass
@@ -79,14 +86,40 @@ class InsertStats:
     seconds: dict[str, float]
 
 
-class SortedInserter:
+class NativeHelper:
     """The loaded helper, bound to the OctoMap functions of pyoctomap's OcTree module."""
 
     def __init__(self, library: ctypes.CDLL, functions: dict[str, int]):
         self._insert = library.ks_octree_insert
         self._insert.restype = ctypes.c_int
         self._insert.argtypes = [ctypes.POINTER(_Request), ctypes.POINTER(_Stats)]
+        self._leaves = library.ks_octree_leaves
+        self._leaves.restype = ctypes.c_int64
+        self._leaves.argtypes = [ctypes.c_void_p, ctypes.c_int64] + [ctypes.c_void_p] * 3
         self._functions = functions
+
+    def leaves(self, tree) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every leaf of a pyoctomap OcTree: centres (N, 3) and edge sizes (N,) in metres, as
+        OctoMap's leaf iterator gives them (float32 centres), and log-odds (N,)."""
+        root = tree.getRoot()._get_ptr_addr()
+        capacity = int(tree.getNumLeafNodes()) if root else 0
+        while True:
+            keys = np.empty((capacity, 3), np.uint16)
+            depths = np.empty(capacity, np.uint8)
+            log_odds = np.empty(capacity, np.float32)
+            count = int(self._leaves(root or None, capacity, keys.ctypes.data,
+                                     depths.ctypes.data, log_odds.ctypes.data))
+            if count <= capacity:
+                break
+            capacity = count
+        keys, depths, log_odds = keys[:count], depths[:count], log_odds[:count]
+        # OcTreeBaseImpl::keyToCoord(key, depth) and getNodeSize(depth)
+        cells = np.ldexp(1.0, TREE_DEPTH - depths.astype(np.int64))
+        sizes = tree.getResolution() * cells
+        centers = ((np.floor((keys.astype(np.float64) - TREE_MAX_VAL) / cells[:, None]) + 0.5)
+                   * sizes[:, None]).astype(np.float32)
+        centers[depths == 0] = 0.0  # the root stands for the whole tree, centred on 0
+        return centers.astype(np.float64), sizes, log_odds.astype(np.float64)
 
     def insert(self, tree, points: np.ndarray, origin: np.ndarray, max_range: float,
                prefilter: bool = False) -> InsertStats | None:
@@ -129,10 +162,10 @@ class SortedInserter:
 
 
 _lock = threading.Lock()
-_loaded: list = []  # [SortedInserter or None], once loaded
+_loaded: list = []  # [NativeHelper or None], once loaded
 
 
-def inserter() -> SortedInserter | None:
+def helper() -> NativeHelper | None:
     """The helper, loaded and checked on first call; None (the reason logged once) when it is not
     built or does not fit this pyoctomap."""
     with _lock:
@@ -159,7 +192,7 @@ def library_path() -> Path | None:
     return None
 
 
-def _load() -> SortedInserter:
+def _load() -> NativeHelper:
     import pyoctomap
     path = library_path()
     if path is None:
@@ -179,13 +212,14 @@ def _load() -> SortedInserter:
                      for name, symbol in SYMBOLS.items()}
     except (OSError, AttributeError) as error:
         raise _Unavailable(f'OctoMap functions not found in {module.__file__}: {error}')
-    helper = SortedInserter(library, functions)
-    _check(helper, pyoctomap)
-    return helper
+    native = NativeHelper(library, functions)
+    _check(native, pyoctomap)
+    return native
 
 
-def _check(helper: SortedInserter, pyoctomap) -> None:
-    """Node layout as the helper reads it, and the same tree as insertPointCloud on test scans."""
+def _check(native: NativeHelper, pyoctomap) -> None:
+    """Node layout as the helper reads it, the same tree as insertPointCloud on test scans, the
+    same leaves as pyoctomap's iterator."""
     resolution, max_range = 0.1, 2.0
     scans = _test_scans()
     reference, sorted_tree = pyoctomap.OcTree(resolution), pyoctomap.OcTree(resolution)
@@ -194,10 +228,33 @@ def _check(helper: SortedInserter, pyoctomap) -> None:
     _check_layout(reference)
     for points, origin in scans[1:]:
         reference.insertPointCloud(points, origin, max_range=max_range)
-        if helper.insert(sorted_tree, points, origin, max_range) is None:
+        if native.insert(sorted_tree, points, origin, max_range) is None:
             raise _Unavailable('the helper declined a test scan')
     if reference.write() != sorted_tree.write():
         raise _Unavailable('its tree differs from insertPointCloud on a test scan')
+    if not _same_leaves(native.leaves(reference), iterated_leaves(reference)):
+        raise _Unavailable("its leaves differ from pyoctomap's leaf iterator on a test scan")
+
+
+def iterated_leaves(tree) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """NativeHelper.leaves through pyoctomap's leaf iterator (slower; the fallback)."""
+    centers, sizes, log_odds = [], [], []
+    for leaf in tree.begin_leafs():
+        center = leaf.getCoordinate()
+        centers.append(center)
+        sizes.append(leaf.getSize())
+        log_odds.append(tree.search(center).getLogOdds())
+    return (np.asarray(centers, dtype=float).reshape(-1, 3), np.asarray(sizes, dtype=float),
+            np.asarray(log_odds, dtype=float))
+
+
+def _same_leaves(a, b) -> bool:
+    """The same leaves, in whatever order."""
+    def rows(leaves):
+        centers, sizes, log_odds = leaves
+        table = np.column_stack([centers, sizes, log_odds])
+        return table[np.lexsort(table.T[::-1])]
+    return a[0].shape == b[0].shape and np.array_equal(rows(a), rows(b))
 
 
 def _check_layout(tree) -> None:
