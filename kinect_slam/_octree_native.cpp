@@ -15,7 +15,7 @@
 //   3. Tree: one depth-first walk applies the updates and visits each node above them once,
 //      after its children (see Apply).
 // The result is the tree insertPointCloud makes, node for node and bit for bit
-// (test/test_octree_map.py compares the serialised trees).
+// (test/test_octree_native.py compares the serialised trees).
 //
 // What this relies on, checked by octree_native.py before first use: OctoMap's functions, found
 // by their mangled names in pyoctomap's OcTree module (Itanium C++ ABI); an OcTreeKey is three
@@ -43,7 +43,7 @@ struct Key {
 };
 
 struct Node {
-  Node** children;  // NULL for a leaf
+  Node** children;  // NULL for a leaf (or, after deleteNodeChild, all eight entries NULL)
   float log_odds;
 };
 
@@ -319,7 +319,7 @@ struct Apply {
 };
 
 // The finite points into `kept`. With `prefilter`, OctreeMap._one_endpoint_per_voxel in C++
-// (test/test_octree_map.py compares the two): points beyond max_range moved onto the sphere
+// (test/test_octree_native.py compares the two): points beyond max_range moved onto the sphere
 // just outside it, then the first point in each voxel by OctoMap's rounding (float
 // coordinates). False when the points' voxel box is too large for the bitmap.
 bool select_points(const double* points, size_t count, const double origin[3], double max_range,
