@@ -2,8 +2,8 @@
 
 Installs the ament index marker and package.xml under share/ so `ros2 run kinect_slam <node>`
 finds the console scripts that setup.cfg puts in lib/kinect_slam. Builds the native octree
-helper (kinect_slam/_octree_native.cpp, loaded with ctypes) when a C++ compiler is there; without
-it the package still installs and the octree uses OctoMap's own insertion.
+helper (kinect_slam/_octree_native.cpp, loaded with ctypes) when a C++ compiler is there;
+without it the package still installs and the octree uses pyoctomap's own insertion.
 """
 from setuptools import Extension, find_packages, setup
 
