@@ -117,7 +117,7 @@ def main() -> None:
         (0.05, 4.0, 1), (0.05, 4.0, 2), (0.05, 4.0, 4), (0.05, 3.0, 2), (0.05, 2.0, 2),
         (0.10, 4.0, 2)]
     if octree_native.helper() is None:
-        print('sorted insertion unavailable (see the warning above): octomap rows only')
+        print('native helper unavailable (see the warning above): octomap rows only')
     methods = ['sorted', 'octomap'] if octree_native.helper() is not None else ['octomap']
     header = (f'{"sequence":<10} {"res m":>5} {"range":>5} {"stride":>6} {"insert":>7} '
               f'{"kf":>3} {"points":>7} {"rays":>6} {"med ms":>7} {"p90 ms":>7} {"<=15":>4} '

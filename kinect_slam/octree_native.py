@@ -173,8 +173,8 @@ def helper() -> NativeHelper | None:
             try:
                 _loaded.append(_load())
             except _Unavailable as why:
-                log.warning("octree: sorted insertion unavailable (%s); using OctoMap's "
-                            'insertPointCloud', why)
+                log.warning("octree: native helper unavailable (%s); using pyoctomap's "
+                            'insertPointCloud and leaf iterator', why)
                 _loaded.append(None)
         return _loaded[0]
 
@@ -232,7 +232,7 @@ def _check(native: NativeHelper, pyoctomap) -> None:
             raise _Unavailable('the helper declined a test scan')
     if reference.write() != sorted_tree.write():
         raise _Unavailable('its tree differs from insertPointCloud on a test scan')
-    if not _same_leaves(native.leaves(reference), iterated_leaves(reference)):
+    if not same_leaves(native.leaves(reference), iterated_leaves(reference)):
         raise _Unavailable("its leaves differ from pyoctomap's leaf iterator on a test scan")
 
 
@@ -248,7 +248,7 @@ def iterated_leaves(tree) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             np.asarray(log_odds, dtype=float))
 
 
-def _same_leaves(a, b) -> bool:
+def same_leaves(a, b) -> bool:
     """The same leaves, in whatever order."""
     def rows(leaves):
         centers, sizes, log_odds = leaves

@@ -95,10 +95,10 @@ def test_leaves_are_those_of_pyoctomaps_iterator(synthetic_clouds):
     native = octree_native.helper().leaves(octree_map._tree)
     iterated = octree_native.iterated_leaves(octree_map._tree)
     assert len(native[0]) == octree_map.num_leaves() > 10000
-    assert octree_native._same_leaves(native, iterated)
+    assert octree_native.same_leaves(native, iterated)
     sizes = native[1]
     assert sizes.min() == pytest.approx(0.04) and sizes.max() > 0.04  # voxels and pruned leaves
-    assert octree_native._same_leaves(octree_native.helper().leaves(OctreeMap()._tree),
+    assert octree_native.same_leaves(octree_native.helper().leaves(OctreeMap()._tree),
                                       octree_native.iterated_leaves(OctreeMap()._tree))
 
 
@@ -228,7 +228,7 @@ def test_without_the_helper_the_map_uses_octomap(monkeypatch, caplog, synthetic_
     with caplog.at_level(logging.WARNING, logger='kinect_slam.octree_native'):
         assert octree_native.helper() is None
         assert octree_native.helper() is None
-    warnings = [r.getMessage() for r in caplog.records if 'sorted insertion' in r.getMessage()]
+    warnings = [r.getMessage() for r in caplog.records if 'native helper' in r.getMessage()]
     assert len(warnings) == 1 and expected in warnings[0]
     octree_map = OctreeMap()
     for points, origin in synthetic_clouds[:2]:
