@@ -160,7 +160,7 @@ class OctreeConfig:
     prefilter: bool = True
     # Apply each cloud's voxel updates in the tree's order with OctoMap's own functions (the
     # native helper, kinect_slam/octree_native.py): the same tree as OctoMap's insertPointCloud,
-    # about 3x faster. Falls back to insertPointCloud when the helper is not built.
+    # about 4x faster. Falls back to insertPointCloud when the helper is not built.
     sorted_insert: bool = True
 
 

@@ -14,7 +14,7 @@ unknown when no ray has touched it. Leaves whose eight children agree are pruned
 leaves, so one leaf may stand for 2^n x 2^n x 2^n voxels.
 
 Insertion goes through the native helper (octree_native: the same tree as OctoMap's
-insertPointCloud, about 3x faster) when it is built and `sorted_insert` is on, else through
+insertPointCloud, about 4x faster) when it is built and `sorted_insert` is on, else through
 insertPointCloud.
 """
 from __future__ import annotations
