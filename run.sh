@@ -5,7 +5,8 @@
 #   ./run.sh setup   set up only
 # Set-up is idempotent: Debian libraries only when missing, the virtual env (.venv) once, and
 # the Python packages again only when setup.py or the native octree helper's source changes
-# (the editable install builds the helper, kinect_slam/_octree_native*.so, in place).
+# (the editable install builds the helper, kinect_slam/_octree_native*.so, in place), or when
+# the helper is missing or did not load after the last install.
 set -euo pipefail
 cd "$(dirname "$0")"
 ROOT=$PWD
@@ -44,8 +45,16 @@ python_packages() {
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ -z "$helper" ]; then
     echo "installing Python packages into $VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
+    rm -f kinect_slam/_octree_native*.so  # a failed build must not leave an old one behind
     "$VENV/bin/python" -m pip install -q -e ".[test,ros]"
-    echo "$want" > "$stamp"
+    # pip reports nothing when the optional helper fails to build: check that it loads
+    if "$VENV/bin/python" -c 'from kinect_slam import octree_native as o; assert o.helper()' \
+        2>/dev/null; then
+      echo "$want" > "$stamp"
+    else
+      echo "warning: the native octree helper did not build (is g++ installed?); the octree" \
+           "falls back to pyoctomap's slower insertion, and ./run.sh tries again next time" >&2
+    fi
   fi
 }
 

@@ -203,8 +203,8 @@ def _load() -> NativeHelper:
     except AttributeError:
         abi = None
     if abi != ABI:
-        raise _Unavailable(f'{path.name} is an older build (interface {abi}, expected {ABI}); '
-                           'run ./run.sh setup or pip install -e . again')
+        raise _Unavailable(f'{path.name} was built from another version of its source '
+                           f'(interface {abi}, expected {ABI}); rebuild it: ./run.sh setup')
     module = sys.modules[type(pyoctomap.OcTree(0.1)).__module__]
     try:
         octomap = ctypes.CDLL(module.__file__, mode=os.RTLD_NOLOAD)

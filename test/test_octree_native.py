@@ -224,7 +224,7 @@ def test_without_the_helper_the_map_uses_octomap(monkeypatch, caplog, synthetic_
         expected = 'no_such_function'
     else:
         monkeypatch.setattr(octree_native, 'ABI', octree_native.ABI + 1)
-        expected = 'older build'
+        expected = 'another version of its source'
     with caplog.at_level(logging.WARNING, logger='kinect_slam.octree_native'):
         assert octree_native.helper() is None
         assert octree_native.helper() is None
