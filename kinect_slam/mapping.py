@@ -202,10 +202,10 @@ class Mapper:
 
         `keyframes`: keyframes to include besides those added with add_keyframe (a loaded map's).
         The new tree is built on a background thread (the sorted insertion releases the GIL,
-        so tracking goes on); keyframes added meanwhile enter both trees. A
-        rebuild asked for while one runs starts when that one is swapped in, from the poses of
-        then (requests in between merge into it), so a burst of loop closures cannot keep every
-        rebuild from finishing. frame: build in this T_map_world instead, which (with `floor`)
+        so tracking goes on); keyframes added meanwhile enter both trees. A rebuild asked for
+        while one runs starts when that one is swapped in, from the poses of then (requests in
+        between merge into it), so a burst of loop closures cannot keep every rebuild from
+        finishing. frame: build in this T_map_world instead, which (with `floor`)
         takes effect when the new octree is swapped in, so the map and its frame change
         together; such a rebuild abandons a running one. wait=True returns when the latest map
         is in place.

@@ -102,16 +102,16 @@ class NativeHelper:
         """Every leaf of a pyoctomap OcTree: centres (N, 3) and edge sizes (N,) in metres, as
         OctoMap's leaf iterator gives them (float32 centres), and log-odds (N,)."""
         root = tree.getRoot()._get_ptr_addr()
-        capacity = int(tree.getNumLeafNodes()) if root else 0
-        while True:
-            keys = np.empty((capacity, 3), np.uint16)
-            depths = np.empty(capacity, np.uint8)
-            log_odds = np.empty(capacity, np.float32)
-            count = int(self._leaves(root or None, capacity, keys.ctypes.data,
-                                     depths.ctypes.data, log_odds.ctypes.data))
-            if count <= capacity:
-                break
-            capacity = count
+        # room for every node (OcTree.size() is kept as a count; getNumLeafNodes would walk the
+        # tree once more): leaves are a part of the nodes
+        capacity = int(tree.size()) if root else 0
+        keys = np.empty((capacity, 3), np.uint16)
+        depths = np.empty(capacity, np.uint8)
+        log_odds = np.empty(capacity, np.float32)
+        count = int(self._leaves(root or None, capacity, keys.ctypes.data, depths.ctypes.data,
+                                 log_odds.ctypes.data))
+        if count > capacity:
+            raise RuntimeError(f'octree: {count} leaves in a tree of {capacity} nodes')
         keys, depths, log_odds = keys[:count], depths[:count], log_odds[:count]
         # OcTreeBaseImpl::keyToCoord(key, depth) and getNodeSize(depth)
         cells = np.ldexp(1.0, TREE_DEPTH - depths.astype(np.int64))

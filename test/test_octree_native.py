@@ -4,6 +4,7 @@ insertPointCloud, the leaf listing against pyoctomap's leaf iterator.
 The insertions must leave the same tree: `OcTree.write()` serialises every node (structure,
 pruning and log-odds of inner nodes and leaves), so equal bytes mean equal trees.
 """
+import dataclasses
 import logging
 import threading
 
@@ -26,7 +27,7 @@ def tree_bytes(octree_map: OctreeMap) -> bytes:
 def insert_both(config: OctreeConfig, clouds) -> tuple[OctreeMap, OctreeMap, list, list]:
     """The clouds (world points, origin) into a sorted and an OctoMap-inserted map."""
     fast = OctreeMap(config)
-    reference = OctreeMap(OctreeConfig(**{**config.__dict__, 'sorted_insert': False}))
+    reference = OctreeMap(dataclasses.replace(config, sorted_insert=False))
     fast_rays, reference_rays = [], []
     for i, (points, origin) in enumerate(clouds):
         fast_rays.append(fast.insert(points, origin))
@@ -159,7 +160,7 @@ def test_a_cloud_over_a_huge_box_is_left_to_octomap():
     far = rng.uniform(-5, 5, (20, 3)) + [0, 0, 6]
     clouds = [(near, np.zeros(3)), (np.concatenate([near, far]), np.array([0.1, 0, 0]))]
     fast = OctreeMap(config)
-    reference = OctreeMap(OctreeConfig(**{**config.__dict__, 'sorted_insert': False}))
+    reference = OctreeMap(dataclasses.replace(config, sorted_insert=False))
     for points, origin in clouds:
         fast.insert(points, origin)
         reference.insert(points, origin)
@@ -179,7 +180,7 @@ def test_inserting_into_a_loaded_map(synthetic_clouds, tmp_path, suffix, max_ran
         first.insert(points, origin)
     path = first.save(tmp_path / f'map{suffix}')
     fast = OctreeMap.load(path, config)
-    reference = OctreeMap.load(path, OctreeConfig(**{**config.__dict__, 'sorted_insert': False}))
+    reference = OctreeMap.load(path, dataclasses.replace(config, sorted_insert=False))
     for points, origin in synthetic_clouds[:1] + synthetic_clouds[3:5]:
         fast.insert(points, origin)
         reference.insert(points, origin)
