@@ -5,7 +5,7 @@
 #   ./run.sh setup   set up only
 # Set-up is idempotent: Debian libraries only when missing, the virtual env (.venv) once, and
 # the Python packages again only when setup.py or the native octree helper's source changes
-# (the editable install builds the helper, kinect_slam/_octree_native*.so, in place), or when
+# (the editable install builds the helper, kinect_slam/mapping/_octree_native*.so, in place), or when
 # the helper is missing or did not load after the last install.
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -40,15 +40,15 @@ python_packages() {
     "$PYTHON" -m venv "$VENV"
   fi
   local stamp="$VENV/.kinect_slam-installed" want helper
-  want=$(cat setup.py kinect_slam/_octree_native.cpp | sha256sum | cut -d' ' -f1)
-  helper=$(ls kinect_slam/_octree_native*.so 2>/dev/null || true)
+  want=$(cat setup.py kinect_slam/mapping/_octree_native.cpp | sha256sum | cut -d' ' -f1)
+  helper=$(ls kinect_slam/mapping/_octree_native*.so 2>/dev/null || true)
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ -z "$helper" ]; then
     echo "installing Python packages into $VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
-    rm -f kinect_slam/_octree_native*.so  # a failed build must not leave an old one behind
+    rm -f kinect_slam/mapping/_octree_native*.so  # a failed build must not leave an old one behind
     "$VENV/bin/python" -m pip install -q -e ".[test,ros]"
     # pip reports nothing when the optional helper fails to build: check that it loads
-    if "$VENV/bin/python" -c 'from kinect_slam import octree_native as o; assert o.helper()' \
+    if "$VENV/bin/python" -c 'from kinect_slam.mapping import octree_native as o; assert o.helper()' \
         2>/dev/null; then
       echo "$want" > "$stamp"
     else

@@ -2,7 +2,7 @@
 
 Installs the ament index marker and package.xml under share/ so `ros2 run kinect_slam <node>`
 finds the console scripts that setup.cfg puts in lib/kinect_slam. Builds the native octree
-helper (kinect_slam/_octree_native.cpp, loaded with ctypes) when a C++ compiler is there;
+helper (kinect_slam/mapping/_octree_native.cpp, loaded with ctypes) when a C++ compiler is there;
 without it the package still installs and the octree uses pyoctomap's own insertion.
 """
 from setuptools import Extension, find_packages, setup
@@ -18,7 +18,8 @@ setup(
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),
     ],
-    ext_modules=[Extension('kinect_slam._octree_native', ['kinect_slam/_octree_native.cpp'],
+    ext_modules=[Extension('kinect_slam.mapping._octree_native',
+                           ['kinect_slam/mapping/_octree_native.cpp'],
                            language='c++', optional=True,
                            extra_compile_args=['-O2', '-std=c++14', '-ffp-contract=off'])],
     python_requires='>=3.10',

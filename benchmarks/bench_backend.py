@@ -13,12 +13,12 @@ import time
 
 import numpy as np
 
+from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary
+from kinect_slam.backend.pose_graph import LOOP, PoseGraph
 from kinect_slam.config import FeaturesConfig
 from kinect_slam.datasets.synthetic import SyntheticSequence
-from kinect_slam.features import FeatureExtractor
+from kinect_slam.frontend.features import FeatureExtractor
 from kinect_slam.geometry import exp_so3, invert, make_pose
-from kinect_slam.place_recognition import PlaceIndex, Vocabulary
-from kinect_slam.pose_graph import LOOP, PoseGraph
 
 CHECKPOINTS = (100, 200, 300, 400, 500)
 
@@ -50,7 +50,7 @@ def bench_isam2(rng) -> None:
         print(f'| {n} | {np.median(window):.2f} | {np.max(window):.2f} |')
     start = time.perf_counter()
     graph.optimize_batch()
-    print(f'\nfinal batch optimisation of 500 keyframes: '
+    print(f'\nfinal batch optimization of 500 keyframes: '
           f'{(time.perf_counter() - start) * 1e3:.0f} ms')
 
 

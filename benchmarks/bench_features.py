@@ -35,7 +35,7 @@ Protocol (Mikolajczyk & Schmid, PAMI 2005; Mikolajczyk et al., IJCV 2005):
   ignore the keypoint's scale, which the overlap criterion judges and which gives large
   regions a proportionally larger position tolerance.
   Differences from the papers: the regions are circles rather than affine ellipses (none of the
-  three detectors is affine covariant), the regions are not normalised to a 30 px radius
+  three detectors is affine covariant), the regions are not normalized to a 30 px radius
   before the overlap is computed, and the 40% threshold of the detector comparison (IJCV 2005)
   is used for the matches too (the descriptor comparison, PAMI 2005, used 50%).
 - time: median wall-clock and CPU milliseconds of detect + describe per 640x480 teddy frame
@@ -47,7 +47,8 @@ Protocol (Mikolajczyk & Schmid, PAMI 2005; Mikolajczyk et al., IJCV 2005):
 
 Usage: python benchmarks/bench_features.py [--grid] [--upright] [--paper-filters] [--frames 20]
                                            [--real 3] [--synthetic 2] [--no-odometry]
---grid spreads the features evenly (kinect_slam.features.select_grid, 8 x 6 cells): each method
+--grid spreads the features evenly (kinect_slam.frontend.features.select_grid, 8 x 6 cells): each
+method
 detects three times as many, then the grid keeps 1000 (SURF describes only those).
 --upright adds upright SURF (no orientation) as a fourth method; --paper-filters adds SURF with
 the paper's upright box filters alone (Surf(isotropic=False), the detector of OpenCV's SURF).
@@ -69,12 +70,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 try:
-    from kinect_slam.features import select_grid
-    from kinect_slam.surf import Surf
+    from kinect_slam.frontend.features import select_grid
+    from kinect_slam.frontend.surf import Surf
 except ModuleNotFoundError:           # run from a source checkout that is not installed
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from kinect_slam.features import select_grid
-    from kinect_slam.surf import Surf
+    from kinect_slam.frontend.features import select_grid
+    from kinect_slam.frontend.surf import Surf
 
 TEDDY_SEQUENCE = (Path(__file__).resolve().parents[2] / 'shared' / 'data'
                   / 'rgbd_dataset_freiburg3_teddy_0-149')

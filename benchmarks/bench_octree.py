@@ -7,7 +7,7 @@ voxel first (rays longer than max_range are merged by direction), so the ray cou
 the scene's surface area in voxels, not on the stride. Two ways to insert, each setting run with
 both: `sorted` (the default: the native helper, kinect_slam/octree_native.py, applying the
 updates in the tree's order) and `octomap` (OctoMap's insertPointCloud through pyoctomap); the
-`same` column says whether the two final trees serialise to the same bytes. The time is per
+`same` column says whether the two final trees serialize to the same bytes. The time is per
 keyframe, back-projection excluded, prefilter and insertion included: CPU time of the inserting
 thread (both ways are single-threaded; process time would also count OpenBLAS's idle worker
 threads, which spin after each numpy product and doubled the figure in one run). The very first
@@ -37,8 +37,8 @@ import numpy as np
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.geometry import depth_to_points, interpolate_pose, transform_points
 from kinect_slam.io.trajectory import read_tum_trajectory
-from kinect_slam import octree_native
-from kinect_slam.octree_map import OctreeConfig, OctreeMap
+from kinect_slam.mapping import octree_native
+from kinect_slam.mapping.octree import OctreeConfig, OctreeMap
 from kinect_slam.types import TUM_INTRINSICS
 
 TEDDY = (Path(__file__).resolve().parents[2] / 'shared' / 'data'

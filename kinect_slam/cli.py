@@ -1,6 +1,8 @@
 """`kinect-slam` command line: run, eval, demo, synth, localize, plan, eval-map.
 
-Every failure the library reports on purpose becomes one line on stderr and exit code 1.
+Every failure the library reports on purpose becomes one line on stderr and exit code 1. Each
+command calls library functions; the modules it needs are imported when it runs, so a command
+does not wait for the others' (open3d alone takes about 2 s to import).
 """
 from __future__ import annotations
 
@@ -11,7 +13,10 @@ import sys
 from pathlib import Path
 
 from kinect_slam.config import Config, load_config
+from kinect_slam.datasets import open_sequence
 from kinect_slam.errors import ConfigError, KinectSlamError
+from kinect_slam.evaluation import evaluate_files
+from kinect_slam.geometry import pose_to_tum
 from kinect_slam.types import Intrinsics
 
 log = logging.getLogger('kinect_slam')
@@ -30,7 +35,7 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--depth-topic')
     parser.add_argument('--info-topic')
     parser.add_argument('--no-loop-closure', action='store_true',
-                        help='odometry only (no loop closure or pose-graph optimisation)')
+                        help='odometry only (no loop closure or pose-graph optimization)')
     parser.add_argument('--set', action='append', default=[], metavar='SECTION.KEY=VALUE',
                         help='override one config key (repeatable)')
 
@@ -56,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument('--frames', type=int, default=120)
     demo.add_argument('--seed', type=int, default=0)
 
-    localize = commands.add_parser('localize', help='localise one colour image in a saved map')
+    localize = commands.add_parser('localize', help='localize one colour image in a saved map')
     localize.add_argument('map', type=Path, help='map folder (or the run folder holding map/)')
     localize.add_argument('image', type=Path, help='colour image (PNG or JPEG)')
     localize.add_argument('--depth', type=Path, help='registered depth image (16-bit PNG)')
@@ -91,7 +96,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def resolve_config(args: argparse.Namespace) -> Config:
     """The config file, then the flags, then --set overrides."""
-    import yaml
     config = load_config(args.config)
     if args.features:
         config.set('features.type', args.features)
@@ -103,32 +107,34 @@ def resolve_config(args: argparse.Namespace) -> Config:
         config.set('data.association_max_diff', args.association)
     if args.no_loop_closure:
         config.set('loop_closure.enabled', False)
-    for item in args.set:
-        key, sep, value = item.partition('=')
-        if not sep:
-            raise ConfigError(f'--set {item!r}: expected SECTION.KEY=VALUE')
-        config.set(key.strip(), yaml.safe_load(value))
-    return config
+    return config.apply_overrides(args.set)
 
 
-def cmd_run(args: argparse.Namespace, sequence=None) -> int:
-    from kinect_slam.datasets import open_sequence
-    from kinect_slam.pipeline import run
+def cmd_run(args: argparse.Namespace) -> int:
 
     config = resolve_config(args)
-    if sequence is None:
-        intrinsics = Intrinsics.parse(args.intrinsics) if args.intrinsics else None
-        sequence = open_sequence(args.data, max_diff=config.data.association_max_diff,
-                                 depth_scale=config.data.depth_scale, intrinsics=intrinsics,
-                                 rgb_topic=args.rgb_topic, depth_topic=args.depth_topic,
-                                 info_topic=args.info_topic)
+    intrinsics = Intrinsics.parse(args.intrinsics) if args.intrinsics else None
+    sequence = open_sequence(args.data, max_diff=config.data.association_max_diff,
+                             depth_scale=config.data.depth_scale, intrinsics=intrinsics,
+                             rgb_topic=args.rgb_topic, depth_topic=args.depth_topic,
+                             info_topic=args.info_topic)
     out = args.out or Path('results') / (sequence.name or 'run')
+    return _exit_status(_run_with_progress(sequence, config, out))
+
+
+def _run_with_progress(sequence, config: Config, out: Path):
+    """pipeline.run with a progress bar, then the summary table."""
+    from kinect_slam.pipeline import run
     total = len(sequence) if config.data.max_frames is None else min(len(sequence),
                                                                      config.data.max_frames)
     progress = _progress(total, sequence.name)
     result = run(sequence, config, out, on_frame=lambda _: progress.update(1))
     progress.close()
     print_summary(result.metrics, out)
+    return result
+
+
+def _exit_status(result) -> int:
     if result.error:
         print(f'kinect-slam: error: {result.error}', file=sys.stderr)
         return 1
@@ -166,76 +172,44 @@ def print_summary(metrics: dict, out: Path | None = None) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from kinect_slam.evaluation import evaluate
-    from kinect_slam.io.trajectory import read_tum_trajectory
-    summary = evaluate(read_tum_trajectory(args.groundtruth), read_tum_trajectory(args.estimate),
-                       max_diff=args.max_diff)
-    if args.json:
+    print_evaluation(evaluate_files(args.groundtruth, args.estimate, args.max_diff), args.json)
+    return 0
+
+
+def print_evaluation(summary: dict, as_json: bool = False) -> None:
+    if as_json:
         print(json.dumps(summary, indent=2))
     else:
         width = max(len(k) for k in summary)
         for key, value in summary.items():
             print(f'{key:<{width}}  {value:.6f}' if isinstance(value, float) else
                   f'{key:<{width}}  {value}')
-    return 0
-
-
-def _read_image(path: Path, flags: int):
-    import cv2
-    image = cv2.imread(str(path), flags)
-    if image is None:
-        from kinect_slam.errors import DataError
-        raise DataError(f'{path}: missing or not a readable image')
-    return image
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
-    import cv2
-    import numpy as np
-    from kinect_slam.errors import DataError
-    from kinect_slam.geometry import pose_to_tum
-    from kinect_slam.io.messages import depth_to_metres
     from kinect_slam.localization import Localizer
     from kinect_slam.slam import Slam
 
     localizer = Localizer(Slam.load(args.map))
-    rgb = cv2.cvtColor(_read_image(args.image, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    height, width = rgb.shape[:2]
-    if args.intrinsics:
-        intrinsics = Intrinsics.parse(args.intrinsics, width, height)
-    else:
-        intrinsics = localizer.map_camera(width, height, str(args.image),
-                                          'give --intrinsics fx,fy,cx,cy')
-    depth = None
-    if args.depth is not None:
-        if not args.depth_scale > 0:
-            raise DataError(f'--depth-scale must be positive, got {args.depth_scale}')
-        raw = _read_image(args.depth, cv2.IMREAD_UNCHANGED)
-        if raw.ndim != 2 or raw.dtype not in (np.uint16, np.float32):
-            raise DataError(f'{args.depth}: depth must be a single-channel 16-bit (or 32-bit '
-                            f'float, metres) image, got {raw.dtype} with shape {raw.shape}')
-        if raw.shape != rgb.shape[:2]:
-            raise DataError(f'{args.depth}: depth {raw.shape[1]}x{raw.shape[0]} does not match '
-                            f'the colour image {width}x{height}')
-        depth = depth_to_metres(raw, args.depth_scale)
-    result = localizer.localise(rgb, intrinsics, depth)
-    summary = {'localised': result.localised, 'inliers': result.inliers,
+    intrinsics = Intrinsics.parse(args.intrinsics) if args.intrinsics else None
+    result = localizer.localize_file(args.image, args.depth, args.depth_scale, intrinsics)
+    summary = {'localized': result.localized, 'inliers': result.inliers,
                'correspondences': result.correspondences,
                'confidence': round(result.confidence, 3),
                'keyframes': result.keyframes}
-    if result.localised:
+    if result.localized:
         summary['pose_tum'] = [float(v) for v in pose_to_tum(result.T_world_cam)]
     else:
         summary['reason'] = result.reason
     if args.json:
         print(json.dumps(summary))
-    elif result.localised:
+    elif result.localized:
         print('pose (tx ty tz qx qy qz qw): ' + ' '.join(f'{v:.6f}' for v in summary['pose_tum']))
         print(f'inliers {result.inliers} of {result.correspondences}, '
               f'confidence {result.confidence:.2f}')
     else:
-        print(f'not localised: {result.reason}')
-    return 0 if result.localised else 2
+        print(f'not localized: {result.reason}')
+    return 0 if result.localized else 2
 
 
 def _point(text: str, flag: str):
@@ -249,26 +223,15 @@ def _point(text: str, flag: str):
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from kinect_slam.errors import DataError
-    from kinect_slam.octree_map import OctreeMap
-    from kinect_slam.planning import OccupancyGrid2D, astar_2d, astar_3d, plot_path
+    from kinect_slam.mapping.planning import load_run_map, plan
+    from kinect_slam.plotting import plot_path
 
     start, goal = _point(args.start, '--start'), _point(args.goal, '--goal')
     if len(start) != len(goal):
         raise ConfigError('--start and --goal must both be 2D (x,y) or both 3D (x,y,z)')
-    octree_path = args.mapdir / 'map.bt'
-    if not octree_path.is_file():
-        raise DataError(f'{octree_path}: missing (run `kinect-slam run ... --out {args.mapdir}`)')
-    config = load_config(args.mapdir / 'config.yaml') if (args.mapdir / 'config.yaml').is_file() \
-        else Config()
-    if args.robot_radius is not None:
-        config.set('grid.robot_radius', args.robot_radius)
-    octree = OctreeMap.load(octree_path, config.octree)
-    if len(start) == 3:
-        result = astar_3d(octree, start, goal, config.grid.robot_radius, args.allow_unknown)
-    else:
-        grid = OccupancyGrid2D.from_octree(octree, config.grid)
-        result = astar_2d(grid, start, goal, args.allow_unknown)
+    octree, config = load_run_map(args.mapdir, args.robot_radius)
+    result, grid = plan(octree, start, goal, config, args.allow_unknown)
+    if grid is not None:
         png = args.png or args.mapdir / 'plan.png'
         plot_path(png, grid, result.path_world, start, goal)
         print(f'picture: {png}')
@@ -279,7 +242,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_eval_map(args: argparse.Namespace) -> int:
-    from kinect_slam.dense import evaluate_cloud
+    from kinect_slam.mapping.dense import evaluate_cloud
     summary = evaluate_cloud(args.reconstruction, args.reference, align=args.align)
     summary = {k: (v.tolist() if hasattr(v, 'tolist') else v) for k, v in summary.items()}
     if args.json:
@@ -304,16 +267,15 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Generate a synthetic TUM folder, run on it, evaluate against its exact ground truth."""
-    synth_dir = args.dir / 'synthetic_sequence'
-    cmd_synth(argparse.Namespace(out=synth_dir, frames=args.frames, seed=args.seed,
-                                 trajectory='sweep', scene='room'))
-    run_args = build_parser().parse_args(['run', str(synth_dir), '--out', str(args.dir / 'run')])
-    status = cmd_run(run_args)
+    from kinect_slam.pipeline import demo_sequence
+
+    sequence = demo_sequence(args.dir / 'synthetic_sequence', args.frames, args.seed)
+    print(f'wrote {len(sequence)} frames to {sequence.path}')
+    status = _exit_status(_run_with_progress(sequence, Config(), args.dir / 'run'))
     if status == 0:
         print()
-        cmd_eval(argparse.Namespace(groundtruth=synth_dir / 'groundtruth.txt',
-                                    estimate=args.dir / 'run' / 'trajectory.tum', json=False,
-                                    max_diff=0.02))
+        print_evaluation(evaluate_files(sequence.path / 'groundtruth.txt',
+                                        args.dir / 'run' / 'trajectory.tum'))
     return status
 
 

@@ -8,9 +8,11 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
-from kinect_slam.errors import ConfigError
+import yaml
+
+from kinect_slam.errors import ConfigError, KinectSlamError
 
 
 @dataclass
@@ -132,17 +134,29 @@ class LoopClosureConfig:
     consistency_deg: float = 2.0
     cauchy_scale: float = 1.0
     information_scale: float = 0.01  # registration information assumes independent residuals
-    max_loop_residual_m: float = 0.1  # loop edges worse than this after optimisation are removed
+    max_loop_residual_m: float = 0.1  # loop edges worse than this after optimization are removed
     max_loop_residual_deg: float = 5.0
 
 
 @dataclass
-class RelocalisationConfig:
-    """Recovery after tracking is lost."""
+class RelocalizationConfig:
+    """Recovery after tracking is lost: the frame is verified against the keyframe database."""
 
     enabled: bool = True
     after_lost_frames: int = 1
     min_inliers: int = 30
+    min_inlier_ratio: float = 0.3  # RANSAC inliers per feature match
+
+
+@dataclass
+class LocalizationConfig:
+    """Localization of single images in a saved map (kinect_slam.localization)."""
+
+    top_k: int = 3  # keyframes whose points are pooled
+    min_inliers: int = 30
+    min_inlier_ratio: float = 0.3
+    reprojection_px: float = 3.0  # PnP RANSAC threshold at the finest pyramid level
+    max_distance_from_keyframe_m: float = 1.5  # the image must be taken near what it matched
 
 
 @dataclass
@@ -189,7 +203,7 @@ class MappingConfig:
     camera_height_m: float = 1.0  # first camera above the floor, until the floor is found
     level_floor: bool = True  # at the end of a run, put the map frame on the floor plane
     floor_max_tilt_deg: float = 35.0  # floor normals sought within this of the first camera's up
-    rebuild_on_loop: bool = True  # re-insert keyframes at their optimised poses after a loop
+    rebuild_on_loop: bool = True  # re-insert keyframes at their optimized poses after a loop
     keep_images: bool = True  # keyframe images for cloud.ply / mesh.ply
     cloud_voxel_m: float = 0.01
     cloud_max_depth_m: float = 3.0  # Kinect depth noise grows with z^2: the cloud uses near depth
@@ -210,7 +224,8 @@ class Config:
     gicp: GicpConfig = field(default_factory=GicpConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     loop_closure: LoopClosureConfig = field(default_factory=LoopClosureConfig)
-    relocalisation: RelocalisationConfig = field(default_factory=RelocalisationConfig)
+    relocalization: RelocalizationConfig = field(default_factory=RelocalizationConfig)
+    localization: LocalizationConfig = field(default_factory=LocalizationConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     octree: OctreeConfig = field(default_factory=OctreeConfig)
     grid: GridConfig = field(default_factory=GridConfig)
@@ -228,13 +243,27 @@ class Config:
         section_name, _, key = dotted.partition('.')
         section = getattr(self, section_name, None)
         if section is None or not dataclasses.is_dataclass(section) or not key:
-            raise ConfigError(f'unknown config key {dotted!r}')
+            raise ConfigError(_unknown_key(dotted))
         fields = {f.name: f for f in dataclasses.fields(section)}
         if key not in fields:
-            raise ConfigError(f'unknown config key {dotted!r}')
+            raise ConfigError(_unknown_key(dotted))
         hint = typing.get_type_hints(type(section))[key]
         setattr(section, key, coerce_value(dotted, value, hint))
         _validate_choice(self)
+
+    def apply_overrides(self, overrides: Iterable[str]) -> 'Config':
+        """Apply 'section.key=value' overrides (the value in YAML syntax: 0.5, true, orb, null)
+        in order; returns self. ConfigError names the override at fault."""
+        for item in overrides:
+            key, sep, value = item.partition('=')
+            if not sep or not key.strip():
+                raise ConfigError(f'--set {item!r}: expected SECTION.KEY=VALUE')
+            try:
+                parsed = yaml.safe_load(value)
+            except yaml.YAMLError:
+                raise ConfigError(f'--set {item!r}: the value is not valid YAML') from None
+            self.set(key.strip(), parsed)
+        return self
 
     @classmethod
     def from_dict(cls, values: dict[str, Any] | None, source: str = 'config') -> 'Config':
@@ -248,6 +277,19 @@ class Config:
                 except ConfigError as error:
                     raise ConfigError(f'{source}: {error}') from None
         return config
+
+
+# Sections renamed when the vocabulary was made one (-ize, as ROS writes it): old configs and
+# saved maps are refused with the new name.
+RENAMED_SECTIONS = {'relocalisation': 'relocalization', 'localisation': 'localization'}
+
+
+def _unknown_key(dotted: str) -> str:
+    section, _, key = dotted.partition('.')
+    if section in RENAMED_SECTIONS:
+        return (f'unknown config key {dotted!r}: section {section!r} is now '
+                f'{RENAMED_SECTIONS[section]!r}')
+    return f'unknown config key {dotted!r}'
 
 
 def coerce_value(name: str, value: Any, hint: Any) -> Any:
@@ -294,21 +336,25 @@ def load_config(path: str | Path | None = None) -> Config:
     """Config from a YAML file (None: defaults). Unknown keys raise ConfigError naming them."""
     if path is None:
         return Config()
-    import yaml
     path = Path(path)
-    try:
-        values = yaml.safe_load(path.read_text(encoding='utf-8'))
-    except OSError as error:
-        raise ConfigError(f'{path}: cannot read config ({error.strerror})') from None
-    except UnicodeDecodeError:
-        raise ConfigError(f'{path}: not a UTF-8 text file') from None
-    except yaml.YAMLError as error:
-        raise ConfigError(f'{path}: not valid YAML ({error})') from None
+    values = read_yaml(path, ConfigError, 'config')
     if values is not None and not isinstance(values, dict):
         raise ConfigError(f'{path}: top level must be a mapping of sections')
     return Config.from_dict(values, source=str(path))
 
 
+def read_yaml(path: Path, error: type[KinectSlamError], what: str) -> Any:
+    """The parsed YAML file; `error` naming the file (and `what` it should hold) when it cannot
+    be read or parsed."""
+    try:
+        return yaml.safe_load(path.read_text(encoding='utf-8'))
+    except OSError as failure:
+        raise error(f'{path}: cannot read {what} ({failure.strerror})') from None
+    except UnicodeDecodeError:
+        raise error(f'{path}: not a UTF-8 text file') from None
+    except yaml.YAMLError as failure:
+        raise error(f'{path}: not valid YAML ({failure})') from None
+
+
 def save_config(config: Config, path: str | Path) -> None:
-    import yaml
     Path(path).write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from kinect_slam.errors import DataError
 from kinect_slam.geometry import make_pose
+from kinect_slam.io.association import associate
+from kinect_slam.io.trajectory import read_tum_trajectory
 from kinect_slam.types import Trajectory
 
 log = logging.getLogger(__name__)
@@ -63,43 +66,6 @@ class RpeResult:
     stamps_j: np.ndarray
     trans_errors: np.ndarray
     rot_errors_deg: np.ndarray
-
-
-def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = 0.02,
-              offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy one-to-one stamp association (TUM associate.py).
-
-    Candidates are all pairs with |a - (b + offset)| < max_diff. They are taken in increasing
-    order of that difference (ties by a, then b) and a pair is kept when neither stamp is used
-    yet. Returns index arrays (idx_a, idx_b) into the inputs, ordered by stamps_a.
-    """
-    a = np.asarray(stamps_a, dtype=np.float64).reshape(-1)
-    b_raw = np.asarray(stamps_b, dtype=np.float64).reshape(-1)
-    b = b_raw + offset
-    order_b = np.argsort(b, kind='stable')
-    b_sorted = b[order_b]
-    # A slightly wider window, then the strict test below, so that the candidates are exactly
-    # those of TUM's float expression.
-    window = max_diff + 1e-6
-    lo = np.searchsorted(b_sorted, a - window, side='left')
-    hi = np.searchsorted(b_sorted, a + window, side='right')
-    counts = hi - lo
-    cand_a = np.repeat(np.arange(len(a)), counts)
-    run_start = np.cumsum(counts) - counts
-    cand_b = order_b[np.arange(counts.sum()) - np.repeat(run_start - lo, counts)]
-    diff = np.abs(a[cand_a] - b[cand_b])
-    within = diff < max_diff
-    cand_a, cand_b, diff = cand_a[within], cand_b[within], diff[within]
-    order = np.lexsort((b_raw[cand_b], a[cand_a], diff))
-    used_a, used_b, pairs = set(), set(), []
-    for i, j in zip(cand_a[order].tolist(), cand_b[order].tolist()):
-        if i not in used_a and j not in used_b:
-            used_a.add(i)
-            used_b.add(j)
-            pairs.append((i, j))
-    idx = np.array(pairs, dtype=np.int64).reshape(-1, 2)
-    idx = idx[np.argsort(a[idx[:, 0]], kind='stable')]
-    return idx[:, 0], idx[:, 1]
 
 
 def align_umeyama(model_points: np.ndarray, data_points: np.ndarray,
@@ -284,3 +250,8 @@ def evaluate(groundtruth: Trajectory, estimate: Trajectory, max_diff: float = 0.
         'pairs': absolute.pairs,
         'rpe_pairs': relative.pairs if relative else 0,
     }
+
+
+def evaluate_files(groundtruth: str | Path, estimate: str | Path, max_diff: float = 0.02) -> dict:
+    """evaluate() of two TUM trajectory files (DataError names a file that cannot be read)."""
+    return evaluate(read_tum_trajectory(groundtruth), read_tum_trajectory(estimate), max_diff)

@@ -53,7 +53,7 @@ def orthonormalize(R: np.ndarray) -> np.ndarray:
 
 
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix from (qx, qy, qz, qw); the quaternion is normalised first."""
+    """Rotation matrix from (qx, qy, qz, qw); the quaternion is normalized first."""
     x, y, z, w = np.asarray(q, dtype=float) / np.linalg.norm(q)
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],

@@ -1,41 +1,39 @@
-"""Localisation of a single colour image (optionally with depth) in a saved map.
+"""Localization of a single colour image (optionally with depth) in a saved map.
 
 Colour only: features matched against the keyframes the place index ranks best give 2D-3D
 correspondences with the keyframes' 3D points in the world; EPnP inside RANSAC, then iterative
 (Levenberg-Marquardt) refinement on the inliers. With depth: 3D-3D RANSAC and the reprojection
-refinement against the best keyframe. An image is reported as localised only when the inliers
-are many, a large share, and agree with one place; otherwise the answer is "not localised".
+refinement against the best keyframe. An image is reported as localized only when the inliers
+are many, a large share, and agree with one place; otherwise the answer is "not localized".
 """
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from kinect_slam.config import Config
+from kinect_slam.backend.loop_closure import KeyframeVerifier
+from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary
+from kinect_slam.config import Config, LocalizationConfig
 from kinect_slam.errors import DataError
 from kinect_slam.geometry import invert, make_pose, transform_points
+from kinect_slam.io.images import read_color, read_depth
+from kinect_slam.slam import Slam
 from kinect_slam.types import Intrinsics, RgbdFrame
 
 log = logging.getLogger(__name__)
 
-
-@dataclass
-class LocalisationConfig:
-    top_k: int = 3  # keyframes whose points are pooled
-    min_inliers: int = 30
-    min_inlier_ratio: float = 0.3
-    reprojection_px: float = 3.0  # RANSAC threshold at the finest pyramid level
-    max_distance_from_keyframe_m: float = 1.5  # the image must be taken near what it matched
+TUM_DEPTH_SCALE = 5000.0  # depth image units per metre of the TUM benchmark
 
 
 @dataclass
-class Localisation:
-    """Result: T_world_cam when localised; confidence in [0, 1]; reason when not."""
+class Localization:
+    """Result: T_world_cam when localized; confidence in [0, 1]; reason when not."""
 
-    localised: bool
+    localized: bool
     T_world_cam: np.ndarray | None = None
     inliers: int = 0
     correspondences: int = 0
@@ -45,17 +43,17 @@ class Localisation:
 
 
 class Localizer:
-    """Localises images in the keyframe database of a Slam (loaded with Slam.load)."""
+    """Localizes images in the keyframe database of a Slam (loaded with Slam.load)."""
 
-    def __init__(self, slam, config: LocalisationConfig | None = None):
+    def __init__(self, slam: Slam, config: LocalizationConfig | None = None):
+        """config: default the map's (slam.config.localization)."""
         if not slam.keyframes:
-            raise DataError('the map has no keyframes to localise in')
+            raise DataError('the map has no keyframes to localize in')
         self.slam = slam
-        self.config = config or LocalisationConfig()
+        self.config = config or slam.config.localization
         if slam.loop_closer is not None and slam.loop_closer.index is not None:
             self._index = slam.loop_closer.index
         else:  # a map saved without loop closure has no place index yet: train one now
-            from kinect_slam.place_recognition import PlaceIndex, Vocabulary
             descriptors = np.concatenate([k.features.descriptors for k in slam.keyframes])
             self._index = PlaceIndex(Vocabulary.train(
                 descriptors, slam.config.loop_closure.vocabulary_size,
@@ -75,21 +73,21 @@ class Localizer:
     def _candidates(self, descriptors: np.ndarray) -> list[int]:
         return [k for k, _ in self._index.query(descriptors, self.config.top_k)]
 
-    def localise(self, rgb: np.ndarray, intrinsics: Intrinsics,
-                 depth_m: np.ndarray | None = None) -> Localisation:
+    def localize(self, rgb: np.ndarray, intrinsics: Intrinsics,
+                 depth_m: np.ndarray | None = None) -> Localization:
         """rgb: HxWx3 uint8 RGB; depth_m: optional HxW float32 metres registered to it."""
         odometry = self.slam.odometry
         frame = RgbdFrame(0.0, rgb, depth_m if depth_m is not None else
                           np.zeros(rgb.shape[:2], np.float32), intrinsics)
         uv, descriptors, level_scale = odometry.extractor.detect(frame.gray)
         if len(uv) < self.config.min_inliers:
-            return Localisation(False, reason=f'only {len(uv)} features in the image')
+            return Localization(False, reason=f'only {len(uv)} features in the image')
         candidates = self._candidates(descriptors)
         if depth_m is not None:
-            return self._localise_depth(frame, candidates)
-        return self._localise_pnp(uv, descriptors, level_scale, intrinsics, candidates)
+            return self._localize_depth(frame, candidates)
+        return self._localize_pnp(uv, descriptors, level_scale, intrinsics, candidates)
 
-    def _localise_pnp(self, uv, descriptors, level_scale, intrinsics, candidates):
+    def _localize_pnp(self, uv, descriptors, level_scale, intrinsics, candidates):
         cfg = self.config
         keyframes = self.slam.keyframes
         matcher = self.slam.odometry.matcher
@@ -108,7 +106,7 @@ class Localizer:
         query, owner = np.concatenate(query), np.concatenate(owner)
         n = len(query)
         if n < cfg.min_inliers:
-            return Localisation(False, correspondences=n, keyframes=candidates,
+            return Localization(False, correspondences=n, keyframes=candidates,
                                 reason=f'{n} correspondences with the map')
         image_points, world_points = uv[query], np.concatenate(world)
         scales = level_scale[query]
@@ -118,7 +116,7 @@ class Localizer:
             reprojectionError=cfg.reprojection_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
         if not ok or inliers is None or len(inliers) < cfg.min_inliers:
             count = 0 if inliers is None else len(inliers)
-            return Localisation(False, inliers=count, correspondences=n, keyframes=candidates,
+            return Localization(False, inliers=count, correspondences=n, keyframes=candidates,
                                 reason=f'PnP found {count} inliers')
         inliers = inliers.ravel()
         rvec, tvec = cv2.solvePnPRefineLM(world_points[inliers], image_points[inliers], K, None,
@@ -133,8 +131,7 @@ class Localizer:
         T_world_cam = invert(T_cam_world)
         return self._judge(T_world_cam, count, n, ratio, owner[inlier_mask], candidates)
 
-    def _localise_depth(self, frame: RgbdFrame, candidates):
-        from kinect_slam.loop_closure import KeyframeVerifier
+    def _localize_depth(self, frame: RgbdFrame, candidates):
         odometry = self.slam.odometry
         features = odometry.extractor.extract(frame)
         verifier = KeyframeVerifier(odometry, self.config.min_inliers,
@@ -142,14 +139,14 @@ class Localizer:
         best = verifier.best(features, None, frame.intrinsics.K,
                              [self.slam.keyframes[key] for key in candidates])
         if best is None:
-            return Localisation(False, keyframes=candidates, reason='no keyframe verified')
+            return Localization(False, keyframes=candidates, reason='no keyframe verified')
         T_world_cam = self.slam.keyframes[best.match].T_world_cam @ best.T_match_query
         return self._judge(T_world_cam, best.inliers, best.matches, best.inliers / best.matches,
                            np.full(best.inliers, best.match), candidates)
 
     def _judge(self, T_world_cam, inliers, correspondences, ratio, owners, candidates):
         cfg = self.config
-        result = Localisation(False, T_world_cam, inliers, correspondences, keyframes=candidates)
+        result = Localization(False, T_world_cam, inliers, correspondences, keyframes=candidates)
         # confidence grows with the inlier count and share, saturating
         result.confidence = float(min(1.0, inliers / (4.0 * cfg.min_inliers))
                                   * min(1.0, ratio / 0.6))
@@ -162,20 +159,38 @@ class Localizer:
         if distance > cfg.max_distance_from_keyframe_m:
             result.reason = f'pose {distance:.2f} m from the keyframe it matched'
             return result
-        result.localised = True
+        result.localized = True
         return result
 
 
-def localise_image(map_path, rgb: np.ndarray, intrinsics: Intrinsics | None = None,
+    def localize_file(self, image_path: str | Path, depth_path: str | Path | None = None,
+                      depth_scale: float = TUM_DEPTH_SCALE,
+                      intrinsics: Intrinsics | None = None) -> Localization:
+        """Localize a colour image file (with its registered depth image, if given: 16-bit
+        with depth_scale units per metre, or 32-bit float metres). intrinsics default to the map
+        camera's, which needs the image to have its size; DataError names the file at fault."""
+        rgb = read_color(image_path)
+        height, width = rgb.shape[:2]
+        if intrinsics is None:
+            intrinsics = self.map_camera(width, height, str(image_path),
+                                         'give --intrinsics fx,fy,cx,cy')
+        else:
+            intrinsics = intrinsics.with_size(width, height).validate('--intrinsics')
+        depth = None
+        if depth_path is not None:
+            depth = read_depth(depth_path, depth_scale, size=(width, height))
+        return self.localize(rgb, intrinsics, depth)
+
+
+def localize_image(map_path, rgb: np.ndarray, intrinsics: Intrinsics | None = None,
                    depth_m: np.ndarray | None = None, config: Config | None = None
-                   ) -> Localisation:
-    """Load the map at map_path and localise one image.
+                   ) -> Localization:
+    """Load the map at map_path and localize one image.
 
     `intrinsics` default to the map camera's, which needs the image to have its size.
     """
-    from kinect_slam.slam import Slam
     localizer = Localizer(Slam.load(map_path, config))
     height, width = rgb.shape[:2]
     if intrinsics is None:
         intrinsics = localizer.map_camera(width, height, 'image', 'pass its intrinsics')
-    return localizer.localise(rgb, intrinsics.with_size(width, height).validate(), depth_m)
+    return localizer.localize(rgb, intrinsics.with_size(width, height).validate(), depth_m)

@@ -18,9 +18,13 @@ import numpy as np
 
 from kinect_slam.config import Config, save_config
 from kinect_slam.datasets.base import Sequence
+from kinect_slam.datasets.synthetic import SyntheticSequence, write_tum_folder
+from kinect_slam.datasets.tum import TumSequence
 from kinect_slam.errors import KinectSlamError, first_line
+from kinect_slam.evaluation import evaluate as evaluate_trajectory
+from kinect_slam.evaluation import evaluate_files
+from kinect_slam.frontend.odometry import TrackingResult
 from kinect_slam.io.trajectory import write_tum_trajectory
-from kinect_slam.odometry import TrackingResult
 from kinect_slam.slam import Slam
 from kinect_slam.types import RgbdFrame
 
@@ -117,8 +121,8 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     except KeyboardInterrupt:
         interrupted = True
     except Exception as failure:  # the trajectory so far is still written
-        error = error or f'final optimisation failed: {_one_line(failure)}'
-        log.exception('final optimisation failed; writing the results as they are')
+        error = error or f'final optimization failed: {_one_line(failure)}'
+        log.exception('final optimization failed; writing the results as they are')
     elapsed = time.perf_counter() - start
     metrics = _metrics(sequence, slam, stage_ms, elapsed, evaluate)
     metrics['interrupted'] = interrupted
@@ -153,7 +157,6 @@ def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], e
     tracking = [k for k in metrics['stage_ms'] if k != 'decode']
     metrics['tracking_ms'] = float(sum(metrics['stage_ms'][k] for k in tracking))
     if evaluate and sequence.groundtruth is not None and counters.frames >= 2:
-        from kinect_slam.evaluation import evaluate as evaluate_trajectory
         try:
             metrics.update(evaluate_trajectory(sequence.groundtruth, slam.trajectory()))
         except KinectSlamError as failure:
@@ -175,7 +178,8 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     elif slam.keyframes:
         slam.save(out / 'map')
     if slam.mapper is not None:
-        slam.mapper.write(out, slam.keyframes)
+        from kinect_slam.mapping.export import write_map_outputs  # pyoctomap: only when mapping
+        write_map_outputs(out, slam.mapper, slam.keyframes)
     (out / 'metrics.json').write_text(json.dumps(metrics, indent=2) + '\n')
     if len(trajectory) >= 2:
         from kinect_slam.plotting import plot_trajectory
@@ -190,3 +194,21 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
             plot_trajectory(out / 'trajectory.png', trajectory, None,
                             keyframes=slam.keyframe_trajectory(),
                             title=metrics.get('sequence', ''))
+
+
+def demo_sequence(folder: str | Path, frames: int = 120, seed: int = 0) -> TumSequence:
+    """The demo's data: a synthetic sweep through the room written as a TUM folder (with its
+    exact ground truth), opened."""
+    path = write_tum_folder(SyntheticSequence(num_frames=frames, seed=seed, trajectory='sweep',
+                                              scene='room'), folder)
+    return TumSequence(path)
+
+
+def run_demo(out_dir: str | Path, frames: int = 120, seed: int = 0) -> tuple[RunResult, dict]:
+    """What `kinect-slam demo` does: demo_sequence() into out_dir/synthetic_sequence, run() with
+    the default config into out_dir/run, and evaluate() of the written trajectory."""
+    out_dir = Path(out_dir)
+    sequence = demo_sequence(out_dir / 'synthetic_sequence', frames, seed)
+    result = run(sequence, Config(), out_dir / 'run')
+    return result, evaluate_files(sequence.path / 'groundtruth.txt',
+                                  out_dir / 'run' / 'trajectory.tum')

@@ -1,12 +1,18 @@
-"""Trajectory plots written to PNG files (headless: matplotlib's Agg canvas, no pyplot)."""
+"""Plots written to PNG files (headless: matplotlib's Agg canvas, no pyplot): trajectories
+against ground truth, and planned paths on the 2D grid."""
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import IO, Union
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from kinect_slam.evaluation import ate, transform_trajectory
+from kinect_slam.mapping.grid import FREE, OCCUPIED, OccupancyGrid2D
+from kinect_slam.mapping.planning import PlanResult
 from kinect_slam.types import Trajectory
 
 FIGURE_SIZE_IN = (6.4, 6.4)
@@ -39,8 +45,6 @@ def plot_trajectory(path_png: Union[str, os.PathLike, IO[bytes]], estimate: Traj
     association within 0.02 s) and the title carries the ATE RMSE. The view plane is
     plane_axes() of the ground truth, else of the estimate; axes in metres, equal scale.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
 
     suffix = ''
     if groundtruth is not None:
@@ -73,3 +77,42 @@ def plot_trajectory(path_png: Union[str, os.PathLike, IO[bytes]], estimate: Traj
     axes.legend(loc='best', fontsize='small')
     axes.set_title('\n'.join(text for text in (title, suffix) if text), fontsize='medium')
     figure.savefig(path_png, format='png')
+
+
+def plot_path(png: str | Path, grid: OccupancyGrid2D, path=None, start=None, goal=None) -> Path:
+    """PNG of the grid (free white, unknown grey, occupied black, inflation pink) with a path.
+
+    path: a PlanResult or Nx2 world points; start, goal: world (x, y) markers (default: the
+    path's ends). Axes in world metres, y up.
+    """
+    rgb = np.full(grid.cells.shape + (3,), 0.6)
+    rgb[grid.cells == FREE] = 1.0
+    rgb[grid.inflated() & (grid.cells != OCCUPIED)] = (1.0, 0.75, 0.8)
+    rgb[grid.cells == OCCUPIED] = 0.0
+    figure = Figure(figsize=(7, 7 * grid.shape[0] / max(grid.shape[1], 1) + 0.5))
+    FigureCanvasAgg(figure)
+    axes = figure.add_subplot()
+    axes.imshow(rgb, origin='lower', extent=grid.extent(), interpolation='nearest')
+    points = path.path_world if isinstance(path, PlanResult) else path
+    if points is not None and len(points):
+        points = np.asarray(points)
+        axes.plot(points[:, 0], points[:, 1], '-', color='tab:blue', lw=2, label='path')
+        start = points[0] if start is None else start
+        goal = points[-1] if goal is None else goal
+    if start is not None:
+        axes.plot(*np.asarray(start)[:2], 'o', color='tab:green', label='start')
+    if goal is not None:
+        axes.plot(*np.asarray(goal)[:2], '*', color='tab:red', ms=12, label='goal')
+    title = f'{grid.resolution:.2f} m cells, robot radius {grid.robot_radius:.2f} m'
+    if isinstance(path, PlanResult):
+        title += f', path {path.length_m:.2f} m'
+    axes.set_title(title)
+    axes.set_xlabel('x [m]')
+    axes.set_ylabel('y [m]')
+    if axes.get_legend_handles_labels()[0]:
+        axes.legend(loc='upper right')
+    figure.tight_layout()
+    png = Path(png)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(png, dpi=100)
+    return png

@@ -1,4 +1,5 @@
-"""The facade: hand it frames, read back poses. No file I/O here (see pipeline.py and map_io.py).
+"""The facade: hand it frames, read back poses. No file I/O here (pipeline.py writes results,
+io/map_store.py saved maps).
 
 Odometry tracks every frame against a keyframe; each new keyframe enters the pose graph with an
 odometry edge and is checked for loop closures; when tracking is lost the frame is matched
@@ -15,15 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
+from kinect_slam.backend.loop_closure import KeyframeVerifier, LoopCloser
 from kinect_slam.config import Config
-from kinect_slam.errors import ConfigError, FrameError, KinectSlamError, first_line
-from kinect_slam.odometry import LOST, Odometry, TrackingResult
-from kinect_slam.types import RgbdFrame, Trajectory
+from kinect_slam.errors import ConfigError, DataError, FrameError, KinectSlamError, first_line
+from kinect_slam.frontend.odometry import Keyframe, Odometry, TrackingResult
+from kinect_slam.io import map_store
+from kinect_slam.io.map_store import MapState
+from kinect_slam.types import RgbdFrame, TrackingStatus, Trajectory
 
 log = logging.getLogger(__name__)
-
-RECOVERED = 'recovered'
-
 
 # Keyframe counts at which an offline run looks for the floor to level its map frame on, until it
 # is found (and once more at finish()).
@@ -40,7 +41,7 @@ class SlamCounters:
     skipped: int = 0
     loop_closures: int = 0
     loops_rejected: int = 0
-    optimisation_ms: float = 0.0
+    optimization_ms: float = 0.0
     # the latest SKIP_REASONS_KEPT reasons (`skipped` counts them all)
     skip_reasons: deque = field(default_factory=lambda: deque(maxlen=SKIP_REASONS_KEPT))
 
@@ -51,7 +52,7 @@ class Slam:
     >>> slam = Slam(load_config(path))
     >>> for frame in open_sequence(folder):
     ...     result = slam.process(frame)   # result.T_world_cam, result.status
-    >>> slam.finish()                      # final batch optimisation
+    >>> slam.finish()                      # final batch optimization
     >>> slam.trajectory()
     """
 
@@ -77,21 +78,20 @@ class Slam:
         self.last_result: TrackingResult | None = None
         self.graph = self.loop_closer = None
         if self.config.loop_closure.enabled:
-            from kinect_slam.loop_closure import LoopCloser
-            from kinect_slam.pose_graph import PoseGraph
+            from kinect_slam.backend.pose_graph import PoseGraph  # gtsam: only when needed
             cfg = self.config.loop_closure
             self.graph = PoseGraph(cfg.cauchy_scale, cfg.information_scale)
             self.loop_closer = LoopCloser(self.config, self.odometry)
         self.mapper = None
         if self.config.mapping.enabled:
-            from kinect_slam.mapping import Mapper
+            from kinect_slam.mapping.mapper import Mapper  # pyoctomap: only when needed
             self.mapper = Mapper(self.config, T_map_world)
         self._verifier = None
-        if self.config.relocalisation.enabled:
-            from kinect_slam.loop_closure import KeyframeVerifier
+        if self.config.relocalization.enabled:
             self._verifier = KeyframeVerifier(self.odometry,
-                                              self.config.relocalisation.min_inliers,
-                                              0.3, use_gicp=False)
+                                              self.config.relocalization.min_inliers,
+                                              self.config.relocalization.min_inlier_ratio,
+                                              use_gicp=False)
 
     @property
     def keyframes(self):
@@ -109,22 +109,23 @@ class Slam:
             self.skip(str(error))
             return None
         result = self.odometry.track(frame)
-        if result.status == LOST:
+        if result.status == TrackingStatus.LOST:
             self._lost_streak += 1
-            if self._lost_streak >= self.config.relocalisation.after_lost_frames:
-                self._relocalise(frame, result)
+            if self._lost_streak >= self.config.relocalization.after_lost_frames:
+                self._relocalize(frame, result)
         else:
             self._lost_streak = 0
         self.counters.frames += 1
-        self.counters.lost += result.status == LOST
-        self.counters.recovered += result.status == RECOVERED
+        self.counters.lost += result.status == TrackingStatus.LOST
+        self.counters.recovered += result.status == TrackingStatus.RECOVERED
         if result.is_keyframe:
             self._add_keyframe(result, frame)
             self._release_old_keyframes()
             self._anchors.append((self.odometry.keyframe.id, np.eye(4)))
         else:
-            self._anchors.append((self.odometry.keyframe.id if result.status == RECOVERED
-                                  else result.keyframe_id, result.T_keyframe_cam))
+            recovered = result.status == TrackingStatus.RECOVERED
+            self._anchors.append((self.odometry.keyframe.id if recovered else result.keyframe_id,
+                                  result.T_keyframe_cam))
         self._stamps.append(result.stamp)
         self.last_result = result
         return result
@@ -177,7 +178,7 @@ class Slam:
                 and not mapper.frame_given)
 
     def _close_loops(self, result: TrackingResult, keyframe, previous) -> list:
-        from kinect_slam.pose_graph import LOOP, left_to_right_information
+        from kinect_slam.backend.pose_graph import LOOP, left_to_right_information  # gtsam
         start = time.perf_counter()
         self.graph.add_keyframe(keyframe.id, keyframe.T_world_cam)
         if previous is not None:
@@ -225,7 +226,7 @@ class Slam:
         loops = kept
         self.counters.loop_closures += len(loops)
         self._sync_keyframes()
-        self.counters.optimisation_ms += (time.perf_counter() - start) * 1e3
+        self.counters.optimization_ms += (time.perf_counter() - start) * 1e3
         return loops
 
     def _sync_keyframes(self) -> None:
@@ -235,7 +236,7 @@ class Slam:
         self.odometry.keyframes_moved()
 
     def finish(self) -> None:
-        """Final batch optimisation (loop edges that still disagree are removed); then the map
+        """Final batch optimization (loop edges that still disagree are removed); then the map
         frame is levelled on the floor if that has not happened while mapping."""
         moved = False
         if self.graph is not None and len(self.graph) >= 2:
@@ -246,7 +247,7 @@ class Slam:
             self.counters.loops_rejected += len(removed)
             self.counters.loop_closures -= len(removed)
             self._sync_keyframes()
-            self.counters.optimisation_ms += (time.perf_counter() - start) * 1e3
+            self.counters.optimization_ms += (time.perf_counter() - start) * 1e3
             moved = bool(self.counters.loop_closures or removed)
         if self._levels_floor():
             # the last chance to find the floor, or a second look with every keyframe: the
@@ -258,8 +259,8 @@ class Slam:
         if moved and self.mapper is not None:
             self.mapper.rebuild(self.keyframes, wait=True)
 
-    # --- relocalisation ----------------------------------------------------------------
-    def _relocalise(self, frame: RgbdFrame, result: TrackingResult) -> None:
+    # --- relocalization ----------------------------------------------------------------
+    def _relocalize(self, frame: RgbdFrame, result: TrackingResult) -> None:
         """Match the lost frame against the keyframe database; on success resume tracking."""
         if self._verifier is None or not self.keyframes:
             return
@@ -276,37 +277,129 @@ class Slam:
         if best is None:
             return
         keyframe = self.keyframes[best.match]
-        result.T_world_cam = self.odometry.relocalise(keyframe, best.T_match_query, frame.stamp)
+        result.T_world_cam = self.odometry.relocalize(keyframe, best.T_match_query, frame.stamp)
         result.T_keyframe_cam, result.keyframe_id = best.T_match_query, keyframe.id
-        result.status, result.inliers = RECOVERED, best.inliers
+        result.status, result.inliers = TrackingStatus.RECOVERED, best.inliers
         result.information = best.information
-        log.info('frame %d relocalised against keyframe %d (%d inliers)', frame.index,
+        log.info('frame %d relocalized against keyframe %d (%d inliers)', frame.index,
                  keyframe.id, best.inliers)
         self._lost_streak = 0
 
     # --- persistence -------------------------------------------------------------------
-    def save(self, path) -> 'Path':
+    def state(self) -> MapState:
+        """Everything needed to continue mapping or to localize: keyframes (with features,
+        clouds and map points), pose graph, loops, tracking state, frames and counters."""
+        if self.config.odometry.keep_keyframes:
+            raise ConfigError('a map cannot be saved with odometry.keep_keyframes set: older '
+                              'keyframes keep their pose only')
+        if self.mapper is not None:
+            self.mapper.wait()  # T_map_world saved with the map it belongs to (after a levelling)
+        arrays: dict[str, np.ndarray] = {}
+        for keyframe in self.keyframes:
+            arrays.update({f'k{keyframe.id}_{name}': array
+                           for name, array in keyframe.to_arrays().items()})
+            if self.mapper is not None and keyframe.id in self.mapper.points_cam:
+                arrays[f'k{keyframe.id}_map_points'] = self.mapper.points_cam[keyframe.id]
+        counters = self.counters
+        document = {
+            'config': self.config.to_dict(),
+            'T_map_world': self.mapper.T_map_world.tolist() if self.mapper is not None else None,
+            'descriptor': {'type': self.config.features.type,
+                           'binary': self.odometry.extractor.binary},
+            'keyframes': [keyframe.to_dict() for keyframe in self.keyframes],
+            'odometry': self.odometry.state(),
+            'frames': [[stamp, key, T.tolist()] for stamp, (key, T) in zip(self._stamps,
+                                                                           self._anchors)],
+            'path_length': {str(k): v for k, v in self._path_length.items()},
+            'counters': {'frames': counters.frames, 'lost': counters.lost,
+                         'recovered': counters.recovered,
+                         'loop_closures': counters.loop_closures, 'skipped': counters.skipped,
+                         'skip_reasons': list(counters.skip_reasons)},
+            'edges': self.graph.state() if self.graph is not None else [],
+            'loop_closure': None,
+        }
+        vocabulary = None
+        if self.loop_closer is not None:
+            document['loop_closure'] = self.loop_closer.state()
+            words = document['loop_closure'].pop('vocabulary')
+            if words is not None:
+                vocabulary = {'words': words['words'], 'binary': np.array(words['binary'])}
+        return MapState(document, arrays, vocabulary)
+
+    def restore(self, state: MapState) -> None:
+        """Continue from state() (this Slam is new, built with the saved config or one with
+        the same descriptors). Raises KeyError, IndexError, TypeError or ValueError when the
+        state lacks a field or holds one of the wrong shape."""
+        document, arrays = state.document, state.arrays
+        binary = document['descriptor']['binary']
+        keyframes = []
+        for entry in document['keyframes']:
+            prefix = f'k{entry["id"]}_'
+            keyframes.append(Keyframe.from_saved(
+                entry, {name[len(prefix):]: array for name, array in arrays.items()
+                        if name.startswith(prefix)}, binary))
+        self.odometry.restore(document['odometry'], keyframes)
+        self._stamps.extend(f[0] for f in document['frames'])
+        self._anchors.extend((f[1], np.asarray(f[2], dtype=np.float64))
+                             for f in document['frames'])
+        self._path_length = {int(k): v for k, v in document['path_length'].items()}
+        counters = document['counters']
+        self.counters.frames, self.counters.lost = counters['frames'], counters['lost']
+        self.counters.recovered = counters['recovered']
+        self.counters.loop_closures = counters['loop_closures']
+        self.counters.skipped = counters['skipped']
+        self.counters.skip_reasons.extend(counters['skip_reasons'])
+        if self.graph is not None:
+            self.graph.restore({k.id: k.T_world_cam for k in keyframes}, document['edges'])
+        if self.mapper is not None:
+            self.mapper.restore({k.id: arrays[f'k{k.id}_map_points'] for k in keyframes
+                                 if f'k{k.id}_map_points' in arrays}, keyframes)
+        if self.loop_closer is not None:
+            saved = document['loop_closure'] or {'loops': [], 'pending_loops': [],
+                                                 'vocabulary_trained_on': 0}
+            words = state.vocabulary
+            self.loop_closer.restore(dict(saved, vocabulary=None if words is None else
+                                          {'words': words['words'],
+                                           'binary': bool(words['binary'])}))
+
+    def save(self, path) -> Path:
         """Write the map (keyframes, graph, descriptors, state) into the folder `path`."""
-        from kinect_slam.map_io import save_map
-        return save_map(self, path)
+        return map_store.save_map(path, self.state())
 
     @classmethod
     def load(cls, path, config: Config | None = None,
              T_map_world: np.ndarray | None = None) -> 'Slam':
-        """Restore a saved map to continue mapping or to localise in it."""
-        from kinect_slam.map_io import load_map
-        return load_map(path, config, T_map_world)
+        """Restore a saved map (its folder, or the run folder holding map/) to continue mapping
+        or to localize in it. DataError names the folder when the map cannot be read,
+        ConfigError when `config` asks for other descriptors than the map holds."""
+        state = map_store.load_map(path)
+        folder = state.folder
+        try:
+            document = state.document
+            saved = document['descriptor']['type']
+            if config is not None and config.features.type != saved:
+                raise ConfigError(f'features.type is {config.features.type!r} but the map at '
+                                  f'{folder} holds {saved!r} descriptors')
+            slam = cls(config or Config.from_dict(document['config'],
+                                                  source=str(folder / map_store.DOCUMENT)),
+                       T_map_world if T_map_world is not None else document['T_map_world'])
+            slam.restore(state)
+        except (KeyError, IndexError, TypeError, ValueError, EOFError) as error:
+            # a map.json or keyframes.npz that lacks a field, or holds one of the wrong shape
+            raise DataError(f'{folder}: incomplete or corrupt map ({type(error).__name__}: '
+                            f'{error})') from None
+        return slam
 
     # --- results -----------------------------------------------------------------------
     def current_pose(self) -> np.ndarray | None:
-        """T_world_cam of the last processed frame, on its (optimised) keyframe."""
+        """T_world_cam of the last processed frame, on its (optimized) keyframe."""
         if not self._anchors:
             return None
         key, T_keyframe_cam = self._anchors[-1]
         return self.keyframes[key].T_world_cam @ T_keyframe_cam
 
     def trajectory(self) -> Trajectory:
-        """T_world_cam of every processed frame, re-anchored on the (optimised) keyframes
+        """T_world_cam of every processed frame, re-anchored on the (optimized) keyframes
         (with odometry.keep_keyframes: of the latest FRAMES_KEPT frames)."""
         poses = [self.keyframes[k].T_world_cam @ T for k, T in self._anchors]
         return Trajectory(np.array(self._stamps), np.array(poses).reshape(-1, 4, 4))
@@ -323,7 +416,7 @@ class Slam:
             'keyframes': len(self.keyframes),
             'loop_closures_accepted': counters.loop_closures,
             'loop_closures_rejected': counters.loops_rejected,
-            'optimisation_ms': counters.optimisation_ms,
+            'optimization_ms': counters.optimization_ms,
         }
         if self.loop_closer is not None:
             closer = self.loop_closer
@@ -333,7 +426,7 @@ class Slam:
             metrics['loop_rejections'] = dict(closer.verifier.rejections,
                                               drift=closer.rejected_drift,
                                               inconsistent=closer.rejected_inconsistent,
-                                              removed_after_optimisation=counters.loops_rejected)
+                                              removed_after_optimization=counters.loops_rejected)
         if self.graph is not None and self.graph.update_ms:
             metrics['isam2_update_ms_median'] = float(np.median(self.graph.update_ms))
         if self.mapper is not None:

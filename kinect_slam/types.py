@@ -1,11 +1,24 @@
 """Frames and camera intrinsics: the data every stage passes around."""
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from kinect_slam.errors import DataError, FrameError
+
+
+class TrackingStatus(str, enum.Enum):
+    """How a frame's pose was found (a str: it compares with and prints as its value)."""
+
+    FIRST = 'first'  # the first frame, the world origin
+    TRACKED = 'tracked'  # registered against the keyframe it is tracked against
+    LOST = 'lost'  # no registration could be trusted: the pose is the motion prior's
+    RECOVERED = 'recovered'  # relocalized against the keyframe database after a loss
+
+    def __str__(self) -> str:
+        return self.value
 
 
 @dataclass(frozen=True)
@@ -99,7 +112,7 @@ class RgbdFrame:
     def gray(self) -> np.ndarray:
         """HxW uint8 intensity (cached)."""
         if self._gray is None:
-            import cv2
+            import cv2  # only where a grayscale image is asked for: types stays numpy-only
             self._gray = cv2.cvtColor(self.rgb, cv2.COLOR_RGB2GRAY)
         return self._gray
 

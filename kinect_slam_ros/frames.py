@@ -15,6 +15,7 @@ import numpy as np
 
 from kinect_slam.errors import ConfigError
 from kinect_slam.geometry import invert, make_pose, quat_to_rotation, skew
+from kinect_slam.types import TrackingStatus
 
 # base (x forward, y left, z up) -> camera optical frame (z forward, x right, y down), REP 103:
 # x y z qx qy qz qw, as `static_transform_publisher` takes it for base -> *_optical_frame.
@@ -87,16 +88,16 @@ class FrameTree:
         """Inverse of child_pose: T_world_cam."""
         return invert(self.T_odom_world) @ T_odom_child @ invert(self.T_cam_child)
 
-    def covariance(self, status: str, information: np.ndarray, T_world_cam: np.ndarray,
+    def covariance(self, status: TrackingStatus, information: np.ndarray, T_world_cam: np.ndarray,
                    T_keyframe_cam: np.ndarray) -> np.ndarray:
         """6x6 ROS covariance of T_odom_child for one tracking result.
 
-        'first': zeros (the origin by definition); 'lost': UNKNOWN_VARIANCE on the diagonal
+        FIRST: zeros (the origin by definition); LOST: UNKNOWN_VARIANCE on the diagonal
         (motion prior); otherwise from the registration's information matrix.
         """
-        if status == 'first':
+        if status == TrackingStatus.FIRST:
             return np.zeros((6, 6))
-        if status == 'lost':
+        if status == TrackingStatus.LOST:
             return np.diag([UNKNOWN_VARIANCE] * 6)
         T_world_keyframe = T_world_cam @ invert(T_keyframe_cam)
         return registration_covariance(information, self.T_odom_world @ T_world_keyframe,
@@ -129,7 +130,7 @@ class OdometryChain:
         elif self._anchor is not None and self._anchor[0] == keyframe_id:
             T_prev_curr = invert(self._anchor[1]) @ T_keyframe_cam
             self.T_odom_cam = self.T_odom_cam @ T_prev_curr
-        else:  # relocalised against another keyframe: only the corrected poses relate them
+        else:  # relocalized against another keyframe: only the corrected poses relate them
             self.T_odom_cam = self.T_odom_cam @ (invert(self._last_corrected) @ T_world_cam)
         if is_keyframe and new_keyframe_id is not None:
             self._anchor = (new_keyframe_id, np.eye(4))

@@ -15,8 +15,9 @@ from nav_msgs.msg import MapMetaData, OccupancyGrid, Odometry, Path
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
-from kinect_slam.geometry import rotation_to_quat
+from kinect_slam.geometry import make_pose, quat_to_rotation, rotation_to_quat
 from kinect_slam.types import Intrinsics
+from kinect_slam_ros.frames import UNKNOWN_VARIANCE
 
 DEPTH_ENCODINGS = ('32FC1', '16UC1')
 
@@ -41,7 +42,6 @@ def pose_msg(T: np.ndarray) -> Pose:
 
 def pose_matrix(pose: Pose) -> np.ndarray:
     """4x4 of a geometry_msgs/Pose."""
-    from kinect_slam.geometry import make_pose, quat_to_rotation
     q = pose.orientation
     p = pose.position
     return make_pose(quat_to_rotation([q.x, q.y, q.z, q.w]), [p.x, p.y, p.z])
@@ -62,7 +62,6 @@ def transform_stamped(header: Header, child_frame: str, T: np.ndarray) -> Transf
 def odometry_msg(header: Header, child_frame: str, T_odom_child: np.ndarray,
                  covariance: np.ndarray) -> Odometry:
     """nav_msgs/Odometry; twist is not estimated (zero, with UNKNOWN variance on the diagonal)."""
-    from kinect_slam_ros.frames import UNKNOWN_VARIANCE
     msg = Odometry(header=header, child_frame_id=child_frame)
     msg.pose.pose = pose_msg(T_odom_child)
     msg.pose.covariance = [float(v) for v in np.asarray(covariance, dtype=float).reshape(36)]
@@ -134,7 +133,7 @@ def point_cloud_xyz(msg: PointCloud2) -> np.ndarray:
 
 
 def occupancy_grid_msg(header: Header, grid, stamp: Time | None = None) -> OccupancyGrid:
-    """nav_msgs/OccupancyGrid of a kinect_slam.planning.OccupancyGrid2D (same row layout)."""
+    """nav_msgs/OccupancyGrid of a kinect_slam.mapping.grid.OccupancyGrid2D (same row layout)."""
     rows, cols = grid.cells.shape
     info = MapMetaData(map_load_time=stamp or header.stamp, resolution=float(grid.resolution),
                        width=cols, height=rows)

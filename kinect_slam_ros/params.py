@@ -13,6 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Iterable
 
+import yaml
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
@@ -62,7 +63,6 @@ def declare_config(node: Node, sections: Iterable[str] | None = None,
 
 def _keys_in_file(path: str) -> set[str]:
     """Dotted keys a config file sets (load_config has already checked it)."""
-    import yaml
     values = yaml.safe_load(Path(path).read_text()) or {}
     return {f'{section}.{key}' for section, keys in values.items() if isinstance(keys, dict)
             for key in keys}

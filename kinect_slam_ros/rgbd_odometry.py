@@ -25,7 +25,7 @@ from std_srvs.srv import Trigger
 
 from kinect_slam.config import Config
 from kinect_slam.errors import ConfigError
-from kinect_slam.odometry import TrackingResult
+from kinect_slam.frontend.odometry import TrackingResult
 from kinect_slam.types import RgbdFrame
 from kinect_slam_ros.messages import odometry_msg, path_msg, transform_stamped
 from kinect_slam_ros.params import node_parameter, positive

@@ -32,6 +32,7 @@ from std_msgs.msg import Header
 
 from kinect_slam.datasets import names_synthetic, open_sequence
 from kinect_slam.datasets.base import Sequence
+from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.errors import ConfigError, DataError
 from kinect_slam.pipeline import prefetch
 from kinect_slam.types import Intrinsics, RgbdFrame
@@ -120,7 +121,6 @@ class RgbdPlayerNode(Node):
     def _open(self, source: str, synthetic: dict) -> Sequence:
         data = self.config.data
         if names_synthetic(source):
-            from kinect_slam.datasets.synthetic import SyntheticSequence
             kind = source.partition(':')[2]
             if kind not in SYNTHETIC_KINDS:
                 raise ConfigError(f'parameter source: unknown synthetic sequence {source!r} '

@@ -4,7 +4,7 @@ Subscribes like rgbd_odometry (camera/rgb/image_color, camera/depth/image, camer
 Publishes:
   odom       nav_msgs/Odometry, odom_frame -> child: continuous (never jumps at loop closures)
   pose       geometry_msgs/PoseStamped of the child in map_frame (corrected by the back-end)
-  path       nav_msgs/Path of the optimised keyframe poses in map_frame
+  path       nav_msgs/Path of the optimized keyframe poses in map_frame
   map_cloud  sensor_msgs/PointCloud2, centres of the occupied voxels (transient local)
   grid       nav_msgs/OccupancyGrid, the 2D projection for ground robots (transient local)
   map_markers visualization_msgs/MarkerArray of the occupied voxels, with publish_markers:=true
@@ -36,7 +36,7 @@ from typing import Any, Callable
 
 import numpy as np
 import yaml
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import OccupancyGrid, Odometry, Path as PathMsg
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -48,14 +48,15 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from kinect_slam.config import Config
 from kinect_slam.errors import ConfigError, DataError, KinectSlamError
+from kinect_slam.frontend.odometry import TrackingResult
 from kinect_slam.geometry import invert
-from kinect_slam.odometry import TrackingResult
+from kinect_slam.mapping.grid import UNKNOWN, OccupancyGrid2D
 from kinect_slam.pipeline import write_results
 from kinect_slam.slam import Slam
 from kinect_slam.types import RgbdFrame
 from kinect_slam_ros.frames import OdometryChain
-from kinect_slam_ros.messages import (occupancy_grid_msg, odometry_msg, path_msg,
-                                      point_cloud_msg, pose_stamped, transform_stamped)
+from kinect_slam_ros.messages import (occupancy_grid_msg, odometry_msg, path_msg, point_cloud_msg,
+                                      pose_stamped, transform_stamped)
 from kinect_slam_ros.params import node_parameter, positive
 from kinect_slam_ros.runner import run_node
 from kinect_slam_ros.tf import TfBroadcaster
@@ -187,7 +188,6 @@ class RgbdSlamNode(RgbdTrackerNode):
     @staticmethod
     def _markers(header: Header, centers: np.ndarray, size: float) -> MarkerArray:
         """One CUBE_LIST of the occupied voxels, coloured by height."""
-        from geometry_msgs.msg import Point
         marker = Marker(header=header, ns='occupied', id=0, type=Marker.CUBE_LIST,
                         action=Marker.ADD if len(centers) else Marker.DELETE)
         marker.pose.orientation.w = 1.0
@@ -249,7 +249,6 @@ class RgbdSlamNode(RgbdTrackerNode):
 
     def clear_outputs(self, stamp=None) -> None:
         """After a reset: the latched topics must not keep showing the old map and path."""
-        from kinect_slam.planning import UNKNOWN, OccupancyGrid2D
         self._start_map()
         header = Header(stamp=stamp or self.get_clock().now().to_msg(), frame_id=self.map_frame)
         self.path_pub.publish(PathMsg(header=header))

@@ -1,4 +1,4 @@
-"""What rgbd_odometry and rgbd_slam share: subscriptions, synchronisation, the worker thread,
+"""What rgbd_odometry and rgbd_slam share: subscriptions, synchronization, the worker thread,
 message conversion and the handling of bad messages.
 
 Data flow: colour / depth callbacks (executor thread) -> ApproximateSync -> FrameQueue (bounded,
@@ -20,11 +20,10 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from kinect_slam.config import Config
-from kinect_slam.errors import (ConfigError, DataError, FrameError, KinectSlamError,
-                                first_line)
+from kinect_slam.errors import ConfigError, DataError, FrameError, KinectSlamError, first_line
+from kinect_slam.frontend.odometry import TrackingResult
 from kinect_slam.io.messages import (camera_info_to_intrinsics, encoding_kind, image_to_depth,
                                      image_to_rgb, stamp_to_sec)
-from kinect_slam.odometry import TrackingResult
 from kinect_slam.slam import Slam
 from kinect_slam.types import Intrinsics, RgbdFrame
 from kinect_slam_ros.frames import OPTICAL_MOUNT, FrameTree, pose_from_xyz_quat
@@ -287,7 +286,7 @@ class RgbdTrackerNode(Node):
             self.skip(skip.cause, str(skip))
 
     def to_frame(self, rgb_msg: Image, depth_msg: Image) -> RgbdFrame:
-        """RgbdFrame of one synchronised pair; raises Skip with the cause."""
+        """RgbdFrame of one synchronized pair; raises Skip with the cause."""
         rgb_topic, depth_topic = self.topics['rgb_topic'], self.topics['depth_topic']
         for msg, topic, kind in ((rgb_msg, rgb_topic, 'colour'),
                                  (depth_msg, depth_topic, 'depth')):

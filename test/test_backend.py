@@ -1,15 +1,15 @@
-"""Back-end: pose graph, place recognition, loop closure, relocalisation, map save/load."""
+"""Back-end: pose graph, place recognition, loop closure, relocalization, map save/load."""
 import dataclasses
 
 import numpy as np
 import pytest
 
+from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary
+from kinect_slam.backend.pose_graph import LOOP, PoseGraph, left_to_right_information
 from kinect_slam.config import Config
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle
 from kinect_slam.pipeline import run
-from kinect_slam.place_recognition import PlaceIndex, Vocabulary
-from kinect_slam.pose_graph import LOOP, PoseGraph, left_to_right_information
 from kinect_slam.slam import Slam
 
 
@@ -82,7 +82,7 @@ def test_pose_graph_removes_a_wrong_loop_edge():
 
 def test_a_failed_graph_update_is_not_offered_again():
     """A factor GTSAM refuses (a non-finite transform: indeterminate system) is not sent again
-    with later updates; after a rebuild from the edges the graph optimises again. add_edge
+    with later updates; after a rebuild from the edges the graph optimizes again. add_edge
     itself refuses non-finite edges."""
     import gtsam
     graph, truth = square_loop_graph(bad_loop=False)
@@ -107,7 +107,7 @@ def test_a_failed_graph_update_is_not_offered_again():
 def test_slam_drops_a_loop_the_graph_refuses_and_goes_on():
     """A loop hypothesis GTSAM cannot use (non-finite) is dropped with a warning; tracking and
     the graph go on, and the trajectory stays as good as without it."""
-    from kinect_slam.loop_closure import Match
+    from kinect_slam.backend.loop_closure import Match
     sequence = SyntheticSequence(num_frames=40, width=320, height=240)
     config = Config()
     config.mapping.enabled = False
@@ -141,7 +141,7 @@ def test_slam_survives_a_failed_graph_update_with_a_loop():
     """GTSAM raising in the update that holds a new loop edge (injected once): that loop is
     dropped, the graph rebuilt from the other edges, and tracking goes on as before."""
     from kinect_slam.evaluation import evaluate
-    from kinect_slam.loop_closure import Match
+    from kinect_slam.backend.loop_closure import Match
     sequence = SyntheticSequence(num_frames=40, width=320, height=240)
     config = Config()
     config.mapping.enabled = False
@@ -278,6 +278,7 @@ def loop_sequence():
                              depth_distortion=0.005)
 
 
+@pytest.mark.slow
 def test_loop_closure_halves_the_error_on_a_loop(loop_sequence):
     odometry_only = Config()
     odometry_only.set('loop_closure.enabled', False)
@@ -293,6 +294,7 @@ def test_loop_closure_halves_the_error_on_a_loop(loop_sequence):
     assert errors[:, 0].max() < 0.05 and errors[:, 1].max() < 2.0
 
 
+@pytest.mark.slow
 def test_no_false_loop_on_repeated_textures():
     """The same texture patch on all four walls, seen on a loop around the room: every accepted
     loop edge agrees with ground truth (the repeated patches must not close loops)."""
@@ -306,7 +308,7 @@ def test_no_false_loop_on_repeated_textures():
     assert errors[:, 0].max() < 0.05 and errors[:, 1].max() < 2.0
 
 
-def test_relocalisation_after_covered_camera_and_a_jump():
+def test_relocalization_after_covered_camera_and_a_jump():
     """Covered camera (black frames), uncovered at a place seen long before: recover, not drift."""
     sequence = SyntheticSequence(num_frames=120, width=320, height=240, seed=2)
     frames = [sequence.render(i) for i in range(120)]
@@ -331,6 +333,7 @@ def test_relocalisation_after_covered_camera_and_a_jump():
     assert errors[:, 0].max() < 0.05 and errors[:, 1].max() < 2.0
 
 
+@pytest.mark.slow
 def test_save_load_continue_equals_uninterrupted(tmp_path, loop_sequence):
     frames = [loop_sequence.render(i) for i in range(0, 300, 3)]  # faster motion, fewer frames
     whole = Slam(Config())

@@ -233,7 +233,7 @@ def test_localize_image_of_another_size_needs_intrinsics(tmp_path, small_run,
     status = main(['localize', str(small_run), str(big), '--json',
                    '--intrinsics', '525,525,319.5,239.5'])
     summary = json.loads(capsys.readouterr().out)
-    assert status == 0 and summary['localised'], summary
+    assert status == 0 and summary['localized'], summary
 
 
 def test_intrinsics_of_a_camera_larger_than_640x480(tmp_path):

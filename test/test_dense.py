@@ -4,10 +4,10 @@ import open3d as o3d
 import pytest
 
 from kinect_slam.datasets.synthetic import SyntheticSequence
-from kinect_slam.dense import (build_cloud, build_mesh, evaluate_cloud, orient_normals_to_cameras,
-                               read_geometry, write_ply)
 from kinect_slam.errors import DataError
 from kinect_slam.geometry import exp_so3, make_pose
+from kinect_slam.mapping.dense import (build_cloud, build_mesh, evaluate_cloud,
+                                       orient_normals_to_cameras, read_geometry, write_ply)
 
 
 @pytest.fixture(scope='module')
@@ -23,7 +23,7 @@ def keyframes(sequence, step=20):
 @pytest.mark.parametrize('noise', [False, True])
 def test_cloud_from_exact_poses_lies_on_the_true_surfaces(noise, noisy_sequence):
     """Kinect depth model (noise=True: axial noise 0.0012 + 0.0019 (z - 0.4)^2 m, disparity
-    quantisation, edge loss) at depths up to 3 m, exact poses, 1 cm voxels: RMSE <= 1.5 cm."""
+    quantization, edge loss) at depths up to 3 m, exact poses, 1 cm voxels: RMSE <= 1.5 cm."""
     sequence = noisy_sequence if noise else SyntheticSequence(num_frames=60, noise=False,
                                                               width=320, height=240)
     cloud = build_cloud(keyframes(sequence), voxel=0.01, max_depth=3.0)

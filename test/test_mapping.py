@@ -10,12 +10,14 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from kinect_slam import dense
 from kinect_slam.config import Config
 from kinect_slam.datasets.synthetic import SyntheticSequence, render_view
 from kinect_slam.geometry import depth_to_points, transform_points
-from kinect_slam.octree_map import OctreeMap
-from kinect_slam.planning import OccupancyGrid2D, astar_2d
+from kinect_slam.mapping import dense
+from kinect_slam.mapping.export import write_map_outputs
+from kinect_slam.mapping.grid import OccupancyGrid2D
+from kinect_slam.mapping.octree import OctreeMap
+from kinect_slam.mapping.planning import astar_2d
 from kinect_slam.slam import Slam
 
 
@@ -56,7 +58,7 @@ def test_occupied_voxel_precision_and_recall(mapped):
 
 def test_map_cloud_accuracy(mapped, tmp_path):
     sequence, slam = mapped
-    written = slam.mapper.write(tmp_path, slam.keyframes)
+    written = write_map_outputs(tmp_path, slam.mapper, slam.keyframes)
     cloud = dense.read_geometry(written['cloud'])
     distance = sequence.scene.distance_to_surface(np.asarray(cloud.points))
     print(f'cloud RMSE {np.sqrt(np.mean(distance ** 2)):.4f} m')
@@ -121,7 +123,7 @@ def test_rebuild_in_background_equals_a_fresh_map():
     inserting every keyframe at its final pose into a new map."""
     from types import SimpleNamespace
 
-    from kinect_slam.mapping import Mapper
+    from kinect_slam.mapping.mapper import Mapper
     sequence = SyntheticSequence(num_frames=40, width=160, height=120)
     frames = [sequence.render(i) for i in range(0, 40, 8)]
     keyframes = [SimpleNamespace(id=i, T_world_cam=sequence.groundtruth.poses[f.index])
@@ -149,7 +151,7 @@ def test_queued_inserts_and_a_rebuild_give_each_keyframe_once(attempt, held):
     inserting until the rebuild has been swapped in; otherwise the threads race freely."""
     from types import SimpleNamespace
 
-    from kinect_slam.mapping import Mapper
+    from kinect_slam.mapping.mapper import Mapper
     sequence = SyntheticSequence(num_frames=40, width=160, height=120)
     frames = [sequence.render(i) for i in range(attempt, 40, 8)]
     keyframes = [SimpleNamespace(id=i, T_world_cam=sequence.groundtruth.poses[f.index])
@@ -183,7 +185,7 @@ def test_queued_inserts_and_a_rebuild_give_each_keyframe_once(attempt, held):
 def test_insertion_worker_reports_a_bad_keyframe_and_goes_on():
     from types import SimpleNamespace
 
-    from kinect_slam.mapping import Mapper
+    from kinect_slam.mapping.mapper import Mapper
     sequence = SyntheticSequence(num_frames=10, width=160, height=120)
     frames = [sequence.render(i) for i in (0, 5)]
     bad = np.full((4, 4), np.nan)
@@ -226,7 +228,7 @@ def _hold_rebuilds(mapper) -> threading.Event:
 def test_loop_closures_faster_than_a_rebuild_do_not_starve_it():
     """Rebuilds asked for while one runs do not cancel it: it is swapped in, and one more
     follows from the poses of then, which equals a fresh map at the final poses."""
-    from kinect_slam.mapping import Mapper
+    from kinect_slam.mapping.mapper import Mapper
     keyframes, frames = _keyframes_and_frames(4)
     mapper = Mapper(Config())
     for keyframe, frame in zip(keyframes, frames):
@@ -247,7 +249,7 @@ def test_loop_closures_faster_than_a_rebuild_do_not_starve_it():
 
 
 def test_a_bad_keyframe_does_not_stop_rebuilds_or_levelling():
-    from kinect_slam.mapping import Mapper
+    from kinect_slam.mapping.mapper import Mapper
     keyframes, frames = _keyframes_and_frames(4)
     keyframes[1].T_world_cam = np.full((4, 4), np.nan)
     mapper = Mapper(Config())
@@ -273,7 +275,7 @@ def _assert_same_map(octree, reference):
 
 
 def _fresh_map(T_map_world, keyframes, frames):
-    from kinect_slam.mapping import Mapper
+    from kinect_slam.mapping.mapper import Mapper
     fresh = Mapper(Config(), T_map_world)
     for keyframe, frame in zip(keyframes, frames):
         fresh.add_keyframe(keyframe, frame)
@@ -285,7 +287,7 @@ def test_levelling_changes_the_frame_and_the_map_together(queued_across_swap):
     """While the octree is rebuilt in the floor's frame, the old map and its frame stay in
     place: a keyframe arriving meanwhile enters the old map in the old frame (or stays queued
     across the swap) and ends in the new map in the new frame; map and frame change together."""
-    from kinect_slam.mapping import Mapper
+    from kinect_slam.mapping.mapper import Mapper
     keyframes, frames = _keyframes_and_frames(5)
     mapper = Mapper(Config())
     for keyframe, frame in zip(keyframes[:4], frames[:4]):
@@ -316,8 +318,8 @@ def test_levelling_changes_the_frame_and_the_map_together(queued_across_swap):
 
 
 def test_a_failed_levelling_leaves_the_frame_as_it_was(monkeypatch):
-    import kinect_slam.mapping as mapping
-    from kinect_slam.mapping import Mapper
+    import kinect_slam.mapping.mapper as mapping
+    from kinect_slam.mapping.mapper import Mapper
     keyframes, frames = _keyframes_and_frames(5)
     mapper = Mapper(Config())
     for keyframe, frame in zip(keyframes, frames):
@@ -358,7 +360,7 @@ def test_floor_is_the_lowest_level_plane_not_the_largest():
     """A table top holding four times the floor's points, and walls, around a floor at z = 0;
     the up guess is 15 degrees off (a camera looking down)."""
     from kinect_slam.geometry import exp_so3
-    from kinect_slam.mapping import estimate_floor
+    from kinect_slam.mapping.floor import estimate_floor
     rng = np.random.default_rng(0)
     floor = _plane_points(rng, 1000, [0, 0, 0], [1, 0, 0], [0, 1, 0], 2.0)
     table = _plane_points(rng, 4000, [0.5, 0, 0.72], [1, 0, 0], [0, 1, 0], 0.6)
@@ -439,7 +441,7 @@ def test_a_table_taken_for_the_floor_early_is_corrected_at_the_end():
     floor 1.5 m below: the second look, with every keyframe, moves the map frame down to it."""
     from types import SimpleNamespace
 
-    from kinect_slam.mapping import Mapper
+    from kinect_slam.mapping.mapper import Mapper
     rng = np.random.default_rng(4)
     # optical frame of the (level) first camera: x right, y down, z forward
     table = _plane_points(rng, 3000, [0, 0.8, 1.5], [1, 0, 0], [0, 0, 1], 0.5)
@@ -463,7 +465,7 @@ def test_a_table_taken_for_the_floor_early_is_corrected_at_the_end():
 def test_snapshot_gives_the_cloud_and_grid_of_one_octree():
     from types import SimpleNamespace
 
-    from kinect_slam.mapping import Mapper
+    from kinect_slam.mapping.mapper import Mapper
     sequence = SyntheticSequence(num_frames=20, width=160, height=120)
     mapper = Mapper(Config(), T_map_world=sequence.groundtruth.poses[0])
     centers, grid, why = mapper.snapshot()

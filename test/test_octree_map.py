@@ -5,7 +5,7 @@ import pytest
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.errors import DataError
 from kinect_slam.geometry import depth_to_points, invert, make_pose, transform_points
-from kinect_slam.octree_map import OctreeConfig, OctreeMap
+from kinect_slam.mapping.octree import OctreeConfig, OctreeMap
 
 RES = 0.05
 WALL_X = 2.02  # m, off the voxel faces (multiples of RES), so the wall's voxel is unambiguous

@@ -1,7 +1,7 @@
 """The native octree helper against pyoctomap: the sorted insertion against OctoMap's own
 insertPointCloud, the leaf listing against pyoctomap's leaf iterator.
 
-The insertions must leave the same tree: `OcTree.write()` serialises every node (structure,
+The insertions must leave the same tree: `OcTree.write()` serializes every node (structure,
 pruning and log-odds of inner nodes and leaves), so equal bytes mean equal trees.
 """
 import dataclasses
@@ -12,11 +12,11 @@ import cv2
 import numpy as np
 import pytest
 
-from kinect_slam import octree_native
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.geometry import depth_to_points, interpolate_pose, transform_points
 from kinect_slam.io.trajectory import read_tum_trajectory
-from kinect_slam.octree_map import OctreeConfig, OctreeMap
+from kinect_slam.mapping import octree_native
+from kinect_slam.mapping.octree import OctreeConfig, OctreeMap
 from kinect_slam.types import TUM_INTRINSICS
 
 
@@ -226,7 +226,7 @@ def test_without_the_helper_the_map_uses_octomap(monkeypatch, caplog, synthetic_
     else:
         monkeypatch.setattr(octree_native, 'ABI', octree_native.ABI + 1)
         expected = 'another version of its source'
-    with caplog.at_level(logging.WARNING, logger='kinect_slam.octree_native'):
+    with caplog.at_level(logging.WARNING, logger='kinect_slam.mapping.octree_native'):
         assert octree_native.helper() is None
         assert octree_native.helper() is None
     warnings = [r.getMessage() for r in caplog.records if 'native helper' in r.getMessage()]

@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 import yaml
 
+from kinect_slam.config import GridConfig, OctreeConfig
 from kinect_slam.errors import DataError, PlanningError
-from kinect_slam.octree_map import OctreeConfig, OctreeMap
-from kinect_slam.planning import (FREE, OCCUPIED, UNKNOWN, GridConfig, OccupancyGrid2D, PlanResult,
-                                  astar_2d, astar_3d, footprint_kernel, inflate,
-                                  plot_path)
+from kinect_slam.mapping.grid import (FREE, OCCUPIED, UNKNOWN, OccupancyGrid2D, footprint_kernel,
+                                      inflate)
+from kinect_slam.mapping.octree import OctreeMap
+from kinect_slam.mapping.planning import PlanResult, astar_2d, astar_3d
+from kinect_slam.plotting import plot_path
 
 # ---- an analytic scene: a room seen from inside, with boxes; world z up, floor at z = 0 ---------
 

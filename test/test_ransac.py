@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from kinect_slam.config import RansacConfig
+from kinect_slam.frontend.ransac import RigidRansac, fit_horn, fit_umeyama
 from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle
-from kinect_slam.ransac import RigidRansac, fit_horn, fit_umeyama
 
 
 def scene(rng, n=300):

@@ -62,28 +62,29 @@ def test_bag_and_folder_give_the_same_trajectory(teddy_bag, teddy_folder):
         assert np.degrees(rotation_angle(error)) < 0.05
 
 
-def test_localise_images_in_a_saved_map(tmp_path, teddy_folder):
-    """Map from frames 0-99, colour images of frames 100-146 localised with PnP alone."""
+@pytest.mark.slow
+def test_localize_images_in_a_saved_map(tmp_path, teddy_folder):
+    """Map from frames 0-99, colour images of frames 100-146 localized with PnP alone."""
     sequence = open_sequence(teddy_folder)
     run(sequence, config(data__max_frames=100), tmp_path)
     slam = Slam.load(tmp_path / 'map')
     groundtruth = sequence.groundtruth
     T_gt_map = ate(groundtruth, slam.keyframe_trajectory()).T_gt_est
     localizer = Localizer(slam)
-    errors, not_localised = [], 0
+    errors, not_localized = [], 0
     for frame in list(open_sequence(teddy_folder))[100:]:
         i = np.argmin(abs(groundtruth.stamps - frame.stamp))
         assert abs(groundtruth.stamps[i] - frame.stamp) < 0.02
-        result = localizer.localise(frame.rgb, frame.intrinsics)
-        if not result.localised:
-            not_localised += 1
+        result = localizer.localize(frame.rgb, frame.intrinsics)
+        if not result.localized:
+            not_localized += 1
             continue
         error = invert(groundtruth.poses[i]) @ T_gt_map @ result.T_world_cam
         errors.append((np.linalg.norm(error[:3, 3]), np.degrees(rotation_angle(error))))
     errors = np.array(errors)
-    assert len(errors) >= (len(errors) + not_localised) / 3
+    assert len(errors) >= (len(errors) + not_localized) / 3
     assert np.median(errors[:, 0]) <= 0.05 and np.median(errors[:, 1]) <= 2.0
-    assert errors[:, 0].max() <= 0.15  # every image is localised within 15 cm or refused
+    assert errors[:, 0].max() <= 0.15  # every image is localized within 15 cm or refused
 
 
 def test_localize_command(tmp_path, teddy_folder, capsys):
@@ -91,4 +92,4 @@ def test_localize_command(tmp_path, teddy_folder, capsys):
     image = sorted((teddy_folder / 'rgb').iterdir())[62]
     assert main(['localize', str(tmp_path), str(image), '--json']) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary['localised'] and len(summary['pose_tum']) == 7 and summary['inliers'] >= 30
+    assert summary['localized'] and len(summary['pose_tum']) == 7 and summary['inliers'] >= 30

@@ -3,13 +3,13 @@ import numpy as np
 import pytest
 
 from kinect_slam.config import GicpConfig
-from kinect_slam.datasets.synthetic import SyntheticSequence
-from kinect_slam.features import FeatureExtractor, Matcher
 from kinect_slam.config import FeaturesConfig, RansacConfig
+from kinect_slam.datasets.synthetic import SyntheticSequence
+from kinect_slam.frontend.features import FeatureExtractor, Matcher
+from kinect_slam.frontend.ransac import RigidRansac
+from kinect_slam.frontend.registration import Gicp
+from kinect_slam.frontend.reprojection import refine_pose
 from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle
-from kinect_slam.ransac import RigidRansac
-from kinect_slam.registration import Gicp
-from kinect_slam.reprojection import refine_pose
 
 
 @pytest.fixture(scope='module')

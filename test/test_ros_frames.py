@@ -96,28 +96,28 @@ def test_odometry_chain_is_continuous_across_corrections():
     chain = OdometryChain()
     chain.update(0, np.eye(4), np.eye(4), True, 0)  # first frame: keyframe 0
     keyframe_pose = {0: np.eye(4)}
-    T_kf_cam = np.eye(4)
+    T_keyframe_cam = np.eye(4)
     truth = np.eye(4)
     for _ in range(3):  # frames tracked against keyframe 0
-        T_kf_cam = T_kf_cam @ step
+        T_keyframe_cam = T_keyframe_cam @ step
         truth = truth @ step
-        T_odom_cam = chain.update(0, T_kf_cam, keyframe_pose[0] @ T_kf_cam, False)
+        T_odom_cam = chain.update(0, T_keyframe_cam, keyframe_pose[0] @ T_keyframe_cam, False)
     np.testing.assert_allclose(T_odom_cam, truth, atol=1e-12)
     # frame 4 becomes keyframe 1, then the back-end moves every keyframe
-    T_kf_cam = T_kf_cam @ step
+    T_keyframe_cam = T_keyframe_cam @ step
     truth = truth @ step
     correction = random_pose(rng, 0.1)
     keyframe_pose = {0: correction, 1: correction @ truth}
-    chain.update(0, T_kf_cam, keyframe_pose[1], True, 1)
-    T_kf_cam = step  # the next frame, against keyframe 1
+    chain.update(0, T_keyframe_cam, keyframe_pose[1], True, 1)
+    T_keyframe_cam = step  # the next frame, against keyframe 1
     truth = truth @ step
-    T_odom_cam = chain.update(1, T_kf_cam, keyframe_pose[1] @ T_kf_cam, False)
+    T_odom_cam = chain.update(1, T_keyframe_cam, keyframe_pose[1] @ T_keyframe_cam, False)
     np.testing.assert_allclose(T_odom_cam, truth, atol=1e-12)
     np.testing.assert_allclose(chain.T_world_odom(), correction, atol=1e-12)
-    # relocalised against keyframe 0: the corrected poses bridge the gap
-    T_relocalised = invert(keyframe_pose[0]) @ keyframe_pose[1] @ step @ step
+    # relocalized against keyframe 0: the corrected poses bridge the gap
+    T_relocalized = invert(keyframe_pose[0]) @ keyframe_pose[1] @ step @ step
     truth = truth @ step
-    T_odom_cam = chain.update(0, T_relocalised, keyframe_pose[0] @ T_relocalised, False)
+    T_odom_cam = chain.update(0, T_relocalized, keyframe_pose[0] @ T_relocalized, False)
     np.testing.assert_allclose(T_odom_cam, truth, atol=1e-12)
 
 

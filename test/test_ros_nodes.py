@@ -28,10 +28,10 @@ from std_srvs.srv import Trigger  # noqa: E402
 
 from kinect_slam.errors import ConfigError  # noqa: E402
 from kinect_slam_ros import messages  # noqa: E402
+from kinect_slam_ros import tracker  # noqa: E402
 from kinect_slam_ros.rgbd_odometry import RgbdOdometryNode  # noqa: E402
 from kinect_slam_ros.rgbd_player import RgbdPlayerNode  # noqa: E402
 from kinect_slam_ros.rgbd_slam import LATCHED, RgbdSlamNode  # noqa: E402
-from kinect_slam_ros import tracker  # noqa: E402
 
 
 @pytest.fixture(scope='module')
@@ -132,7 +132,7 @@ def test_bag_lockstep_equals_offline(executor, teddy_bag):
 def test_slam_latched_map_late_subscriber_and_save(executor, small_synthetic_folder, tmp_path,
                                                    capsys):
     """rgbd_slam publishes the library's map (in map_frame) latched; ~/save writes a map that
-    `kinect-slam localize` localises a frame of the sequence in; ~/reset clears it."""
+    `kinect-slam localize` localizes a frame of the sequence in; ~/reset clears it."""
     slam = make(RgbdSlamNode, executor, parameter_overrides=params(
         map_dir=str(tmp_path / 'map'), reliable=True, publish_markers=True))
     ears, poses = listener(executor, Odometry, 'odom')
@@ -180,7 +180,7 @@ def test_slam_latched_map_late_subscriber_and_save(executor, small_synthetic_fol
     assert len(saved_path.poses) >= 2
 
     from kinect_slam.io.trajectory import read_tum_trajectory
-    from kinect_slam.octree_map import OctreeMap
+    from kinect_slam.mapping.octree import OctreeMap
     folder = tmp_path / 'map'
     for name in ('map/map.json', 'map.bt', 'map.yaml', 'map.pgm', 'trajectory.tum',
                  'keyframes.tum', 'config.yaml', 'metrics.json', 'frames.yaml'):
@@ -189,12 +189,12 @@ def test_slam_latched_map_late_subscriber_and_save(executor, small_synthetic_fol
     saved = OctreeMap.load(folder / 'map.bt')
     assert len(saved.occupied_centers()) == len(cloud)
     assert len(read_tum_trajectory(folder / 'trajectory.tum')) == 20
-    _assert_localises_a_published_frame(folder, small_synthetic_folder, capsys)
+    _assert_localizes_a_published_frame(folder, small_synthetic_folder, capsys)
 
 
-def _assert_localises_a_published_frame(folder, sequence_folder, capsys, tolerance_m=0.05):
+def _assert_localizes_a_published_frame(folder, sequence_folder, capsys, tolerance_m=0.05):
     """`kinect-slam localize MAP image.png --json` on a (non-keyframe) frame of the sequence:
-    localised, at its ground-truth pose in the world frame (the first camera)."""
+    localized, at its ground-truth pose in the world frame (the first camera)."""
     import json
 
     import cv2
@@ -219,7 +219,7 @@ def _assert_localises_a_published_frame(folder, sequence_folder, capsys, toleran
     capsys.readouterr()
     status = cli_main(['localize', str(folder), str(image), '--json'])
     answer = json.loads(capsys.readouterr().out)
-    assert status == 0 and answer['localised'], answer
+    assert status == 0 and answer['localized'], answer
     delta = invert(expected) @ pose_from_tum(answer['pose_tum'])
     assert np.linalg.norm(delta[:3, 3]) < tolerance_m, (index, delta[:3, 3])
     assert np.degrees(rotation_angle(delta[:3, :3])) < 2.0, index

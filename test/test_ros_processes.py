@@ -69,10 +69,10 @@ def ros2_run(colcon_prefix):
 
 
 def test_the_colcon_install_ships_the_native_octree_helper(ros2_run, colcon_prefix):
-    """The build step compiles kinect_slam/_octree_native.cpp into the installed package, and
-    the installed library loads and passes its checks there."""
+    """The build step compiles kinect_slam/mapping/_octree_native.cpp into the installed package,
+    and the installed library loads and passes its checks there."""
     _, env = ros2_run
-    code = ('from kinect_slam import octree_native; '
+    code = ('from kinect_slam.mapping import octree_native; '
             'print(octree_native.library_path()); assert octree_native.helper() is not None')
     done = subprocess.run([sys.executable, '-c', code], env=env, cwd=colcon_prefix,
                           capture_output=True, text=True, timeout=60)

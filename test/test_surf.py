@@ -1,4 +1,4 @@
-"""Tests of kinect_slam.surf on synthetic images with known truth, plus one real frame."""
+"""Tests of kinect_slam.frontend.surf on synthetic images with known truth, plus one real frame."""
 from pathlib import Path
 
 import cv2
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from kinect_slam.errors import ConfigError, FrameError
-from kinect_slam.features import select_grid
-from kinect_slam.surf import (RESPONSE_SCALE, Surf, SurfKeypoints, _centred_integral,
-                              _DiagonalHessian, _descriptor, _hessian_determinant, _integral,
-                              _orientation, create_surf, filter_size)
+from kinect_slam.frontend.features import select_grid
+from kinect_slam.frontend.surf import (RESPONSE_SCALE, Surf, SurfKeypoints, _centred_integral,
+                                       _DiagonalHessian, _descriptor, _hessian_determinant,
+                                       _integral, _orientation, create_surf, filter_size)
 
 DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'
 TEDDY_RGB = DATA / 'rgbd_dataset_freiburg3_teddy_0-149' / 'rgb'
@@ -116,7 +116,7 @@ def test_blob_found_at_its_centre_and_scale(sigma, centre, polarity):
     keypoints = Surf(hessian_threshold=50.0, max_features=1).detect(image)
     assert len(keypoints) == 1
     np.testing.assert_allclose(keypoints.xy[0], centre, atol=0.25)
-    # Scale-normalised box-filter det(H) of a Gaussian blob peaks at s ~ 0.72 sigma with
+    # Scale-normalized box-filter det(H) of a Gaussian blob peaks at s ~ 0.72 sigma with
     # s = 1.2 L / 9 (Gaussian derivatives would peak at s = sigma; the box shapes differ).
     assert 0.62 * sigma < keypoints.scale[0] < 0.82 * sigma
     assert keypoints.size[0] == pytest.approx(keypoints.scale[0] * 9 / 1.2)
@@ -472,7 +472,7 @@ def test_concurrent_callers_get_the_serial_results():
     lone serial call gives."""
     import threading
 
-    import kinect_slam.surf as surf_module
+    import kinect_slam.frontend.surf as surf_module
     images = [textured_image(size=200, seed=seed).astype(np.uint8) for seed in (6, 7)]
     surf = Surf(hessian_threshold=100.0)
     workers = surf_module._WORKERS

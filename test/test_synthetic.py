@@ -8,8 +8,8 @@ from kinect_slam.datasets.synthetic import (DEPTH_DELAY_S, MAX_DEPTH_M, MIN_DEPT
                                             camera_trajectory, depth_noise_sigma, depth_step,
                                             make_scene, render_view, write_tum_folder)
 from kinect_slam.errors import ConfigError
-from kinect_slam.geometry import (backproject, invert, make_pose, pose_from_tum,
-                                  project, relative, rotation_angle, transform_points)
+from kinect_slam.geometry import (backproject, invert, make_pose, pose_from_tum, project, relative,
+                                  rotation_angle, transform_points)
 from kinect_slam.types import Intrinsics
 
 

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from kinect_slam.errors import DataError
-from kinect_slam.evaluation import (aligned_estimate, align_umeyama, associate, ate, evaluate,
-                                    rpe, transform_trajectory)
+from kinect_slam.evaluation import (aligned_estimate, align_umeyama, ate, evaluate, rpe,
+                                    transform_trajectory)
 from kinect_slam.geometry import exp_so3, make_pose
+from kinect_slam.io.association import associate
 from kinect_slam.io.trajectory import read_tum_trajectory, write_tum_trajectory
 from kinect_slam.plotting import plane_axes, plot_trajectory
 from kinect_slam.types import Trajectory

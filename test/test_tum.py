@@ -25,7 +25,7 @@ def test_reads_synthetic_folder_exactly(small_synthetic_folder):
     assert [f.stamp for f in frames] == pytest.approx(list(truth.groundtruth.stamps), abs=1e-6)
     reference = truth.render(3)
     np.testing.assert_array_equal(frames[3].rgb, reference.rgb)
-    # 16-bit PNG at 5000 units per metre: 0.1 mm quantisation
+    # 16-bit PNG at 5000 units per metre: 0.1 mm quantization
     np.testing.assert_allclose(frames[3].depth_m, reference.depth_m, atol=1.01e-4)
     assert (frames[3].depth_m == 0).sum() == (reference.depth_m == 0).sum()
     assert sequence.groundtruth is not None and len(sequence.groundtruth) == 20

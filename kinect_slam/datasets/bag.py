@@ -22,8 +22,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import DataError, FrameError
-from kinect_slam.evaluation import associate
 from kinect_slam.geometry import make_pose, quat_to_rotation
+from kinect_slam.io.association import associate
 from kinect_slam.io.messages import (camera_info_to_intrinsics, encoding_kind, image_to_depth,
                                      image_to_rgb, stamp_to_sec)
 from kinect_slam.io.trajectory import read_tum_trajectory

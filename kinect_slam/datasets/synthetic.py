@@ -458,7 +458,7 @@ def depth_noise_sigma(z):
 
 
 def depth_step(z):
-    """Depth quantisation step (m) at depth z (m): one disparity step, z^2 step_px / (f b)."""
+    """Depth quantization step (m) at depth z (m): one disparity step, z^2 step_px / (f b)."""
     return z ** 2 * DISPARITY_STEP_PX / (SENSOR_FOCAL_PX * BASELINE_M)
 
 
@@ -466,7 +466,7 @@ def apply_kinect_depth_model(depth_true: np.ndarray, rng: np.random.Generator,
                              scale: float = 1.0, noise: bool = True) -> np.ndarray:
     """Kinect-like measured depth (HxW float32 m, 0 invalid) from exact depth (HxW m).
 
-    Gaussian axial noise (depth_noise_sigma), quantisation in disparity (together a std of about
+    Gaussian axial noise (depth_noise_sigma), quantization in disparity (together a std of about
     sqrt(sigma^2 + step^2 / 12)), loss within 1-2 px of depth discontinuities, random dropout,
     and 0 outside [MIN_DEPTH_M, MAX_DEPTH_M]. scale = image width / 640, so that edges are judged
     in native sensor pixels. noise=False keeps only the range limits.

@@ -12,8 +12,10 @@ import numpy as np
 
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import DataError, FrameError
-from kinect_slam.evaluation import associate
+from kinect_slam.io.association import associate
+from kinect_slam.io.images import read_image, read_raw_depth
 from kinect_slam.io.messages import depth_to_metres
+from kinect_slam.io.trajectory import read_tum_trajectory
 from kinect_slam.types import DEFAULT_INTRINSICS, TUM_INTRINSICS, Intrinsics, RgbdFrame
 
 log = logging.getLogger(__name__)
@@ -102,17 +104,18 @@ class TumSequence(Sequence):
         self.intrinsics = self._intrinsics(intrinsics)
         groundtruth = self.path / 'groundtruth.txt'
         if groundtruth.is_file():
-            from kinect_slam.io.trajectory import read_tum_trajectory
             self.groundtruth = read_tum_trajectory(groundtruth)
 
     def _intrinsics(self, override: Intrinsics | None) -> Intrinsics:
         base = override or intrinsics_for_folder(self.path)
         # the image size comes from the first colour image that can be read
         for _, rgb_name, _, _ in self._pairs[:10]:
-            image = cv2.imread(str(self.path / rgb_name), cv2.IMREAD_UNCHANGED)
-            if image is not None:
-                return base.with_size(image.shape[1], image.shape[0]).validate(
-                    '--intrinsics' if override else str(self.path))
+            try:
+                image = read_image(self.path / rgb_name, cv2.IMREAD_UNCHANGED)
+            except DataError:
+                continue
+            return base.with_size(image.shape[1], image.shape[0]).validate(
+                '--intrinsics' if override else str(self.path))
         raise DataError(f'{self.path}: none of the first colour images can be read')
 
     def __len__(self) -> int:
@@ -129,16 +132,8 @@ class TumSequence(Sequence):
              depth_name: str) -> RgbdFrame:
         """Load one associated pair; FrameError names the file at fault."""
         rgb_path, depth_path = self.path / rgb_name, self.path / depth_name
-        bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise FrameError(f'{rgb_path}: missing or not a readable image')
-        raw_depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
-        if raw_depth is None:
-            raise FrameError(f'{depth_path}: missing or not a readable image')
-        if raw_depth.ndim != 2 or raw_depth.dtype not in (np.uint16, np.float32):
-            raise FrameError(f'{depth_path}: depth must be a single-channel 16-bit (or 32-bit '
-                             f'float, metres) image, got {raw_depth.dtype} with shape '
-                             f'{raw_depth.shape}')
+        bgr = read_image(rgb_path, cv2.IMREAD_COLOR, FrameError)
+        raw_depth = read_raw_depth(depth_path, FrameError)
         if raw_depth.shape != bgr.shape[:2]:
             raise FrameError(f'{depth_path}: size '
                              f'{raw_depth.shape[1]}x{raw_depth.shape[0]} differs'

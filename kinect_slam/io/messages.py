@@ -1,7 +1,7 @@
 """Converters from ROS message fields (and raw depth images) to library arrays.
 
 They read only plain fields (`height`, `width`, `encoding`, `step`, `is_bigendian`, `data`,
-`k`/`K`, `header.stamp`), so the same code serves rosbags' deserialised messages (ROS 1 and
+`k`/`K`, `header.stamp`), so the same code serves rosbags' deserialized messages (ROS 1 and
 ROS 2) and rclpy's. Errors name the topic and the field at fault. Pixel buffers are wrapped
 with numpy without copying where the layout allows it; such arrays may be read-only views of
 the message data.

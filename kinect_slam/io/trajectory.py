@@ -63,7 +63,7 @@ def parse_tum_row(line: str, where: str) -> np.ndarray | None:
 
 
 def read_tum_trajectory(path_or_file: PathOrFile) -> Trajectory:
-    """Read a TUM trajectory; rows are sorted by time, quaternions normalised.
+    """Read a TUM trajectory; rows are sorted by time, quaternions normalized.
 
     Rows with a stamp seen before are dropped with a warning (the first row wins).
     Raises DataError naming file and line for a malformed row.

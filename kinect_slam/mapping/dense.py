@@ -1,6 +1,6 @@
 """Dense outputs: coloured map cloud, Poisson surface mesh, PLY files and map accuracy.
 
-Frames and units: world frame, metres. Keyframes are given at their (optimised) poses
+Frames and units: world frame, metres. Keyframes are given at their (optimized) poses
 T_world_cam, which map the camera's optical frame (z forward, x right, y down) into the world.
 """
 from __future__ import annotations
@@ -10,6 +10,7 @@ from typing import Iterable
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
 from kinect_slam.errors import DataError
 from kinect_slam.geometry import backproject
@@ -63,7 +64,6 @@ def orient_normals_to_cameras(cloud: o3d.geometry.PointCloud,
     For one camera this is open3d's orient_normals_towards_camera_location; with many, the
     nearest camera is the one most likely to have seen the point.
     """
-    from scipy.spatial import cKDTree
     points = np.asarray(cloud.points)
     normals = np.asarray(cloud.normals)
     cameras = np.asarray(camera_positions, dtype=float).reshape(-1, 3)

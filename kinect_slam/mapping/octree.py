@@ -33,10 +33,10 @@ from typing import Iterable
 import numpy as np
 import pyoctomap
 
-from kinect_slam import octree_native
 from kinect_slam.config import OctreeConfig
 from kinect_slam.errors import DataError
 from kinect_slam.geometry import transform_points
+from kinect_slam.mapping import octree_native
 
 log = logging.getLogger(__name__)
 

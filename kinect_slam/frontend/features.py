@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from kinect_slam.config import FeaturesConfig
+from kinect_slam.frontend.surf import Surf, create_surf
 from kinect_slam.geometry import backproject
 from kinect_slam.types import RgbdFrame
 
@@ -94,7 +95,6 @@ class FeatureExtractor:
         elif config.type == 'sift':
             self._detector = cv2.SIFT_create(nfeatures=budget)
         else:
-            from kinect_slam.surf import create_surf
             self._detector = create_surf(hessian_threshold=config.surf_hessian_threshold,
                                          max_features=budget, isotropic=config.surf_isotropic)
 
@@ -116,7 +116,6 @@ class FeatureExtractor:
 
     def _detect_grid(self, gray):
         """Detect a larger budget, keep an even spread, describe only the kept keypoints."""
-        from kinect_slam.surf import Surf
         budget = self.config.max_features
         if isinstance(self._detector, Surf):
             candidates = self._detector.detect(gray)

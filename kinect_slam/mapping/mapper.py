@@ -1,8 +1,9 @@
-"""Keyframes into maps: the OctoMap occupancy octree, the 2D grid and the dense outputs.
+"""Keyframes into maps: the threaded keeper of the OctoMap occupancy octree (and the 2D grid
+and dense outputs built from it, see export.py).
 
 Everything here is in the z-up `map` frame (see MappingConfig): T_map_world turns the SLAM world
 (the first camera's optical frame) into it. Each keyframe's sampled depth points are kept in its
-camera frame, so after a loop closure the octree is rebuilt from the keyframes' optimised poses.
+camera frame, so after a loop closure the octree is rebuilt from the keyframes' optimized poses.
 Neither waits for OctoMap: keyframes are inserted by a background worker in arrival order, and a
 rebuild runs on its own thread and is swapped in when done, so tracking goes on meanwhile.
 """
@@ -12,105 +13,18 @@ import logging
 import threading
 import time
 from collections import deque
-from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from kinect_slam.config import Config
-from kinect_slam.geometry import depth_to_points, make_pose, transform_points
-from kinect_slam.octree_map import OctreeMap
+from kinect_slam.errors import KinectSlamError
+from kinect_slam.geometry import depth_to_points, transform_points
+from kinect_slam.mapping.floor import estimate_floor, floor_map_frame, level_map_frame
+from kinect_slam.mapping.grid import OccupancyGrid2D
+from kinect_slam.mapping.octree import OctreeMap
 from kinect_slam.types import RgbdFrame
 
 log = logging.getLogger(__name__)
-
-# optical (x right, y down, z forward) -> body (x forward, y left, z up), REP 103
-R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-
-
-def level_map_frame(camera_height_m: float) -> np.ndarray:
-    """T_map_world for a level first camera camera_height_m above the floor."""
-    return make_pose(R_BODY_OPTICAL, [0.0, 0.0, camera_height_m])
-
-
-def estimate_floor(points: np.ndarray, up: np.ndarray, cameras: np.ndarray | None = None,
-                   max_tilt_deg: float = 35.0, inlier_m: float = 0.03,
-                   min_fraction: float = 0.05, hypotheses: int = 300, max_points: int = 10000,
-                   seed: int = 0) -> tuple[np.ndarray, float, float] | None:
-    """The floor among Nx3 points (world frame, metres): (unit normal n pointing up, offset d
-    with n . p + d = 0 on the floor, inlier fraction), or None when there is none.
-
-    Sequential RANSAC for planes whose normal is within max_tilt_deg of the `up` guess, largest
-    first, each refined by least squares on its inliers. Each hypothesis takes a random point
-    and two of its nearest neighbours, so a surface holding a tenth of the points is still
-    sampled often. A plane is the floor when at least min_fraction of the points lie on it,
-    hardly any below it (a table top has the floor under it), and every camera centre in
-    `cameras` (Kx3) is at least 0.2 m above it.
-    """
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    points = points[np.all(np.isfinite(points), axis=1)]
-    rng = np.random.default_rng(seed)
-    if len(points) > max_points:
-        points = points[rng.choice(len(points), max_points, replace=False)]
-    if len(points) < 100:
-        return None
-    up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
-    min_cos = np.cos(np.radians(max_tilt_deg))
-    remaining = np.ones(len(points), bool)
-    for _ in range(4):
-        candidates = points[remaining]
-        if len(candidates) < max(3, min_fraction * len(points)):
-            return None
-        neighbours = min(48, len(candidates))
-        seeds = rng.integers(0, len(candidates), hypotheses)
-        _, near = cKDTree(candidates).query(candidates[seeds], k=neighbours)
-        pick = np.argsort(rng.random((hypotheses, neighbours - 1)), axis=1)[:, :2] + 1
-        rows = np.arange(hypotheses)[:, None]
-        sample = candidates[np.concatenate([seeds[:, None], near[rows, pick]], axis=1)]
-        normals = np.cross(sample[:, 1] - sample[:, 0], sample[:, 2] - sample[:, 0])
-        length = np.linalg.norm(normals, axis=1)
-        normals = normals / np.maximum(length, 1e-12)[:, None]
-        normals *= np.sign(normals @ up)[:, None]       # pointing up
-        keep = (length > 1e-6) & (normals @ up >= min_cos)
-        if not keep.any():
-            return None
-        normals = normals[keep]
-        offsets = -np.einsum('ij,ij->i', normals, sample[keep, 0])
-        counts = (np.abs(candidates @ normals.T + offsets) < inlier_m).sum(axis=0)
-        best = int(np.argmax(counts))
-        normal, offset = normals[best], offsets[best]
-        for _ in range(2):                              # least squares on the inliers
-            on_plane = np.abs(candidates @ normal + offset) < inlier_m
-            centre = candidates[on_plane].mean(axis=0)
-            spread = candidates[on_plane] - centre
-            normal = np.linalg.eigh(spread.T @ spread)[1][:, 0]  # least-variance direction
-            normal *= np.sign(normal @ up)
-            offset = -float(normal @ centre)
-        distance = points @ normal + offset
-        fraction = float(np.mean(np.abs(distance) < inlier_m))
-        if fraction < min_fraction:
-            return None
-        above_cameras = cameras is None or bool(np.all(
-            np.asarray(cameras, float).reshape(-1, 3) @ normal + offset > 0.2))
-        if normal @ up >= min_cos and np.mean(distance < -3 * inlier_m) < 0.02 and above_cameras:
-            return normal, offset, fraction
-        remaining &= np.abs(distance) >= inlier_m       # not the floor: look further
-    return None
-
-
-def floor_map_frame(normal: np.ndarray, offset: float) -> np.ndarray:
-    """T_map_world of the z-up map frame on a floor plane n . p + d = 0 (world frame = the
-    first camera's optical frame): origin on the floor below the first camera, x along that
-    camera's viewing direction projected onto the floor, y to its left."""
-    z = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
-    forward = np.array([0.0, 0.0, 1.0]) - z[2] * z
-    if np.linalg.norm(forward) < 1e-3:                   # looking straight down: x to the right
-        forward = np.array([1.0, 0.0, 0.0]) - z[0] * z
-    x = forward / np.linalg.norm(forward)
-    R = np.stack([x, np.cross(z, x), z])                 # rows: map axes in world coordinates
-    origin = -offset * z                                 # the first camera's foot on the floor
-    return make_pose(R, -R @ origin)
-
 
 class Mapper:
     """Maintains the octree from keyframes and writes map outputs.
@@ -155,6 +69,12 @@ class Mapper:
         """The occupancy octree with every keyframe added so far (waits for pending work)."""
         self.wait()
         return self._octree
+
+    def restore(self, points_cam: dict[int, np.ndarray], keyframes) -> None:
+        """The map of saved keyframes (their depth points in the camera frame), rebuilt at
+        their poses; returns when it is in place."""
+        self.points_cam.update(points_cam)
+        self.rebuild(keyframes, wait=True)
 
     def add_keyframe(self, keyframe, frame: RgbdFrame) -> None:
         """Keep the keyframe's depth points and queue its insertion into the octree."""
@@ -362,8 +282,6 @@ class Mapper:
     def snapshot(self):
         """(occupied voxel centres Nx3, 2D grid or None, why there is no grid or None) of the
         map as it is now, both from the same octree (no waiting for pending work)."""
-        from kinect_slam.errors import KinectSlamError
-        from kinect_slam.planning import OccupancyGrid2D
         with self._lock:
             centers = self._octree.occupied_centers()
             if not len(centers):
@@ -375,7 +293,6 @@ class Mapper:
 
     def grid(self):
         """The 2D occupancy grid of the map as it is now (no waiting for pending work)."""
-        from kinect_slam.planning import OccupancyGrid2D
         with self._lock:
             return OccupancyGrid2D.from_octree(self._octree, self.config.grid)
 
@@ -393,25 +310,9 @@ class Mapper:
             metrics['floor'] = self.floor
         return metrics
 
-    def write(self, out: Path, keyframes) -> dict[str, Path]:
-        """map.bt, map.pgm/map.yaml/map.png (2D grid), cloud.ply and mesh.ply into out."""
-        from kinect_slam import dense
-        self.wait()
-        written = {'octree': self._octree.save(out / 'map.bt')}
-        if self._octree.bounds() is not None:
-            written.update(self.grid().save_map_server(out, 'map'))
-        items = [(rgb, depth, intrinsics, self.T_map_world @ k.T_world_cam)
-                 for k in keyframes if k.id in self.images
-                 for rgb, depth, intrinsics in [self.images[k.id]]]
-        if items:
-            cfg = self.config.mapping
-            cloud = dense.build_cloud(items, voxel=cfg.cloud_voxel_m,
-                                      max_depth=cfg.cloud_max_depth_m)
-            written['cloud'] = dense.write_ply(out / 'cloud.ply', cloud)
-            if cfg.mesh and len(cloud.points) > 100:
-                cameras = np.array([item[3][:3, 3] for item in items])
-                mesh = dense.build_mesh(cloud.voxel_down_sample(cfg.mesh_voxel_m), cameras,
-                                        depth=cfg.poisson_depth,
-                                        density_quantile=cfg.density_quantile)
-                written['mesh'] = dense.write_ply(out / 'mesh.ply', mesh)
-        return written
+    def dense_items(self, keyframes) -> list[tuple[np.ndarray, np.ndarray, object, np.ndarray]]:
+        """(rgb, depth_m, intrinsics, T_map_cam) of the keyframes whose images are kept, at
+        their current poses (for the dense cloud and mesh)."""
+        return [(rgb, depth, intrinsics, self.T_map_world @ k.T_world_cam)
+                for k in keyframes if k.id in self.images
+                for rgb, depth, intrinsics in [self.images[k.id]]]

@@ -30,7 +30,7 @@ def _centred(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None)
 
 
 def fit_umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None):
-    """(R, t) minimising sum w ||R s + t - t'||^2 by SVD (Umeyama 1991). Batched over leading axes.
+    """(R, t) minimizing sum w ||R s + t - t'||^2 by SVD (Umeyama 1991). Batched over leading axes.
 
     source, target: (..., N, 3). Returns R (..., 3, 3), t (..., 3).
     """
@@ -49,7 +49,7 @@ def fit_umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | No
 def fit_horn(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None):
     """(R, t) by Horn's closed-form quaternion method (Horn 1987). Batched over leading axes.
 
-    The rotation is the unit quaternion maximising q^T N q: the top eigenvector of the
+    The rotation is the unit quaternion maximizing q^T N q: the top eigenvector of the
     symmetric 4x4 matrix N built from the cross-covariance S = sum (s - mu_s)(t - mu_t)^T.
     """
     mu_s, mu_t, H = _centred(source, target, weights)

@@ -46,8 +46,8 @@ import numpy as np
 import open3d as o3d
 
 from kinect_slam.config import GicpConfig
+from kinect_slam.frontend.ransac import kinect_depth_sigma
 from kinect_slam.geometry import invert, rotation_angle
-from kinect_slam.ransac import kinect_depth_sigma
 
 log = logging.getLogger(__name__)
 

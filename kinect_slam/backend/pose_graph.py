@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from kinect_slam.geometry import invert, rotation_angle
+
 log = logging.getLogger(__name__)
 
 ODOMETRY, LOOP = 'odometry', 'loop'
@@ -29,6 +31,16 @@ class Edge:
     information: np.ndarray
     kind: str
     active: bool = True
+
+    def to_dict(self) -> dict:
+        return {'i': self.i, 'j': self.j, 'kind': self.kind, 'active': self.active,
+                'T_i_j': self.T_i_j.tolist(), 'information': self.information.tolist()}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> 'Edge':
+        return cls(values['i'], values['j'], np.asarray(values['T_i_j'], dtype=np.float64),
+                   np.asarray(values['information'], dtype=np.float64), values['kind'],
+                   values['active'])
 
 
 def left_to_right_information(T: np.ndarray, information_left: np.ndarray) -> np.ndarray:
@@ -115,7 +127,6 @@ class PoseGraph:
 
     def residual(self, edge: Edge) -> tuple[float, float]:
         """(translation m, rotation deg) between an edge and the current poses."""
-        from kinect_slam.geometry import invert, rotation_angle
         error = invert(edge.T_i_j) @ invert(self.poses[edge.i]) @ self.poses[edge.j]
         return float(np.linalg.norm(error[:3, 3])), float(np.degrees(rotation_angle(error)))
 
@@ -147,7 +158,7 @@ class PoseGraph:
                 break
             worst = max(off or loops, key=lambda e: chi2[id(e)])
             log.warning('loop edge %d-%d removed: residual %.3f m / %.2f deg, chi2 %.1f after '
-                        'optimisation', worst.i, worst.j, *self.residual(worst), chi2[id(worst)])
+                        'optimization', worst.i, worst.j, *self.residual(worst), chi2[id(worst)])
             worst.active = False
             removed.append(worst)
         self._solve(robust=True)
@@ -177,8 +188,19 @@ class PoseGraph:
             values.insert(key, gtsam.Pose3(pose))
         return graph, values
 
+    def state(self) -> list[dict]:
+        """The edges, JSON-able (the poses are the keyframes')."""
+        return [edge.to_dict() for edge in self.edges]
+
+    def restore(self, poses: dict[int, np.ndarray], state: list[dict]) -> None:
+        """The graph of saved poses (T_world_keyframe) and state() edges, ready for updates."""
+        self.poses = {key: np.array(T, dtype=np.float64) for key, T in poses.items()}
+        self.edges = [Edge.from_dict(values) for values in state]
+        if self.poses:
+            self.rebuild()
+
     def rebuild(self) -> None:
-        """A fresh iSAM2 holding every active edge, linearised at the current poses."""
+        """A fresh iSAM2 holding every active edge, linearized at the current poses."""
         graph, values = self._full_problem()
         self.isam = gtsam.ISAM2(self._params)
         self.isam.update(graph, values)

@@ -15,12 +15,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary
 from kinect_slam.config import Config
-from kinect_slam.features import Features
+from kinect_slam.frontend.features import Features
+from kinect_slam.frontend.odometry import Keyframe, Odometry
+from kinect_slam.frontend.reprojection import refine_matches
 from kinect_slam.geometry import invert, rotation_angle, translation_norm
-from kinect_slam.odometry import Keyframe, Odometry
-from kinect_slam.place_recognition import PlaceIndex, Vocabulary
-from kinect_slam.reprojection import refine_matches
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +40,19 @@ class Match:
     matches: int
     score: float = 0.0
     gicp_rmse: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {'query': self.query, 'match': self.match,
+                'T_match_query': self.T_match_query.tolist(),
+                'information': self.information.tolist(), 'inliers': self.inliers,
+                'matches': self.matches}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> 'Match':
+        return cls(values['query'], values['match'],
+                   np.asarray(values['T_match_query'], dtype=np.float64),
+                   np.asarray(values['information'], dtype=np.float64), values['inliers'],
+                   values['matches'])
 
 
 class KeyframeVerifier:
@@ -108,6 +121,29 @@ class LoopCloser:
         self.accepted: list[Match] = []
         self.rejected_inconsistent = 0
         self.rejected_drift = 0
+
+    # --- state -------------------------------------------------------------------------
+    def state(self) -> dict:
+        """Accepted and pending loops and the place vocabulary: JSON-able but for the
+        vocabulary's `words` array ('vocabulary' is None before one is trained)."""
+        vocabulary = None
+        if self.index is not None:
+            vocabulary = {'words': self.index.vocabulary.words,
+                          'binary': self.index.vocabulary.binary}
+        return {'loops': [m.to_dict() for m in self.accepted],
+                'pending_loops': [m.to_dict() for m in self._pending],
+                'vocabulary_trained_on': self._trained_on, 'vocabulary': vocabulary}
+
+    def restore(self, state: dict) -> None:
+        """Continue from state(); the keyframes are the odometry's (restored first)."""
+        self.accepted = [Match.from_dict(d) for d in state['loops']]
+        self._pending = [Match.from_dict(d) for d in state['pending_loops']]
+        self._trained_on = state['vocabulary_trained_on']
+        vocabulary = state['vocabulary']
+        if vocabulary is not None:
+            self.index = PlaceIndex(Vocabulary(vocabulary['words'], bool(vocabulary['binary'])))
+            for keyframe in self.odometry.keyframes:
+                self.index.add(keyframe.id, keyframe.features.descriptors)
 
     # --- place recognition -------------------------------------------------------------
     def add_keyframe(self, keyframe: Keyframe) -> None:

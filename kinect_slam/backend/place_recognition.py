@@ -2,7 +2,7 @@
 
 The vocabulary is trained on the fly from the map's own descriptors (k-means; binary ORB
 descriptors by k-majority: bitwise majority of each cluster), so it needs no file and adapts to
-the scene. Keyframes become tf-idf weighted, L2-normalised word histograms; a query is
+the scene. Keyframes become tf-idf weighted, L2-normalized word histograms; a query is
 one sparse matrix product against all of them, so retrieval stays cheap as the map grows.
 """
 from __future__ import annotations

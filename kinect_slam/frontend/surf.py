@@ -60,7 +60,7 @@ BASE_SIGMA = 1.2
 BASE_FILTER_SIZE = 9
 # Relative weight of Dxy in det(H): balances the Frobenius norms of box and Gaussian filters.
 DXY_WEIGHT = 0.9
-# Unit of the response: det(H) of the area-normalised filters times (81 / 15)^2, which makes the
+# Unit of the response: det(H) of the area-normalized filters times (81 / 15)^2, which makes the
 # first filter's Dxx, Dyy equal to OpenCV's (it divides each 3 x 5 lobe by its area, 15), so
 # hessian_threshold means about the same to both implementations.
 RESPONSE_SCALE = (81.0 / 15.0) ** 2
@@ -593,7 +593,7 @@ def _centred_integral(gray: np.ndarray) -> np.ndarray:
 
     Orientation and descriptor only take differences of equal-area boxes, so the mean cancels;
     removing it keeps the integral values small enough for float32 (OpenCV's float32 remap
-    interpolates exactly, its float64 remap quantises coordinates to 1/32 pixel). Outside
+    interpolates exactly, its float64 remap quantizes coordinates to 1/32 pixel). Outside
     the image the intensity counts as the mean.
     """
     centred = gray.astype(np.float32) - np.float32(gray.mean())

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyoctomap
 
 log = logging.getLogger(__name__)
 
@@ -193,7 +194,6 @@ def library_path() -> Path | None:
 
 
 def _load() -> NativeHelper:
-    import pyoctomap
     path = library_path()
     if path is None:
         raise _Unavailable(f'{LIBRARY} is not built (setup.py builds it with a C++ compiler)')

@@ -1,0 +1,32 @@
+"""The map outputs of a run folder: map.bt (OctoMap), map.pgm / map.yaml / map.png (the 2D grid
+in ROS map_server format), cloud.ply and mesh.ply (keyframes at their latest poses), all in the
+map frame."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from kinect_slam.mapping import dense
+from kinect_slam.mapping.mapper import Mapper
+
+
+def write_map_outputs(out: Path, mapper: Mapper, keyframes) -> dict[str, Path]:
+    """Write the map files of `mapper` into out (after its pending work); returns them by kind
+    ('octree', 'pgm', 'yaml', 'png', 'cloud', 'mesh')."""
+    octree = mapper.octree  # waits for pending insertions and rebuilds
+    written = {'octree': octree.save(out / 'map.bt')}
+    if octree.bounds() is not None:
+        written.update(mapper.grid().save_map_server(out, 'map'))
+    items = mapper.dense_items(keyframes)
+    if items:
+        cfg = mapper.config.mapping
+        cloud = dense.build_cloud(items, voxel=cfg.cloud_voxel_m, max_depth=cfg.cloud_max_depth_m)
+        written['cloud'] = dense.write_ply(out / 'cloud.ply', cloud)
+        if cfg.mesh and len(cloud.points) > 100:
+            cameras = np.array([item[3][:3, 3] for item in items])
+            mesh = dense.build_mesh(cloud.voxel_down_sample(cfg.mesh_voxel_m), cameras,
+                                    depth=cfg.poisson_depth,
+                                    density_quantile=cfg.density_quantile)
+            written['mesh'] = dense.write_ply(out / 'mesh.ply', mesh)
+    return written
