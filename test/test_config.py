@@ -51,3 +51,24 @@ def test_bad_yaml_and_missing_file(tmp_path):
     (tmp_path / 'y.yaml').write_text('- 1\n')
     with pytest.raises(ConfigError, match='mapping'):
         load_config(tmp_path / 'y.yaml')
+
+
+def test_renamed_sections_are_refused_with_their_new_name(tmp_path):
+    (tmp_path / 'old.yaml').write_text('relocalisation:\n  min_inliers: 20\n')
+    with pytest.raises(ConfigError, match="section 'relocalisation' is now 'relocalization'"):
+        load_config(tmp_path / 'old.yaml')
+    config = load_config(None).apply_overrides(['relocalization.min_inlier_ratio=0.4',
+                                                'localization.top_k=5'])
+    assert config.relocalization.min_inlier_ratio == 0.4 and config.localization.top_k == 5
+    with pytest.raises(ConfigError, match='expected SECTION.KEY=VALUE'):
+        config.apply_overrides(['localization.top_k'])
+
+
+def test_a_map_of_the_old_format_is_refused_in_one_line(tmp_path):
+    import json
+
+    from kinect_slam.errors import DataError
+    from kinect_slam.slam import Slam
+    (tmp_path / 'map.json').write_text(json.dumps({'format': 'kinect_slam.map', 'version': 1}))
+    with pytest.raises(DataError, match='version 1 is not supported .*reads version 2'):
+        Slam.load(tmp_path)
