@@ -1,10 +1,12 @@
 """Offline replay: iterate a sequence, time every stage, evaluate, write the results.
 
-Outputs in the run folder: trajectory.tum, keyframes.tum, metrics.json, config.yaml,
-trajectory.png. Results computed before an error or Ctrl-C are still written.
+Outputs in the run folder: trajectory.tum, keyframes.tum, frames.csv (per-frame diagnostics),
+metrics.json, config.yaml, trajectory.png, and the map files. Results computed before an error
+or Ctrl-C are still written.
 """
 from __future__ import annotations
 
+import csv
 import json
 import logging
 import queue
@@ -82,6 +84,7 @@ class RunResult:
     interrupted: bool = False
     error: str | None = None
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    frames: list[dict] = field(default_factory=list)  # one frames.csv record per frame
 
 
 def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
@@ -90,6 +93,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     """Process every frame of `sequence`, then evaluate and write results into out_dir."""
     slam = Slam(config)
     stage_ms: dict[str, list[float]] = {}
+    records: list[dict] = []
     interrupted, error = False, None
     max_frames = config.data.max_frames
     start = time.perf_counter()
@@ -100,6 +104,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
                 break
             result = slam.process(frame)
             stage_ms.setdefault('decode', []).append(decode_ms)
+            records.append(frame_record(frame, result, slam, decode_ms))
             if result is not None:
                 for stage, ms in result.stage_ms.items():
                     stage_ms.setdefault(stage, []).append(ms)
@@ -130,8 +135,35 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         metrics['error'] = error
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
-        write_results(out, slam, config, metrics, sequence)
-    return RunResult(out, metrics, slam, interrupted, error, stage_ms)
+        write_results(out, slam, config, metrics, sequence, records)
+    return RunResult(out, metrics, slam, interrupted, error, stage_ms, records)
+
+
+def frame_record(frame: RgbdFrame, result: TrackingResult | None, slam: Slam,
+                 decode_ms: float) -> dict:
+    """frames.csv's row of one frame given to Slam.process: its index, the tracking
+    diagnostics (TrackingResult.diagnostics()), or status 'skipped' and the reason."""
+    if result is None:
+        reasons = slam.counters.skip_reasons
+        record = {'stamp': frame.stamp, 'status': 'skipped',
+                  'cause': reasons[-1] if reasons else ''}
+    else:
+        record = result.diagnostics()
+    return {'frame': frame.index, **record, 'decode_ms': decode_ms}
+
+
+def write_frames_csv(path: Path, records: list[dict]) -> None:
+    """One row per frame; the columns are the union of the records' keys in first-seen order
+    (stage columns only where a stage ran)."""
+    columns: dict[str, None] = {}
+    for record in records:
+        columns.update(dict.fromkeys(record))
+    with open(path, 'w', newline='') as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(columns), restval='')
+        writer.writeheader()
+        for record in records:
+            writer.writerow({key: (f'{value:.6f}' if isinstance(value, float) else value)
+                             for key, value in record.items()})
 
 
 def _one_line(failure: Exception) -> str:
@@ -166,10 +198,12 @@ def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], e
 
 
 def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
-                  sequence: Sequence | None = None) -> None:
+                  sequence: Sequence | None = None, records: list[dict] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     trajectory = slam.trajectory()
     write_tum_trajectory(out / 'trajectory.tum', trajectory)
+    if records is not None:
+        write_frames_csv(out / 'frames.csv', records)
     write_tum_trajectory(out / 'keyframes.tum', slam.keyframe_trajectory())
     save_config(config, out / 'config.yaml')
     if slam.config.odometry.keep_keyframes:

@@ -31,6 +31,20 @@ def test_run_writes_every_output(tmp_path, small_synthetic_folder, capsys):
     assert len(trajectory) == 20
     np.testing.assert_allclose(trajectory.poses[0], np.eye(4), atol=1e-9)
     assert 'ATE RMSE' in capsys.readouterr().out
+    # frames.csv: one row per frame, in the trajectory's order, keyframes as keyframes.tum has them
+    import csv
+    with open(out / 'frames.csv') as handle:
+        rows = list(csv.DictReader(handle))
+    assert [float(row['stamp']) for row in rows] == pytest.approx(trajectory.stamps, abs=1e-6)
+    assert [row['status'] for row in rows] == ['first'] + ['tracked'] * 19
+    keyframes = read_tum_trajectory(out / 'keyframes.tum')
+    assert [float(r['stamp']) for r in rows if r['keyframe'] == 'True'] == pytest.approx(
+        keyframes.stamps, abs=1e-6)
+    tracked = rows[1:]
+    assert all(int(r['inliers']) <= int(r['matches']) for r in tracked)
+    assert all(float(r['inlier_ratio']) == pytest.approx(int(r['inliers']) / int(r['matches']),
+                                                         abs=1e-6) for r in tracked)
+    assert all(float(r['features_ms']) > 0 and float(r['decode_ms']) > 0 for r in rows)
 
 
 def test_eval_command_json(tmp_path, small_synthetic_folder, capsys):

@@ -92,9 +92,24 @@ class TrackingResult:
     gicp_accepted: bool = False
     gicp_fitness: float = 0.0
     gicp_rmse: float = 0.0
+    gicp_correction_m: float = 0.0  # GICP's change of the feature estimate (also if rejected)
+    gicp_correction_deg: float = 0.0
     information: np.ndarray = field(default_factory=lambda: np.eye(6))
-    reason: str = ''
+    reason: str = ''  # why the frame is not tracked, or why GICP was not used
     stage_ms: dict[str, float] = field(default_factory=dict)
+
+    def diagnostics(self) -> dict:
+        """The per-frame record of frames.csv and the nodes' diagnostics (DIAGNOSTIC_COLUMNS,
+        then one `<stage>_ms` column per timed stage)."""
+        record = {'stamp': self.stamp, 'status': str(self.status), 'cause': self.reason,
+                  'keyframe': self.is_keyframe, 'keyframe_id': self.keyframe_id,
+                  'matches': self.matches, 'inliers': self.inliers,
+                  'inlier_ratio': self.inliers / self.matches if self.matches else 0.0,
+                  'gicp_accepted': self.gicp_accepted, 'gicp_fitness': self.gicp_fitness,
+                  'gicp_rmse_m': self.gicp_rmse, 'gicp_correction_m': self.gicp_correction_m,
+                  'gicp_correction_deg': self.gicp_correction_deg}
+        record.update({f'{stage}_ms': ms for stage, ms in self.stage_ms.items()})
+        return record
 
 
 class _Timer:
@@ -272,12 +287,15 @@ class Odometry:
                 gicp = self.gicp.register(cloud, keyframe.cloud, T_keyframe_cam)
             result.gicp_accepted, result.gicp_fitness = gicp.accepted, gicp.fitness
             result.gicp_rmse = gicp.inlier_rmse
+            result.gicp_correction_m = gicp.correction_m
+            result.gicp_correction_deg = gicp.correction_deg
             if gicp.accepted:
                 # both informations are inverse covariances in (rad, m), same perturbation
                 T_keyframe_cam, information = fuse(T_keyframe_cam, information,
                                                    gicp.T_target_source,
                                                    gicp.information * cfg.gicp.weight)
             else:
+                result.reason = f'GICP rejected: {gicp.reason}'
                 log.debug('frame %d: GICP rejected (%s)', frame.index, gicp.reason)
         return T_keyframe_cam, information, result
 

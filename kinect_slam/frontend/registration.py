@@ -69,6 +69,8 @@ class RegistrationResult:
     accepted: bool
     reason: str = ''
     variance_factor: float = 1.0  # a-posteriori variance of unit weight (1 = noise model exact)
+    correction_m: float = 0.0  # how far GICP moved the initial estimate: translation, metres
+    correction_deg: float = 0.0  # and rotation, degrees
 
 
 def _smallest_eigen(A: np.ndarray):
@@ -198,15 +200,18 @@ class Gicp:
         if cfg.variance_factor:
             information = information / np.clip(sigma0_sq, cfg.min_variance_factor, 1e3)
         correction = invert(init_T_target_source) @ T
+        correction_m = float(np.linalg.norm(correction[:3, 3]))
+        correction_deg = float(np.degrees(rotation_angle(correction)))
         reason = ''
         if result.fitness < cfg.min_fitness:
             reason = f'fitness {result.fitness:.2f} < {cfg.min_fitness}'
-        elif np.linalg.norm(correction[:3, 3]) > cfg.max_correction_m:
-            reason = f'correction {np.linalg.norm(correction[:3, 3]):.3f} m too large'
-        elif np.degrees(rotation_angle(correction)) > cfg.max_correction_deg:
-            reason = f'correction {np.degrees(rotation_angle(correction)):.1f} deg too large'
+        elif correction_m > cfg.max_correction_m:
+            reason = f'correction {correction_m:.3f} m too large'
+        elif correction_deg > cfg.max_correction_deg:
+            reason = f'correction {correction_deg:.1f} deg too large'
         return RegistrationResult(T, float(result.fitness), float(result.inlier_rmse),
-                                  information, not reason, reason, sigma0_sq)
+                                  information, not reason, reason, sigma0_sq, correction_m,
+                                  correction_deg)
 
     def information(self, source, target, corr, T):
         """Information of T (rot first, left perturbation) and the a-posteriori variance factor.
