@@ -17,14 +17,22 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>tf2_ros_py</exec_depend>
+  <exec_depend>octomap_msgs</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <!-- open3d, gtsam, pyoctomap and rosbags have no rosdep keys: pip install them (README) -->
+  <!-- rosdistro's python.yaml: python3-open3d-pip resolves to `pip install open3d` (debian,
+       fedora, ubuntu). gtsam, pyoctomap and rosbags have no key there (checked 2026-12-17;
+       the issue's python3-rosbags-pip is not in it): pip install them (README) -->
+  <exec_depend>python3-open3d-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

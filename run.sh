@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set-up and entry point for a fresh Debian/Ubuntu machine with Python 3.10+.
 #   ./run.sh demo    set up, then generate a synthetic sequence, run SLAM on it, evaluate it
-#   ./run.sh test    set up, then run the whole test suite
+#   ./run.sh test    set up, then run the whole test suite (in a real ROS 2 environment when
+#                    there is one: /opt/ros/jazzy, else the underlay built from ../shared/ros2)
 #   ./run.sh setup   set up only
 # Set-up is idempotent: Debian libraries only when missing, the virtual env (.venv) once, and
 # the Python packages again only when setup.py or the native octree helper's source changes
@@ -60,9 +61,29 @@ python_packages() {
 
 setup() { debian_libraries; python_packages; }
 
+ros_environment() {
+  # The real colcon, ros2 CLI, launch, tf2 and octomap_msgs for the tests: /opt/ros/jazzy, else
+  # the underlay ../shared/ros2 builds on top of the venv into .ros2-underlay (about 3 minutes
+  # once; the script returns at once while its stamp is current). Sourced for pytest; its tests
+  # skip when neither exists.
+  local setup_file="" underlay="$ROOT/.ros2-underlay"
+  if [ -f /opt/ros/jazzy/setup.bash ]; then
+    setup_file=/opt/ros/jazzy/setup.bash
+  elif [ -x "$ROOT/../shared/ros2/build-underlay.sh" ]; then
+    "$ROOT/../shared/ros2/build-underlay.sh" "$VENV" "$underlay" \
+      || { echo "error: the ROS 2 underlay did not build, see $underlay/build.log" >&2; exit 1; }
+    setup_file=$underlay/setup.bash
+  fi
+  if [ -n "$setup_file" ]; then
+    set +u; . "$setup_file"; set -u
+    export KINECT_SLAM_ROS_SETUP=$setup_file  # the tests fail, not skip, if it did not work
+  fi
+}
+
 case "${1:-}" in
   setup) setup ;;
   demo) setup; shift; exec "$VENV/bin/python" -m kinect_slam demo "$@" ;;
-  test) setup; shift; exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider test "$@" ;;
+  test) setup; ros_environment; shift
+        exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider test "$@" ;;
   *) echo "usage: ./run.sh demo [DIR] | test [pytest args] | setup" >&2; exit 2 ;;
 esac

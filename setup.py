@@ -1,13 +1,19 @@
 """ament_python package `kinect_slam`: the library plus its ROS 2 nodes.
 
 Installs the ament index marker and package.xml under share/ so `ros2 run kinect_slam <node>`
-finds the console scripts that setup.cfg puts in lib/kinect_slam. Builds the native octree
+finds the console scripts that setup.cfg puts in lib/kinect_slam; the launch files, parameters
+and RViz configuration under share/kinect_slam; for colcon also bin/kinect-slam, which a sourced
+workspace has on PATH (pip makes its own console scripts). Builds the native octree
 helper (kinect_slam/mapping/_octree_native.cpp, loaded with ctypes) when a C++ compiler is there;
 without it the package still installs and the octree uses pyoctomap's own insertion.
 """
+import sys
+from glob import glob
+
 from setuptools import Extension, find_packages, setup
 
 PACKAGE = 'kinect_slam'
+WHEEL = any(command in sys.argv for command in ('bdist_wheel', 'editable_wheel'))
 
 setup(
     name=PACKAGE,
@@ -16,8 +22,11 @@ setup(
                                     'kinect_slam_ros.*']),
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
-        (f'share/{PACKAGE}', ['package.xml']),
-    ],
+        (f'share/{PACKAGE}', ['package.xml', 'LICENSE']),
+        (f'share/{PACKAGE}/launch', sorted(glob('launch/*.launch.py'))),
+        (f'share/{PACKAGE}/config', ['config/kinect_slam.yaml']),
+        (f'share/{PACKAGE}/rviz', ['rviz/kinect_slam.rviz']),
+    ] + ([] if WHEEL else [('bin', ['scripts/kinect-slam'])]),
     ext_modules=[Extension('kinect_slam.mapping._octree_native',
                            ['kinect_slam/mapping/_octree_native.cpp'],
                            language='c++', optional=True,
@@ -45,6 +54,8 @@ setup(
             'ros-jazzy-geometry-msgs',
             'ros-jazzy-nav-msgs',
             'ros-jazzy-visualization-msgs',
+            'ros-jazzy-diagnostic-msgs',
+            'ros-jazzy-rosgraph-msgs',
             'ros-jazzy-ament-index-python',  # how `ros2 run` finds lib/kinect_slam/<node>
         ],
         'test': ['pytest', 'evo'],

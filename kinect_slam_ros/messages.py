@@ -7,19 +7,25 @@ from __future__ import annotations
 
 import array
 
+import cv2
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped
 from geometry_msgs.msg import Vector3
 from nav_msgs.msg import MapMetaData, OccupancyGrid, Odometry, Path
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from kinect_slam.geometry import make_pose, quat_to_rotation, rotation_to_quat
+from kinect_slam.io.messages import COMPRESSED_DEPTH_HEADER
 from kinect_slam.types import Intrinsics
 from kinect_slam_ros.frames import UNKNOWN_VARIANCE
 
 DEPTH_ENCODINGS = ('32FC1', '16UC1')
+COMPRESSED_FORMATS = ('jpeg', 'png')
+# compressed_depth_image_transport's defaults for 32FC1: inverse depth quantized from 0 (at
+# depth_quantization 100) to 65535, nothing beyond depth_max 10 m
+DEPTH_QUANTIZATION, DEPTH_MAX_M = 100.0, 10.0
 
 
 def sec_to_stamp(seconds: float) -> Time:
@@ -100,6 +106,48 @@ def depth_image_msg(header: Header, depth_m: np.ndarray, encoding: str = '32FC1'
                          f'got {encoding!r}')
     return Image(header=header, height=height, width=width, encoding=encoding, is_bigendian=0,
                  step=step, data=data.tobytes())
+
+
+def _encode(extension: str, image: np.ndarray) -> bytes:
+    ok, buffer = cv2.imencode(extension, image)
+    if not ok:
+        raise ValueError(f'OpenCV cannot encode a {image.dtype} {image.shape} image as '
+                         f'{extension}')
+    return buffer.tobytes()
+
+
+def compressed_rgb_msg(header: Header, rgb: np.ndarray, fmt: str = 'jpeg') -> CompressedImage:
+    """image_transport `compressed` message of an HxWx3 uint8 RGB array (JPEG or lossless PNG);
+    `format` as its publisher writes it."""
+    if fmt not in COMPRESSED_FORMATS:
+        raise ValueError(f'compressed format must be one of {", ".join(COMPRESSED_FORMATS)}, '
+                         f'got {fmt!r}')
+    bgr = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2BGR)
+    return CompressedImage(header=header, format=f'rgb8; {fmt} compressed bgr8',
+                           data=_encode('.jpg' if fmt == 'jpeg' else '.png', bgr))
+
+
+def compressed_depth_msg(header: Header, depth_m: np.ndarray,
+                         encoding: str = '16UC1') -> CompressedImage:
+    """image_transport `compressedDepth` message (12-byte header + PNG) of HxW float32 metres
+    (0 = invalid): 16UC1 millimetres, or 32FC1 as quantized inverse depth, as
+    compressed_depth_image_transport writes them."""
+    depth = np.asarray(depth_m, dtype=np.float32)
+    if encoding == '16UC1':
+        pixels = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+        quant_a = quant_b = 0.0
+    elif encoding == '32FC1':
+        quant_a = DEPTH_QUANTIZATION * (DEPTH_QUANTIZATION + 1.0)
+        quant_b = 1.0 - quant_a / DEPTH_MAX_M
+        valid = (depth > 0) & (depth < DEPTH_MAX_M)
+        inverse = np.zeros(depth.shape, np.float32)
+        inverse[valid] = np.float32(quant_a) / depth[valid] + np.float32(quant_b)
+        pixels = np.clip(inverse, 0, 65535).astype(np.uint16)  # truncated, as in C++
+    else:
+        raise ValueError(f'depth encoding must be one of {", ".join(DEPTH_ENCODINGS)}, '
+                         f'got {encoding!r}')
+    data = COMPRESSED_DEPTH_HEADER.pack(0, quant_a, quant_b) + _encode('.png', pixels)
+    return CompressedImage(header=header, format=f'{encoding}; compressedDepth png', data=data)
 
 
 def camera_info_msg(header: Header, intrinsics: Intrinsics) -> CameraInfo:

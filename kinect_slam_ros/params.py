@@ -55,10 +55,19 @@ def declare_config(node: Node, sections: Iterable[str] | None = None,
             description += f'; {defaults[name][1]}'
         value = node.declare_parameter(name, default, ParameterDescriptor(
             description=description, dynamic_typing=True)).value
-        config.set(name, value)
+        config.set(name, _unset_as_none(value, default))
         names.append(name)
     _freeze(node, names)
     return config
+
+
+def _unset_as_none(value: Any, default: Any) -> Any:
+    """None for the text 'null' of a key that is not a string: `ros2 param dump` writes an unset
+    parameter (a config value of None, e.g. data.depth_scale) as `null`, and rcl's YAML parser
+    hands that back as the string 'null' when the dump is given as --params-file."""
+    if value == 'null' and not isinstance(default, str):
+        return None
+    return value
 
 
 def _keys_in_file(path: str) -> set[str]:

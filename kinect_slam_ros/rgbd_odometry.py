@@ -5,7 +5,11 @@ Subscribes (sensor-data QoS, or reliable with `reliable:=true`):
   depth_topic, info_topic, or remap them).
 Publishes: odom (nav_msgs/Odometry, frame odom_frame -> child base_frame or the camera frame,
   pose covariance from the registration), path (nav_msgs/Path of the last path_max_poses poses),
-  TF odom -> child when tf2_ros is installed.
+  TF odom -> child when tf2_ros is installed (publish_odom_tf), /diagnostics (one
+  diagnostic_msgs/DiagnosticStatus per frame: the tracking diagnostics).
+The camera mounting (base_frame -> camera frame) comes from TF when it is there by the first
+  frame (mount_from_tf), else from base_to_camera. Colour and depth may come compressed
+  (image_transport:=compressed, depth_transport:=compressedDepth).
 Service: ~/reset (std_srvs/Trigger): the next frame becomes the origin again.
 Every kinect_slam config key is a parameter of the same dotted name (loop closure and mapping
   are off here: rgbd_slam runs the back-end and builds the map; odometry.keep_keyframes is 30,
@@ -31,7 +35,7 @@ from kinect_slam_ros.messages import odometry_msg, path_msg, transform_stamped
 from kinect_slam_ros.params import node_parameter, positive
 from kinect_slam_ros.runner import run_node
 from kinect_slam_ros.tf import TfBroadcaster
-from kinect_slam_ros.tracker import RgbdTrackerNode
+from kinect_slam_ros.tracker import RgbdTrackerNode, steady_clock
 
 NAME = 'rgbd_odometry'
 
@@ -49,12 +53,13 @@ class RgbdOdometryNode(RgbdTrackerNode):
         super().__init__(node_name, **kwargs)
         self.odom_pub = self.create_publisher(Odometry, 'odom', 10)
         self.path_pub = self.create_publisher(Path, 'path', 1)
-        self.tf = TfBroadcaster(self, self.publish_tf)
+        self.tf = TfBroadcaster(self, self.publish_odom_tf)
         self._path = collections.deque(maxlen=self.path_max_poses or None)
         self._path_lock = threading.Lock()
         self._path_header: Header | None = None  # set when poses were added since publishing
         if self.path_period > 0:
-            self.create_timer(self.path_period, self._publish_path)
+            # wall time: publication cadence, also while a replay's /clock stands still
+            self.create_timer(self.path_period, self._publish_path, clock=steady_clock())
         self.create_service(Trigger, '~/reset', self._on_reset)
 
     def declare_node_parameters(self) -> None:

@@ -11,6 +11,11 @@ camera_frame. Parameters:
   loop         start again at the end (stamps keep increasing)
   lockstep     after each frame wait for the consumer's message on lockstep_topic (nav_msgs/
                Odometry, default odom) with the frame's stamp, at most lockstep_timeout s
+  publish_clock  publish /clock (rosgraph_msgs/Clock) at each frame's stamp, so that nodes with
+               use_sim_time:=true run on the recording's time at any rate
+  image_transport  raw (sensor_msgs/Image) or compressed: CompressedImage on rgb_topic/compressed
+               (compressed_format jpeg or png) and depth_topic/compressedDepth (PNG after the
+               12-byte header, in depth_encoding), as image_transport's plugins publish them
   data.*       the kinect_slam config keys of the readers (association window, depth scale,
                max_frames)
 Without loop the node exits after the last frame.
@@ -25,9 +30,10 @@ import time
 
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
 from kinect_slam.datasets import names_synthetic, open_sequence
@@ -36,7 +42,8 @@ from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.errors import ConfigError, DataError
 from kinect_slam.pipeline import prefetch
 from kinect_slam.types import Intrinsics, RgbdFrame
-from kinect_slam_ros.messages import (DEPTH_ENCODINGS, camera_info_msg, depth_image_msg,
+from kinect_slam_ros.messages import (COMPRESSED_FORMATS, DEPTH_ENCODINGS, camera_info_msg,
+                                      compressed_depth_msg, compressed_rgb_msg, depth_image_msg,
                                       rgb_image_msg, sec_to_stamp, stamp_key)
 from kinect_slam_ros.params import (choice, declare_config, node_parameter, positive,
                                     reject_unknown_overrides)
@@ -62,8 +69,15 @@ class RgbdPlayerNode(Node):
             Node.destroy_node(self)
             raise
         qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
-        self.rgb_pub = self.create_publisher(Image, self.topics['rgb_topic'], qos)
-        self.depth_pub = self.create_publisher(Image, self.topics['depth_topic'], qos)
+        compressed = self.image_transport == 'compressed'
+        self.rgb_pub = self.create_publisher(
+            CompressedImage if compressed else Image,
+            self.topics['rgb_topic'] + ('/compressed' if compressed else ''), qos)
+        self.depth_pub = self.create_publisher(
+            CompressedImage if compressed else Image,
+            self.topics['depth_topic'] + ('/compressedDepth' if compressed else ''), qos)
+        self.clock_pub = (self.create_publisher(Clock, '/clock', 10) if self.publish_clock
+                          else None)
         self.info_pub = self.create_publisher(CameraInfo, self.topics['info_topic'], qos)
         self._acknowledged: set[tuple[int, int]] = set()
         self._awaited: set[tuple[int, int]] = set()  # published, acknowledgement awaited
@@ -103,6 +117,13 @@ class RgbdPlayerNode(Node):
         self.depth_encoding = choice('depth_encoding', p('depth_encoding', '32FC1',
                                                          'depth image encoding'), DEPTH_ENCODINGS)
         self.camera_frame = p('camera_frame', 'openni_rgb_optical_frame', 'frame_id of the images')
+        self.publish_clock = p('publish_clock', False, 'publish /clock at the frames\' stamps')
+        self.image_transport = choice('image_transport', p(
+            'image_transport', 'raw', 'raw, or compressed (colour and compressedDepth)'),
+            ('raw', 'compressed'))
+        self.compressed_format = choice('compressed_format', p(
+            'compressed_format', 'jpeg', 'colour compression with image_transport:=compressed'),
+            COMPRESSED_FORMATS)
         self.topics = {name: p(name, default, f'{name.split("_")[0]} topic')
                        for name, default in DEFAULT_TOPICS.items()}
         synthetic = {'num_frames': p('synthetic.frames', 120, 'frames of a synthetic source'),
@@ -218,9 +239,17 @@ class RgbdPlayerNode(Node):
                 self._awaited.add(stamp_key(header.stamp))
         depth_stamp = frame.depth_stamp if frame.depth_stamp is not None else frame.stamp
         depth_header = Header(stamp=sec_to_stamp(depth_stamp + offset), frame_id=self.camera_frame)
+        if self.clock_pub is not None:
+            self.clock_pub.publish(Clock(clock=header.stamp))
         self.info_pub.publish(camera_info_msg(header, frame.intrinsics))
-        self.depth_pub.publish(depth_image_msg(depth_header, frame.depth_m, self.depth_encoding))
-        self.rgb_pub.publish(rgb_image_msg(header, frame.rgb))
+        if self.image_transport == 'compressed':
+            self.depth_pub.publish(compressed_depth_msg(depth_header, frame.depth_m,
+                                                        self.depth_encoding))
+            self.rgb_pub.publish(compressed_rgb_msg(header, frame.rgb, self.compressed_format))
+        else:
+            self.depth_pub.publish(depth_image_msg(depth_header, frame.depth_m,
+                                                   self.depth_encoding))
+            self.rgb_pub.publish(rgb_image_msg(header, frame.rgb))
         self.published += 1
         return stamp_key(header.stamp)
 

@@ -8,9 +8,15 @@ Publishes:
   map_cloud  sensor_msgs/PointCloud2, centres of the occupied voxels (transient local)
   grid       nav_msgs/OccupancyGrid, the 2D projection for ground robots (transient local)
   map_markers visualization_msgs/MarkerArray of the occupied voxels, with publish_markers:=true
-  TF map -> odom -> child when tf2_ros is installed.
+  octomap_binary, octomap_full  octomap_msgs/Octomap (transient local) when octomap_msgs is
+             installed, published while someone subscribes, at most every octomap_period
+  /diagnostics  diagnostic_msgs/DiagnosticArray, one status per frame (tracking diagnostics)
+  TF map -> odom (publish_map_tf) and odom -> child (publish_odom_tf) when tf2_ros is installed;
+  with odom_from_tf:=true odom -> base comes from TF (wheel odometry) and only map -> odom is
+  published, computed at each frame's stamp.
 Services (std_srvs/Trigger): ~/save writes the map into map_dir; ~/reset starts from scratch.
 Both run on a thread of their own: the executor goes on while a map is written.
+~/get_octomap (octomap_msgs/GetOctomap): the binary octomap of the map as it is.
 
 The tracking, back-end and map are the library's Slam: its Mapper keeps the octree in the node's
 map frame (the first base pose, z-up when the camera starts level, see frames.py), that is
@@ -28,6 +34,7 @@ T_map_world, which relates the world frame to map_frame (the frame of map.bt and
 """
 from __future__ import annotations
 
+import array
 import sys
 import threading
 import time
@@ -60,7 +67,13 @@ from kinect_slam_ros.messages import (occupancy_grid_msg, odometry_msg, path_msg
 from kinect_slam_ros.params import node_parameter, positive
 from kinect_slam_ros.runner import run_node
 from kinect_slam_ros.tf import TfBroadcaster
-from kinect_slam_ros.tracker import RgbdTrackerNode
+from kinect_slam_ros.tracker import RgbdTrackerNode, steady_clock
+
+try:  # not on PyPI: a ROS install (or the ../shared/ros2 underlay) has it
+    from octomap_msgs.msg import Octomap
+    from octomap_msgs.srv import GetOctomap
+except ImportError:
+    Octomap = GetOctomap = None
 
 NAME = 'rgbd_slam'
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -86,7 +99,19 @@ class RgbdSlamNode(RgbdTrackerNode):
         self.grid_pub = self.create_publisher(OccupancyGrid, 'grid', LATCHED)
         self.marker_pub = (self.create_publisher(MarkerArray, 'map_markers', LATCHED)
                            if self.publish_markers else None)
-        self.tf = TfBroadcaster(self, self.publish_tf)
+        self.tf = TfBroadcaster(self, self.publish_map_tf or self.publish_odom_tf)
+        self.odom_tf_misses = 0  # frames without map -> odom: no wheel odometry in TF at them
+        self.octomap_pubs = {}
+        if self.publish_octomap and Octomap is None:
+            self.get_logger().info('octomap_msgs is not installed: no octomap_binary / '
+                                   'octomap_full topics, no ~/get_octomap')
+        elif self.publish_octomap:
+            self.octomap_pubs = {binary: self.create_publisher(Octomap, topic, LATCHED)
+                                 for binary, topic in ((True, 'octomap_binary'),
+                                                       (False, 'octomap_full'))}
+            self.create_service(GetOctomap, '~/get_octomap', self._on_get_octomap)
+        self._octomap_version = {True: None, False: None}
+        self._octomap_published = {True: 0.0, False: 0.0}
         # the services await a background thread: their own group, so that the node's other
         # callbacks (images, timers) go on meanwhile; the guard wakes the executor when it ends
         self._background: list[threading.Thread] = []
@@ -97,7 +122,8 @@ class RgbdSlamNode(RgbdTrackerNode):
         self._start_map()
         self.map_publications = 0
         # the last keyframes' map also goes out when no frame follows them
-        self.create_timer(max(self.map_period, 0.2), self._on_map_timer)
+        # on wall time: a replay's /clock stands still after its last frame
+        self.create_timer(max(self.map_period, 0.2), self._on_map_timer, clock=steady_clock())
 
     def declare_node_parameters(self) -> None:
         p = node_parameter
@@ -106,6 +132,24 @@ class RgbdSlamNode(RgbdTrackerNode):
         self.map_period = positive('map_period', p(
             self, 'map_period', 1.0, 'least seconds between map publications'), allow_zero=True)
         self.publish_markers = p(self, 'publish_markers', False, 'publish map_markers too')
+        self.publish_octomap = p(self, 'publish_octomap', True,
+                                 'publish octomap_binary and octomap_full (octomap_msgs)')
+        self.octomap_period = positive('octomap_period', p(
+            self, 'octomap_period', 2.0, 'least seconds between octomap publications (each '
+            'serializes the whole octree)'), allow_zero=True)
+        self.publish_map_tf = p(self, 'publish_map_tf', True,
+                                'broadcast map_frame -> odom_frame') and self.publish_tf
+        self.odom_from_tf = p(self, 'odom_from_tf', False,
+                              'odom_frame -> base_frame comes from TF (wheel odometry): publish '
+                              'only map -> odom, computed at each frame\'s stamp')
+        self.odom_tf_timeout = positive('odom_tf_timeout', p(
+            self, 'odom_tf_timeout', 0.2, 'seconds a frame waits for odom -> base in TF '
+            '(odom_from_tf)'), allow_zero=True)
+        if self.odom_from_tf:
+            if not self.base_frame:
+                raise ConfigError('parameter odom_from_tf needs a base_frame: TF\'s odometry '
+                                  'moves the base')
+            self.publish_odom_tf = False  # the wheel odometry owns odom -> base
 
     def configure(self, config: Config) -> None:
         if not config.mapping.enabled:
@@ -134,9 +178,18 @@ class RgbdSlamNode(RgbdTrackerNode):
                                        result.T_keyframe_cam)
         self.odom_pub.publish(odometry_msg(odom_header, child, T_odom_child, covariance))
         self.pose_pub.publish(pose_stamped(map_header, frames.child_pose(corrected)))
-        T_map_odom = frames.T_odom_world @ self.chain.T_world_odom() @ invert(frames.T_odom_world)
-        self.tf.send([transform_stamped(map_header, self.odom_frame, T_map_odom),
-                      transform_stamped(odom_header, child, T_odom_child)])
+        T_map_child = frames.child_pose(corrected)
+        if self.odom_from_tf:
+            T_map_odom = self._map_to_wheel_odom(T_map_child, child, header.stamp)
+        else:
+            T_map_odom = (frames.T_odom_world @ self.chain.T_world_odom()
+                          @ invert(frames.T_odom_world))
+        transforms = []
+        if self.publish_map_tf and T_map_odom is not None:
+            transforms.append(transform_stamped(map_header, self.odom_frame, T_map_odom))
+        if self.publish_odom_tf:
+            transforms.append(transform_stamped(odom_header, child, T_odom_child))
+        self.tf.send(transforms)
         self._last_stamp_msg = header.stamp
         if result.is_keyframe:
             self._keyframe_stamps[slam.odometry.keyframe.id] = header.stamp
@@ -147,6 +200,20 @@ class RgbdSlamNode(RgbdTrackerNode):
                                            [frames.child_pose(T) for T in keyframes.poses]))
         if self._map_dirty and time.monotonic() - self._map_published >= self.map_period:
             self.publish_map(header.stamp)
+
+    def _map_to_wheel_odom(self, T_map_base: np.ndarray, base: str, stamp) -> np.ndarray | None:
+        """T_map_odom = T_map_base (SLAM) @ T_odom_base^-1 (TF at the frame's stamp), or None
+        (counted, logged throttled) when TF has no odometry there."""
+        T_odom_base, why = self.tf_listener.lookup(self.odom_frame, base, stamp,
+                                                   self.odom_tf_timeout)
+        if T_odom_base is None:
+            self.odom_tf_misses += 1
+            self.get_logger().warning(
+                f'odom_from_tf: no {self.odom_frame} -> {base} in TF at the frame\'s stamp '
+                f'({why}); no map -> {self.odom_frame} for it ({self.odom_tf_misses} so far)',
+                throttle_duration_sec=5.0)
+            return None
+        return T_map_base @ invert(T_odom_base)
 
     @property
     def _map_dirty(self) -> bool:
@@ -177,6 +244,7 @@ class RgbdSlamNode(RgbdTrackerNode):
         self.map_publications += 1
 
     def _on_map_timer(self) -> None:
+        self._publish_octomaps()
         if not self._map_dirty or not self._slam_lock.acquire(blocking=False):
             return  # the worker holds the tracker: it publishes the map itself
         try:
@@ -184,6 +252,37 @@ class RgbdSlamNode(RgbdTrackerNode):
                 self.publish_map()
         finally:
             self._slam_lock.release()
+
+    def octomap_msg(self, binary: bool = True, stamp=None) -> 'Octomap':
+        """octomap_msgs/Octomap of the map as it is now (binary: free/occupied, as
+        octomap_server's octomap_binary; else the full probabilities), in map_frame."""
+        mapper = self.slam.mapper
+        data, resolution = (mapper.stream(binary) if mapper is not None
+                            else (b'', self.config.octree.resolution))
+        stamp = stamp or self._last_stamp_msg or self.get_clock().now().to_msg()
+        return Octomap(header=Header(stamp=stamp, frame_id=self.map_frame), binary=binary,
+                       id='OcTree', resolution=float(resolution),
+                       data=array.array('b', data))
+
+    def _publish_octomaps(self, force: bool = False) -> None:
+        """On the executor (map timer), not the tracking thread: serializing takes about as
+        long as a few frames. Only while someone subscribes (late subscribers get the latched
+        one), only when the map changed, at most every octomap_period; force: the map was just
+        cleared."""
+        mapper = self.slam.mapper
+        version = mapper.version if mapper is not None else 0
+        for binary, publisher in self.octomap_pubs.items():
+            due = (time.monotonic() - self._octomap_published[binary] >= self.octomap_period
+                   and publisher.get_subscription_count() > 0
+                   and self._octomap_version[binary] != version)
+            if force or due:
+                publisher.publish(self.octomap_msg(binary))
+                self._octomap_version[binary] = version
+                self._octomap_published[binary] = time.monotonic()
+
+    def _on_get_octomap(self, request, response):
+        response.map = self.octomap_msg(binary=True)
+        return response
 
     @staticmethod
     def _markers(header: Header, centers: np.ndarray, size: float) -> MarkerArray:
@@ -256,6 +355,7 @@ class RgbdSlamNode(RgbdTrackerNode):
                                   self.config.octree.resolution, (0.0, 0.0))
         self.grid_pub.publish(occupancy_grid_msg(header, unknown))
         self.publish_map(header.stamp)  # the empty cloud (and markers deleted)
+        self._publish_octomaps(force=True)
 
     def _in_background(self, function: Callable[[], Any]) -> Future:
         """Run function on a new thread; the returned Future (awaitable in a callback) gets its

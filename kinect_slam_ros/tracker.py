@@ -13,23 +13,33 @@ import time
 from typing import Any
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import NameValidationException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
 from kinect_slam.config import Config
 from kinect_slam.errors import ConfigError, DataError, FrameError, KinectSlamError, first_line
 from kinect_slam.frontend.odometry import TrackingResult
-from kinect_slam.io.messages import (camera_info_to_intrinsics, encoding_kind, image_to_depth,
+from kinect_slam.io.messages import (camera_info_to_intrinsics, compressed_depth_to_metres,
+                                     compressed_to_rgb, encoding_kind, image_to_depth,
                                      image_to_rgb, stamp_to_sec)
 from kinect_slam.slam import Slam
 from kinect_slam.types import Intrinsics, RgbdFrame
 from kinect_slam_ros.frames import OPTICAL_MOUNT, FrameTree, pose_from_xyz_quat
-from kinect_slam_ros.params import (declare_config, node_parameter, positive,
+from kinect_slam_ros.params import (choice, declare_config, node_parameter, positive,
                                     reject_unknown_overrides)
 from kinect_slam_ros.sync import ApproximateSync, FrameQueue, SkipLog
+from kinect_slam_ros.tf import TfListener
+
+
+def steady_clock() -> Clock:
+    """For timers of publication cadence: wall time, whatever use_sim_time says."""
+    return Clock(clock_type=ClockType.STEADY_TIME)
+
 
 # Causes of skipped frames (the keys of `skips.counts`).
 UNKNOWN_ENCODING = 'unknown encoding'
@@ -37,6 +47,7 @@ SIZE_MISMATCH = 'size mismatch'
 MISSING_CAMERA_INFO = 'missing CameraInfo'
 BAD_CAMERA_INFO = 'bad CameraInfo'
 NO_VALID_DEPTH = 'no valid depth'
+UNDECODABLE = 'cannot decode'
 STAMP_ORDER = 'stamp not increasing'
 REJECTED = 'rejected by the tracker'
 INTERNAL_ERROR = 'internal error'
@@ -49,6 +60,21 @@ TIME_JUMP_FRAMES = 3
 
 DEFAULT_TOPICS = {'rgb_topic': 'camera/rgb/image_color', 'depth_topic': 'camera/depth/image',
                   'info_topic': 'camera/rgb/camera_info'}
+# image_transport: the transport's subtopic of the base topic, and its message
+COLOUR_TRANSPORTS = {'raw': ('', Image), 'compressed': ('/compressed', CompressedImage)}
+DEPTH_TRANSPORTS = {'raw': ('', Image), 'compressedDepth': ('/compressedDepth', CompressedImage)}
+DIAGNOSTIC_LEVELS = {'first': DiagnosticStatus.OK, 'tracked': DiagnosticStatus.OK,
+                     'recovered': DiagnosticStatus.OK, 'lost': DiagnosticStatus.WARN}
+
+
+def _diagnostic_text(value: Any) -> str:
+    """A diagnostics value as text: floats to 6 significant digits, booleans as YAML writes
+    them."""
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, float):
+        return f'{value:.6g}'
+    return str(value)
 
 
 class Skip(Exception):
@@ -151,13 +177,23 @@ class RgbdTrackerNode(Node):
             self.sync = ApproximateSync(self.config.data.association_max_diff)
             self.queue = FrameQueue(self._process, self.queue_size, self._worker_error,
                                     name=f'{node_name}-tracking')
+            self.tf_listener = TfListener(self)
+            self._mount_pending = self.mount_from_tf and bool(self.base_frame)
+            self._mount_deadline = time.monotonic() + self.mount_wait
+            self.diagnostics_pub = (self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+                                    if self.publish_diagnostics else None)
             qos = image_qos(self.reliable)
+            colour_suffix, colour_type = COLOUR_TRANSPORTS[self.image_transport]
+            depth_suffix, depth_type = DEPTH_TRANSPORTS[self.depth_transport]
+            self.subscribed = {'rgb_topic': self.topics['rgb_topic'] + colour_suffix,
+                               'depth_topic': self.topics['depth_topic'] + depth_suffix,
+                               'info_topic': self.topics['info_topic']}
             for name, msg_type, callback in (
-                    ('rgb_topic', Image, lambda msg: self._on_image('colour', msg)),
-                    ('depth_topic', Image, lambda msg: self._on_image('depth', msg)),
+                    ('rgb_topic', colour_type, lambda msg: self._on_image('colour', msg)),
+                    ('depth_topic', depth_type, lambda msg: self._on_image('depth', msg)),
                     ('info_topic', CameraInfo, self._on_info)):
                 try:
-                    self.create_subscription(msg_type, self.topics[name], callback, qos)
+                    self.create_subscription(msg_type, self.subscribed[name], callback, qos)
                 except NameValidationException as error:
                     reason = first_line(error).rstrip(':')
                     raise ConfigError(f'parameter {name}: {self.topics[name]!r}: {reason}'
@@ -169,7 +205,7 @@ class RgbdTrackerNode(Node):
             Node.destroy_node(self)
             raise
         self.get_logger().info(
-            f'tracking {self.topics["rgb_topic"]} + {self.topics["depth_topic"]} '
+            f'tracking {self.subscribed["rgb_topic"]} + {self.subscribed["depth_topic"]} '
             f'({self.topics["info_topic"]}), {"reliable" if self.reliable else "sensor-data"} '
             f'QoS, queue {self.queue_size}, slop {self.sync.slop:g} s')
 
@@ -199,11 +235,31 @@ class RgbdTrackerNode(Node):
                                'qz qw (default: REP 103 optical axes, no offset)')
         self.frames = FrameTree(pose_from_xyz_quat(mount, 'parameter base_to_camera'),
                                 child_is_base=bool(self.base_frame))
+        self.mount_source = 'parameter'  # or 'tf', once the first frame found it there
         self.camera_info_wait = positive('camera_info_wait', node_parameter(
             self, 'camera_info_wait', 5.0, 'seconds an image pair waits for the first CameraInfo '
             '(a just-matched publisher may deliver it late)'), allow_zero=True)
+        self.mount_from_tf = node_parameter(
+            self, 'mount_from_tf', True,
+            'take base_frame -> camera frame from TF (robot description, static transforms) '
+            'when TF has it by the first frame; base_to_camera is the fallback')
+        self.mount_wait = positive('mount_wait', node_parameter(
+            self, 'mount_wait', 2.0, 'seconds from start-up the first frame waits for the camera '
+            'mounting in TF'), allow_zero=True)
         self.publish_tf = node_parameter(self, 'publish_tf', True,
-                                         'broadcast TF (when tf2_ros is installed)')
+                                         'broadcast TF at all (when tf2_ros is installed)')
+        self.publish_odom_tf = node_parameter(
+            self, 'publish_odom_tf', True,
+            'broadcast odom_frame -> child (the odometry)') and self.publish_tf
+        self.publish_diagnostics = node_parameter(
+            self, 'publish_diagnostics', True, 'publish each frame\'s tracking diagnostics on '
+            '/diagnostics (diagnostic_msgs/DiagnosticArray)')
+        self.image_transport = choice('image_transport', node_parameter(
+            self, 'image_transport', 'raw', 'colour input: raw (sensor_msgs/Image on rgb_topic) '
+            'or compressed (CompressedImage on rgb_topic/compressed)'), COLOUR_TRANSPORTS)
+        self.depth_transport = choice('depth_transport', node_parameter(
+            self, 'depth_transport', 'raw', 'depth input: raw (Image on depth_topic) or '
+            'compressedDepth (CompressedImage on depth_topic/compressedDepth)'), DEPTH_TRANSPORTS)
         positive('data.association_max_diff', self.config.data.association_max_diff)
 
     def declare_node_parameters(self) -> None:
@@ -258,8 +314,10 @@ class RgbdTrackerNode(Node):
 
     # ---- worker thread -----------------------------------------------------------------
 
-    def _process(self, pair: tuple[Image, Image]) -> None:
+    def _process(self, pair: tuple[Any, Any]) -> None:
         rgb_msg, depth_msg = pair
+        if self._mount_pending:
+            self._resolve_mount(rgb_msg.header)
         try:
             frame = self.to_frame(rgb_msg, depth_msg)
             with self._slam_lock:
@@ -282,20 +340,52 @@ class RgbdTrackerNode(Node):
                     raise Skip(REJECTED, reasons[-1] if reasons else 'frame rejected')
                 self._last_stamp = frame.stamp
                 self.on_result(frame, result, rgb_msg.header)
+                record = result.diagnostics()
+                status = str(record.get('status', ''))
+                self.publish_diagnostics_of(
+                    rgb_msg.header, DIAGNOSTIC_LEVELS.get(status, DiagnosticStatus.WARN),
+                    status + (f': {record["cause"]}' if record.get('cause') else ''), record)
         except Skip as skip:
-            self.skip(skip.cause, str(skip))
+            self.skip(skip.cause, str(skip), rgb_msg.header)
 
-    def to_frame(self, rgb_msg: Image, depth_msg: Image) -> RgbdFrame:
-        """RgbdFrame of one synchronized pair; raises Skip with the cause."""
-        rgb_topic, depth_topic = self.topics['rgb_topic'], self.topics['depth_topic']
+    def _resolve_mount(self, header: Header) -> None:
+        """The camera mounting from TF, once, before the first frame is tracked (the odom and
+        map frames are the first base pose, so it cannot change later); else the parameter."""
+        self._mount_pending = False
+        camera = self.camera_frame or header.frame_id
+        T_base_cam, why = self.tf_listener.lookup(
+            self.base_frame, camera, None, max(0.0, self._mount_deadline - time.monotonic()))
+        if T_base_cam is None:
+            self.get_logger().info(f'camera mounting from parameter base_to_camera (TF has no '
+                                   f'{self.base_frame} -> {camera}: {why})')
+            return
+        x, y, z = T_base_cam[:3, 3]
+        self.get_logger().info(f'camera mounting from TF: {self.base_frame} -> {camera} at '
+                               f'({x:.3f}, {y:.3f}, {z:.3f}) m')
+        with self._slam_lock:
+            self.frames = FrameTree(T_base_cam, child_is_base=True)
+            self.mount_source = 'tf'
+            self.slam = self.make_slam(self.config)  # nothing tracked yet: its map frame moves
+
+    def to_frame(self, rgb_msg, depth_msg) -> RgbdFrame:
+        """RgbdFrame of one synchronized pair (Image or CompressedImage messages); raises Skip
+        with the cause."""
+        rgb_topic, depth_topic = self.subscribed['rgb_topic'], self.subscribed['depth_topic']
         for msg, topic, kind in ((rgb_msg, rgb_topic, 'colour'),
                                  (depth_msg, depth_topic, 'depth')):
-            if encoding_kind(msg.encoding) != kind:
+            if not isinstance(msg, CompressedImage) and encoding_kind(msg.encoding) != kind:
                 raise Skip(UNKNOWN_ENCODING, f'{topic}: encoding {msg.encoding!r} is not a {kind} '
                                              f'encoding this node converts')
         try:
-            rgb = image_to_rgb(rgb_msg, rgb_topic)
-            depth = image_to_depth(depth_msg, depth_topic, self.depth_scale_16u)
+            if isinstance(rgb_msg, CompressedImage):
+                rgb = self._decoded(compressed_to_rgb, rgb_msg, rgb_topic)
+            else:
+                rgb = image_to_rgb(rgb_msg, rgb_topic)
+            if isinstance(depth_msg, CompressedImage):
+                depth = self._decoded(compressed_depth_to_metres, depth_msg, depth_topic,
+                                      self.depth_scale_16u)
+            else:
+                depth = image_to_depth(depth_msg, depth_topic, self.depth_scale_16u)
         except FrameError as error:
             raise Skip(SIZE_MISMATCH, str(error)) from None
         if rgb.shape[:2] != depth.shape:
@@ -316,6 +406,13 @@ class RgbdTrackerNode(Node):
                          source=f'{rgb_topic}@{stamp:.6f}',
                          depth_stamp=stamp_to_sec(depth_msg.header.stamp))
 
+    @staticmethod
+    def _decoded(decode, msg, topic: str, *args) -> np.ndarray:
+        try:
+            return decode(msg, topic, *args)
+        except FrameError as error:
+            raise Skip(UNDECODABLE, str(error)) from None
+
     def _intrinsics(self) -> Intrinsics:
         """Intrinsics of the latest CameraInfo (converted again only when it changes)."""
         if self._info is None and not self._info_event.wait(self.camera_info_wait):
@@ -331,10 +428,27 @@ class RgbdTrackerNode(Node):
             self._intrinsics_cache = (key, intrinsics)
         return self._intrinsics_cache[1]
 
-    def skip(self, cause: str, message: str) -> None:
+    def skip(self, cause: str, message: str, header: Header | None = None) -> None:
         if self.skips.record(cause):
             self.get_logger().warning(f'skipped a frame ({cause}): {message}; further frames '
                                       f'skipped for this cause are counted, not logged')
+        self.publish_diagnostics_of(header, DiagnosticStatus.WARN, f'skipped: {cause}',
+                                    {'status': 'skipped', 'cause': message})
+
+    def publish_diagnostics_of(self, header: Header | None, level: bytes, message: str,
+                               record: dict) -> None:
+        """One DiagnosticStatus for one frame on /diagnostics: every key of `record` (the
+        library's TrackingResult.diagnostics(), whatever it holds) as a KeyValue."""
+        if self.diagnostics_pub is None:
+            return
+        stamp = header.stamp if header is not None else self.get_clock().now().to_msg()
+        status = DiagnosticStatus(
+            level=level, name=f'{self.get_fully_qualified_name()}: tracking', message=message,
+            hardware_id=(header.frame_id if header is not None else '') or self.camera_frame,
+            values=[KeyValue(key=str(key), value=_diagnostic_text(value))
+                    for key, value in record.items()])
+        self.diagnostics_pub.publish(DiagnosticArray(header=Header(stamp=stamp),
+                                                     status=[status]))
 
     def _worker_error(self, pair: Any, error: BaseException) -> None:
         if isinstance(error, KinectSlamError):

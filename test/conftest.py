@@ -1,8 +1,36 @@
 """Shared fixtures: the real data folder (tests skip when absent) and small synthetic data."""
+import os
+import sys
+from importlib.machinery import PathFinder
 from pathlib import Path
 
 import pytest
 
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _test_the_installed_package() -> None:
+    """Under `colcon test` pytest runs in the source folder, so `import kinect_slam` would find
+    the source tree, which colcon does not build: its native octree helper is compiled into the
+    install space. When the source tree has no helper and a sourced workspace (AMENT_PREFIX_PATH)
+    installed this package, the suite tests that install, which is what colcon built."""
+    if any((REPO / 'kinect_slam' / 'mapping').glob('_octree_native*.so')):
+        return
+    prefixes = [Path(p) for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    if not any((prefix / 'share' / 'kinect_slam' / 'package.xml').is_file()
+               for prefix in prefixes):
+        return
+    others = [entry for entry in sys.path
+              if not (Path(entry or '.').resolve() == REPO)]
+    spec = PathFinder.find_spec('kinect_slam', others)
+    if spec is None or not spec.origin:
+        return
+    installed = Path(spec.origin).resolve()
+    if any(installed.is_relative_to(prefix.resolve()) for prefix in prefixes):
+        sys.path[:] = others
+
+
+_test_the_installed_package()
 SHARED_DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'
 TEDDY = SHARED_DATA / 'rgbd_dataset_freiburg3_teddy_0-149'
 TEDDY_BAG = SHARED_DATA / 'rgbd_dataset_freiburg3_teddy_0-39.bag'

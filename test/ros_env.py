@@ -96,3 +96,92 @@ def rss_bytes() -> int:
     """Resident memory of this process."""
     with open('/proc/self/statm') as statm:
         return int(statm.read().split()[1]) * os.sysconf('SC_PAGE_SIZE')
+
+
+# ---- the real ROS 2 tools (colcon, ros2, launch, tf2, octomap_msgs) ------------------------
+
+SHARED_ROS2 = Path(__file__).resolve().parents[2] / 'shared' / 'ros2'
+ROS_TOOLS = ('colcon', 'ros2')
+ROS_MODULES = ('tf2_ros', 'launch_ros', 'octomap_msgs.msg')
+
+
+def require_ros_tools() -> None:
+    """Skip the module unless a ROS 2 environment is sourced (./run.sh test sources
+    /opt/ros/jazzy or the underlay it builds from ../shared/ros2); fail when run.sh sourced one
+    and its tools are still missing."""
+    import importlib.util
+    import shutil
+    missing = [tool for tool in ROS_TOOLS if shutil.which(tool) is None]
+    missing += [name for name in ROS_MODULES if importlib.util.find_spec(name.split('.')[0])
+                is None]
+    if not missing:
+        return
+    sourced = os.environ.get('KINECT_SLAM_ROS_SETUP')
+    if sourced:
+        pytest.fail(f'{sourced} is sourced but {", ".join(missing)} missing', pytrace=False)
+    where = ('/opt/ros/jazzy' if Path('/opt/ros/jazzy').is_dir() else
+             SHARED_ROS2 if SHARED_ROS2.is_dir() else None)
+    pytest.skip(f'no ROS 2 environment sourced ({", ".join(missing)} missing)'
+                + (f'; ./run.sh test sources {where}' if where else ''), allow_module_level=True)
+
+
+class RosProcess:
+    """A command (`ros2 run`, `ros2 launch`, ...) in its own process group, output to a log
+    file. stop() sends SIGINT to the whole group, as Ctrl-C in a terminal does (`ros2 run`
+    forwards no signal to the node), and returns the exit code."""
+
+    def __init__(self, command, log: Path, env=None, cwd: Path | None = None):
+        """cwd: default the log's folder (a node's relative paths, e.g. map_dir, land there)."""
+        import subprocess
+        self.log = log
+        with open(log, 'w') as out:
+            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT,
+                                            env=env, cwd=cwd or log.parent,
+                                            start_new_session=True)
+
+    def text(self) -> str:
+        return self.log.read_text()
+
+    def running(self) -> bool:
+        return self.process.poll() is None
+
+    def wait(self, timeout: float) -> int:
+        return self.process.wait(timeout)
+
+    def stop(self, timeout: float = 30.0) -> int:
+        import signal
+        import subprocess
+        if self.process.poll() is None:
+            os.killpg(self.process.pid, signal.SIGINT)
+            try:
+                return self.process.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.process.pid, signal.SIGKILL)
+                self.process.wait(10)
+                raise AssertionError(f'{self.process.args} did not stop on SIGINT:\n'
+                                     f'{self.text()[-2000:]}') from None
+        return self.process.returncode
+
+    def __enter__(self) -> 'RosProcess':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.process.poll() is None:
+            self.stop()
+
+
+def ros2(*args: str, env=None, timeout: float = 60.0, check: bool = True):
+    """`ros2 ARGS` (the CLI of the sourced environment); CompletedProcess with text output."""
+    import subprocess
+    done = subprocess.run(['ros2', *args], env=env, capture_output=True, text=True,
+                          timeout=timeout)
+    if check:
+        assert done.returncode == 0, (args, done.stdout[-2000:], done.stderr[-2000:])
+    return done
+
+
+def wait_until(condition: Callable[[], bool], timeout: float, period: float = 0.2) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(period)
+    return condition()

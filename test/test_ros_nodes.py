@@ -548,3 +548,120 @@ def test_invalid_player_source(executor, tmp_path):
     with pytest.raises(ConfigError, match='parameter intrinsics: expected fx,fy,cx,cy'):
         make(RgbdPlayerNode, executor, parameter_overrides=params(source=str(tmp_path),
                                                                  intrinsics='262.5,262.5'))
+
+
+# ---- compressed input, /clock, diagnostics -------------------------------------------------
+
+def _odometry_of(executor, frames, node_params, player_params):
+    odometry = make(RgbdOdometryNode, executor, parameter_overrides=params(**node_params))
+    ears, received = listener(executor, Odometry, 'odom')
+    player = make(RgbdPlayerNode, executor, sequence=frames, parameter_overrides=params(
+        lockstep=True, rate=0.0, **player_params))
+    with running(executor, odometry, ears, player):
+        play(executor, player)
+        assert spin_until(executor, lambda: len(received) >= len(frames), 10)
+        assert odometry.stats()['skipped'] == {}, odometry.stats()
+    return received
+
+
+def test_compressed_and_compressed_depth_input_equals_raw(executor, small_synthetic_folder):
+    """image_transport's `compressed` (PNG, lossless) colour and `compressedDepth` (16UC1 PNG
+    after its 12-byte header) give the very poses of raw 16UC1 images of the same frames."""
+    from kinect_slam.datasets import open_sequence
+    sequence = open_sequence(small_synthetic_folder)
+    frames = FrameList(list(sequence)[:8], sequence.intrinsics)
+    raw = _odometry_of(executor, frames, {}, dict(depth_encoding='16UC1'))
+    compressed = _odometry_of(
+        executor, frames, dict(image_transport='compressed', depth_transport='compressedDepth'),
+        dict(depth_encoding='16UC1', image_transport='compressed', compressed_format='png'))
+    assert len(raw) == len(compressed) == len(frames)
+    for a, b in zip(raw, compressed):
+        assert a.header.stamp == b.header.stamp
+        np.testing.assert_allclose(messages.pose_matrix(a.pose.pose),
+                                   messages.pose_matrix(b.pose.pose), atol=1e-9)
+
+
+def test_compressed_depth_codecs_round_trip(good_frames):
+    """compressedDepth as compressed_depth_image_transport writes it: 16UC1 is exact to the
+    millimetre; 32FC1's inverse-depth quantization errs by less than one step; JPEG colour is
+    close, PNG exact; a message without its PNG is one clear FrameError."""
+    from kinect_slam.errors import FrameError
+    from kinect_slam.io.messages import compressed_depth_to_metres, compressed_to_rgb
+    frame = good_frames[0]
+    header = Header(frame_id='cam')
+    depth = compressed_depth_to_metres(messages.compressed_depth_msg(header, frame.depth_m),
+                                       'd')
+    np.testing.assert_array_equal(depth, np.round(frame.depth_m * 1000) / np.float32(1000))
+    depth = compressed_depth_to_metres(
+        messages.compressed_depth_msg(header, frame.depth_m, '32FC1'), 'd')
+    valid = frame.depth_m > 0
+    assert np.array_equal(depth > 0, valid)
+    a = messages.DEPTH_QUANTIZATION * (messages.DEPTH_QUANTIZATION + 1)
+    step = frame.depth_m[valid] ** 2 / a  # d(depth)/d(inverse) at one quantization step
+    assert np.all(np.abs(depth[valid] - frame.depth_m[valid]) <= step * 1.01)
+    png = compressed_to_rgb(messages.compressed_rgb_msg(header, frame.rgb, 'png'), 'c')
+    np.testing.assert_array_equal(png, frame.rgb)
+    jpeg = compressed_to_rgb(messages.compressed_rgb_msg(header, frame.rgb), 'c')
+    assert np.abs(jpeg.astype(int) - frame.rgb).mean() < 8
+    broken = messages.compressed_depth_msg(header, frame.depth_m)
+    broken.data = bytes(broken.data)[:12]
+    with pytest.raises(FrameError, match='d: compressedDepth message of 12 bytes'):
+        compressed_depth_to_metres(broken, 'd')
+
+
+def test_player_publishes_clock_at_the_frame_stamps(executor, good_frames):
+    from rosgraph_msgs.msg import Clock
+
+    from kinect_slam.io.messages import stamp_to_sec
+    frames = FrameList(good_frames, good_frames[0].intrinsics)
+    ears, clocks = listener(executor, Clock, '/clock')
+    _, images = listener(executor, Image, 'camera/rgb/image_color')
+    player = make(RgbdPlayerNode, executor, sequence=frames, parameter_overrides=params(
+        publish_clock=True, rate=0.0))
+    with running(executor, ears, player):
+        play(executor, player)
+        assert spin_until(executor, lambda: len(clocks) >= len(frames), 5)
+    np.testing.assert_allclose([stamp_to_sec(c.clock) for c in clocks],
+                               [f.stamp for f in frames], atol=1e-9)
+
+
+def test_tracking_diagnostics_one_status_per_frame(executor, good_frames):
+    """/diagnostics: one DiagnosticStatus per frame, stamped like the frame's odometry, with
+    every key of the library's TrackingResult.diagnostics(); a skipped frame is a WARN."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    from kinect_slam.slam import Slam
+    topics = dict(rgb_topic='diag/rgb', depth_topic='diag/depth', info_topic='diag/info')
+    odometry = make(RgbdOdometryNode, executor, parameter_overrides=params(
+        reliable=True, **topics))
+    ears, received = listener(executor, Odometry, 'odom')
+    diag_ears, arrays = listener(executor, DiagnosticArray, '/diagnostics', 100)
+    source = rclpy.create_node('diag_source', context=executor.ros_context)
+    pubs = {name: source.create_publisher(Image if name != 'info_topic' else CameraInfo,
+                                          topic, 10) for name, topic in topics.items()}
+    with running(executor, odometry, ears, diag_ears, source):
+        wait_for_match(executor, pubs.values())
+        for k, frame in enumerate(good_frames + good_frames[:1]):
+            header = Header(stamp=messages.sec_to_stamp(300.0 + k / 30), frame_id='cam')
+            depth = frame.depth_m if k < len(good_frames) else np.zeros_like(frame.depth_m)
+            pubs['info_topic'].publish(messages.camera_info_msg(header, frame.intrinsics))
+            pubs['depth_topic'].publish(messages.depth_image_msg(header, depth))
+            pubs['rgb_topic'].publish(messages.rgb_image_msg(header, frame.rgb))
+            assert spin_until(executor, lambda: len(arrays) > k, 20), odometry.stats()
+    statuses = [array.status[0] for array in arrays]
+    assert all(len(array.status) == 1 for array in arrays)
+    assert [a.header.stamp for a in arrays[:len(received)]] == [m.header.stamp for m in received]
+    offline = Slam(odometry_config())
+    keys = list(offline.process(good_frames[0]).diagnostics())
+    for status in statuses[:len(good_frames)]:
+        values = {v.key: v.value for v in status.values}
+        assert list(values) == keys or set(keys) <= set(values), values
+        assert status.name == '/rgbd_odometry: tracking' and status.hardware_id == 'cam'
+    first, second = ({v.key: v.value for v in s.values} for s in statuses[:2])
+    assert first['status'] == 'first' and statuses[0].level == DiagnosticStatus.OK
+    assert second['status'] == 'tracked' and int(second['inliers']) > 15
+    assert float(second['inlier_ratio']) == pytest.approx(
+        int(second['inliers']) / int(second['matches']), rel=1e-4)
+    skipped = statuses[-1]
+    assert skipped.level == DiagnosticStatus.WARN
+    assert skipped.message == f'skipped: {tracker.NO_VALID_DEPTH}'

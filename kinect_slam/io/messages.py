@@ -9,6 +9,7 @@ the message data.
 from __future__ import annotations
 
 import logging
+import struct
 
 import cv2
 import numpy as np
@@ -28,6 +29,9 @@ COLOR_ENCODINGS = {
 }
 # encoding -> element dtype (little-endian; `is_bigendian` swaps it)
 DEPTH_ENCODINGS = {'16uc1': np.dtype('<u2'), '32fc1': np.dtype('<f4')}
+# image_transport's compressedDepth messages start with its ConfigHeader: the compression format
+# (int32) and two float32 inverse-depth quantization parameters, then the PNG
+COMPRESSED_DEPTH_HEADER = struct.Struct('<iff')
 
 
 def encoding_kind(encoding: str | None) -> str | None:
@@ -104,6 +108,56 @@ def image_to_depth(msg, topic: str, depth_scale_16u: float = 1000.0) -> np.ndarr
         raise FrameError(f'{topic}: unsupported encoding {msg.encoding!r} for a depth image '
                          f'(expected 16UC1 or 32FC1)')
     return depth_to_metres(_pixels(msg, topic, 1, dtype)[:, :, 0], depth_scale_16u)
+
+
+def _decode(msg, topic: str, data: np.ndarray, what: str) -> np.ndarray:
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None:
+        raise FrameError(f'{topic}: cannot decode the {what} (format {msg.format!r}, '
+                         f'{data.size} bytes)')
+    return image
+
+
+def compressed_to_rgb(msg, topic: str) -> np.ndarray:
+    """HxWx3 uint8 RGB of a sensor_msgs/CompressedImage of image_transport's `compressed`
+    transport (JPEG or PNG of a bgr8, rgb8 or mono8 image; `format` e.g. 'rgb8; jpeg
+    compressed bgr8': OpenCV decodes to BGR whatever the source order was)."""
+    image = _decode(msg, topic, np.frombuffer(msg.data, dtype=np.uint8), 'compressed image')
+    if image.dtype != np.uint8:
+        raise FrameError(f'{topic}: compressed image of {image.dtype} pixels, expected 8-bit '
+                         f'colour')
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+    return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+
+
+def compressed_depth_to_metres(msg, topic: str, depth_scale_16u: float = 1000.0) -> np.ndarray:
+    """HxW float32 metres (0 = invalid) of a sensor_msgs/CompressedImage of image_transport's
+    `compressedDepth` transport: `format` '16UC1; compressedDepth png' (the 16-bit depth as PNG,
+    `depth_scale_16u` units per metre) or '32FC1; compressedDepth png' (inverse depth q quantized
+    to 16 bits: depth = A / (q - B) with A, B from the 12-byte header, q = 0 invalid)."""
+    encoding, _, compression = (part.strip() for part in msg.format.partition(';'))
+    if compression and compression not in ('compressedDepth', 'compressedDepth png'):
+        raise FrameError(f'{topic}: unsupported compressedDepth format {msg.format!r} '
+                         f'(expected png)')
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    if data.size <= COMPRESSED_DEPTH_HEADER.size:
+        raise FrameError(f'{topic}: compressedDepth message of {data.size} bytes has no image '
+                         f'after its {COMPRESSED_DEPTH_HEADER.size}-byte header')
+    _, quant_a, quant_b = COMPRESSED_DEPTH_HEADER.unpack_from(data)
+    image = _decode(msg, topic, data[COMPRESSED_DEPTH_HEADER.size:], 'compressedDepth PNG')
+    if image.dtype != np.uint16 or image.ndim != 2:
+        raise FrameError(f'{topic}: compressedDepth PNG must be 16-bit single-channel')
+    if encoding.lower() == '16uc1':
+        return depth_to_metres(image, depth_scale_16u)
+    if encoding.lower() == '32fc1':
+        depth = np.zeros(image.shape, np.float32)
+        valid = image > 0
+        depth[valid] = np.float32(quant_a) / (image[valid].astype(np.float32)
+                                              - np.float32(quant_b))
+        return depth_to_metres(depth, 1.0)
+    raise FrameError(f'{topic}: unsupported compressedDepth encoding {encoding!r} (expected '
+                     f'16UC1 or 32FC1)')
 
 
 def camera_info_to_intrinsics(msg, topic: str) -> Intrinsics:

@@ -291,6 +291,12 @@ class Mapper:
             except KinectSlamError as error:
                 return centers, None, str(error)
 
+    def stream(self, binary: bool = True) -> tuple[bytes, float]:
+        """(the octree in OctoMap's stream format, its resolution) as it is now (no waiting);
+        see OctreeMap.stream."""
+        with self._lock:
+            return self._octree.stream(binary), self._octree.resolution
+
     def grid(self):
         """The 2D occupancy grid of the map as it is now (no waiting for pending work)."""
         with self._lock:

@@ -332,19 +332,35 @@ class OctreeMap:
         if path.suffix == '.ot':
             ok = self._tree.write(str(path))
         else:
-            # OctoMap's writeBinary turns the tree it writes into its maximum-likelihood version;
-            # write a copy so this map keeps its probabilities.
-            handle, scratch = tempfile.mkstemp(suffix='.ot', dir=path.parent)
-            os.close(handle)
-            try:
-                self._tree.write(scratch)
-                copy = pyoctomap.OcTree(0.1).read(scratch)
-                ok = copy is not None and copy.writeBinary(str(path))
-            finally:
-                os.unlink(scratch)
+            copy = self._copy(path.parent)
+            ok = copy is not None and copy.writeBinary(str(path))
         if not ok:
             raise DataError(f'{path}: cannot write the octree map')
         return path
+
+    def _copy(self, folder: str | Path | None = None):
+        """A pyoctomap copy of the tree (through a scratch .ot file in `folder`), or None.
+        OctoMap's writeBinary turns the tree it writes into its maximum-likelihood version:
+        it is given a copy, so this map keeps its probabilities."""
+        handle, scratch = tempfile.mkstemp(suffix='.ot', dir=folder)
+        os.close(handle)
+        try:
+            return pyoctomap.OcTree(0.1).read(scratch) if self._tree.write(scratch) else None
+        finally:
+            os.unlink(scratch)
+
+    @_locked
+    def stream(self, binary: bool = True) -> bytes:
+        """The tree in OctoMap's stream format without the file header: what octomap_msgs puts
+        in an Octomap message's `data`. binary: OcTree::writeBinaryData (free / occupied only,
+        the `.bt` body, octomap_binary); else OcTree::writeData (full probabilities, the `.ot`
+        body, octomap_full)."""
+        data = (self._copy() or pyoctomap.OcTree(self.resolution)).writeBinary() if binary \
+            else self._tree.write()
+        if not data:
+            raise DataError('cannot serialize the octree map')
+        # the header ends with its `data` line; the body is the data stream itself
+        return data[data.index(b'\ndata\n') + len(b'\ndata\n'):]
 
     @classmethod
     def load(cls, path: str | Path, config: OctreeConfig | None = None) -> 'OctreeMap':
