@@ -53,21 +53,24 @@ def declare_config(node: Node, sections: Iterable[str] | None = None,
         description = f'kinect_slam config key {name} (read at start-up)'
         if name in defaults:
             description += f'; {defaults[name][1]}'
-        value = node.declare_parameter(name, default, ParameterDescriptor(
-            description=description, dynamic_typing=True)).value
-        config.set(name, _unset_as_none(value, default))
+        descriptor = ParameterDescriptor(description=description, dynamic_typing=True)
+        value = node.declare_parameter(name, default, descriptor).value
+        if default is None and value == 'null':
+            value = _unset(node, name, descriptor)
+        config.set(name, value)
         names.append(name)
     _freeze(node, names)
     return config
 
 
-def _unset_as_none(value: Any, default: Any) -> Any:
-    """None for the text 'null' of a key that is not a string: `ros2 param dump` writes an unset
-    parameter (a config value of None, e.g. data.depth_scale) as `null`, and rcl's YAML parser
-    hands that back as the string 'null' when the dump is given as --params-file."""
-    if value == 'null' and not isinstance(default, str):
-        return None
-    return value
+def _unset(node: Node, name: str, descriptor: ParameterDescriptor) -> None:
+    """`ros2 param dump` writes an unset parameter (a config value of None, e.g.
+    data.depth_scale) as `null`, and rcl's YAML parser hands that back as the text 'null' when
+    the dump is given as --params-file: declare the parameter unset again, so that the next
+    dump is the same."""
+    node.undeclare_parameter(name)
+    node.declare_parameter(name, None, descriptor, ignore_override=True)
+    return None
 
 
 def _keys_in_file(path: str) -> set[str]:

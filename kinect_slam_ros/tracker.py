@@ -68,12 +68,12 @@ DIAGNOSTIC_LEVELS = {'first': DiagnosticStatus.OK, 'tracked': DiagnosticStatus.O
 
 
 def _diagnostic_text(value: Any) -> str:
-    """A diagnostics value as text: floats to 6 significant digits, booleans as YAML writes
-    them."""
+    """A diagnostics value as text: floats to the microsecond or micrometre (a stamp keeps its
+    digits), booleans as YAML writes them."""
     if isinstance(value, bool):
         return 'true' if value else 'false'
     if isinstance(value, float):
-        return f'{value:.6g}'
+        return repr(round(value, 6))
     return str(value)
 
 

@@ -2,7 +2,6 @@
 
 player -> rgbd_odometry / rgbd_slam -> listeners; bad messages; a flood; parameters.
 """
-import contextlib
 import dataclasses
 import logging
 import threading
@@ -14,13 +13,12 @@ import pytest
 import ros_env
 from conftest import SMALL_INTRINSICS
 from ros_env import (FrameList, assert_same_trajectory, camera_poses_from_odometry,
-                     odometry_config, rss_bytes, spin_until, wait_for_match)
+                     odometry_config, rss_bytes, running, spin_until, wait_for_match)
 
 ros_env.require_rclpy()
 
 import rclpy  # noqa: E402
 from nav_msgs.msg import OccupancyGrid, Odometry, Path  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
 from std_msgs.msg import Header  # noqa: E402
@@ -36,25 +34,8 @@ from kinect_slam_ros.rgbd_slam import LATCHED, RgbdSlamNode  # noqa: E402
 
 @pytest.fixture(scope='module')
 def executor():
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.ros_context = context
-    yield executor
-    executor.shutdown()
-    rclpy.shutdown(context=context)
-
-
-@contextlib.contextmanager
-def running(executor, *nodes):
-    for node in nodes:
-        executor.add_node(node)
-    try:
-        yield nodes
-    finally:
-        for node in nodes:
-            executor.remove_node(node)
-            node.destroy_node()
+    with ros_env.own_context() as executor:
+        yield executor
 
 
 def params(**values):
@@ -524,6 +505,20 @@ def test_slam_map_parameters_are_the_config_keys(executor, tmp_path):
             node.destroy_node()
     with pytest.raises(ConfigError, match='octree resolution must be positive'):
         make(RgbdSlamNode, executor, parameter_overrides=params(octree__resolution=0.0))
+
+
+def test_null_of_a_parameter_dump_is_an_unset_key(executor):
+    """`ros2 param dump` writes unset keys as `null`, which rcl's parser reads back as the text
+    'null': such a key is unset again (the next dump the same), not a bad number."""
+    node = make(RgbdOdometryNode, executor, parameter_overrides=params(
+        data__depth_scale='null', data__max_frames='null'))
+    try:
+        assert node.config.data.depth_scale is None and node.config.data.max_frames is None
+        assert node.get_parameter('data.depth_scale').type_ == Parameter.Type.NOT_SET
+    finally:
+        node.destroy_node()
+    with pytest.raises(ConfigError, match="gicp.max_iterations must be an integer, got 'null'"):
+        make(RgbdOdometryNode, executor, parameter_overrides=params(gicp__max_iterations='null'))
 
 
 @pytest.mark.parametrize('overrides, message', [

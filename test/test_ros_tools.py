@@ -22,7 +22,6 @@ ros_env.require_rclpy()
 ros_env.require_ros_tools()
 
 import rclpy  # noqa: E402
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from octomap_msgs.msg import Octomap  # noqa: E402
@@ -261,12 +260,18 @@ def _flat(values: dict, prefix: str = '') -> dict:
 
 def _decoded_octomap(msg, folder: Path) -> np.ndarray:
     """Occupied voxel centres of an octomap_msgs/Octomap (binary), decoded by OctoMap itself:
-    the message's data is OcTree::writeBinaryData's stream, a .bt file's body."""
+    the message's data is OcTree::writeBinaryData's stream, a .bt file's body. A .bt header
+    also holds the node count, which OctoMap checks: the root plus one per non-zero 2-bit
+    child code (each node's record is 8 such codes: unknown, occupied, free, inner)."""
     from kinect_slam.mapping.octree import OctreeMap
     assert msg.binary and msg.id == 'OcTree'
+    if not len(msg.data):
+        return np.zeros((0, 3))  # the map before its first keyframe
+    data = np.asarray(msg.data, dtype=np.int8).view(np.uint8)
+    nodes = 1 + np.count_nonzero(np.stack([(data >> (2 * k)) & 3 for k in range(4)]))
     path = folder / 'message.bt'
-    path.write_bytes(f'# Octomap OcTree binary file\nid {msg.id}\nres {msg.resolution}\n'
-                     f'data\n'.encode() + np.asarray(msg.data, dtype=np.int8).tobytes())
+    path.write_bytes(f'# Octomap OcTree binary file\nid {msg.id}\nsize {nodes}\n'
+                     f'res {msg.resolution}\ndata\n'.encode() + data.tobytes())
     return OctreeMap.load(path).occupied_centers()
 
 
@@ -399,14 +404,16 @@ def _no_daemon_left(workspace):
 
 @pytest.fixture(scope='module')
 def executor():
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.ros_context = context
-    yield executor
-    executor.shutdown()
-    rclpy.shutdown(context=context)
+    with ros_env.own_context() as executor:
+        yield executor
 
+
+def _play(executor, player, received, count: int, *nodes) -> None:
+    """Spin the player (lockstep) and the nodes until `count` messages arrived."""
+    with ros_env.running(executor, *nodes, player):
+        assert ros_env.spin_until(executor, player.done.done, 120)
+        assert ros_env.spin_until(executor, lambda: len(received) >= count, 10)
+        ros_env.spin_until(executor, lambda: False, 0.3)  # the last /tf messages
 
 @pytest.fixture(scope='module')
 def synthetic_frames(small_synthetic_folder):
@@ -454,17 +461,8 @@ def test_camera_mounting_from_tf_rather_than_the_parameter(executor, synthetic_f
     source.create_subscription(Odometry, 'odom', received.append, 100)
     player = RgbdPlayerNode(context=executor.ros_context, sequence=frames, parameter_overrides=[
         Parameter('lockstep', value=True), Parameter('rate', value=0.0)])
-    nodes = (source, odometry, player)
-    for node in nodes:
-        executor.add_node(node)
-    try:
-        assert ros_env.spin_until(executor, player.done.done, 120)
-        assert ros_env.spin_until(executor, lambda: len(received) >= len(expected), 10)
-    finally:
-        for node in nodes:
-            executor.remove_node(node)
-            node.destroy_node()
-        del mount
+    _play(executor, player, received, len(expected), source, odometry)
+    del mount
     assert odometry.mount_source == 'tf'
     tree = FrameTree(pose_from_xyz_quat(MOUNT), child_is_base=True)
     stamps = np.array([stamp_to_sec(m.header.stamp) for m in received])
@@ -506,9 +504,7 @@ def test_wheel_odometry_owns_odom_to_base_slam_publishes_map_to_odom(executor,
     pubs = {name: wheel.create_publisher(kind, topic, 10) for name, kind, topic in (
         ('info', CameraInfo, 'camera/rgb/camera_info'), ('depth', Image, 'camera/depth/image'),
         ('rgb', Image, 'camera/rgb/image_color'))}
-    for node in (slam, wheel):
-        executor.add_node(node)
-    try:
+    with ros_env.running(executor, slam, wheel):
         ros_env.wait_for_match(executor, pubs.values())
         for k, (frame, T_world_cam) in enumerate(zip(frames, expected.poses)):
             header = Header(stamp=messages.sec_to_stamp(frame.stamp), frame_id='camera')
@@ -522,10 +518,6 @@ def test_wheel_odometry_owns_odom_to_base_slam_publishes_map_to_odom(executor,
         ros_env.spin_until(executor, lambda: False, 0.5)  # the last /tf messages
         lookups = [buffer.lookup_transform('map', 'base_link', pose.header.stamp)
                    for pose in poses]
-    finally:
-        for node in (slam, wheel):
-            executor.remove_node(node)
-            node.destroy_node()
     assert slam.odom_tf_misses == 0
     edges = [(t.header.frame_id, t.child_frame_id, t) for message in tf_messages
              for t in message.transforms]
@@ -563,17 +555,7 @@ def test_tf_switches(executor, synthetic_frames):
         ears.create_subscription(Odometry, 'odom', received.append, 100)
         player = RgbdPlayerNode(context=executor.ros_context, sequence=few, parameter_overrides=[
             Parameter('lockstep', value=True), Parameter('rate', value=0.0)])
-        nodes = (slam, ears, player)
-        for node in nodes:
-            executor.add_node(node)
-        try:
-            assert ros_env.spin_until(executor, player.done.done, 60)
-            assert ros_env.spin_until(executor, lambda: len(received) >= len(few), 10)
-            ros_env.spin_until(executor, lambda: False, 0.3)
-        finally:
-            for node in nodes:
-                executor.remove_node(node)
-                node.destroy_node()
+        _play(executor, player, received, len(few), slam, ears)
         edges = {(t.header.frame_id, t.child_frame_id) for message in tf_messages
                  for t in message.transforms}
         assert edges == wanted, switches
