@@ -1,8 +1,10 @@
 """main() for the nodes: start-up errors as one line, clean shutdown on Ctrl-C or SIGTERM."""
 from __future__ import annotations
 
+import os
 import signal
 import sys
+import time
 from typing import Callable
 
 import rclpy
@@ -14,10 +16,36 @@ from rclpy.signals import SignalHandlerOptions
 from kinect_slam.errors import KinectSlamError
 
 SPIN_PERIOD_S = 0.2  # how often the main thread looks for Ctrl-C between callbacks
+# A Ctrl-C in the terminal of `ros2 launch` reaches the node twice: from the terminal (the
+# process group) and forwarded by launch right after. SIGINTs this soon after the first are
+# that echo; a later one is a second Ctrl-C by hand and ends the process at once.
+REPEATED_INTERRUPT_S = 2.0
 
 
-def _interrupt(signum, frame):
+def _terminate(signum, frame):
     raise KeyboardInterrupt
+
+
+class _Interrupts:
+    """SIGINT handler: the first one stops the node (KeyboardInterrupt in the spin loop), its
+    echo within REPEATED_INTERRUPT_S is ignored, a later one ends the process at once."""
+
+    def __init__(self):
+        self.first: float | None = None
+
+    def __call__(self, signum, frame):
+        now = time.monotonic()
+        if self.first is None:
+            self.first = now
+            raise KeyboardInterrupt
+        if now - self.first > REPEATED_INTERRUPT_S:
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    def cleaning_up(self) -> None:
+        """From now on no KeyboardInterrupt (the clean-up must not be cut half-way)."""
+        if self.first is None:
+            self.first = time.monotonic()
 
 
 def run_node(name: str, factory: Callable[[], Node], args: list[str] | None = None) -> int:
@@ -30,8 +58,9 @@ def run_node(name: str, factory: Callable[[], Node], args: list[str] | None = No
     stopped, summary logged) while its context is still valid, then rclpy is shut down.
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGINT, _interrupt)
-    signal.signal(signal.SIGTERM, _interrupt)
+    interrupts = _Interrupts()
+    signal.signal(signal.SIGINT, interrupts)
+    signal.signal(signal.SIGTERM, _terminate)
     node = None
     try:
         try:
@@ -48,9 +77,10 @@ def run_node(name: str, factory: Callable[[], Node], args: list[str] | None = No
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        # a second Ctrl-C, or launch escalating to SIGTERM while the node shuts down, ends
-        # the process at once instead of raising inside the clean-up
-        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        # a second Ctrl-C (not launch's echo of the first), or launch escalating to SIGTERM
+        # while the node shuts down, ends the process at once instead of raising inside the
+        # clean-up
+        interrupts.cleaning_up()
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
         if node is not None:
             node.destroy_node()

@@ -76,7 +76,7 @@ def _colcon_test(ws, env, *pytest_args, fail_on_test_failure=False):
                           timeout=900)
 
 
-@pytest.mark.slow  # about 60 s on two cores: the build, then a part of this suite under colcon
+@pytest.mark.slow  # 40 s on two cores at load 10: the build, then part of this suite in colcon
 def test_colcon_build_and_test_of_a_workspace_copy(workspace):
     """colcon test runs the package's tests against what colcon built (the native helper
     included), `colcon test-result` is clean; a failing test makes both report failure."""
@@ -157,6 +157,7 @@ def _node_up(name: str, env, process: RosProcess, timeout: float = 60.0) -> None
     assert process.running(), process.text()[-3000:]
 
 
+@pytest.mark.slow  # 75 s on two cores at load 10 (each `ros2` command starts a Python)
 def test_ros2_run_of_each_node_and_the_cli_against_them(workspace, tmp_path):
     """`ros2 run` of the three nodes; `ros2 param get/set`, `ros2 service call`,
     `ros2 topic list` against the running ones; Ctrl-C (SIGINT to the process group) stops
@@ -223,6 +224,7 @@ def _assert_rviz_displays_match_the_topics(env) -> None:
             (topic, info)
 
 
+@pytest.mark.slow  # 45 s on two cores at load 10
 def test_ros2_launch_with_namespace_params_file_and_topics(workspace, tmp_path):
     """rgbd_odometry.launch.py and rgbd_slam.launch.py: the namespace, a params file in the
     `node: ros__parameters:` form (matched in any namespace) and the camera topic arguments."""
@@ -279,7 +281,7 @@ def _as_set(centers: np.ndarray) -> set:
     return set(map(tuple, np.round(np.asarray(centers, dtype=float), 4)))
 
 
-@pytest.mark.slow  # about 60 s on two cores (the bag is bz2: decompressing it takes most)
+@pytest.mark.slow  # 140 s on two cores at load 10 (the bz2 bag is read twice: CLI and player)
 def test_tum_replay_launch_equals_the_cli_tf_octomap_params(workspace, teddy_bag, tmp_path):
     """`ros2 launch kinect_slam tum_replay.launch.py source:=<teddy bag> lockstep:=true`:
     its odometry equals `kinect-slam run` on the bag within 1 mm; a tf2 Buffer's map ->
