@@ -177,8 +177,8 @@ class RgbdSlamNode(RgbdTrackerNode):
         covariance = frames.covariance(result.status, result.information, T_odom_cam,
                                        result.T_keyframe_cam)
         self.odom_pub.publish(odometry_msg(odom_header, child, T_odom_child, covariance))
-        self.pose_pub.publish(pose_stamped(map_header, frames.child_pose(corrected)))
         T_map_child = frames.child_pose(corrected)
+        self.pose_pub.publish(pose_stamped(map_header, T_map_child))
         if self.odom_from_tf:
             T_map_odom = self._map_to_wheel_odom(T_map_child, child, header.stamp)
         else:
