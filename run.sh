@@ -46,7 +46,7 @@ python_packages() {
     echo "installing Python packages into $VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
     rm -f kinect_slam/mapping/_octree_native*.so  # a failed build must not leave an old one behind
-    "$VENV/bin/python" -m pip install -q -e ".[test,ros]"
+    "$VENV/bin/python" -m pip install -q -e ".[test,ros,batch]"
     # pip reports nothing when the optional helper fails to build: check that it loads
     if "$VENV/bin/python" -c 'from kinect_slam.mapping import octree_native as o; assert o.helper()' \
         2>/dev/null; then

@@ -48,6 +48,8 @@ setup(
             'ros-jazzy-ament-index-python',  # how `ros2 run` finds lib/kinect_slam/<node>
         ],
         'test': ['pytest', 'evo'],
+        # `kinect-slam batch`: many sequences x configurations on a Dask cluster
+        'batch': ['distributed'],
     },
     zip_safe=False,
     maintainer='kinect_slam developers',

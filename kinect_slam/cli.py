@@ -1,4 +1,4 @@
-"""`kinect-slam` command line: run, eval, demo, synth, localize, plan, eval-map.
+"""`kinect-slam` command line: run, eval, demo, synth, localize, plan, eval-map, batch.
 
 Every failure the library reports on purpose becomes one line on stderr and exit code 1. Each
 command calls library functions; the modules it needs are imported when it runs, so a command
@@ -91,6 +91,14 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument('--seed', type=int, default=0)
     synth.add_argument('--trajectory', choices=('sweep', 'loop'), default='sweep')
     synth.add_argument('--scene', choices=('room', 'repeated'), default='room')
+
+    batch = commands.add_parser('batch', help='every sequence x configuration of a SPEC, on Dask')
+    batch.add_argument('spec', type=Path, help='batch SPEC (YAML: sequences, configurations)')
+    batch.add_argument('--out', type=Path, help='batch folder (default: the SPEC\'s out, else '
+                       'results/<SPEC name>)')
+    batch.add_argument('--scheduler', metavar='tcp://HOST:PORT', help='an existing Dask cluster '
+                       '(default: a local cluster)')
+    batch.add_argument('--workers', type=int, help='local cluster size (default: one per CPU)')
     return parser
 
 
@@ -279,8 +287,46 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return status
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    """Run a batch SPEC; a line per task as it ends (and a bar on a terminal), then the table."""
+    from tqdm import tqdm
+
+    from kinect_slam.batch import load_spec, run_batch
+
+    spec = load_spec(args.spec, args.out)
+    if not args.verbose:  # the scheduler of a local cluster logs every worker at INFO
+        logging.getLogger('distributed').setLevel(logging.WARNING)
+    progress = None
+
+    def on_start(to_compute: int, finished: int) -> None:
+        nonlocal progress
+        print(f'{to_compute + finished} runs ({len(spec.sequences)} sequences x '
+              f'{len(spec.configurations)} configurations) in {spec.out}: {finished} finished '
+              f'before, {to_compute} to compute', file=sys.stderr)
+        # a bar on a terminal only (disable=None); tqdm.write prints the lines either way
+        progress = tqdm(total=to_compute, desc='batch', unit='run', file=sys.stderr,
+                        disable=None)
+
+    def on_task(outcome, done: int, total: int) -> None:
+        detail = outcome.error or f'{outcome.wall_s:.1f} s on {outcome.worker}'
+        line = f'[{done}/{total}] {outcome.status} {outcome.task.label}: {detail}'
+        progress.write(line, file=sys.stderr)
+        progress.update(1)
+
+    result = run_batch(spec, scheduler=args.scheduler, workers=args.workers, on_start=on_start,
+                       on_task=on_task)
+    if progress is not None:
+        progress.close()
+    print(result.files['md'].read_text(), end='')
+    print(f'\ntables: {result.files["csv"]} {result.files["md"]} {result.files["png"]}')
+    for outcome in result.failed:
+        print(f'kinect-slam: error: {outcome.task.label}: {outcome.error}', file=sys.stderr)
+    return 130 if result.interrupted else 1 if result.failed else 0
+
+
 COMMANDS = {'run': cmd_run, 'eval': cmd_eval, 'demo': cmd_demo, 'synth': cmd_synth,
-            'localize': cmd_localize, 'plan': cmd_plan, 'eval-map': cmd_eval_map}
+            'localize': cmd_localize, 'plan': cmd_plan, 'eval-map': cmd_eval_map,
+            'batch': cmd_batch}
 
 
 def main(argv: list[str] | None = None) -> int:

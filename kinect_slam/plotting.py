@@ -116,3 +116,46 @@ def plot_path(png: str | Path, grid: OccupancyGrid2D, path=None, start=None, goa
     png.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(png, dpi=100)
     return png
+
+
+BATCH_PANELS = (('ate_rmse_m', 'ATE RMSE [m]'), ('rpe_trans_rmse_m_per_s', 'RPE [m/s]'),
+                ('fps', 'frames per second'))
+
+
+def plot_batch_results(png: str | Path, rows: list[dict], configurations: list[str],
+                       title: str = '') -> Path:
+    """A batch's results as evo_res's statistics plot draws them: horizontal bars, one panel
+    per metric (ATE RMSE, RPE, fps), one group per sequence, one bar (colour) per configuration
+    in SPEC order; a run without the value (failed, no ground truth) has no bar.
+
+    rows: kinect_slam.batch.result_rows() (keys sequence, configuration and the metrics).
+    """
+    sequences = list(dict.fromkeys(row['sequence'] for row in rows))
+    value = {(row['sequence'], row['configuration']): row for row in rows}
+    height = 0.8 / max(len(configurations), 1)
+    figure = Figure(figsize=(4.0 * len(BATCH_PANELS),
+                             1.2 + 0.3 * len(sequences) * max(len(configurations), 2)))
+    FigureCanvasAgg(figure)
+    for panel, (column, label) in enumerate(BATCH_PANELS):
+        axes = figure.add_subplot(1, len(BATCH_PANELS), panel + 1)
+        for c, configuration in enumerate(configurations):
+            offsets = np.arange(len(sequences)) - 0.4 + (c + 0.5) * height
+            widths = [value.get((sequence, configuration), {}).get(column) for sequence in
+                      sequences]
+            shown = [i for i, width in enumerate(widths) if width is not None]
+            axes.barh(offsets[shown], [widths[i] for i in shown], height=height,
+                      color=f'C{c % 10}', label=configuration)
+        axes.set_yticks(np.arange(len(sequences)))
+        axes.set_yticklabels(sequences if panel == 0 else [''] * len(sequences),
+                             fontsize='small')
+        axes.invert_yaxis()  # SPEC order from the top
+        axes.set_xlabel(label)
+        axes.grid(True, axis='x', linewidth=0.3)
+    handles, labels = figure.axes[0].get_legend_handles_labels()
+    figure.legend(handles, labels, loc='lower center', ncol=min(len(labels), 4) or 1,
+                  fontsize='small')
+    figure.suptitle(title, fontsize='medium')
+    figure.tight_layout(rect=(0, 0.04 + 0.03 * ((len(labels) + 3) // 4), 1, 0.95))
+    png = Path(png)
+    figure.savefig(png, dpi=100)
+    return png

@@ -17,6 +17,25 @@ def names_synthetic(source: str | Path) -> bool:
     return (text == 'synthetic' or text.startswith('synthetic:')) and not Path(text).exists()
 
 
+SYNTHETIC_KINDS = ('sweep', 'loop', 'repeated')
+
+
+def synthetic_sequence(kind: str = 'sweep', frames: int | None = None, seed: int = 0,
+                       width: int = 640, height: int = 480) -> Sequence:
+    """The generated sequence `synthetic:KIND` (sweep, loop or repeated) names; frames None
+    takes the kind's default length (loop 300, the others 120), width x height in pixels."""
+    from kinect_slam.datasets.synthetic import SyntheticSequence
+    if kind not in SYNTHETIC_KINDS:
+        raise DataError(f'synthetic:{kind}: unknown synthetic sequence (synthetic, '
+                        f'synthetic:loop, synthetic:repeated)')
+    # the loop needs ~300 frames for handheld speeds (about 2 cm and 2 deg per frame)
+    default_frames = 300 if kind == 'loop' else 120
+    return SyntheticSequence(num_frames=default_frames if frames is None else frames, seed=seed,
+                             trajectory='loop' if kind == 'loop' else 'sweep',
+                             scene='repeated' if kind == 'repeated' else 'room',
+                             width=width, height=height)
+
+
 def open_sequence(path: str | Path, *, max_diff: float = 0.02, depth_scale: float | None = None,
                   intrinsics: Intrinsics | None = None, rgb_topic: str | None = None,
                   depth_topic: str | None = None, info_topic: str | None = None) -> Sequence:
@@ -27,15 +46,7 @@ def open_sequence(path: str | Path, *, max_diff: float = 0.02, depth_scale: floa
     """
     text = str(path)
     if names_synthetic(text):
-        from kinect_slam.datasets.synthetic import SyntheticSequence
-        kind = text.partition(':')[2] or 'sweep'
-        if kind == 'repeated':
-            return SyntheticSequence(scene='repeated')
-        if kind not in ('sweep', 'loop'):
-            raise DataError(f'{text}: unknown synthetic sequence (synthetic, synthetic:loop, '
-                            f'synthetic:repeated)')
-        # the loop needs ~300 frames for handheld speeds (about 2 cm and 2 deg per frame)
-        return SyntheticSequence(num_frames=300 if kind == 'loop' else 120, trajectory=kind)
+        return synthetic_sequence(text.partition(':')[2] or 'sweep')
     path = Path(path)
     if not path.exists():
         raise DataError(f'{path}: no such file or folder')
@@ -51,4 +62,4 @@ def open_sequence(path: str | Path, *, max_diff: float = 0.02, depth_scale: floa
     raise DataError(f'{path}: not a TUM folder or a bag (.bag, .mcap, .db3 or a ROS 2 bag folder)')
 
 
-__all__ = ['Sequence', 'names_synthetic', 'open_sequence']
+__all__ = ['SYNTHETIC_KINDS', 'Sequence', 'names_synthetic', 'open_sequence', 'synthetic_sequence']
