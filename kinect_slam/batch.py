@@ -43,6 +43,7 @@ SPEC_KEYS = ('out', 'config', 'set', 'sequences', 'configurations', 'grid')
 PATH_OPTIONS = ('intrinsics', 'rgb_topic', 'depth_topic', 'info_topic')
 SYNTHETIC_OPTIONS = ('frames', 'size', 'seed')
 TASK_FILE = 'batch.json'  # what the batch adds to a run folder: task, worker, wall time
+RUN_LOG = 'run.log'  # and the library's warnings during the run
 WORKER_TIMEOUT_S = 60.0  # for the first worker of an existing cluster to be there
 
 
@@ -374,6 +375,9 @@ def run_task(task: Task) -> dict:
     """Run one task where this is called (a Dask worker): open the sequence, pipeline.run into
     the run folder, record batch.json. Returns {'status', 'error', 'wall_s', 'worker'}.
 
+    The library's warnings during the task go to run.log in the run folder rather than the
+    worker's stderr, where tasks running side by side would mix them without saying whose they
+    are (a worker with several threads still mixes its concurrent tasks' lines in each file).
     OpenCV is held to one thread: a worker runs one task per thread, and the nanny already
     holds OpenMP and BLAS (open3d, numpy) to one thread per process.
     """
@@ -387,11 +391,20 @@ def run_task(task: Task) -> dict:
         return {'status': 'skipped', 'error': None, 'wall_s': _recorded_wall_s(task.run_dir),
                 'worker': worker}
     start = time.perf_counter()
+    task.run_dir.mkdir(parents=True, exist_ok=True)
+    library_log = logging.getLogger('kinect_slam')
+    handler = logging.FileHandler(task.run_dir / RUN_LOG, mode='w', encoding='utf-8')
+    handler.setLevel(logging.WARNING)
+    handler.setFormatter(logging.Formatter('%(asctime)s %(levelname)s %(name)s: %(message)s'))
+    library_log.addHandler(handler)
     try:
         sequence = task.sequence.open(task.configuration.config)
         error = run(sequence, task.configuration.config, task.run_dir).error
     except KinectSlamError as failure:  # the sequence cannot be opened: nothing was computed
         error = str(failure)
+    finally:
+        library_log.removeHandler(handler)
+        handler.close()
     wall_s = time.perf_counter() - start
     if error is None:
         record = {'sequence': task.sequence.name, 'configuration': task.configuration.name,
@@ -518,7 +531,7 @@ def _dask_client(client, scheduler: str | None, workers: int | None) -> Iterator
     # one single-threaded process per core: SLAM holds the GIL for much of a frame, and the
     # nanny holds OpenMP/BLAS to one thread in each worker
     with LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
-                      processes=True, dashboard_address=None) as cluster, \
+                      processes=True, dashboard_address=':0') as cluster, \
             Client(cluster) as local:
         yield local
 

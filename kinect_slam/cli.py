@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -294,8 +295,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
     from kinect_slam.batch import load_spec, run_batch
 
     spec = load_spec(args.spec, args.out)
-    if not args.verbose:  # the scheduler of a local cluster logs every worker at INFO
-        logging.getLogger('distributed').setLevel(logging.WARNING)
+    if not args.verbose:  # Dask sets its loggers to INFO on import (every worker, client)
+        os.environ.setdefault('DASK_DISTRIBUTED__LOGGING__DISTRIBUTED', 'warning')
     progress = None
 
     def on_start(to_compute: int, finished: int) -> None:

@@ -100,6 +100,14 @@ def test_a_bad_spec_is_one_line_naming_the_file_and_key(tmp_path, capsys, spec, 
     assert err.startswith('kinect-slam: error: ') and '\n' not in err
 
 
+def test_the_shipped_spec_names_the_shared_data(teddy_folder, teddy_bag):
+    spec = load_spec(Path(__file__).parents[1] / 'benchmarks' / 'batch_shared_data.yaml')
+    assert [s.name for s in spec.sequences] == [
+        teddy_folder.name, 'rgbd_dataset_freiburg1_rpy_0-199', teddy_bag.name]
+    assert spec.sequences[0].path == str(teddy_folder.resolve())
+    assert [c.name for c in spec.configurations] == ['default', 'odometry-only', 'sift']
+
+
 def test_a_spec_that_is_not_yaml_or_not_there(tmp_path, capsys):
     assert main(['batch', str(tmp_path / 'none.yaml')]) == 1
     assert 'none.yaml: cannot read a batch SPEC' in capsys.readouterr().err

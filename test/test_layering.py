@@ -40,6 +40,8 @@ ALLOWED = {
 CONFINED = {
     'gtsam': {'kinect_slam.backend.pose_graph'},
     'pyoctomap': {'kinect_slam.mapping.octree', 'kinect_slam.mapping.octree_native'},
+    'distributed': {'kinect_slam.batch'},  # the optional `batch` extra
+    'dask': {'kinect_slam.batch'},
 }
 ROS_PACKAGES = ('rclpy', 'rcl_interfaces', 'builtin_interfaces', 'std_msgs', 'std_srvs',
                 'sensor_msgs', 'geometry_msgs', 'nav_msgs', 'visualization_msgs', 'tf2_ros',
