@@ -450,8 +450,7 @@ def run_batch(spec: BatchSpec, *, scheduler: str | None = None, workers: int | N
     if pending:
         with _dask_client(client, scheduler, workers) as dask_client:
             interrupted = _compute(dask_client, tasks, pending, outcomes, on_task)
-    ordered = [outcomes.get(index, TaskOutcome(task, 'not run'))
-               for index, task in enumerate(tasks)]
+    ordered = [outcomes.get(index) or _unreported(task) for index, task in enumerate(tasks)]
     rows = result_rows(ordered)
     files = write_tables(spec, ordered, rows)
     return BatchResult(spec, ordered, rows, files, interrupted)
@@ -483,6 +482,14 @@ def _compute(client, tasks: list[Task], pending: list[int], outcomes: dict[int, 
         client.cancel(list(futures))
         return True
     return False
+
+
+def _unreported(task: Task) -> TaskOutcome:
+    """A task the batch was interrupted before it heard of: a cancelled task that was already
+    running may still have finished its run."""
+    if run_finished(task.run_dir):
+        return TaskOutcome(task, 'done', wall_s=_recorded_wall_s(task.run_dir))
+    return TaskOutcome(task, 'not run')
 
 
 def _outcome(future, task: Task) -> TaskOutcome:

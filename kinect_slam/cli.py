@@ -322,6 +322,10 @@ def cmd_batch(args: argparse.Namespace) -> int:
     print(f'\ntables: {result.files["csv"]} {result.files["md"]} {result.files["png"]}')
     for outcome in result.failed:
         print(f'kinect-slam: error: {outcome.task.label}: {outcome.error}', file=sys.stderr)
+    if result.interrupted:
+        left = sum(outcome.status == 'not run' for outcome in result.outcomes)
+        print(f'kinect-slam: interrupted: {left} runs not computed (run the batch again to '
+              f'compute them)', file=sys.stderr)
     return 130 if result.interrupted else 1 if result.failed else 0
 
 
