@@ -434,6 +434,11 @@ def run_batch(spec: BatchSpec, *, scheduler: str | None = None, workers: int | N
     the cluster starts, on_task(outcome, done, to_compute) as each task ends, both on this
     thread. Ctrl-C cancels the remaining tasks and still writes the table.
     """
+    if scheduler is not None and workers is not None:
+        raise ConfigError('--workers sizes the local cluster; with --scheduler the cluster has '
+                          'its own workers')
+    if workers is not None and workers < 1:
+        raise ConfigError(f'--workers: expected at least 1, got {workers}')
     tasks = spec.tasks()
     outcomes: dict[int, TaskOutcome] = {}
     pending = []
@@ -517,9 +522,6 @@ def _dask_client(client, scheduler: str | None, workers: int | None) -> Iterator
         raise ConfigError('kinect-slam batch needs Dask: pip install "kinect_slam[batch]" '
                           '(PyPI distributed)') from None
     if scheduler is not None:
-        if workers is not None:
-            raise ConfigError('--workers sizes the local cluster; with --scheduler the cluster '
-                              'has its own workers')
         try:
             remote = Client(scheduler, timeout=10)
         except (OSError, TimeoutError, ValueError) as failure:
@@ -533,8 +535,6 @@ def _dask_client(client, scheduler: str | None, workers: int | None) -> Iterator
                                   f'{WORKER_TIMEOUT_S:.0f} s') from None
             yield remote
         return
-    if workers is not None and workers < 1:
-        raise ConfigError(f'--workers: expected at least 1, got {workers}')
     # one single-threaded process per core: SLAM holds the GIL for much of a frame, and the
     # nanny holds OpenMP/BLAS to one thread in each worker
     with LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,

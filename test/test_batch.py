@@ -116,6 +116,18 @@ def test_a_spec_that_is_not_yaml_or_not_there(tmp_path, capsys):
     assert 'bad.yaml: not valid YAML' in capsys.readouterr().err
 
 
+@pytest.mark.parametrize('options, message', [
+    (['--workers', '0'], '--workers: expected at least 1, got 0'),
+    (['--workers', '2', '--scheduler', 'tcp://127.0.0.1:8786'], 'with --scheduler the cluster '
+                                                                'has its own workers')])
+def test_cluster_options_are_checked_before_anything_starts(tmp_path, capsys, options, message):
+    path = write_spec(tmp_path, {'sequences': ['synthetic']})
+    assert main(['batch', str(path), '--out', str(tmp_path / 'out'), *options]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith('kinect-slam: error: ') and message in err and '\n' not in err
+    assert not (tmp_path / 'out').exists()
+
+
 def test_a_finished_run_is_one_whose_metrics_say_so(tmp_path):
     assert not run_finished(tmp_path)
     metrics = tmp_path / 'metrics.json'
