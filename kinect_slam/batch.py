@@ -430,7 +430,7 @@ def run_batch(spec: BatchSpec, *, scheduler: str | None = None, workers: int | N
 
     Tasks go to `client` (a distributed.Client) when given, else to the cluster of
     `scheduler` ('tcp://HOST:PORT'), else to a LocalCluster of `workers` processes (default:
-    one per CPU) with one thread each. on_start(to_compute, finished_before) is called before
+    one per usable core) with one thread each. on_start(to_compute, finished_before) is called before
     the cluster starts, on_task(outcome, done, to_compute) as each task ends, both on this
     thread. Ctrl-C cancels the remaining tasks and still writes the table.
     """
@@ -537,10 +537,17 @@ def _dask_client(client, scheduler: str | None, workers: int | None) -> Iterator
         return
     # one single-threaded process per core: SLAM holds the GIL for much of a frame, and the
     # nanny holds OpenMP/BLAS to one thread in each worker
-    with LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+    with LocalCluster(n_workers=workers or usable_cores(), threads_per_worker=1,
                       processes=True, dashboard_address=':0') as cluster, \
             Client(cluster) as local:
         yield local
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, where the OS tells it)."""
+    if hasattr(os, 'sched_getaffinity'):
+        return max(len(os.sched_getaffinity(0)), 1)
+    return os.cpu_count() or 1
 
 
 def package_version() -> str:

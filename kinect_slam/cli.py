@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
                        'results/<SPEC name>)')
     batch.add_argument('--scheduler', metavar='tcp://HOST:PORT', help='an existing Dask cluster '
                        '(default: a local cluster)')
-    batch.add_argument('--workers', type=int, help='local cluster size (default: one per CPU)')
+    batch.add_argument('--workers', type=int, help='local cluster size (default: one per core)')
     return parser
 
 
