@@ -430,9 +430,9 @@ def run_batch(spec: BatchSpec, *, scheduler: str | None = None, workers: int | N
 
     Tasks go to `client` (a distributed.Client) when given, else to the cluster of
     `scheduler` ('tcp://HOST:PORT'), else to a LocalCluster of `workers` processes (default:
-    one per usable core) with one thread each. on_start(to_compute, finished_before) is called before
-    the cluster starts, on_task(outcome, done, to_compute) as each task ends, both on this
-    thread. Ctrl-C cancels the remaining tasks and still writes the table.
+    one per usable core) with one thread each. on_start(to_compute, finished_before) is called
+    before the cluster starts, on_task(outcome, done, to_compute) as each task ends, both on
+    this thread. Ctrl-C cancels the remaining tasks and still writes the table.
     """
     if scheduler is not None and workers is not None:
         raise ConfigError('--workers sizes the local cluster; with --scheduler the cluster has '
