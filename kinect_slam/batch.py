@@ -503,8 +503,10 @@ def _outcome(future, task: Task) -> TaskOutcome:
     times)."""
     if future.status == 'finished':
         result = future.result()
-        return TaskOutcome(task, result['status'], result['error'], result['wall_s'],
-                           result['worker'])
+        # 'skipped' from a worker: an earlier attempt of this batch finished the run, and its
+        # result was lost with its worker before it got here
+        status = 'done' if result['status'] == 'skipped' else result['status']
+        return TaskOutcome(task, status, result['error'], result['wall_s'], result['worker'])
     if future.status == 'cancelled':
         return TaskOutcome(task, 'failed', 'cancelled')
     failure = future.exception()

@@ -309,7 +309,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
                         disable=None)
 
     def on_task(outcome, done: int, total: int) -> None:
-        detail = outcome.error or f'{outcome.wall_s:.1f} s on {outcome.worker}'
+        seconds = '' if outcome.wall_s is None else f'{outcome.wall_s:.1f} s '
+        detail = outcome.error or f'{seconds}on {outcome.worker}'
         line = f'[{done}/{total}] {outcome.status} {outcome.task.label}: {detail}'
         progress.write(line, file=sys.stderr)
         progress.update(1)

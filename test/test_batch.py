@@ -142,7 +142,7 @@ def test_a_finished_run_is_one_whose_metrics_say_so(tmp_path):
 
 # ------------------------------------------------------------------------ LocalCluster
 
-@pytest.mark.slow  # 33-45 s on 2 shared cores: 8 tasks, one run twice, and a re-run
+@pytest.mark.slow  # 33-123 s on 2 shared cores (load 1-15): 8 tasks, one killed, a re-run
 def test_local_cluster_batch_survives_a_killed_worker_and_reruns_nothing(tmp_path):
     from distributed import Client, LocalCluster
 
@@ -247,8 +247,11 @@ def check_table(spec, result) -> None:
         # the override column is the value the run used
         assert row['loop_closure.enabled'] == str(config['loop_closure']['enabled'])
         assert config['mapping']['mesh'] is False and not (run / 'mesh.ply').exists()
-        recorded = json.loads((run / 'batch.json').read_text())
-        assert float(row['wall_s']) == pytest.approx(recorded['wall_s'])
+        if (run / 'batch.json').is_file():
+            recorded = json.loads((run / 'batch.json').read_text())
+            assert float(row['wall_s']) == pytest.approx(recorded['wall_s'])
+        else:  # the killed worker's run had written metrics.json, not yet batch.json
+            assert row['wall_s'] == ''
         start = f'| {row["configuration"]} | {float(row["ate_rmse_m"]):.4f} |'
         line = next(line for line in markdown.splitlines() if line.startswith(start))
         assert f'| {int(row["frames"])} |' in line
@@ -263,7 +266,7 @@ def _dask(*args) -> list[str]:
     return [str(Path(sys.executable).with_name('dask')), *args]
 
 
-@pytest.mark.slow  # about 35 s: a scheduler, a worker, two runs one after the other
+@pytest.mark.slow  # 29-36 s: a scheduler, a worker, two runs one after the other
 def test_cli_batch_on_a_scheduler_and_worker_of_their_own(tmp_path):
     import psutil
 
