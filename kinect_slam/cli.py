@@ -1,4 +1,8 @@
-"""`kinect-slam` command line: run, eval, demo, synth, localize, plan, eval-map.
+"""`kinect-slam` command line: run, eval, demo, synth, localize, plan, eval-map, report, compare.
+
+Every command takes -q (errors only, no progress) and -v (-vv: debug); long ones show progress
+on stderr (kinect_slam.progress): a bar on a terminal, a line every --progress-every seconds
+elsewhere, and repeated warnings held back per cause with a count at the end.
 
 Every failure the library reports on purpose becomes one line on stderr and exit code 1. Each
 command calls library functions; the modules it needs are imported when it runs, so a command
@@ -38,12 +42,29 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help='odometry only (no loop closure or pose-graph optimization)')
     parser.add_argument('--set', action='append', default=[], metavar='SECTION.KEY=VALUE',
                         help='override one config key (repeatable)')
+    parser.add_argument('--viewer', metavar='rerun[:FILE.rrd]',
+                        help='live 3D view in rerun (needs rerun-sdk, the [viewer] extra): the '
+                        'viewer when a display exists, else a recording in the run folder; '
+                        'rerun:FILE.rrd saves the recording to FILE.rrd')
+
+
+def add_output_arguments(parser: argparse.ArgumentParser, defaults: bool) -> None:
+    """-q, -v and --progress-every, on the main parser (defaults=True) and on every command
+    (without defaults, so `kinect-slam -v run` and `kinect-slam run -v` both work)."""
+    suppress = {} if defaults else {'default': argparse.SUPPRESS}
+    parser.add_argument('-q', '--quiet', action='count', help='errors only, no progress',
+                        **({'default': 0} if defaults else suppress))
+    parser.add_argument('-v', '--verbose', action='count', help='more messages (-vv: debug)',
+                        **({'default': 0} if defaults else suppress))
+    parser.add_argument('--progress-every', type=float, metavar='SECONDS',
+                        help='seconds between progress lines when stderr is not a terminal '
+                        '(default 10)', **({'default': 10.0} if defaults else suppress))
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog='kinect-slam', description='RGB-D SLAM for Kinect-class '
                                      'cameras: offline replay, evaluation and synthetic data.')
-    parser.add_argument('-v', '--verbose', action='store_true', help='debug logging')
+    add_output_arguments(parser, defaults=True)
     commands = parser.add_subparsers(dest='command', required=True)
 
     run = commands.add_parser('run', help='run on a TUM folder, a bag or "synthetic[:loop]"')
@@ -61,10 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument('--frames', type=int, default=120)
     demo.add_argument('--seed', type=int, default=0)
 
-    localize = commands.add_parser('localize', help='localize one colour image in a saved map')
+    localize = commands.add_parser('localize', help='localize colour images in a saved map')
     localize.add_argument('map', type=Path, help='map folder (or the run folder holding map/)')
-    localize.add_argument('image', type=Path, help='colour image (PNG or JPEG)')
-    localize.add_argument('--depth', type=Path, help='registered depth image (16-bit PNG)')
+    localize.add_argument('images', type=Path, nargs='+', metavar='image',
+                          help='colour images (PNG or JPEG)')
+    localize.add_argument('--depth', type=Path, action='append',
+                          help='registered depth image (16-bit PNG); once per image, in order')
     localize.add_argument('--depth-scale', type=float, default=5000.0,
                           help='depth units per metre (default 5000, TUM)')
     localize.add_argument('--intrinsics', help='fx,fy,cx,cy (default: the map camera)')
@@ -91,6 +114,18 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument('--seed', type=int, default=0)
     synth.add_argument('--trajectory', choices=('sweep', 'loop'), default='sweep')
     synth.add_argument('--scene', choices=('room', 'repeated'), default='room')
+
+    report = commands.add_parser('report', help='(re)build report.html of run folders')
+    report.add_argument('runs', type=Path, nargs='+', metavar='run', help='run folder')
+
+    compare = commands.add_parser('compare', help='one table and one plot of several runs of '
+                                  'the same sequence (ATE, RPE, fps, lost)')
+    compare.add_argument('runs', type=Path, nargs='+', metavar='run', help='run folder')
+    compare.add_argument('--png', type=Path, default=Path('compare.png'),
+                         help='the plot (default compare.png)')
+    compare.add_argument('--json', action='store_true', help='print JSON instead of the table')
+    for command in commands.choices.values():
+        add_output_arguments(command, defaults=False)
     return parser
 
 
@@ -119,17 +154,20 @@ def cmd_run(args: argparse.Namespace) -> int:
                              rgb_topic=args.rgb_topic, depth_topic=args.depth_topic,
                              info_topic=args.info_topic)
     out = args.out or Path('results') / (sequence.name or 'run')
-    return _exit_status(_run_with_progress(sequence, config, out))
+    return _exit_status(_run_with_progress(sequence, config, out, args))
 
 
-def _run_with_progress(sequence, config: Config, out: Path):
-    """pipeline.run with a progress bar, then the summary table."""
+def _run_with_progress(sequence, config: Config, out: Path, args: argparse.Namespace):
+    """pipeline.run with progress (and the viewer of --viewer), then the summary table."""
     from kinect_slam.pipeline import run
+    from kinect_slam.progress import RunProgress
     total = len(sequence) if config.data.max_frames is None else min(len(sequence),
                                                                      config.data.max_frames)
-    progress = _progress(total, sequence.name)
-    result = run(sequence, config, out, on_frame=lambda _: progress.update(1))
-    progress.close()
+    observers = [RunProgress(total, sequence.name, args.progress_every, not args.quiet)]
+    if getattr(args, 'viewer', None):
+        from kinect_slam.viewer import open_viewer
+        observers.append(open_viewer(args.viewer, out))
+    result = run(sequence, config, out, observers=observers)
     print_summary(result.metrics, out)
     return result
 
@@ -139,18 +177,6 @@ def _exit_status(result) -> int:
         print(f'kinect-slam: error: {result.error}', file=sys.stderr)
         return 1
     return 130 if result.interrupted else 0
-
-
-def _progress(total: int, name: str):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # progress is a nicety, not a dependency of the library
-        class _Silent:
-            def update(self, n): pass
-            def close(self): pass
-        return _Silent()
-    return tqdm(total=total, desc=name or 'frames', unit='frame', file=sys.stderr, disable=None,
-                leave=False)
 
 
 def print_summary(metrics: dict, out: Path | None = None) -> None:
@@ -187,12 +213,43 @@ def print_evaluation(summary: dict, as_json: bool = False) -> None:
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
+    """One image: its pose (exit 0) or why not (exit 2). Several: one line (or JSON object)
+    per image, named; an image that cannot be read is a warning and exit 1 at the end, after
+    the others; else exit 2 when any is not localized."""
     from kinect_slam.localization import Localizer
+    from kinect_slam.progress import track
     from kinect_slam.slam import Slam
 
+    depths = args.depth or []
+    if depths and len(depths) != len(args.images):
+        raise ConfigError(f'--depth given {len(depths)} times for {len(args.images)} images: '
+                          f'give one per image, in order')
     localizer = Localizer(Slam.load(args.map))
     intrinsics = Intrinsics.parse(args.intrinsics) if args.intrinsics else None
-    result = localizer.localize_file(args.image, args.depth, args.depth_scale, intrinsics)
+    several = len(args.images) > 1
+    pairs = list(zip(args.images, depths or [None] * len(args.images)))
+    failed = not_localized = 0
+    for image, depth in track(pairs, 'localize', unit='image', interval_s=args.progress_every,
+                              enabled=several and not args.quiet):
+        try:
+            result = localizer.localize_file(image, depth, args.depth_scale, intrinsics)
+        except KinectSlamError as error:
+            if not several:
+                raise
+            log.warning('%s', error)
+            failed += 1
+            continue
+        not_localized += not result.localized
+        print_localization(result, args.json, image if several else None)
+    if failed:
+        print(f'kinect-slam: error: {failed} of {len(pairs)} images could not be localized '
+              f'(see the warnings above)', file=sys.stderr)
+        return 1
+    return 2 if not_localized else 0
+
+
+def print_localization(result, as_json: bool, image: Path | None = None) -> None:
+    """A localization as JSON or text; `image` names it (several images)."""
     summary = {'localized': result.localized, 'inliers': result.inliers,
                'correspondences': result.correspondences,
                'confidence': round(result.confidence, 3),
@@ -201,15 +258,16 @@ def cmd_localize(args: argparse.Namespace) -> int:
         summary['pose_tum'] = [float(v) for v in pose_to_tum(result.T_world_cam)]
     else:
         summary['reason'] = result.reason
-    if args.json:
-        print(json.dumps(summary))
+    prefix = f'{image}: ' if image is not None else ''
+    if as_json:
+        print(json.dumps(summary if image is None else {'image': str(image), **summary}))
     elif result.localized:
-        print('pose (tx ty tz qx qy qz qw): ' + ' '.join(f'{v:.6f}' for v in summary['pose_tum']))
-        print(f'inliers {result.inliers} of {result.correspondences}, '
+        pose = ' '.join(f'{v:.6f}' for v in summary['pose_tum'])
+        print(f'{prefix}pose (tx ty tz qx qy qz qw): {pose}')
+        print(f'{prefix}inliers {result.inliers} of {result.correspondences}, '
               f'confidence {result.confidence:.2f}')
     else:
-        print(f'not localized: {result.reason}')
-    return 0 if result.localized else 2
+        print(f'{prefix}not localized: {result.reason}')
 
 
 def _point(text: str, flag: str):
@@ -258,9 +316,12 @@ def cmd_eval_map(args: argparse.Namespace) -> int:
 
 def cmd_synth(args: argparse.Namespace) -> int:
     from kinect_slam.datasets.synthetic import SyntheticSequence, write_tum_folder
+    from kinect_slam.progress import Progress
     sequence = SyntheticSequence(num_frames=args.frames, seed=args.seed,
                                  trajectory=args.trajectory, scene=args.scene)
-    path = write_tum_folder(sequence, args.out)
+    with Progress(len(sequence), 'synth', 'frame', args.progress_every,
+                  enabled=not args.quiet) as progress:
+        path = write_tum_folder(sequence, args.out, on_frame=lambda _: progress.update(1))
     print(f'wrote {len(sequence)} frames to {path}')
     return 0
 
@@ -271,7 +332,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     sequence = demo_sequence(args.dir / 'synthetic_sequence', args.frames, args.seed)
     print(f'wrote {len(sequence)} frames to {sequence.path}')
-    status = _exit_status(_run_with_progress(sequence, Config(), args.dir / 'run'))
+    status = _exit_status(_run_with_progress(sequence, Config(), args.dir / 'run', args))
     if status == 0:
         print()
         print_evaluation(evaluate_files(sequence.path / 'groundtruth.txt',
@@ -279,14 +340,33 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return status
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from kinect_slam.report import write_report
+    for run in args.runs:
+        print(f'report: {write_report(run)}')
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from kinect_slam.report import compare_runs, format_comparison
+    comparison = compare_runs(args.runs, args.png)
+    if args.json:
+        print(json.dumps(comparison.rows, indent=2))
+    else:
+        print(format_comparison(comparison.rows))
+        print(f'plot: {args.png}')
+    return 0
+
+
 COMMANDS = {'run': cmd_run, 'eval': cmd_eval, 'demo': cmd_demo, 'synth': cmd_synth,
-            'localize': cmd_localize, 'plan': cmd_plan, 'eval-map': cmd_eval_map}
+            'localize': cmd_localize, 'plan': cmd_plan, 'eval-map': cmd_eval_map,
+            'report': cmd_report, 'compare': cmd_compare}
 
 
 def main(argv: list[str] | None = None) -> int:
+    from kinect_slam.progress import configure_logging
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format='%(levelname)s: %(message)s')
+    throttle = configure_logging(args.quiet, args.verbose)
     try:
         return COMMANDS[args.command](args)
     except KinectSlamError as error:
@@ -295,6 +375,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print('kinect-slam: interrupted', file=sys.stderr)
         return 130
+    finally:
+        for line in throttle.summary() if throttle is not None and not args.quiet else ():
+            print(f'kinect-slam: {line}', file=sys.stderr)
 
 
 if __name__ == '__main__':

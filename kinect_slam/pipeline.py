@@ -1,8 +1,10 @@
 """Offline replay: iterate a sequence, time every stage, evaluate, write the results.
 
 Outputs in the run folder: trajectory.tum, keyframes.tum, frames.csv (per-frame diagnostics),
-metrics.json, config.yaml, trajectory.png, and the map files. Results computed before an error
-or Ctrl-C are still written.
+metrics.json, config.yaml, trajectory.png, groundtruth.tum (when the sequence has one), the map
+files and report.html (kinect_slam.report). Results computed before an error or Ctrl-C are still
+written. Observers (RunObserver: the CLI's progress display, the live viewer) are told about
+every frame and the end of the run.
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Iterable, Iterator, Protocol
 
 import numpy as np
 
@@ -28,7 +30,7 @@ from kinect_slam.evaluation import evaluate_files
 from kinect_slam.frontend.odometry import TrackingResult
 from kinect_slam.io.trajectory import write_tum_trajectory
 from kinect_slam.slam import Slam
-from kinect_slam.types import RgbdFrame
+from kinect_slam.types import RgbdFrame, Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +78,16 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4) -> Iterator[tuple[Rgbd
                 thread.join(0.05)
 
 
+class RunObserver(Protocol):
+    """What run() tells about a run while it goes (the CLI's progress display, the viewer)."""
+
+    def on_frame(self, frame: RgbdFrame, result: TrackingResult | None, slam: Slam) -> None:
+        """After Slam.process of `frame` (result None: the frame was skipped)."""
+
+    def on_finish(self, result: 'RunResult') -> None:
+        """After the final optimization and the results are written."""
+
+
 @dataclass
 class RunResult:
     out_dir: Path | None
@@ -89,8 +101,9 @@ class RunResult:
 
 def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         on_frame: Callable[[TrackingResult | None], None] | None = None,
-        evaluate: bool = True) -> RunResult:
+        evaluate: bool = True, observers: Iterable[RunObserver] = ()) -> RunResult:
     """Process every frame of `sequence`, then evaluate and write results into out_dir."""
+    observers = tuple(observers)
     slam = Slam(config)
     stage_ms: dict[str, list[float]] = {}
     records: list[dict] = []
@@ -110,6 +123,8 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
                     stage_ms.setdefault(stage, []).append(ms)
             if on_frame is not None:
                 on_frame(result)
+            for observer in observers:
+                observer.on_frame(frame, result, slam)
     except KeyboardInterrupt:
         interrupted = True
         log.warning('interrupted: writing the %d frames processed so far', slam.counters.frames)
@@ -136,7 +151,10 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         write_results(out, slam, config, metrics, sequence, records)
-    return RunResult(out, metrics, slam, interrupted, error, stage_ms, records)
+    outcome = RunResult(out, metrics, slam, interrupted, error, stage_ms, records)
+    for observer in observers:
+        observer.on_finish(outcome)
+    return outcome
 
 
 def frame_record(frame: RgbdFrame, result: TrackingResult | None, slam: Slam,
@@ -205,6 +223,9 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     if records is not None:
         write_frames_csv(out / 'frames.csv', records)
     write_tum_trajectory(out / 'keyframes.tum', slam.keyframe_trajectory())
+    if sequence is not None and sequence.groundtruth is not None and len(trajectory):
+        write_tum_trajectory(out / 'groundtruth.tum',
+                             groundtruth_window(sequence.groundtruth, trajectory))
     save_config(config, out / 'config.yaml')
     if slam.config.odometry.keep_keyframes:
         log.warning('odometry.keep_keyframes is set: no map/ folder (older keyframes kept their '
@@ -228,6 +249,21 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
             plot_trajectory(out / 'trajectory.png', trajectory, None,
                             keyframes=slam.keyframe_trajectory(),
                             title=metrics.get('sequence', ''))
+    from kinect_slam.report import write_report
+    try:
+        write_report(out)
+    except Exception as failure:  # the results above are what matters; the report can be rebuilt
+        log.warning('report.html not written (%s); `kinect-slam report %s` tries again',
+                    _one_line(failure), out)
+
+
+def groundtruth_window(groundtruth: Trajectory, trajectory: Trajectory,
+                       margin_s: float = 1.0) -> Trajectory:
+    """The ground-truth poses within margin_s of the trajectory's time span (a run folder keeps
+    what its evaluation needs, not a whole recording's motion capture)."""
+    start, end = trajectory.stamps.min() - margin_s, trajectory.stamps.max() + margin_s
+    keep = (groundtruth.stamps >= start) & (groundtruth.stamps <= end)
+    return Trajectory(groundtruth.stamps[keep], groundtruth.poses[keep])
 
 
 def demo_sequence(folder: str | Path, frames: int = 120, seed: int = 0) -> TumSequence:

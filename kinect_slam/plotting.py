@@ -1,9 +1,12 @@
 """Plots written to PNG files (headless: matplotlib's Agg canvas, no pyplot): trajectories
-against ground truth, and planned paths on the 2D grid."""
+against ground truth, planned paths on the 2D grid, and the figures of a run's report
+(kinect_slam.report prepares their data): top and side views, errors and tracking over time,
+per-stage time, the grid with the trajectory, loop closures, the 3D map, runs compared."""
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from dataclasses import dataclass, field
 from typing import IO, Union
 
 import numpy as np
@@ -85,14 +88,7 @@ def plot_path(png: str | Path, grid: OccupancyGrid2D, path=None, start=None, goa
     path: a PlanResult or Nx2 world points; start, goal: world (x, y) markers (default: the
     path's ends). Axes in world metres, y up.
     """
-    rgb = np.full(grid.cells.shape + (3,), 0.6)
-    rgb[grid.cells == FREE] = 1.0
-    rgb[grid.inflated() & (grid.cells != OCCUPIED)] = (1.0, 0.75, 0.8)
-    rgb[grid.cells == OCCUPIED] = 0.0
-    figure = Figure(figsize=(7, 7 * grid.shape[0] / max(grid.shape[1], 1) + 0.5))
-    FigureCanvasAgg(figure)
-    axes = figure.add_subplot()
-    axes.imshow(rgb, origin='lower', extent=grid.extent(), interpolation='nearest')
+    figure, axes = _grid_figure(grid)
     points = path.path_world if isinstance(path, PlanResult) else path
     if points is not None and len(points):
         points = np.asarray(points)
@@ -107,12 +103,240 @@ def plot_path(png: str | Path, grid: OccupancyGrid2D, path=None, start=None, goa
     if isinstance(path, PlanResult):
         title += f', path {path.length_m:.2f} m'
     axes.set_title(title)
-    axes.set_xlabel('x [m]')
-    axes.set_ylabel('y [m]')
     if axes.get_legend_handles_labels()[0]:
         axes.legend(loc='upper right')
+    return save_png(figure, png)
+
+
+def save_png(figure: Figure, png: str | Path) -> Path:
+    """Write `figure` (laid out tightly) as a PNG at DPI; the folder is created."""
     figure.tight_layout()
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(png, dpi=100)
+    figure.savefig(png, dpi=DPI)
     return png
+
+
+def _grid_figure(grid: OccupancyGrid2D, width_in: float = 7.0) -> tuple[Figure, object]:
+    """A figure of the grid (free white, unknown grey, occupied black, inflation by
+    grid.robot_radius pink) in world metres, y up, each cell a square of pixels."""
+    rgb = np.full(grid.cells.shape + (3,), 0.6)
+    rgb[grid.cells == FREE] = 1.0
+    rgb[grid.inflated() & (grid.cells != OCCUPIED)] = (1.0, 0.75, 0.8)
+    rgb[grid.cells == OCCUPIED] = 0.0
+    figure = Figure(figsize=(width_in, width_in * grid.shape[0] / max(grid.shape[1], 1) + 0.5))
+    FigureCanvasAgg(figure)
+    axes = figure.add_subplot()
+    axes.imshow(rgb, origin='lower', extent=grid.extent(), interpolation='nearest')
+    axes.set_xlabel('x [m]')
+    axes.set_ylabel('y [m]')
+    return figure, axes
+
+
+def _figure(width_in: float, height_in: float, rows: int = 1, sharex: bool = False):
+    figure = Figure(figsize=(width_in, height_in), dpi=DPI)
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(rows, 1, sharex=sharex, squeeze=False)[:, 0]
+    return figure, list(axes)
+
+
+@dataclass
+class TimelineMarks:
+    """Times (s from the run's first frame) marked on the plots over time."""
+
+    lost: np.ndarray = field(default_factory=lambda: np.empty(0))
+    weak: np.ndarray = field(default_factory=lambda: np.empty(0))
+    keyframes: np.ndarray = field(default_factory=lambda: np.empty(0))
+    loop_closures: np.ndarray = field(default_factory=lambda: np.empty(0))
+
+    def draw(self, axes, legend: bool) -> None:
+        """Lost and weak frames as red / orange bands, loop closures as purple lines at their
+        query keyframe, keyframes as ticks along the bottom edge."""
+        for times, colour, name in ((self.lost, 'tab:red', 'lost'),
+                                    (self.weak, 'tab:orange', 'weak')):
+            for i, t in enumerate(times):
+                axes.axvspan(t - 0.02, t + 0.02, color=colour, alpha=0.35, lw=0,
+                             label=f'{name} ({len(times)})' if legend and i == 0 else None)
+        for i, t in enumerate(self.loop_closures):
+            axes.axvline(t, color='tab:purple', ls='--', lw=1.2,
+                         label=(f'loop closure ({len(self.loop_closures)})'
+                                if legend and i == 0 else None))
+        if len(self.keyframes):
+            axes.plot(self.keyframes, np.zeros(len(self.keyframes)), '|', color='0.35', ms=9,
+                      transform=axes.get_xaxis_transform(), clip_on=False, linestyle='none',
+                      label=f'keyframes ({len(self.keyframes)})' if legend else None)
+
+
+def plot_view(positions: np.ndarray, groundtruth: np.ndarray | None,
+              keyframes: np.ndarray | None, axis_pair: tuple[int, int], title: str) -> Figure:
+    """One view of Nx3 map-frame positions (metres): the estimate, the ground truth (Mx3, in
+    the same frame) and keyframes; axis_pair picks the plotted axes ((0, 1): from above)."""
+    a, b = axis_pair
+    figure, (axes,) = _figure(6.4, 5.2)
+    if groundtruth is not None and len(groundtruth):
+        axes.plot(groundtruth[:, a], groundtruth[:, b], color='0.3', ls='--', lw=1.0,
+                  label='ground truth')
+    axes.plot(positions[:, a], positions[:, b], color='C0', lw=1.5, label='estimate')
+    if keyframes is not None and len(keyframes):
+        axes.scatter(keyframes[:, a], keyframes[:, b], s=12, color='C1', zorder=3,
+                     label=f'keyframes ({len(keyframes)})')
+    if len(positions):
+        axes.plot(*positions[0, [a, b]], 'o', color='C2', label='start')
+    axes.set_xlabel(f'{AXIS_NAMES[a]} [m] (map frame)')
+    axes.set_ylabel(f'{AXIS_NAMES[b]} [m] (map frame)')
+    axes.set_aspect('equal', adjustable='datalim')
+    axes.grid(True, lw=0.3)
+    axes.legend(loc='best', fontsize='small')
+    axes.set_title(title, fontsize='medium')
+    return figure
+
+
+def plot_over_time(series: list[tuple[str, np.ndarray, np.ndarray]], marks: TimelineMarks,
+                   title: str) -> Figure:
+    """One panel per (y label with its unit, times s, values), stacked on one time axis, each
+    with the marks; the first panel carries the legend."""
+    figure, panels = _figure(8.0, 2.2 * len(series) + 0.8, rows=len(series), sharex=True)
+    for i, (axes, (label, times, values)) in enumerate(zip(panels, series)):
+        axes.plot(times, values, color='C0', lw=1.0, marker='.', ms=3)
+        marks.draw(axes, legend=i == 0)
+        axes.set_ylabel(label)
+        axes.set_ylim(bottom=0)
+        axes.grid(True, lw=0.3)
+    panels[0].set_title(title, fontsize='medium')
+    if panels[0].get_legend_handles_labels()[0]:
+        panels[0].legend(loc='upper right', fontsize='small', ncol=4)
+    panels[-1].set_xlabel('time since the first frame [s]')
+    return figure
+
+
+def plot_stage_times(times: np.ndarray, stages: dict[str, np.ndarray],
+                     decode: np.ndarray | None, marks: TimelineMarks,
+                     frame_budget_ms: float = 1000.0 / 30) -> Figure:
+    """Per-frame milliseconds of each tracking stage stacked over time, image decoding (on its
+    own thread, so not stacked) as a line, and the 30 Hz frame budget."""
+    figure, (axes,) = _figure(8.0, 4.2)
+    if stages:
+        axes.stackplot(times, *stages.values(), labels=list(stages), alpha=0.85, lw=0)
+    if decode is not None:
+        axes.plot(times, decode, color='k', lw=0.8, label='decode (reader thread)')
+    axes.axhline(frame_budget_ms, color='tab:red', ls=':', lw=1.0, label='30 Hz budget')
+    marks.draw(axes, legend=False)
+    axes.set_xlabel('time since the first frame [s]')
+    axes.set_ylabel('time per frame [ms]')
+    axes.set_ylim(bottom=0)
+    axes.grid(True, lw=0.3)
+    axes.legend(loc='upper right', fontsize='small', ncol=3)
+    axes.set_title('per-stage time of each frame', fontsize='medium')
+    return figure
+
+
+def plot_grid_run(grid: OccupancyGrid2D, trajectory_xy: np.ndarray,
+                  keyframes_xy: np.ndarray | None, title: str) -> Figure:
+    """The 2D grid (see _grid_figure) at a readable size with the trajectory and keyframes
+    (map-frame x, y, metres) drawn on it."""
+    figure, axes = _grid_figure(grid, width_in=8.0)
+    if len(trajectory_xy):
+        axes.plot(trajectory_xy[:, 0], trajectory_xy[:, 1], color='tab:blue', lw=1.5,
+                  label='trajectory')
+        axes.plot(*trajectory_xy[0], 'o', color='tab:green', label='start')
+    if keyframes_xy is not None and len(keyframes_xy):
+        axes.scatter(keyframes_xy[:, 0], keyframes_xy[:, 1], s=14, color='tab:orange',
+                     zorder=3, label=f'keyframes ({len(keyframes_xy)})')
+    axes.set_title(title, fontsize='medium')
+    axes.legend(loc='upper right', fontsize='small')
+    return figure
+
+
+def plot_loop_closures(keyframes_xy: np.ndarray, odometry_edges: list[tuple[int, int]],
+                       loop_edges: list[tuple[int, int, bool]], title: str) -> Figure:
+    """Keyframes from above (map-frame x, y, metres) joined by their odometry edges, and the
+    loop-closure edges: solid when kept, dotted when the final optimization removed them."""
+    figure, (axes,) = _figure(6.4, 5.6)
+    for n, (i, j) in enumerate(odometry_edges):
+        axes.plot(*keyframes_xy[[i, j]].T, color='0.6', lw=1.0,
+                  label='odometry edges' if n == 0 else None)
+    axes.scatter(keyframes_xy[:, 0], keyframes_xy[:, 1], s=10, color='C0', zorder=3,
+                 label=f'keyframes ({len(keyframes_xy)})')
+    kept = removed = 0
+    for i, j, active in loop_edges:
+        first = kept == 0 if active else removed == 0
+        label = 'loop closure' if active else 'removed by the final optimization'
+        axes.plot(*keyframes_xy[[i, j]].T, color='tab:red', lw=1.6, ls='-' if active else ':',
+                  label=label if first else None)
+        kept, removed = kept + active, removed + (not active)
+        for key in (i, j):
+            axes.annotate(str(key), keyframes_xy[key], fontsize=7, color='tab:red',
+                          xytext=(3, 3), textcoords='offset points')
+    axes.set_xlabel('x [m] (map frame)')
+    axes.set_ylabel('y [m] (map frame)')
+    axes.set_aspect('equal', adjustable='datalim')
+    axes.grid(True, lw=0.3)
+    axes.legend(loc='best', fontsize='small')
+    axes.set_title(title, fontsize='medium')
+    return figure
+
+
+def plot_cloud(points: np.ndarray, colours: np.ndarray | None, trajectory: np.ndarray,
+               title: str) -> Figure:
+    """The map cloud (Nx3 map frame, metres; colours Nx3 in [0, 1]) in perspective from above,
+    with the trajectory; equal scale on all axes."""
+    figure = Figure(figsize=(7.0, 6.0), dpi=DPI)
+    FigureCanvasAgg(figure)
+    axes = figure.add_subplot(projection='3d')
+    axes.scatter(points[:, 0], points[:, 1], points[:, 2], s=0.6, depthshade=False,
+                 c=colours if colours is not None else points[:, 2], linewidths=0)
+    if len(trajectory):
+        axes.plot(trajectory[:, 0], trajectory[:, 1], trajectory[:, 2], color='tab:red', lw=2,
+                  label='trajectory')
+        axes.legend(loc='upper right', fontsize='small')
+    everything = np.concatenate([points, trajectory]) if len(trajectory) else points
+    axes.set_box_aspect(np.maximum(np.ptp(everything, axis=0), 1e-3))
+    axes.view_init(elev=35, azim=-120)
+    axes.set_xlabel('x [m]')
+    axes.set_ylabel('y [m]')
+    axes.set_zlabel('z [m]')
+    axes.set_title(title, fontsize='medium')
+    return figure
+
+
+def plot_comparison(names: list[str], ate_series: list[tuple[np.ndarray, np.ndarray] | None],
+                    rows: list[dict]) -> Figure:
+    """Several runs of one sequence side by side, as evo_res shows results: the position error
+    over time of each run, its distribution (box plot), and RPE, fps and lost frames as bars.
+    ate_series: (times s, errors m) per run, None without ground truth; rows: compare rows."""
+    figure = Figure(figsize=(11.0, 7.5), dpi=DPI)
+    FigureCanvasAgg(figure)
+    layout = figure.add_gridspec(2, 3)
+    over_time = figure.add_subplot(layout[0, :2])
+    spread = figure.add_subplot(layout[0, 2])
+    bars = [figure.add_subplot(layout[1, k]) for k in range(3)]
+    colours = [f'C{k % 10}' for k in range(len(names))]
+    with_truth = [k for k, series in enumerate(ate_series) if series is not None]
+    for k in with_truth:
+        times, errors = ate_series[k]
+        over_time.plot(times, errors, color=colours[k], lw=1.0, label=names[k])
+    if with_truth:
+        spread.boxplot([ate_series[k][1] for k in with_truth], showfliers=False)
+        spread.set_xticks(range(1, len(with_truth) + 1), [names[k] for k in with_truth],
+                          rotation=30, ha='right', fontsize='small')
+        over_time.legend(loc='upper right', fontsize='small')
+    else:
+        for axes in (over_time, spread):
+            axes.text(0.5, 0.5, 'no ground truth in these run folders', ha='center',
+                      transform=axes.transAxes)
+    over_time.set_xlabel('time since the first frame [s]')
+    over_time.set_ylabel('ATE [m]')
+    over_time.set_title('position error after SE(3) alignment', fontsize='medium')
+    spread.set_ylabel('ATE [m]')
+    spread.set_title('ATE distribution', fontsize='medium')
+    for axes, key, label in zip(bars, ('rpe_trans_rmse_m_per_s', 'fps', 'lost_frames'),
+                                ('RPE RMSE [m/s]', 'frames per second [1/s]',
+                                 'lost frames [count]')):
+        values = [np.nan if row.get(key) is None else row[key] for row in rows]
+        axes.bar(range(len(names)), values, color=colours)
+        axes.set_xticks(range(len(names)), names, rotation=30, ha='right', fontsize='small')
+        axes.set_ylabel(label)
+        axes.grid(True, axis='y', lw=0.3)
+    for axes in (over_time, spread):
+        axes.grid(True, lw=0.3)
+    return figure

@@ -13,7 +13,7 @@ import logging
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -543,8 +543,10 @@ class SyntheticSequence(Sequence):
                          source=f'synthetic frame {i}', depth_stamp=stamp)
 
 
-def write_tum_folder(sequence: Sequence, out_dir, depth_scale: float = 5000.0) -> Path:
+def write_tum_folder(sequence: Sequence, out_dir, depth_scale: float = 5000.0,
+                     on_frame: Callable[[RgbdFrame], None] | None = None) -> Path:
     """Write `sequence` in the TUM RGB-D benchmark layout into out_dir (created); returns it.
+    on_frame is called after each frame is written (progress).
 
     rgb/<stamp>.png (8-bit colour), depth/<stamp>.png (16-bit, depth * depth_scale, 0 invalid)
     stamped DEPTH_DELAY_S after the colour, rgb.txt, depth.txt and groundtruth.txt (colour stamps).
@@ -564,6 +566,8 @@ def write_tum_folder(sequence: Sequence, out_dir, depth_scale: float = 5000.0) -
                 raise DataError(f'{out / name}: could not be written')
         rgb_lines.append(f'{frame.stamp:.6f} {rgb_name}')
         depth_lines.append(f'{depth_stamp:.6f} {depth_name}')
+        if on_frame is not None:
+            on_frame(frame)
     (out / 'rgb.txt').write_text('\n'.join(rgb_lines) + '\n')
     (out / 'depth.txt').write_text('\n'.join(depth_lines) + '\n')
     if sequence.groundtruth is not None:
