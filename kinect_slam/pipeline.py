@@ -153,7 +153,11 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         write_results(out, slam, config, metrics, sequence, records)
     outcome = RunResult(out, metrics, slam, interrupted, error, stage_ms, records)
     for observer in observers:
-        observer.on_finish(outcome)
+        try:
+            observer.on_finish(outcome)
+        except Exception as failure:  # the results are written; a viewer's failure is not theirs
+            log.warning('%s at the end of the run: %s', type(observer).__name__,
+                        _one_line(failure))
     return outcome
 
 
