@@ -191,12 +191,17 @@ class WarningThrottle(logging.Filter):
                 f'not shown)' for cause in self.causes.values() if cause.count > cause.shown]
 
 
-class _TqdmHandler(logging.StreamHandler):
-    """Writes through tqdm.write, which clears and redraws a bar on the same stream."""
+class _TqdmHandler(logging.Handler):
+    """Writes through tqdm.write, which clears and redraws a bar on the same stream; without a
+    stream, to sys.stderr as it is at the time (so a replaced stderr is followed)."""
+
+    def __init__(self, stream: IO[str] | None = None):
+        super().__init__()
+        self.stream = stream
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
-            tqdm.write(self.format(record), file=self.stream)
+            tqdm.write(self.format(record), file=self.stream or sys.stderr)
         except Exception:  # as logging.StreamHandler does: a failed write must not end a run
             self.handleError(record)
 
@@ -213,7 +218,7 @@ def configure_logging(quiet: int = 0, verbose: int = 0,
     """Root logging for a command: level from log_level(), messages `LEVEL: text` on stderr
     above any progress bar, warnings throttled per cause (not at -vv, which shows everything).
     Returns the throttle (its summary() is for the end of the command), or None at -vv."""
-    handler = _TqdmHandler(stream if stream is not None else sys.stderr)
+    handler = _TqdmHandler(stream)
     handler.setFormatter(logging.Formatter('%(levelname)s: %(message)s'))
     throttle = None if verbose >= 2 else WarningThrottle()
     if throttle is not None:
