@@ -46,7 +46,7 @@ python_packages() {
     echo "installing Python packages into $VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
     rm -f kinect_slam/mapping/_octree_native*.so  # a failed build must not leave an old one behind
-    "$VENV/bin/python" -m pip install -q -e ".[test,ros]"
+    "$VENV/bin/python" -m pip install -q -e ".[test,ros,viewer]"
     # pip reports nothing when the optional helper fails to build: check that it loads
     if "$VENV/bin/python" -c 'from kinect_slam.mapping import octree_native as o; assert o.helper()' \
         2>/dev/null; then
@@ -60,9 +60,26 @@ python_packages() {
 
 setup() { debian_libraries; python_packages; }
 
+test_tools() {
+  # what the tests drive as a user would: a terminal (tmux) and a browser (Chromium); where
+  # they cannot be installed, the tests that need them skip
+  local wanted=(tmux chromium) missing=()
+  command -v dpkg-query >/dev/null || return 0
+  for package in "${wanted[@]}"; do
+    dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q 'install ok installed' \
+      || missing+=("$package")
+  done
+  if [ ${#missing[@]} -gt 0 ]; then
+    echo "installing Debian packages for the tests: ${missing[*]}"
+    { as_root apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+        as_root apt-get install -y -qq "${missing[@]}" >/dev/null; } \
+      || echo "warning: could not install ${missing[*]}; the tests that need them skip" >&2
+  fi
+}
+
 case "${1:-}" in
   setup) setup ;;
   demo) setup; shift; exec "$VENV/bin/python" -m kinect_slam demo "$@" ;;
-  test) setup; shift; exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider test "$@" ;;
+  test) setup; test_tools; shift; exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider test "$@" ;;
   *) echo "usage: ./run.sh demo [DIR] | test [pytest args] | setup" >&2; exit 2 ;;
 esac

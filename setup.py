@@ -48,6 +48,7 @@ setup(
             'ros-jazzy-ament-index-python',  # how `ros2 run` finds lib/kinect_slam/<node>
         ],
         'test': ['pytest', 'evo'],
+        'viewer': ['rerun-sdk'],  # kinect-slam run --viewer rerun
     },
     zip_safe=False,
     maintainer='kinect_slam developers',

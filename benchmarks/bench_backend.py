@@ -19,6 +19,7 @@ from kinect_slam.config import FeaturesConfig
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.frontend.features import FeatureExtractor
 from kinect_slam.geometry import exp_so3, invert, make_pose
+from kinect_slam.progress import track
 
 CHECKPOINTS = (100, 200, 300, 400, 500)
 
@@ -30,7 +31,7 @@ def bench_isam2(rng) -> None:
     step = np.eye(4)  # T_previous_current of the walk
     poses = []
     times = []
-    for key in range(500):
+    for key in track(range(500), 'iSAM2', unit='keyframe'):
         graph.add_keyframe(key, T)
         if key > 0:
             graph.add_edge(key - 1, key, step, information)
@@ -72,7 +73,7 @@ def bench_retrieval(rng) -> None:
     index = PlaceIndex(vocabulary)
     print('| keyframes in index | add [ms] | query [ms] (median of 20) |')
     print('|---|---|---|')
-    for n in CHECKPOINTS:
+    for n in track(CHECKPOINTS, 'retrieval', unit='checkpoint'):
         while len(index) < n - 20:
             index.add(len(index), keyframe_descriptors())
         adds, queries = [], []

@@ -72,10 +72,12 @@ from scipy.spatial import cKDTree
 try:
     from kinect_slam.frontend.features import select_grid
     from kinect_slam.frontend.surf import Surf
+    from kinect_slam.progress import track
 except ModuleNotFoundError:           # run from a source checkout that is not installed
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from kinect_slam.frontend.features import select_grid
     from kinect_slam.frontend.surf import Surf
+    from kinect_slam.progress import track
 
 TEDDY_SEQUENCE = (Path(__file__).resolve().parents[2] / 'shared' / 'data'
                   / 'rgbd_dataset_freiburg3_teddy_0-149')
@@ -404,7 +406,7 @@ def main(argv=None) -> None:
 
     scores = {}          # (transform, method) -> list of evaluate() results
     names = []
-    for base_index, (_, image) in enumerate(bases):
+    for base_index, (_, image) in enumerate(track(bases, 'base images', unit='image')):
         extracted_1 = {m.name: m.extract(image) for m in methods}
         for pair_index, (name, H, photometric) in enumerate(transforms(image.shape)):
             if name not in names:

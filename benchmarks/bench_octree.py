@@ -39,6 +39,7 @@ from kinect_slam.geometry import depth_to_points, interpolate_pose, transform_po
 from kinect_slam.io.trajectory import read_tum_trajectory
 from kinect_slam.mapping import octree_native
 from kinect_slam.mapping.octree import OctreeConfig, OctreeMap
+from kinect_slam.progress import Progress
 from kinect_slam.types import TUM_INTRINSICS
 
 TEDDY = (Path(__file__).resolve().parents[2] / 'shared' / 'data'
@@ -125,6 +126,7 @@ def main() -> None:
               f'{"rebuild s":>9} {"same":>4} {"rays/sort/tree ms":>17}')
     print(header)
     print('-' * len(header))
+    progress = Progress(len(sequences) * len(settings) * len(methods), 'octree', 'setting')
     for name, keyframes in sequences.items():
         for resolution, max_range, stride in settings:
             trees = {}
@@ -144,6 +146,8 @@ def main() -> None:
                       f'{r["memory_mb"]:>6.2f} {r["nodes"]:>8} {r["leaves"]:>8} '
                       f'{r["occupied"]:>8} {r["bt_kb"]:>7.0f} {r["rebuild_s"]:>9.2f} {same:>4} '
                       f'{split:>17}')
+                progress.update(1)
+    progress.close()
 
 
 if __name__ == '__main__':

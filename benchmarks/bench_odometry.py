@@ -15,6 +15,7 @@ from pathlib import Path
 from kinect_slam.config import Config
 from kinect_slam.datasets import open_sequence
 from kinect_slam.pipeline import run
+from kinect_slam.progress import RunProgress
 
 TEDDY = (Path(__file__).resolve().parents[2] / 'shared' / 'data'
          / 'rgbd_dataset_freiburg3_teddy_0-149')
@@ -46,7 +47,9 @@ def main() -> None:
             config.set(key, value)
         best = None
         for _ in range(args.repeat):
-            metrics = run(open_sequence(args.data), config).metrics
+            sequence = open_sequence(args.data)
+            progress = RunProgress(len(sequence), name)  # on stderr: the table stays clean
+            metrics = run(sequence, config, observers=[progress]).metrics
             if best is None or metrics['fps'] > best['fps']:
                 best = metrics
         ms = best['stage_ms']

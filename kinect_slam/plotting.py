@@ -255,7 +255,7 @@ def plot_loop_closures(keyframes_xy: np.ndarray, odometry_edges: list[tuple[int,
     for n, (i, j) in enumerate(odometry_edges):
         axes.plot(*keyframes_xy[[i, j]].T, color='0.6', lw=1.0,
                   label='odometry edges' if n == 0 else None)
-    axes.scatter(keyframes_xy[:, 0], keyframes_xy[:, 1], s=10, color='C0', zorder=3,
+    axes.scatter(keyframes_xy[:, 0], keyframes_xy[:, 1], s=16, color='C0', zorder=3,
                  label=f'keyframes ({len(keyframes_xy)})')
     kept = removed = 0
     for i, j, active in loop_edges:

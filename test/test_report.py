@@ -1,0 +1,271 @@
+"""report.html of a run folder (opened in real headless Chromium), its figures checked for
+content against the run's own numbers, frames.csv read defensively, and `compare` against evo."""
+import base64
+import csv
+import json
+import re
+import shutil
+import subprocess
+import tempfile
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import SMALL_INTRINSICS
+from kinect_slam.cli import main
+from kinect_slam.evaluation import ate
+from kinect_slam.io.trajectory import read_tum_trajectory
+from kinect_slam.report import RunFolder, build_figures, write_report
+
+CHROMIUM_FLAGS = ['--headless', '--no-sandbox', '--disable-gpu', '--disable-quic',
+                  '--no-first-run', '--disable-background-networking',
+                  '--disable-component-update', '--disable-sync']
+FIGURES = ['trajectory_top', 'trajectory_side', 'errors', 'stage_times', 'grid',
+           'loop_closures', 'map_3d']
+
+
+@pytest.fixture(scope='module')
+def sequence_folder(tmp_path_factory):
+    """45 synthetic 320x240 frames (1.5 s: long enough for RPE over 1 s) as a TUM folder."""
+    from kinect_slam.datasets.synthetic import SyntheticSequence, write_tum_folder
+    return write_tum_folder(SyntheticSequence(num_frames=45, width=320, height=240),
+                            tmp_path_factory.mktemp('report_sequence') / 'small')
+
+
+@pytest.fixture(scope='module')
+def small_run(tmp_path_factory, sequence_folder):
+    out = tmp_path_factory.mktemp('report') / 'run'
+    assert main(['run', str(sequence_folder), '--out', str(out), '--intrinsics',
+                 SMALL_INTRINSICS, '-q']) == 0
+    return out
+
+
+def _chromium():
+    path = shutil.which('chromium') or shutil.which('chromium-browser')
+    if path is None:
+        pytest.skip('Chromium is not installed (./run.sh test installs the Debian package)')
+    return path
+
+
+def _browse(page, *arguments):
+    """Chromium's output for `page` with `arguments`, in a fresh profile."""
+    with tempfile.TemporaryDirectory() as profile:
+        return subprocess.run([_chromium(), *CHROMIUM_FLAGS, f'--user-data-dir={profile}',
+                               *arguments, page.as_uri()], capture_output=True, text=True,
+                              timeout=120)
+
+
+def test_every_run_folder_gets_a_self_contained_report(small_run):
+    page = (small_run / 'report.html').read_text()
+    sources = re.findall(r'<img [^>]*src="([^"]+)"', page)
+    assert len(sources) == len(FIGURES)
+    assert all(source.startswith('data:image/png;base64,') for source in sources)
+    assert not re.search(r'(src|href)="(https?:)?//', page)  # nothing fetched
+    assert '<script' not in page
+    for name in FIGURES:  # the same figures as PNG files
+        png = (small_run / 'report' / f'{name}.png').read_bytes()
+        assert f'base64,{base64.b64encode(png).decode()}"' in page, name
+    assert 'ATE RMSE [m]' in page and 'loop closures accepted' in page
+    metrics = json.loads((small_run / 'metrics.json').read_text())
+    assert f"{metrics['ate_rmse_m']:.4f}" in page
+
+
+def test_the_report_renders_in_chromium_with_every_image(small_run, tmp_path):
+    """A copy of the page with a script that records, after load, each image's state."""
+    probe = tmp_path / 'probe.html'
+    probe.write_text((small_run / 'report.html').read_text().replace('</body>', '''<script>
+window.addEventListener('load', () => { document.body.setAttribute('data-images',
+  JSON.stringify([...document.images].map(i => [i.alt, i.complete, i.naturalWidth,
+                                                 i.naturalHeight]))); });
+</script></body>'''))
+    result = _browse(probe, '--virtual-time-budget=5000', '--dump-dom')
+    match = re.search(r'data-images="([^"]*)"', result.stdout)
+    assert match, result.stderr[-2000:]
+    images = json.loads(match.group(1).replace('&quot;', '"'))
+    assert [image[0] for image in images] == FIGURES
+    for name, complete, width, height in images:
+        png = cv2.imread(str(small_run / 'report' / f'{name}.png'))
+        assert complete and (width, height) == (png.shape[1], png.shape[0]), name
+    screenshot = tmp_path / 'page.png'
+    _browse(small_run / 'report.html', f'--screenshot={screenshot}', '--window-size=1100,1400',
+            '--hide-scrollbars')
+    picture = cv2.imread(str(screenshot))
+    assert picture is not None and picture.shape[:2] == (1400, 1100)
+    assert (picture < 200).any(axis=2).mean() > 0.02  # text and plots, not a blank page
+
+
+def _ink(png_path) -> tuple[float, float]:
+    """Shares of pixels that are not near-white, and of coloured ones (data: axes, text and
+    grid lines are grey)."""
+    image = cv2.imread(str(png_path)).astype(int)
+    colourful = image.max(axis=2) - image.min(axis=2) > 60
+    return float((image < 230).any(axis=2).mean()), float(colourful.mean())
+
+
+def _labels(figure) -> list[tuple[str, str]]:
+    return [(axes.get_xlabel(), axes.get_ylabel()) for axes in figure.axes
+            if axes.get_visible() and (axes.get_xlabel() or axes.get_ylabel())]
+
+
+def test_plots_have_content_labelled_axes_and_units(small_run):
+    run = RunFolder.read(small_run)
+    figures = {item.name: item for item in build_figures(run)}
+    assert list(figures) == FIGURES
+    for name, item in figures.items():
+        ink, colour = _ink(small_run / 'report' / f'{name}.png')
+        assert ink > 0.01 and colour > 0.0003, (name, ink, colour)
+        for axes in item.figure.axes:
+            if axes.get_xlabel():  # every labelled axis names its unit
+                assert re.search(r'\[[^\]]+\]', axes.get_xlabel()), (name, axes.get_xlabel())
+            assert not axes.get_ylabel() or re.search(r'\[[^\]]+\]', axes.get_ylabel()), name
+        assert _labels(item.figure), name
+    # the data drawn are the run's: ATE of trajectory.tum against groundtruth.tum ...
+    truth = ate(read_tum_trajectory(small_run / 'groundtruth.tum'),
+                read_tum_trajectory(small_run / 'trajectory.tum'))
+    ate_panel = figures['errors'].figure.axes[0]
+    assert ate_panel.get_ylabel() == 'ATE [m]'
+    np.testing.assert_allclose(ate_panel.lines[0].get_ydata(), truth.errors)
+    # ... the top view is the trajectory in the map frame, keyframes as in keyframes.tum
+    T_map_world = np.array(json.loads((small_run / 'map' / 'map.json').read_text())
+                           ['T_map_world'])
+    positions = read_tum_trajectory(small_run / 'trajectory.tum').positions
+    in_map = positions @ T_map_world[:3, :3].T + T_map_world[:3, 3]
+    top = figures['trajectory_top'].figure.axes[0]
+    estimate = [line for line in top.lines if line.get_label() == 'estimate'][0]
+    np.testing.assert_allclose(np.c_[estimate.get_xdata(), estimate.get_ydata()], in_map[:, :2])
+    side = figures['trajectory_side'].figure.axes[0]
+    assert side.get_ylabel() == 'z [m] (map frame)'
+    grid_axes = figures['grid'].figure.axes[0]
+    drawn = [line for line in grid_axes.lines if line.get_label() == 'trajectory'][0]
+    np.testing.assert_allclose(drawn.get_xydata(), in_map[:, :2])
+    keyframes = len(read_tum_trajectory(small_run / 'keyframes.tum'))
+    assert f'keyframes ({keyframes})' in [text.get_text() for text in
+                                          grid_axes.get_legend().get_texts()]
+    # the grid is drawn at a readable size: at least 8 pixels per cell
+    grid_png = cv2.imread(str(small_run / 'report' / 'grid.png'))
+    assert grid_png.shape[1] / run.grid.shape[1] >= 8
+    # per-stage time: one stacked band per stage column of frames.csv
+    with open(small_run / 'frames.csv') as handle:
+        columns = next(csv.reader(handle))
+    stages = [c[:-3] for c in columns if c.endswith('_ms') and c != 'decode_ms']
+    legend = [t.get_text() for t in figures['stage_times'].figure.axes[0].get_legend().get_texts()]
+    assert legend[:len(stages)] == stages
+
+
+def test_unknown_columns_and_statuses_are_read_defensively(small_run, tmp_path):
+    """frames.csv from a newer version: a column gone, a new one, a 'weak' status and one the
+    report does not know."""
+    run_copy = shutil.copytree(small_run, tmp_path / 'run')
+    with open(run_copy / 'frames.csv') as handle:
+        rows = list(csv.DictReader(handle))
+    for row in rows:
+        del row['inliers']
+        row['hypothesis'] = 'features'
+    rows[5]['status'], rows[9]['status'] = 'weak', 'mystery'
+    with open(run_copy / 'frames.csv', 'w', newline='') as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    write_report(run_copy)
+    run = RunFolder.read(run_copy)
+    marks = run.marks()
+    start = run.start_stamp
+    np.testing.assert_allclose(marks.weak, [float(rows[5]['stamp']) - start])
+    assert len(marks.lost) == 0
+    page = (run_copy / 'report.html').read_text()
+    assert '<th>mystery</th><td class="number">1</td>' in page
+    assert '<th>weak</th><td class="number">1</td>' in page
+    errors = {item.name: item for item in build_figures(run)}['errors'].figure
+    assert [axes.get_ylabel() for axes in errors.axes] == [
+        'ATE [m]', 'RPE over 1 s [m]', 'RPE over 1 s [deg]', 'inliers [count]']
+    assert np.isnan(errors.axes[3].lines[0].get_ydata()).all()  # the column is gone
+
+
+def test_a_folder_with_only_a_trajectory_still_gets_a_report(small_run, tmp_path):
+    folder = tmp_path / 'bare'
+    folder.mkdir()
+    shutil.copy(small_run / 'trajectory.tum', folder)
+    write_report(folder)
+    assert sorted(p.name for p in (folder / 'report').iterdir()) == [
+        'errors.png', 'trajectory_side.png', 'trajectory_top.png']
+    assert main(['report', str(tmp_path / 'nothing')]) == 1
+
+
+def test_report_command_rebuilds_the_page(small_run, tmp_path, capsys):
+    run_copy = shutil.copytree(small_run, tmp_path / 'run')
+    shutil.rmtree(run_copy / 'report')
+    (run_copy / 'report.html').unlink()
+    assert main(['report', str(run_copy)]) == 0
+    assert capsys.readouterr().out.strip() == f'report: {run_copy / "report.html"}'
+    assert len(list((run_copy / 'report').glob('*.png'))) == len(FIGURES)
+
+
+def _evo_ape_rmse(groundtruth, estimate) -> float:
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+    reference = file_interface.read_tum_trajectory_file(str(groundtruth))
+    trajectory = file_interface.read_tum_trajectory_file(str(estimate))
+    reference, trajectory = sync.associate_trajectories(reference, trajectory, max_diff=0.02)
+    trajectory.align(reference)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((reference, trajectory))
+    return ape.get_statistic(metrics.StatisticsType.rmse)
+
+
+def test_compare_tables_and_plots_runs_as_evo_measures_them(small_run, sequence_folder,
+                                                             tmp_path, capsys):
+    pytest.importorskip('evo')
+    other = tmp_path / 'sift'
+    assert main(['run', str(sequence_folder), '--out', str(other), '--intrinsics',
+                 SMALL_INTRINSICS, '--features', 'sift', '--no-loop-closure', '-q']) == 0
+    capsys.readouterr()
+    png = tmp_path / 'compare.png'
+    assert main(['compare', str(small_run), str(other), '--png', str(png), '--json']) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [row['run'] for row in rows] == ['run', 'sift']
+    for row, folder in zip(rows, (small_run, other)):
+        expected = _evo_ape_rmse(folder / 'groundtruth.tum', folder / 'trajectory.tum')
+        assert row['ate_rmse_m'] == pytest.approx(expected, rel=1e-6)
+        metrics = json.loads((folder / 'metrics.json').read_text())
+        assert row['fps'] == metrics['fps'] and row['lost_frames'] == metrics['lost_frames']
+        assert row['rpe_trans_rmse_m_per_s'] == pytest.approx(metrics['rpe_trans_rmse_m_per_s'])
+        assert row['rpe_trans_rmse_m_per_s'] > 0
+    assert _ink(png)[1] > 0.01
+    assert main(['compare', str(small_run), str(other), '--png', str(png)]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].split()[:3] == ['run', 'frames', 'lost']
+    assert table[2].split()[0] == 'run' and table[3].split()[0] == 'sift'
+    assert f"{rows[1]['ate_rmse_m']:.4f}" in table[3]
+
+
+def test_compare_warns_about_runs_of_different_sequences(small_run, tmp_path, capsys):
+    other = shutil.copytree(small_run, tmp_path / 'other')
+    metrics = json.loads((other / 'metrics.json').read_text())
+    (other / 'metrics.json').write_text(json.dumps(dict(metrics, sequence='another')))
+    assert main(['compare', str(small_run), str(other), '--png', str(tmp_path / 'c.png')]) == 0
+    assert 'different sequences (another, small)' in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_loop_closures_are_drawn_where_the_pose_graph_has_them(tmp_path):
+    """synthetic:loop (300 frames, about 40 s on two cores, minutes when the machine is
+    shared): the loop-closure figure and the marks over time follow map.json's loop edges."""
+    out = tmp_path / 'loop'
+    assert main(['run', 'synthetic:loop', '--out', str(out), '-q']) == 0
+    metrics = json.loads((out / 'metrics.json').read_text())
+    document = json.loads((out / 'map' / 'map.json').read_text())
+    loops = [e for e in document['edges'] if e['kind'] == 'loop' and e['active']]
+    assert metrics['loop_closures_accepted'] == len(loops) > 0
+    run = RunFolder.read(out)
+    figures = {item.name: item for item in build_figures(run)}
+    axes = figures['loop_closures'].figure.axes[0]
+    solid = [line for line in axes.lines if line.get_color() == 'tab:red'
+             and line.get_linestyle() == '-']
+    assert len(solid) == len(loops)
+    stamps = {k['id']: k['stamp'] for k in document['keyframes']}
+    expected = sorted(stamps[e['j']] - run.start_stamp for e in loops)
+    np.testing.assert_allclose(sorted(run.marks().loop_closures), expected)
+    errors = figures['errors'].figure.axes[0]
+    purple = [line for line in errors.lines if line.get_color() == 'tab:purple']
+    np.testing.assert_allclose(sorted(line.get_xdata()[0] for line in purple), expected)
