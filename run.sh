@@ -80,6 +80,7 @@ test_tools() {
 case "${1:-}" in
   setup) setup ;;
   demo) setup; shift; exec "$VENV/bin/python" -m kinect_slam demo "$@" ;;
-  test) setup; test_tools; shift; exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider test "$@" ;;
+  test) setup; test_tools; shift
+        exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider test "$@" ;;
   *) echo "usage: ./run.sh demo [DIR] | test [pytest args] | setup" >&2; exit 2 ;;
 esac

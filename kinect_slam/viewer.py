@@ -50,7 +50,7 @@ def viewer_sink(spec: str, out_dir: str | Path, environ=None) -> tuple[str, Path
 def open_viewer(spec: str, out_dir: str | Path) -> 'RerunViewer':
     """The RerunViewer of a --viewer value (see viewer_sink)."""
     try:
-        import rerun  # noqa: F401  (optional: the viewer extra)
+        import rerun  # noqa: F401 (optional, the viewer extra: fail before the run, not after)
     except ImportError:
         raise ConfigError('--viewer rerun needs the rerun-sdk package: '
                           'pip install "kinect_slam[viewer]"') from None

@@ -110,7 +110,8 @@ def test_repeated_warnings_are_held_back_with_a_count_at_the_end(tmp_path, lossy
     assert lost >= 6
     shown = [line for line in err if line.startswith('WARNING:') and 'tracking lost' in line]
     assert len(shown) == 3, err
-    summary = [line for line in err if line.startswith('kinect-slam: ') and 'tracking lost' in line]
+    summary = [line for line in err
+               if line.startswith('kinect-slam: ') and 'tracking lost' in line]
     assert len(summary) == 1, err
     assert re.search(rf'{lost} warnings like ".*tracking lost.*" \({lost - 3} not shown\)',
                      summary[0]), summary
@@ -160,7 +161,8 @@ def test_the_throttle_counts_per_cause_and_shows_held_back_ones_again():
     lines = stream.getvalue().splitlines()
     assert lines[:3] == [f'WARNING: frame {i}: tracking lost (no matches)' for i in range(3)]
     assert lines[3] == 'WARNING: map: one of its kind'
-    assert lines[4] == 'WARNING: frame 99: tracking lost (no matches) [37 more like this held back]'
+    assert lines[4] == ('WARNING: frame 99: tracking lost (no matches) '
+                        '[37 more like this held back]')
     assert lines[5] == 'ERROR: errors are never held back'
     assert throttle.summary() == ['41 warnings like "frame 99: tracking lost (no matches)" '
                                   '(37 not shown)']
