@@ -46,17 +46,20 @@ REPORT = 'report.html'
 FIGURE_DIR = 'report'
 GROUNDTRUTH = 'groundtruth.tum'
 MAX_CLOUD_POINTS = 40000  # the 3D picture samples the cloud down to this
-# metrics.json keys shown first in the summary table, with their labels
-SUMMARY = [('sequence', 'sequence'), ('frames', 'frames tracked'),
-           ('skipped_frames', 'frames skipped'), ('lost_frames', 'lost'),
-           ('weak_frames', 'weak'), ('recovered_frames', 'recovered'),
-           ('keyframes', 'keyframes'), ('loop_closures_accepted', 'loop closures accepted'),
-           ('loop_closures_rejected', 'loop closures rejected'), ('fps', 'frames per second'),
-           ('elapsed_s', 'wall time [s]'), ('tracking_ms', 'tracking per frame [ms, median]'),
-           ('ate_rmse_m', 'ATE RMSE [m]'), ('ate_median_m', 'ATE median [m]'),
-           ('ate_max_m', 'ATE max [m]'), ('rpe_trans_rmse_m_per_s', 'RPE RMSE [m/s]'),
-           ('rpe_rot_rmse_deg_per_s', 'RPE RMSE [deg/s]'), ('interrupted', 'interrupted'),
-           ('error', 'error')]
+# metrics.json keys in the summary table: label and format (interrupted only when true)
+SUMMARY = [('sequence', 'sequence', ''), ('frames', 'frames tracked', ''),
+           ('skipped_frames', 'frames skipped', ''), ('lost_frames', 'lost', ''),
+           ('weak_frames', 'weak', ''), ('recovered_frames', 'recovered', ''),
+           ('keyframes', 'keyframes', ''),
+           ('loop_closures_accepted', 'loop closures accepted', ''),
+           ('loop_closures_rejected', 'loop closures rejected', ''),
+           ('fps', 'frames per second', '.1f'), ('elapsed_s', 'wall time [s]', '.1f'),
+           ('tracking_ms', 'tracking per frame [ms, median]', '.1f'),
+           ('ate_rmse_m', 'ATE RMSE [m]', '.4f'), ('ate_median_m', 'ATE median [m]', '.4f'),
+           ('ate_max_m', 'ATE max [m]', '.4f'),
+           ('rpe_trans_rmse_m_per_s', 'RPE RMSE [m/s]', '.4f'),
+           ('rpe_rot_rmse_deg_per_s', 'RPE RMSE [deg/s]', '.3f'),
+           ('interrupted', 'interrupted', ''), ('error', 'error', '')]
 
 
 @dataclass
@@ -143,7 +146,10 @@ class RunFolder:
         if absolute is None:
             return None
         R, t = absolute.T_gt_est[:3, :3], absolute.T_gt_est[:3, 3]
-        world = (self.groundtruth.positions - t) @ R / absolute.scale
+        stamps = self.trajectory.stamps  # the span the estimate covers, not the file's margin
+        during = (self.groundtruth.stamps >= stamps.min()) & (self.groundtruth.stamps
+                                                              <= stamps.max())
+        world = (self.groundtruth.positions[during] - t) @ R / absolute.scale
         return self.in_map(world)
 
     def column(self, name: str) -> np.ndarray:
@@ -257,7 +263,7 @@ def build_figures(run: RunFolder) -> list[ReportFigure]:
             name, f'Trajectory {view}',
             f'Estimate{truth} {view}, in the map frame (z up, on the floor); {accuracy}.',
             plotting.plot_view(positions, groundtruth, keyframes, pair,
-                               f'{run.name}, {view}: {accuracy}')))
+                               f'{run.name}, {view}\n{accuracy}')))
     figures.append(_errors_figure(run, absolute, relative))
     if run.frames:
         figures.append(_stage_figure(run))
@@ -380,8 +386,12 @@ def _cloud_figure(run: RunFolder, positions: np.ndarray) -> ReportFigure | None:
 # --- the page ------------------------------------------------------------------------------
 
 PAGE_STYLE = '''
-body { font-family: sans-serif; margin: 2em auto; max-width: 1000px; color: #222; }
-h1 { font-size: 1.5em; } h2 { font-size: 1.15em; margin-top: 2em; }
+body { font-family: sans-serif; margin: 1.5em auto; max-width: 1400px; padding: 0 1em;
+color: #222; }
+h1 { font-size: 1.5em; } h2 { font-size: 1.1em; margin: 1.2em 0 0.4em; }
+.tables { display: flex; gap: 3em; flex-wrap: wrap; }
+.figures { display: grid; grid-template-columns: repeat(auto-fit, minmax(480px, 1fr));
+gap: 0 2em; }
 table { border-collapse: collapse; } td, th { padding: 2px 10px; border-bottom: 1px solid #ddd;
 text-align: left; } td.number { text-align: right; font-variant-numeric: tabular-nums; }
 figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #ccc; }
@@ -408,7 +418,8 @@ def render_page(run: RunFolder, figures: list[ReportFigure], images: dict[str, s
     """The HTML of the report; images: base64 PNG by figure name."""
     e = html.escape
     metrics = run.metrics
-    rows = [(label, metrics[key]) for key, label in SUMMARY if metrics.get(key) is not None]
+    rows = [(label, format(metrics[key], spec)) for key, label, spec in SUMMARY
+            if metrics.get(key) is not None and (key != 'interrupted' or metrics[key])]
     statuses = Counter(str(row.get('status', '?')) for row in run.frames)
     parts = [
         '<!DOCTYPE html>', '<html lang="en"><head><meta charset="utf-8">',
@@ -417,18 +428,20 @@ def render_page(run: RunFolder, figures: list[ReportFigure], images: dict[str, s
         f'<h1>kinect_slam run: {e(run.name)}</h1>',
         f'<p>Run folder <code>{e(str(run.path))}</code>; report written '
         f'{datetime.datetime.now().isoformat(timespec="seconds")}.</p>',
-        '<h2>Summary</h2><table>',
-        *[f'<tr><th>{e(label)}</th><td class="number">{e(_format(value))}</td></tr>'
-          for label, value in rows], '</table>']
+        '<div class="tables"><div><h2>Summary</h2><table>',
+        *[f'<tr><th>{e(label)}</th><td class="number">{e(value)}</td></tr>'
+          for label, value in rows], '</table></div>']
     if statuses:
-        parts += ['<h2>Frames by status (frames.csv)</h2><table>',
+        parts += ['<div><h2>Frames by status</h2><table>',
                   *[f'<tr><th>{e(status)}</th><td class="number">{count}</td></tr>'
-                    for status, count in statuses.most_common()], '</table>']
+                    for status, count in statuses.most_common()], '</table></div>']
+    parts.append('</div><div class="figures">')
     for item in figures:
-        parts.append(f'<h2>{e(item.title)}</h2><figure><img alt="{e(item.name)}" '
+        parts.append(f'<figure><h2>{e(item.title)}</h2><img alt="{e(item.name)}" '
                      f'src="data:image/png;base64,{images[item.name]}">'
                      f'<figcaption>{e(item.caption)} (<code>{FIGURE_DIR}/{item.name}.png'
                      f'</code>)</figcaption></figure>')
+    parts.append('</div>')
     reasons = metrics.get('skip_reasons') or []
     if reasons:
         parts += [f'<h2>Skipped frames ({len(reasons)})</h2><pre>',
