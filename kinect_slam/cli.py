@@ -51,14 +51,16 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
 def add_output_arguments(parser: argparse.ArgumentParser, defaults: bool) -> None:
     """-q, -v and --progress-every, on the main parser (defaults=True) and on every command
     (without defaults, so `kinect-slam -v run` and `kinect-slam run -v` both work)."""
-    suppress = {} if defaults else {'default': argparse.SUPPRESS}
-    parser.add_argument('-q', '--quiet', action='count', help='errors only, no progress',
-                        **({'default': 0} if defaults else suppress))
-    parser.add_argument('-v', '--verbose', action='count', help='more messages (-vv: debug)',
-                        **({'default': 0} if defaults else suppress))
-    parser.add_argument('--progress-every', type=float, metavar='SECONDS',
+    def default(value):
+        return value if defaults else argparse.SUPPRESS
+
+    parser.add_argument('-q', '--quiet', action='count', default=default(0),
+                        help='errors only, no progress')
+    parser.add_argument('-v', '--verbose', action='count', default=default(0),
+                        help='more messages (-vv: debug)')
+    parser.add_argument('--progress-every', type=float, metavar='SECONDS', default=default(10.0),
                         help='seconds between progress lines when stderr is not a terminal '
-                        '(default 10)', **({'default': 10.0} if defaults else suppress))
+                        '(default 10)')
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -62,6 +62,8 @@ class Progress:
             if fields:
                 self._bar.set_postfix(fields, refresh=False)
             self._bar.update(n)
+            if self.total is not None and self.count >= self.total:
+                self._bar.refresh()  # the last unit shows now, not after what follows it
         elif self.enabled and time.perf_counter() - self._last_line >= self.interval_s:
             self._write_line()
 
