@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from kinect_slam.errors import DataError
 from kinect_slam.evaluation import AteResult, RpeResult, ate, rpe
@@ -191,7 +192,6 @@ class RunFolder:
 
     def _robot_radius(self) -> float:
         try:
-            import yaml
             config = yaml.safe_load((self.path / 'config.yaml').read_text())
             return float(config['grid']['robot_radius'])
         except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):

@@ -249,8 +249,9 @@ def test_compare_warns_about_runs_of_different_sequences(small_run, tmp_path, ca
 
 @pytest.mark.slow
 def test_loop_closures_are_drawn_where_the_pose_graph_has_them(tmp_path):
-    """synthetic:loop (300 frames, about 40 s on two cores, minutes when the machine is
-    shared): the loop-closure figure and the marks over time follow map.json's loop edges."""
+    """synthetic:loop (300 frames; 118 s in the full suite on 2026-12-17, two cores shared at
+    a load average of about 10): the loop-closure figure and the marks over time follow
+    map.json's loop edges."""
     out = tmp_path / 'loop'
     assert main(['run', 'synthetic:loop', '--out', str(out), '-q']) == 0
     metrics = json.loads((out / 'metrics.json').read_text())
