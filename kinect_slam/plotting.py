@@ -232,9 +232,10 @@ def plot_stage_times(times: np.ndarray, stages: dict[str, np.ndarray],
 
 def plot_grid_run(grid: OccupancyGrid2D, trajectory_xy: np.ndarray,
                   keyframes_xy: np.ndarray | None, title: str) -> Figure:
-    """The 2D grid (see _grid_figure) at a readable size with the trajectory and keyframes
-    (map-frame x, y, metres) drawn on it."""
-    figure, axes = _grid_figure(grid, width_in=8.0)
+    """The 2D grid (see _grid_figure) at a readable size, about 10 pixels a cell up to 16
+    inches wide, with the trajectory and keyframes (map-frame x, y, metres) drawn on it."""
+    width_in = min(16.0, max(7.0, grid.shape[1] * 10 / DPI + 1.5))
+    figure, axes = _grid_figure(grid, width_in=width_in)
     if len(trajectory_xy):
         axes.plot(trajectory_xy[:, 0], trajectory_xy[:, 1], color='tab:blue', lw=1.5,
                   label='trajectory')
