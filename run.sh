@@ -47,7 +47,7 @@ python_packages() {
     echo "installing Python packages into $VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
     rm -f kinect_slam/mapping/_octree_native*.so  # a failed build must not leave an old one behind
-    "$VENV/bin/python" -m pip install -q -e ".[test,ros,batch]"
+    "$VENV/bin/python" -m pip install -q -e ".[test,ros,batch,viewer]"
     # pip reports nothing when the optional helper fails to build: check that it loads
     if "$VENV/bin/python" -c 'from kinect_slam.mapping import octree_native as o; assert o.helper()' \
         2>/dev/null; then
@@ -60,6 +60,23 @@ python_packages() {
 }
 
 setup() { debian_libraries; python_packages; }
+
+test_tools() {
+  # what the tests drive as a user would: a terminal (tmux) and a browser (Chromium); where
+  # they cannot be installed, the tests that need them skip
+  local wanted=(tmux chromium) missing=()
+  command -v dpkg-query >/dev/null || return 0
+  for package in "${wanted[@]}"; do
+    dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q 'install ok installed' \
+      || missing+=("$package")
+  done
+  if [ ${#missing[@]} -gt 0 ]; then
+    echo "installing Debian packages for the tests: ${missing[*]}"
+    { as_root apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+        as_root apt-get install -y -qq "${missing[@]}" >/dev/null; } \
+      || echo "warning: could not install ${missing[*]}; the tests that need them skip" >&2
+  fi
+}
 
 ros_environment() {
   # The real colcon, ros2 CLI, launch, tf2 and octomap_msgs for the tests: /opt/ros/jazzy, else
@@ -83,7 +100,8 @@ ros_environment() {
 case "${1:-}" in
   setup) setup ;;
   demo) setup; shift; exec "$VENV/bin/python" -m kinect_slam demo "$@" ;;
-  test) setup; ros_environment; shift
-        exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider test "$@" ;;
+  test) setup; test_tools; ros_environment; shift
+        # arguments name what to run (default: testpaths of setup.cfg, the whole suite)
+        exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider "$@" ;;
   *) echo "usage: ./run.sh demo [DIR] | test [pytest args] | setup" >&2; exit 2 ;;
 esac

@@ -61,6 +61,7 @@ setup(
         'test': ['pytest', 'evo'],
         # `kinect-slam batch`: many sequences x configurations on a Dask cluster
         'batch': ['distributed'],
+        'viewer': ['rerun-sdk'],  # kinect-slam run --viewer rerun
     },
     zip_safe=False,
     maintainer='kinect_slam developers',
