@@ -1,4 +1,5 @@
-"""`kinect-slam` command line: run, eval, demo, synth, localize, plan, eval-map, batch, report, compare.
+"""`kinect-slam` command line: run, eval, demo, synth, localize, plan, eval-map, batch, report,
+compare.
 
 Every command takes -q (errors only, no progress) and -v (-vv: debug); long ones show progress
 on stderr (kinect_slam.progress): a bar on a terminal, a line every --progress-every seconds
