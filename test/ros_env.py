@@ -200,11 +200,19 @@ class RosProcess:
             self.stop()
 
 
-def ros2(*args: str, env=None, timeout: float = 60.0, check: bool = True):
-    """`ros2 ARGS` (the CLI of the sourced environment); CompletedProcess with text output."""
+def ros2(*args: str, env=None, timeout: float = 60.0, check: bool = True,
+         discovery: float = 30.0):
+    """`ros2 ARGS` (the CLI of the sourced environment); CompletedProcess with text output.
+    A `Node not found` is asked again for up to `discovery` seconds: the daemon a `ros2 param`
+    starts may not have discovered a node that `ros2 node list --no-daemon` already saw."""
     import subprocess
-    done = subprocess.run(['ros2', *args], env=env, capture_output=True, text=True,
-                          timeout=timeout)
+    deadline = time.monotonic() + discovery
+    while True:
+        done = subprocess.run(['ros2', *args], env=env, capture_output=True, text=True,
+                              timeout=timeout)
+        if 'Node not found' not in done.stderr or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
     if check:
         assert done.returncode == 0, (args, done.stdout[-2000:], done.stderr[-2000:])
     return done
