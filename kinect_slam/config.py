@@ -103,6 +103,14 @@ class OdometryConfig:
     constant_velocity: bool = True
     max_translation_per_frame_m: float = 0.3  # larger jumps are treated as tracking failures
     max_rotation_per_frame_deg: float = 30.0
+    # The gross-error guard: a frame is tracked (and may become a keyframe) only when the
+    # evidence agrees; else it is weak (or lost), counted by cause. false: the old behaviour
+    # (features kept whenever GICP disagrees with them), for comparison.
+    verify: bool = True
+    local_keyframes: int = 2  # keyframes the features are matched against (1: the reference)
+    min_verified_inliers: int = 40  # fewer feature inliers cannot verify a pose on their own
+    agreement_m: float = 0.01  # two GICP runs from different starts agree this well
+    agreement_deg: float = 0.5
     # 0: every keyframe keeps its features and cloud. N > 0: only the last N do, older ones keep
     # their pose (bounded memory for odometry running for hours, as in the rgbd_odometry node);
     # needs loop_closure and mapping off; such a Slam cannot be saved, and its trajectory holds
@@ -126,6 +134,7 @@ class LoopClosureConfig:
     min_inlier_ratio: float = 0.3  # inliers per match
     max_gicp_rmse_m: float = 0.04  # of correspondences within gicp.max_correspondence_m
     min_gicp_fitness: float = 0.3
+    fuse_gicp: bool = False  # the loop edge fuses GICP's estimate (else features only)
     drift_per_metre: float = 0.1  # the loop may correct at most this much drift per metre
     drift_base_m: float = 0.05
     drift_base_deg: float = 3.0
@@ -136,6 +145,28 @@ class LoopClosureConfig:
     information_scale: float = 0.01  # registration information assumes independent residuals
     max_loop_residual_m: float = 0.1  # loop edges worse than this after optimization are removed
     max_loop_residual_deg: float = 5.0
+
+
+@dataclass
+class WindowConfig:
+    """The keyframe window (kinect_slam/backend/window.py): each new keyframe is also
+    registered against nearby recent keyframes and the window is optimized (in the pose graph,
+    or, with loop closure off, in a sliding window of its own)."""
+
+    enabled: bool = True
+    size: int = 10  # recent keyframes a new keyframe may be linked to (and the sliding window)
+    links: int = 3  # registrations per new keyframe, nearest first
+    max_distance_m: float = 1.0  # candidates within this of the new keyframe's pose
+    max_angle_deg: float = 45.0
+    min_inliers: int = 30  # feature RANSAC inliers of a window edge
+    min_inlier_ratio: float = 0.3
+    max_disagreement_m: float = 0.05  # an edge this far from the tracked poses is wrong
+    max_disagreement_deg: float = 3.0
+    # With loop closure on, the window refines each new keyframe's tracking edge, and only
+    # that edge enters the pose graph; true: the window edges enter it too. Window edges share
+    # the sensor's biases with the tracking edges (depth distortion), so counting them as
+    # independent stiffens the graph against the loops that correct that drift.
+    in_pose_graph: bool = False
 
 
 @dataclass
@@ -224,6 +255,7 @@ class Config:
     gicp: GicpConfig = field(default_factory=GicpConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     loop_closure: LoopClosureConfig = field(default_factory=LoopClosureConfig)
+    window: WindowConfig = field(default_factory=WindowConfig)
     relocalization: RelocalizationConfig = field(default_factory=RelocalizationConfig)
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)

@@ -10,18 +10,20 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from kinect_slam.backend.loop_closure import KeyframeVerifier, LoopCloser
+from kinect_slam.backend.loop_closure import KeyframeVerifier, LoopCloser, Match
+from kinect_slam.backend.window import KeyframeWindow
 from kinect_slam.config import Config
 from kinect_slam.errors import ConfigError, DataError, FrameError, KinectSlamError, first_line
 from kinect_slam.frontend.odometry import Keyframe, Odometry, TrackingResult
 from kinect_slam.io import map_store
 from kinect_slam.io.map_store import MapState
+from kinect_slam.geometry import interpolate_pose, invert
 from kinect_slam.types import RgbdFrame, TrackingStatus, Trajectory
 
 log = logging.getLogger(__name__)
@@ -37,10 +39,15 @@ FRAMES_KEPT = 10000  # frames in trajectory() when odometry.keep_keyframes bound
 class SlamCounters:
     frames: int = 0
     lost: int = 0
+    weak: int = 0
     recovered: int = 0
+    lost_causes: Counter = field(default_factory=Counter)
+    weak_causes: Counter = field(default_factory=Counter)
     skipped: int = 0
     loop_closures: int = 0
     loops_rejected: int = 0
+    window_edges: int = 0
+    window_edges_removed: int = 0
     optimization_ms: float = 0.0
     # the latest SKIP_REASONS_KEPT reasons (`skipped` counts them all)
     skip_reasons: deque = field(default_factory=lambda: deque(maxlen=SKIP_REASONS_KEPT))
@@ -74,6 +81,8 @@ class Slam:
         self._anchors: deque[tuple[int, np.ndarray]] = deque(maxlen=frames_kept)
         self._released_below, self._outside_window = 0, []
         self._lost_streak = 0
+        self._appended = 0  # frames appended to _anchors so far (the deque may drop old ones)
+        self._lost_run: list[int] = []  # _appended counts of the frames lost since tracking
         self._path_length: dict[int, float] = {}
         self.last_result: TrackingResult | None = None
         self.graph = self.loop_closer = None
@@ -82,16 +91,25 @@ class Slam:
             cfg = self.config.loop_closure
             self.graph = PoseGraph(cfg.cauchy_scale, cfg.information_scale)
             self.loop_closer = LoopCloser(self.config, self.odometry)
+        self.window = self.local_window = None
+        if self.config.window.enabled:
+            self.window = KeyframeWindow(self.config, self.odometry)
+            if self.graph is None or not self.config.window.in_pose_graph:
+                from kinect_slam.backend.pose_graph import LocalWindow  # gtsam
+                cfg = self.config.loop_closure
+                self.local_window = LocalWindow(self.config.window.size + 1, cfg.cauchy_scale,
+                                                cfg.information_scale)
         self.mapper = None
         if self.config.mapping.enabled:
             from kinect_slam.mapping.mapper import Mapper  # pyoctomap: only when needed
             self.mapper = Mapper(self.config, T_map_world)
         self._verifier = None
         if self.config.relocalization.enabled:
+            # GICP must confirm a relocalization (a wrong one is a jump), and refines it
             self._verifier = KeyframeVerifier(self.odometry,
                                               self.config.relocalization.min_inliers,
                                               self.config.relocalization.min_inlier_ratio,
-                                              use_gicp=False)
+                                              use_gicp=True, fuse_gicp=True)
 
     @property
     def keyframes(self):
@@ -116,7 +134,12 @@ class Slam:
         else:
             self._lost_streak = 0
         self.counters.frames += 1
-        self.counters.lost += result.status == TrackingStatus.LOST
+        if result.status == TrackingStatus.LOST:
+            self.counters.lost += 1
+            self.counters.lost_causes[result.cause] += 1
+        elif result.status == TrackingStatus.WEAK:
+            self.counters.weak += 1
+            self.counters.weak_causes[result.cause] += 1
         self.counters.recovered += result.status == TrackingStatus.RECOVERED
         if result.is_keyframe:
             self._add_keyframe(result, frame)
@@ -127,8 +150,36 @@ class Slam:
             self._anchors.append((self.odometry.keyframe.id if recovered else result.keyframe_id,
                                   result.T_keyframe_cam))
         self._stamps.append(result.stamp)
+        self._appended += 1
+        if result.status == TrackingStatus.LOST:
+            self._lost_run.append(self._appended - 1)
+        elif self._lost_run:
+            self._bridge_lost_run()
         self.last_result = result
         return result
+
+    def _bridge_lost_run(self) -> None:
+        """Tracking is back (this frame is tracked, weak or relocalized): the frames lost in
+        between carried the motion prior, which drifts; they now get poses interpolated in time
+        between the last frame before them and this one, anchored to this frame's keyframe, so
+        later corrections of the map move them with it. Their status stays lost."""
+        offset = self._appended - len(self._anchors)  # _appended count of _anchors[0]
+        run, self._lost_run = self._lost_run, []
+        before, current = run[0] - 1 - offset, len(self._anchors) - 1
+        if before < 0:  # lost from the start, or the frame before is gone from the deque
+            return
+        pose = {index: self.keyframes[self._anchors[index][0]].T_world_cam
+                @ self._anchors[index][1] for index in (before, current)}
+        t_a, t_b = self._stamps[before], self._stamps[current]
+        key = self._anchors[current][0]
+        T_keyframe_world = invert(self.keyframes[key].T_world_cam)
+        for count in run:
+            index = count - offset
+            if index <= before:
+                continue
+            alpha = (self._stamps[index] - t_a) / (t_b - t_a)
+            T_world_cam = interpolate_pose(pose[before], pose[current], alpha)
+            self._anchors[index] = (key, T_keyframe_world @ T_world_cam)
 
     def skip(self, reason: str) -> None:
         """Count a frame that never reached tracking (reader or validation failure)."""
@@ -142,8 +193,14 @@ class Slam:
         previous = self.keyframes[result.keyframe_id] if keyframe.id > 0 else None
         self._path_length[keyframe.id] = 0.0 if previous is None else (
             self._path_length[previous.id] + float(np.linalg.norm(result.T_keyframe_cam[:3, 3])))
+        links = [] if self.window is None else self.window.links(
+            keyframe, previous.id if previous is not None else None)
+        if self.local_window is not None:
+            self._update_window(result, keyframe, previous, links)
         if self.loop_closer is not None:
-            loops = self._close_loops(result, keyframe, previous)
+            if not self.config.window.in_pose_graph:
+                links = []  # they refined the tracking edge (_update_window) instead
+            loops = self._close_loops(result, keyframe, previous, links)
             if loops and self.mapper is not None and self.config.mapping.rebuild_on_loop:
                 self.mapper.rebuild(self.keyframes)  # the map follows the corrected keyframes
         if self.mapper is not None:
@@ -177,18 +234,62 @@ class Slam:
         return (mapper is not None and self.config.mapping.level_floor
                 and not mapper.frame_given)
 
-    def _close_loops(self, result: TrackingResult, keyframe, previous) -> list:
-        from kinect_slam.backend.pose_graph import LOOP, left_to_right_information  # gtsam
+    @staticmethod
+    def _tracking_information(result: TrackingResult, keyframe) -> np.ndarray:
+        information = result.information
+        if not np.all(np.isfinite(information)):  # keep the graph connected, weakly
+            log.warning('keyframe %d: non-finite odometry information, a weak one is used',
+                        keyframe.id)
+            information = np.eye(6)
+        return information
+
+    def _update_window(self, result: TrackingResult, keyframe, previous,
+                       links: list[Match]) -> None:
+        """The keyframe joins the sliding window with its tracking edge and its window edges.
+        Odometry only, the window's keyframes move to the optimized poses; with the pose graph,
+        the new keyframe's tracking edge becomes the window's estimate of it (result's
+        T_keyframe_cam), which the pose graph takes as its odometry edge."""
+        from kinect_slam.backend.pose_graph import WINDOW, Edge, left_to_right_information
+        start = time.perf_counter()
+        edges = []
+        if previous is not None:
+            edges.append(Edge(previous.id, keyframe.id, result.T_keyframe_cam,
+                              left_to_right_information(
+                                  result.T_keyframe_cam,
+                                  self._tracking_information(result, keyframe)), 'odometry'))
+        edges += [Edge(link.match, link.query, link.T_match_query,
+                       left_to_right_information(link.T_match_query, link.information), WINDOW)
+                  for link in links if np.all(np.isfinite(link.information))]
+        self.counters.window_edges += len(edges) - (previous is not None)
+        current = {key: self.keyframes[key].T_world_cam for key in self.local_window.poses}
+        poses = self.local_window.add(keyframe.id, keyframe.T_world_cam, edges, current)
+        if self.graph is None:
+            for key, T_world_keyframe in poses.items():
+                self.keyframes[key].T_world_cam = T_world_keyframe
+            self.odometry.keyframes_moved()
+        elif previous is not None and previous.id in poses:
+            # the pose graph places the keyframe: the window only refines the edge it gets
+            result.T_keyframe_cam = invert(poses[previous.id]) @ poses[keyframe.id]
+        self.counters.optimization_ms += (time.perf_counter() - start) * 1e3
+
+    def _close_loops(self, result: TrackingResult, keyframe, previous,
+                     links: list[Match]) -> list:
+        from kinect_slam.backend.pose_graph import LOOP, WINDOW, left_to_right_information
         start = time.perf_counter()
         self.graph.add_keyframe(keyframe.id, keyframe.T_world_cam)
         if previous is not None:
-            information = result.information
-            if not np.all(np.isfinite(information)):  # keep the graph connected, weakly
-                log.warning('keyframe %d: non-finite odometry information, a weak one is used',
-                            keyframe.id)
-                information = np.eye(6)
             self.graph.add_edge(previous.id, keyframe.id, result.T_keyframe_cam,
-                                left_to_right_information(result.T_keyframe_cam, information))
+                                left_to_right_information(
+                                    result.T_keyframe_cam,
+                                    self._tracking_information(result, keyframe)))
+        for link in links:
+            try:
+                self.graph.add_edge(link.match, link.query, link.T_match_query,
+                                    left_to_right_information(link.T_match_query,
+                                                              link.information), WINDOW)
+                self.counters.window_edges += 1
+            except ValueError as error:
+                log.warning('window edge %d-%d dropped: %s', link.match, link.query, error)
         self.loop_closer.add_keyframe(keyframe)
         loops = self.loop_closer.detect(keyframe, self.graph.poses, self._path_length)
         loop_edges, kept = [], []
@@ -238,17 +339,20 @@ class Slam:
     def finish(self) -> None:
         """Final batch optimization (loop edges that still disagree are removed); then the map
         frame is levelled on the floor if that has not happened while mapping."""
-        moved = False
+        moved = self.local_window is not None and self.counters.window_edges > 0
         if self.graph is not None and len(self.graph) >= 2:
+            from kinect_slam.backend.pose_graph import LOOP  # gtsam
             start = time.perf_counter()
             cfg = self.config.loop_closure
             removed = self.graph.optimize_batch(cfg.max_loop_residual_m,
                                                 cfg.max_loop_residual_deg)
-            self.counters.loops_rejected += len(removed)
-            self.counters.loop_closures -= len(removed)
+            loops_removed = sum(edge.kind == LOOP for edge in removed)
+            self.counters.loops_rejected += loops_removed
+            self.counters.loop_closures -= loops_removed
+            self.counters.window_edges_removed += len(removed) - loops_removed
             self._sync_keyframes()
             self.counters.optimization_ms += (time.perf_counter() - start) * 1e3
-            moved = bool(self.counters.loop_closures or removed)
+            moved = bool(self.counters.loop_closures or self.counters.window_edges or removed)
         if self._levels_floor():
             # the last chance to find the floor, or a second look with every keyframe: the
             # "floor" found early may have been a table top
@@ -272,7 +376,7 @@ class Slam:
         else:
             candidates = [k for k in candidates[::-1][:8]
                           if self.keyframes[k].features is not None]
-        best = self._verifier.best(features, None, frame.intrinsics.K,
+        best = self._verifier.best(features, self.odometry.last_cloud, frame.intrinsics.K,
                                    [self.keyframes[key] for key in candidates])
         if best is None:
             return
@@ -311,8 +415,10 @@ class Slam:
             'frames': [[stamp, key, T.tolist()] for stamp, (key, T) in zip(self._stamps,
                                                                            self._anchors)],
             'path_length': {str(k): v for k, v in self._path_length.items()},
-            'counters': {'frames': counters.frames, 'lost': counters.lost,
+            'counters': {'frames': counters.frames, 'lost': counters.lost, 'weak': counters.weak,
                          'recovered': counters.recovered,
+                         'lost_causes': dict(counters.lost_causes),
+                         'weak_causes': dict(counters.weak_causes),
                          'loop_closures': counters.loop_closures, 'skipped': counters.skipped,
                          'skip_reasons': list(counters.skip_reasons)},
             'edges': self.graph.state() if self.graph is not None else [],
@@ -345,6 +451,9 @@ class Slam:
         self._path_length = {int(k): v for k, v in document['path_length'].items()}
         counters = document['counters']
         self.counters.frames, self.counters.lost = counters['frames'], counters['lost']
+        self.counters.weak = counters['weak']
+        self.counters.lost_causes.update(counters['lost_causes'])
+        self.counters.weak_causes.update(counters['weak_causes'])
         self.counters.recovered = counters['recovered']
         self.counters.loop_closures = counters['loop_closures']
         self.counters.skipped = counters['skipped']
@@ -412,10 +521,14 @@ class Slam:
         counters = self.counters
         metrics = {
             'lost_frames': counters.lost,
+            'lost_causes': dict(counters.lost_causes),
+            'weak_frames': counters.weak,
+            'weak_causes': dict(counters.weak_causes),
             'recovered_frames': counters.recovered,
             'keyframes': len(self.keyframes),
             'loop_closures_accepted': counters.loop_closures,
             'loop_closures_rejected': counters.loops_rejected,
+            'window_edges': counters.window_edges - counters.window_edges_removed,
             'optimization_ms': counters.optimization_ms,
         }
         if self.loop_closer is not None:

@@ -13,7 +13,8 @@ class TrackingStatus(str, enum.Enum):
     """How a frame's pose was found (a str: it compares with and prints as its value)."""
 
     FIRST = 'first'  # the first frame, the world origin
-    TRACKED = 'tracked'  # registered against the keyframe it is tracked against
+    TRACKED = 'tracked'  # registered against the keyframe it is tracked against, verified
+    WEAK = 'weak'  # registered, but the evidence does not verify it: never a keyframe
     LOST = 'lost'  # no registration could be trusted: the pose is the motion prior's
     RECOVERED = 'recovered'  # relocalized against the keyframe database after a loss
 

@@ -18,7 +18,7 @@ import numpy as np
 from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary
 from kinect_slam.config import Config
 from kinect_slam.frontend.features import Features
-from kinect_slam.frontend.odometry import Keyframe, Odometry
+from kinect_slam.frontend.odometry import Keyframe, Odometry, fuse
 from kinect_slam.frontend.reprojection import refine_matches
 from kinect_slam.geometry import invert, rotation_angle, translation_norm
 
@@ -60,10 +60,13 @@ class KeyframeVerifier:
 
     def __init__(self, odometry: Odometry, min_inliers: int, min_inlier_ratio: float,
                  use_gicp: bool = True, min_gicp_fitness: float = 0.5,
-                 max_gicp_rmse_m: float = 0.03):
+                 max_gicp_rmse_m: float = 0.03, fuse_gicp: bool = False):
+        """use_gicp: GICP must confirm the feature estimate (when both have clouds);
+        fuse_gicp: the result is then the information-weighted fusion of both estimates."""
         self.odometry = odometry
         self.min_inliers, self.min_inlier_ratio = min_inliers, min_inlier_ratio
         self.use_gicp = use_gicp and odometry.gicp is not None
+        self.fuse_gicp = fuse_gicp
         self.min_gicp_fitness, self.max_gicp_rmse_m = min_gicp_fitness, max_gicp_rmse_m
         self.rejections: dict[str, int] = {}
 
@@ -92,6 +95,9 @@ class KeyframeVerifier:
                 self._reject('GICP disagrees')
                 return None
             gicp_rmse = gicp.inlier_rmse
+            if self.fuse_gicp:
+                T, information = fuse(T, information, gicp.T_target_source,
+                                      gicp.information * self.odometry.config.gicp.weight)
         return Match(query_key, keyframe.id, T, information, ransac.num_inliers, len(matches),
                      gicp_rmse=gicp_rmse)
 
@@ -114,7 +120,8 @@ class LoopCloser:
         self.odometry = odometry
         cfg = self.config
         self.verifier = KeyframeVerifier(odometry, cfg.min_inliers, cfg.min_inlier_ratio, True,
-                                         cfg.min_gicp_fitness, cfg.max_gicp_rmse_m)
+                                         cfg.min_gicp_fitness, cfg.max_gicp_rmse_m,
+                                         fuse_gicp=cfg.fuse_gicp)
         self.index: PlaceIndex | None = None
         self._trained_on = 0
         self._pending: list[Match] = []  # verified hypotheses waiting for a consistent second

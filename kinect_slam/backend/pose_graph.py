@@ -17,7 +17,8 @@ from kinect_slam.geometry import invert, rotation_angle
 
 log = logging.getLogger(__name__)
 
-ODOMETRY, LOOP = 'odometry', 'loop'
+ODOMETRY, LOOP, WINDOW = 'odometry', 'loop', 'window'
+ROBUST = (LOOP, WINDOW)  # verified registrations between non-consecutive keyframes
 
 
 @dataclass
@@ -105,7 +106,7 @@ class PoseGraph:
             information = (vectors * np.maximum(values, 0.0)) @ vectors.T
         information += np.eye(6) * 1e-6
         noise = gtsam.noiseModel.Gaussian.Information(information)
-        if edge.kind == LOOP and robust:
+        if edge.kind in ROBUST and robust:
             noise = gtsam.noiseModel.Robust.Create(
                 gtsam.noiseModel.mEstimator.Cauchy.Create(self.loop_cauchy_scale), noise)
         return gtsam.BetweenFactorPose3(edge.i, edge.j, gtsam.Pose3(edge.T_i_j), noise)
@@ -146,7 +147,7 @@ class PoseGraph:
         removed: list[Edge] = []
         while True:
             values = self._solve(robust=False)
-            loops = [e for e in self.edges if e.kind == LOOP and e.active]
+            loops = [e for e in self.edges if e.kind in ROBUST and e.active]
             if not loops:
                 break
             chi2 = {id(e): 2.0 * self._factor(e, robust=False).error(values)
@@ -206,3 +207,49 @@ class PoseGraph:
         self.isam.update(graph, values)
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
+
+
+class LocalWindow:
+    """The odometry-only counterpart of the pose graph: the last `size` keyframes with the edges
+    among them, solved by Levenberg-Marquardt whenever a keyframe joins. The oldest keyframe
+    in the window holds still (a tight prior), so the window corrects the recent keyframes
+    relative to the older map instead of floating; keyframes that leave keep their last pose.
+    """
+
+    def __init__(self, size: int, cauchy_scale: float = 1.0, information_scale: float = 1.0):
+        self.size = size
+        self._graph = PoseGraph(cauchy_scale, information_scale)  # its factor models only
+        self.poses: dict[int, np.ndarray] = {}
+        self.edges: list[Edge] = []
+        self.solve_ms: list[float] = []
+
+    def add(self, key: int, T_world_keyframe: np.ndarray, edges: list[Edge],
+            current: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+        """Keyframe `key` joins with its edges (to keyframes in the window; others are dropped);
+        returns the optimized T_world_keyframe of every keyframe in the window. current: the
+        window keyframes' poses as they are now (moved by a pose graph since), if any."""
+        self.poses.update({k: np.array(T, dtype=np.float64) for k, T in (current or {}).items()
+                           if k in self.poses})
+        self.poses[key] = np.array(T_world_keyframe, dtype=np.float64)
+        while len(self.poses) > self.size:
+            del self.poses[min(self.poses)]
+        self.edges = [e for e in self.edges + edges if e.i in self.poses and e.j in self.poses]
+        if len(self.poses) < 3 or not any(e.kind == WINDOW for e in self.edges):
+            return dict(self.poses)  # a chain of tracking edges alone has nothing to correct
+        start = time.perf_counter()
+        graph = gtsam.NonlinearFactorGraph()
+        oldest = min(self.poses)
+        prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-4] * 6))
+        graph.add(gtsam.PriorFactorPose3(oldest, gtsam.Pose3(self.poses[oldest]), prior))
+        for edge in self.edges:
+            graph.add(self._graph._factor(edge))
+        values = gtsam.Values()
+        for k, pose in self.poses.items():
+            values.insert(k, gtsam.Pose3(pose))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(20)
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        for k in self.poses:
+            self.poses[k] = result.atPose3(k).matrix()
+        self.solve_ms.append((time.perf_counter() - start) * 1e3)
+        return dict(self.poses)

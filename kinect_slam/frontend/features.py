@@ -171,10 +171,12 @@ class Matcher:
         self.mutual = config.mutual
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING if binary else cv2.NORM_L2)
 
-    def match(self, query: np.ndarray, train: np.ndarray) -> np.ndarray:
-        """Mx2 index pairs (query index, train index)."""
+    def match(self, query: np.ndarray, train: np.ndarray, with_distance: bool = False):
+        """Mx2 index pairs (query index, train index); with_distance: and their M descriptor
+        distances."""
         if len(query) < 2 or len(train) < 2:
-            return np.zeros((0, 2), dtype=int)
+            empty = np.zeros((0, 2), dtype=int)
+            return (empty, np.zeros(0)) if with_distance else empty
         knn = self._matcher.knnMatch(query, train, k=2)
         pairs = np.array([(m[0].queryIdx, m[0].trainIdx, m[0].distance, m[1].distance)
                           for m in knn if len(m) == 2], dtype=np.float64).reshape(-1, 4)
@@ -185,5 +187,6 @@ class Matcher:
             best_query_of_train = np.full(len(train), -1)
             for m in backward:
                 best_query_of_train[m.queryIdx] = m.trainIdx
-            matches = matches[best_query_of_train[matches[:, 1]] == matches[:, 0]]
-        return matches
+            mutual = best_query_of_train[matches[:, 1]] == matches[:, 0]
+            matches, pairs = matches[mutual], pairs[mutual]
+        return (matches, pairs[:, 2]) if with_distance else matches

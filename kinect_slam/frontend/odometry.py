@@ -13,12 +13,19 @@ from kinect_slam.config import Config
 from kinect_slam.frontend.features import FeatureExtractor, Features, Matcher
 from kinect_slam.frontend.ransac import RigidRansac
 from kinect_slam.frontend.registration import Gicp
-from kinect_slam.frontend.reprojection import refine_matches
+from kinect_slam.frontend.reprojection import refine_pose
 from kinect_slam.geometry import (exp_so3, invert, log_so3, make_pose, orthonormalize,
-                                  rotation_angle, translation_norm)
+                                  rotation_angle, transform_points, translation_norm)
 from kinect_slam.types import Intrinsics, RgbdFrame, TrackingStatus
 
 log = logging.getLogger(__name__)
+
+# Why a frame is lost or weak (TrackingResult.cause; metrics count frames by cause).
+FEW_MATCHES = 'few matches'
+FEW_RANSAC_INLIERS = 'few RANSAC inliers'
+OFF_THE_PRIOR = 'far from the motion prior'
+FEW_INLIERS = 'few feature inliers, no usable geometry'
+ESTIMATES_DISAGREE = 'features and GICP disagree'
 
 @dataclass
 class Keyframe:
@@ -95,21 +102,55 @@ class TrackingResult:
     gicp_correction_m: float = 0.0  # GICP's change of the feature estimate (also if rejected)
     gicp_correction_deg: float = 0.0
     information: np.ndarray = field(default_factory=lambda: np.eye(6))
-    reason: str = ''  # why the frame is not tracked, or why GICP was not used
+    cause: str = ''  # why the frame is lost or weak: one of the constants above
+    reason: str = ''  # the details: why, or how a disagreement was resolved
+    # which estimate the pose is: 'features', 'gicp', 'fused' (both), 'features+arbiter'
+    hypothesis: str = ''
+    local_keyframes: int = 0  # keyframes in the local map the features were matched against
     stage_ms: dict[str, float] = field(default_factory=dict)
 
     def diagnostics(self) -> dict:
         """The per-frame record of frames.csv and the nodes' diagnostics (DIAGNOSTIC_COLUMNS,
         then one `<stage>_ms` column per timed stage)."""
-        record = {'stamp': self.stamp, 'status': str(self.status), 'cause': self.reason,
+        record = {'stamp': self.stamp, 'status': str(self.status), 'cause': self.cause,
+                  'reason': self.reason,
                   'keyframe': self.is_keyframe, 'keyframe_id': self.keyframe_id,
                   'matches': self.matches, 'inliers': self.inliers,
                   'inlier_ratio': self.inliers / self.matches if self.matches else 0.0,
                   'gicp_accepted': self.gicp_accepted, 'gicp_fitness': self.gicp_fitness,
                   'gicp_rmse_m': self.gicp_rmse, 'gicp_correction_m': self.gicp_correction_m,
-                  'gicp_correction_deg': self.gicp_correction_deg}
+                  'gicp_correction_deg': self.gicp_correction_deg,
+                  'hypothesis': self.hypothesis, 'local_keyframes': self.local_keyframes}
         record.update({f'{stage}_ms': ms for stage, ms in self.stage_ms.items()})
         return record
+
+
+@dataclass
+class LocalMap:
+    """The feature points a frame is tracked against: the reference keyframe's and those of
+    nearby keyframes, all in the reference keyframe's optical frame.
+
+    points: Nx3 metres; uv: Nx2 pixels in the image of the keyframe that saw them; level_scale: N;
+    descriptors: N rows; T_view_reference: Nx4x4, the pose of the reference in that keyframe
+    (identity for the reference's own points), or None when they are all the reference's.
+    keyframes: the keyframes, reference first.
+    """
+
+    keyframes: list
+    points: np.ndarray
+    uv: np.ndarray
+    level_scale: np.ndarray
+    descriptors: np.ndarray
+    offsets: np.ndarray  # start of each keyframe's points
+    T_view_reference: np.ndarray | None
+
+
+@dataclass
+class _Estimate:
+    """A candidate T_keyframe_cam with its 6x6 information (rotation first, left perturbation)."""
+
+    T: np.ndarray
+    information: np.ndarray
 
 
 class _Timer:
@@ -152,6 +193,7 @@ class Odometry:
         self.last_T_world_cam: np.ndarray | None = None
         self.last_T_reference_cam = np.eye(4)
         self.last_features: Features | None = None
+        self.last_cloud = None  # the last frame's GICP cloud (for relocalization)
         self.velocity = np.eye(4)  # T_prev_last: the last frame-to-frame motion
         self.last_stamp: float | None = None
 
@@ -207,6 +249,7 @@ class Odometry:
         if self.gicp is not None:
             with _Timer(stages, 'cloud'):
                 cloud = self.gicp.make_cloud(frame.depth_m, frame.intrinsics.K)
+        self.last_cloud = cloud
         if self.keyframe is None:
             return self._first(frame, features, cloud, stages)
 
@@ -216,16 +259,19 @@ class Odometry:
                                                  else np.eye(4))
         init_T_keyframe_cam = invert(keyframe.T_world_cam) @ initial_guess
         T_keyframe_cam, information, result = self._register(frame, features, cloud, keyframe,
-                                                        init_T_keyframe_cam, stages)
+                                                             init_T_keyframe_cam, stages)
         if result.status == TrackingStatus.LOST:
             T_keyframe_cam = init_T_keyframe_cam
             log.warning('frame %d (t=%.3f): tracking lost (%s), pose from the motion prior',
                         frame.index, frame.stamp, result.reason)
+        elif result.status == TrackingStatus.WEAK:
+            log.info('frame %d (t=%.3f): weak, not a keyframe (%s)', frame.index, frame.stamp,
+                     result.reason)
         T_world_cam = keyframe.T_world_cam @ T_keyframe_cam
         T_world_cam[:3, :3] = orthonormalize(T_world_cam[:3, :3])
         if result.status == TrackingStatus.TRACKED:
             self.velocity = invert(self.last_T_world_cam) @ T_world_cam
-        # when lost, keep the velocity: the prior carries the pose until features match again
+        # when weak or lost, keep the velocity: an unverified pose must not steer the prior
         result.T_world_cam, result.T_keyframe_cam = T_world_cam, T_keyframe_cam
         result.keyframe_id, result.information = keyframe.id, information
         result.is_keyframe = (result.status == TrackingStatus.TRACKED
@@ -245,59 +291,187 @@ class Odometry:
                               stage_ms=stages)
 
     def _register(self, frame, features, cloud, keyframe, init_T_keyframe_cam, stages):
-        """T_keyframe_cam from features (+ GICP); result.status LOST when it cannot be trusted."""
+        """T_keyframe_cam and its information from features and GICP, and the result: TRACKED
+        when the evidence verifies it, WEAK when it does not, LOST when there is no estimate."""
         cfg = self.config
         result = TrackingResult(frame.stamp, np.eye(4), np.eye(4), keyframe.id,
                                 TrackingStatus.TRACKED, False)
-        information = np.eye(6)
+        feature = self._feature_estimate(frame, features, keyframe, init_T_keyframe_cam, stages,
+                                         result)
+        if feature is None:
+            result.status = TrackingStatus.LOST
+            return init_T_keyframe_cam, np.eye(6), result
+        if self.gicp is None or keyframe.cloud is None:
+            return self._judge(feature, result, 'features', None)
+        with _Timer(stages, 'gicp'):
+            gicp = self.gicp.register(cloud, keyframe.cloud, feature.T)
+        result.gicp_accepted, result.gicp_fitness = gicp.accepted, gicp.fitness
+        result.gicp_rmse = gicp.inlier_rmse
+        result.gicp_correction_m = gicp.correction_m
+        result.gicp_correction_deg = gicp.correction_deg
+        gicp_estimate = _Estimate(gicp.T_target_source, gicp.information * cfg.gicp.weight)
+        if not cfg.odometry.verify:  # the old behaviour: features whenever GICP disagrees
+            if not gicp.accepted:
+                result.reason = f'GICP rejected: {gicp.reason}'
+                return feature.T, feature.information, result
+            return (*fuse(feature.T, feature.information, gicp_estimate.T,
+                          gicp_estimate.information), result)
+        if gicp.accepted:
+            if result.inliers < cfg.odometry.min_verified_inliers:
+                # too few features to weigh against the geometry: GICP on its own
+                chosen, hypothesis = gicp_estimate, 'gicp'
+            else:
+                chosen, hypothesis = _Estimate(*fuse(feature.T, feature.information,
+                                                     gicp_estimate.T,
+                                                     gicp_estimate.information)), 'fused'
+            return self._judge(chosen, result, hypothesis, gicp)
+        if gicp.fitness < cfg.gicp.min_fitness:  # too little geometry to say anything
+            result.reason = f'GICP unusable: {gicp.reason}'
+            return self._judge(feature, result, 'features', None)
+        # GICP moved the feature estimate further than the gates allow: one of the two is wrong.
+        # GICP started from the motion prior (independent of the features) arbitrates.
+        with _Timer(stages, 'arbiter'):
+            arbiter = self.gicp.register(cloud, keyframe.cloud, init_T_keyframe_cam)
+        if self._agree(arbiter.T_target_source, gicp.T_target_source, gicp_agreement=True):
+            result.reason = 'features disagreed with GICP; GICP from the motion prior agrees'
+            return self._judge(gicp_estimate, result, 'gicp', gicp)
+        if arbiter.fitness >= cfg.gicp.min_fitness and self._agree(arbiter.T_target_source,
+                                                                   feature.T):
+            result.reason = 'GICP from the features diverged; GICP from the motion prior agrees'
+            arbiter_estimate = _Estimate(arbiter.T_target_source,
+                                         arbiter.information * cfg.gicp.weight)
+            fused = _Estimate(*fuse(feature.T, feature.information, arbiter_estimate.T,
+                                    arbiter_estimate.information))
+            return self._judge(fused, result, 'features+arbiter', arbiter)
+        result.status, result.cause = TrackingStatus.WEAK, ESTIMATES_DISAGREE
+        result.reason = (f'features and GICP disagree ({gicp.correction_m:.3f} m, '
+                         f'{gicp.correction_deg:.1f} deg) and GICP from the motion prior '
+                         f'settles with neither')
+        result.hypothesis = 'gicp'
+        return gicp_estimate.T, gicp_estimate.information, result
+
+    def local_map(self, reference: Keyframe, T_world_guess: np.ndarray) -> LocalMap:
+        """The reference keyframe and up to odometry.local_keyframes - 1 others of the recent
+        window (window.size) near the predicted pose (window.max_distance_m, max_angle_deg),
+        nearest first, that still hold their features."""
+        cfg = self.config
+        near = []
+        if cfg.odometry.local_keyframes > 1:
+            for other in self.keyframes[-cfg.window.size - 1:]:
+                if other is reference or other.features is None:
+                    continue
+                delta = invert(other.T_world_cam) @ T_world_guess
+                distance, angle = translation_norm(delta), np.degrees(rotation_angle(delta))
+                if distance <= cfg.window.max_distance_m and angle <= cfg.window.max_angle_deg:
+                    near.append((distance + cfg.window.max_distance_m * angle
+                                 / cfg.window.max_angle_deg, other.id, other))
+        keyframes = [reference] + [k for _, _, k in sorted(near)[:cfg.odometry.local_keyframes - 1]]
+        parts = {'points': [], 'uv': [], 'level_scale': [], 'descriptors': [], 'views': []}
+        T_reference_world = invert(reference.T_world_cam)
+        for keyframe in keyframes:
+            f = keyframe.features
+            T_reference_keyframe = T_reference_world @ keyframe.T_world_cam
+            parts['points'].append(transform_points(T_reference_keyframe, f.points_cam))
+            parts['uv'].append(f.uv)
+            parts['level_scale'].append(f.level_scale)
+            parts['descriptors'].append(f.descriptors)
+            parts['views'].append(np.broadcast_to(invert(T_reference_keyframe), (len(f), 4, 4)))
+        counts = [len(k.features) for k in keyframes]
+        return LocalMap(keyframes, *(np.concatenate(parts[name]) for name in
+                                     ('points', 'uv', 'level_scale', 'descriptors')),
+                        np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int),
+                        np.concatenate(parts['views']) if len(keyframes) > 1 else None)
+
+    def _match_local_map(self, features: Features, local: LocalMap) -> np.ndarray:
+        """Mx2 (frame feature, local-map point): each frame feature's best match over the local
+        map's keyframes (each matched on its own: a point seen by two keyframes would defeat the
+        ratio test on their union)."""
+        if len(local.keyframes) == 1:
+            return self.matcher.match(features.descriptors, local.descriptors)
+        found, distances = [], []
+        for keyframe, offset in zip(local.keyframes, local.offsets):
+            matches, distance = self.matcher.match(features.descriptors,
+                                                   keyframe.features.descriptors,
+                                                   with_distance=True)
+            found.append(matches + [0, offset])
+            distances.append(distance)
+        matches, distances = np.concatenate(found), np.concatenate(distances)
+        order = np.lexsort((distances, matches[:, 0]))  # per frame feature, the nearest first
+        matches = matches[order]
+        first = np.ones(len(matches), bool)
+        first[1:] = matches[1:, 0] != matches[:-1, 0]
+        return matches[first]
+
+    def _feature_estimate(self, frame, features, keyframe, init_T_keyframe_cam, stages,
+                          result) -> '_Estimate | None':
+        """Matching against the local map, RANSAC and the reprojection refinement; None
+        (result.reason says why) when they give no estimate or one far from the motion prior."""
+        cfg = self.config
         with _Timer(stages, 'matching'):
-            matches = self.matcher.match(features.descriptors, keyframe.features.descriptors)
+            local = self.local_map(keyframe, keyframe.T_world_cam @ init_T_keyframe_cam)
+            matches = self._match_local_map(features, local)
         result.matches = len(matches)
+        result.local_keyframes = len(local.keyframes)
         if len(matches) < cfg.ransac.min_inliers:
-            result.status, result.reason = TrackingStatus.LOST, f'{len(matches)} matches'
-            return init_T_keyframe_cam, information, result
+            result.cause, result.reason = FEW_MATCHES, f'{len(matches)} matches'
+            return None
         source = features.points_cam[matches[:, 0]]
-        target = keyframe.features.points_cam[matches[:, 1]]
+        target = local.points[matches[:, 1]]
         with _Timer(stages, 'ransac'):
             ransac = self.ransac.estimate(source, target)
         if ransac is None or ransac.num_inliers < cfg.ransac.min_inliers:
-            result.status = TrackingStatus.LOST
+            result.cause = FEW_RANSAC_INLIERS
             result.reason = f'{0 if ransac is None else ransac.num_inliers} RANSAC inliers'
-            return init_T_keyframe_cam, information, result
+            return None
         result.inliers = ransac.num_inliers
-        T_keyframe_cam = ransac.T_target_source
-        inl = matches[ransac.inliers]
+        estimate = _Estimate(ransac.T_target_source, np.eye(6))
         if cfg.refinement.enabled:
+            inliers = matches[ransac.inliers]
+            s, t = inliers[:, 0], inliers[:, 1]
             with _Timer(stages, 'refine'):
-                T_keyframe_cam, information = refine_matches(
-                    T_keyframe_cam, features, keyframe.features, inl, frame.intrinsics.K,
-                    cfg.refinement.pixel_sigma, cfg.refinement.iterations)
+                estimate = _Estimate(*refine_pose(
+                    estimate.T, features.points_cam[s], features.uv[s], local.points[t],
+                    local.uv[t], frame.intrinsics.K, cfg.refinement.pixel_sigma,
+                    cfg.refinement.iterations, scale_source=features.level_scale[s],
+                    scale_target=local.level_scale[t],
+                    T_view_target=(None if local.T_view_reference is None
+                                   else local.T_view_reference[t])))
         # a feature estimate far from the motion prior is a failure, not a jump
-        deviation = invert(init_T_keyframe_cam) @ T_keyframe_cam
+        deviation = invert(init_T_keyframe_cam) @ estimate.T
         if (translation_norm(deviation) > cfg.odometry.max_translation_per_frame_m
                 or (np.degrees(rotation_angle(deviation))
                     > cfg.odometry.max_rotation_per_frame_deg)):
-            result.status = TrackingStatus.LOST
+            result.cause = OFF_THE_PRIOR
             result.reason = (f'estimate {translation_norm(deviation):.2f} m / '
                              f'{np.degrees(rotation_angle(deviation)):.1f} deg '
                              f'off the motion prior')
-            return init_T_keyframe_cam, information, result
-        if self.gicp is not None and keyframe.cloud is not None:
-            with _Timer(stages, 'gicp'):
-                gicp = self.gicp.register(cloud, keyframe.cloud, T_keyframe_cam)
-            result.gicp_accepted, result.gicp_fitness = gicp.accepted, gicp.fitness
-            result.gicp_rmse = gicp.inlier_rmse
-            result.gicp_correction_m = gicp.correction_m
-            result.gicp_correction_deg = gicp.correction_deg
-            if gicp.accepted:
-                # both informations are inverse covariances in (rad, m), same perturbation
-                T_keyframe_cam, information = fuse(T_keyframe_cam, information,
-                                                   gicp.T_target_source,
-                                                   gicp.information * cfg.gicp.weight)
-            else:
-                result.reason = f'GICP rejected: {gicp.reason}'
-                log.debug('frame %d: GICP rejected (%s)', frame.index, gicp.reason)
-        return T_keyframe_cam, information, result
+            return None
+        return estimate
+
+    def _agree(self, T_a: np.ndarray, T_b: np.ndarray, gicp_agreement: bool = False) -> bool:
+        """Two estimates of one pose agree: two GICP runs within odometry.agreement_*, a GICP
+        run and the features within the GICP correction gates."""
+        cfg = self.config
+        limit_m, limit_deg = ((cfg.odometry.agreement_m, cfg.odometry.agreement_deg)
+                              if gicp_agreement else
+                              (cfg.gicp.max_correction_m, cfg.gicp.max_correction_deg))
+        difference = invert(T_a) @ T_b
+        return (translation_norm(difference) <= limit_m
+                and np.degrees(rotation_angle(difference)) <= limit_deg)
+
+    def _judge(self, estimate: '_Estimate', result: TrackingResult, hypothesis: str, gicp
+               ) -> tuple[np.ndarray, np.ndarray, TrackingResult]:
+        """The chosen estimate, TRACKED if verified, else WEAK with the cause: features without
+        usable geometry need odometry.min_verified_inliers."""
+        cfg = self.config.odometry
+        result.hypothesis = hypothesis
+        if not cfg.verify:
+            return estimate.T, estimate.information, result
+        if gicp is None and result.inliers < cfg.min_verified_inliers:
+            result.status, result.cause = TrackingStatus.WEAK, FEW_INLIERS
+            result.reason = (f'{result.inliers} feature inliers and no usable geometry'
+                             + (f' ({result.reason})' if result.reason else ''))
+        return estimate.T, estimate.information, result
 
     def _needs_keyframe(self, T_keyframe_cam: np.ndarray, result: TrackingResult, n_features: int
                         ) -> bool:

@@ -3,14 +3,19 @@
 Kinect depth is far noisier along the ray (1-3 cm at 2-4 m) than a keypoint is across it (about
 a pixel), so after RANSAC the pose is refined on pixel residuals in both images instead of on
 3D distances:
-    r_target = pi(T p_source) - uv_target,   r_source = pi(T^-1 p_target) - uv_source,
-with Huber weights, by Gauss-Newton under the left perturbation T <- [exp(phi) | rho] T.
+    r_target = pi(A T p_source) - uv_target,   r_source = pi(T^-1 p_target) - uv_source,
+with Huber weights, by Gauss-Newton under the left perturbation T <- [exp(phi) | rho] T. A is
+the identity when a target point is seen in the target camera; a local map's points are
+expressed in its reference keyframe but observed in their own keyframes, A = T_view_target.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from kinect_slam.geometry import exp_so3, make_pose
+
+# Median of chi^2 with 2 degrees of freedom: a pixel residual's whitened squared norm.
+CHI2_2_MEDIAN = 1.3863
 
 
 def _projection_jacobian(q: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -42,28 +47,42 @@ def refine_pose(T_target_source: np.ndarray, points_source: np.ndarray, uv_sourc
                 points_target: np.ndarray, uv_target: np.ndarray, K: np.ndarray,
                 pixel_sigma: float = 1.0, iterations: int = 10, huber_px: float = 2.0,
                 symmetric: bool = True, scale_source: np.ndarray | None = None,
-                scale_target: np.ndarray | None = None):
+                scale_target: np.ndarray | None = None,
+                T_view_target: np.ndarray | None = None,
+                variance_factor: bool = False, min_variance_factor: float = 1.0):
     """Refined T_target_source and its 6x6 information (rx, ry, rz, tx, ty, tz; left perturbation).
 
     points_*: Nx3 metres in each camera's optical frame; uv_*: Nx2 pixels of the same features.
     With symmetric=False only the target-image residuals are used (PnP on source points).
     scale_*: per-feature detection scale (pyramid level); a residual's sigma is
     pixel_sigma * scale, as keypoints found on coarse levels are placed less precisely.
+    T_view_target: Nx4x4, where uv_target is seen from (default: the target camera).
+    variance_factor: divide the information by the a-posteriori variance of unit weight (the
+    median whitened residual against the model's; at least min_variance_factor), so that it
+    follows the noise the images actually have (blur, rolling shutter) instead of the model's.
     """
     ones = np.ones(len(uv_source))
     scale_source = ones if scale_source is None else scale_source
     scale_target = ones if scale_target is None else scale_target
+    if T_view_target is not None:
+        R_view, t_view = T_view_target[:, :3, :3], T_view_target[:, :3, 3]
     T = T_target_source.copy()
     weight_scale = 1.0 / pixel_sigma ** 2
     H = np.zeros((6, 6))
+    sigma0_sq = 1.0
     for _ in range(iterations):
         R, t = T[:3, :3], T[:3, 3]
         blocks_J, blocks_r, blocks_s = [], [], []
-        q = points_source @ R.T + t  # source points seen from the target camera
+        p = points_source @ R.T + t  # source points in the target frame
+        # d p / d (rho, phi) = [I, -[p]x]
+        dp = np.concatenate([np.broadcast_to(np.eye(3), (len(p), 3, 3)), -_skew_batch(p)], 2)
+        if T_view_target is None:
+            q = p
+        else:  # seen from its own view: q = R_view p + t_view, dq = R_view dp
+            q = np.einsum('nij,nj->ni', R_view, p) + t_view
+            dp = R_view @ dp
         ok = q[:, 2] > 0.05
-        # d q / d (rho, phi) = [I, -[q]x]
-        dq = np.concatenate([np.broadcast_to(np.eye(3), (ok.sum(), 3, 3)), -_skew_batch(q[ok])], 2)
-        blocks_J.append(_projection_jacobian(q[ok], K) @ dq)
+        blocks_J.append(_projection_jacobian(q[ok], K) @ dp[ok])
         blocks_r.append(_project(q[ok], K) - uv_target[ok])
         blocks_s.append(scale_target[ok])
         if symmetric:
@@ -86,6 +105,7 @@ def refine_pose(T_target_source: np.ndarray, points_source: np.ndarray, uv_sourc
                                                  huber_px / np.maximum(norm, 1e-12))
         H = np.einsum('n,nki,nkj->ij', w, J, J)
         g = np.einsum('n,nki,nk->i', w, J, r)
+        sigma0_sq = float(np.median((norm / pixel_sigma) ** 2) / CHI2_2_MEDIAN)
         try:
             delta = -np.linalg.solve(H, g)
         except np.linalg.LinAlgError:
@@ -93,16 +113,20 @@ def refine_pose(T_target_source: np.ndarray, points_source: np.ndarray, uv_sourc
         T = make_pose(exp_so3(delta[3:]), delta[:3]) @ T
         if np.linalg.norm(delta) < 1e-8:
             break
+    if variance_factor:
+        H = H / max(sigma0_sq, min_variance_factor)
     # reorder (rho, phi) -> (phi, rho): rotation first, as open3d's information matrices
     order = [3, 4, 5, 0, 1, 2]
     return T, H[np.ix_(order, order)]
 
 
 def refine_matches(T_target_source: np.ndarray, source, target, matches: np.ndarray,
-                   K: np.ndarray, pixel_sigma: float = 1.0, iterations: int = 10):
+                   K: np.ndarray, pixel_sigma: float = 1.0, iterations: int = 10, **options):
     """refine_pose on matched Features: matches is Mx2 (source index, target index), the
-    RANSAC inliers; each residual is weighted by its keypoint's pyramid level."""
+    RANSAC inliers; each residual is weighted by its keypoint's pyramid level. options: those
+    of refine_pose (variance_factor, min_variance_factor)."""
     s, t = matches[:, 0], matches[:, 1]
     return refine_pose(T_target_source, source.points_cam[s], source.uv[s], target.points_cam[t],
                        target.uv[t], K, pixel_sigma, iterations,
-                       scale_source=source.level_scale[s], scale_target=target.level_scale[t])
+                       scale_source=source.level_scale[s], scale_target=target.level_scale[t],
+                       **options)
