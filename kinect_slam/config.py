@@ -111,6 +111,12 @@ class OdometryConfig:
     min_verified_inliers: int = 40  # fewer feature inliers cannot verify a pose on their own
     agreement_m: float = 0.01  # two GICP runs from different starts agree this well
     agreement_deg: float = 0.5
+    # an estimate further than this from the constant-velocity prediction is checked by GICP
+    # from the prediction (handheld on fr1/rpy, 58 deg/s median: at most 5.8 cm and 4 degrees)
+    prior_agreement_m: float = 0.05
+    prior_agreement_deg: float = 5.0
+    # GICP from the prior overrules features GICP confirmed only with this much more fitness
+    arbiter_fitness_margin: float = 0.1
     # 0: every keyframe keeps its features and cloud. N > 0: only the last N do, older ones keep
     # their pose (bounded memory for odometry running for hours, as in the rgbd_odometry node);
     # needs loop_closure and mapping off; such a Slam cannot be saved, and its trajectory holds
@@ -141,7 +147,10 @@ class LoopClosureConfig:
     drift_deg_per_metre: float = 5.0
     consistency_m: float = 0.05  # two loop hypotheses must agree this well through odometry
     consistency_deg: float = 2.0
-    cauchy_scale: float = 1.0
+    # Cauchy kernel width of loop edges, in whitened residuals: wider than the typical one, or a
+    # true loop is treated as an outlier (measured on fr1/rpy: scaled NEES of accepted loops
+    # about 16, a whitened residual of about 4)
+    cauchy_scale: float = 3.0
     information_scale: float = 0.01  # registration information assumes independent residuals
     max_loop_residual_m: float = 0.1  # loop edges worse than this after optimization are removed
     max_loop_residual_deg: float = 5.0

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from kinect_slam.errors import DataError
-from kinect_slam.geometry import make_pose
+from kinect_slam.geometry import interpolate_pose, invert, make_pose, rotation_angle
 from kinect_slam.io.association import associate
 from kinect_slam.io.trajectory import read_tum_trajectory
 from kinect_slam.types import Trajectory
@@ -228,8 +228,52 @@ def rpe(groundtruth: Trajectory, estimate: Trajectory, delta: float = 1.0,
                      stamps_j=est_stamps[j], trans_errors=trans, rot_errors_deg=rot)
 
 
+def poses_at(trajectory: Trajectory, stamps: np.ndarray, max_gap: float = 0.05
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """(Nx4x4 poses, N bool valid): `trajectory` interpolated at `stamps` (linear in position,
+    geodesic in rotation) between its two poses around each stamp, when those are at most
+    max_gap seconds apart (motion capture at 100 Hz: 0.01 s)."""
+    order = np.argsort(trajectory.stamps)
+    times, poses = trajectory.stamps[order], trajectory.poses[order]
+    stamps = np.asarray(stamps, dtype=np.float64)
+    after = np.searchsorted(times, stamps)
+    valid = (after > 0) & (after < len(times))
+    out = np.tile(np.eye(4), (len(stamps), 1, 1))
+    for i in np.nonzero(valid)[0]:
+        a, b = after[i] - 1, after[i]
+        if times[b] - times[a] > max_gap:
+            valid[i] = False
+            continue
+        out[i] = interpolate_pose(poses[a], poses[b], (stamps[i] - times[a]) / (times[b] - times[a]))
+    return out, valid
+
+
+def step_errors(groundtruth: Trajectory, estimate: Trajectory, max_gap: float = 0.05
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(translation m, rotation deg) error of each frame-to-frame motion of `estimate` against
+    the ground truth interpolated at the same stamps; NaN where the ground truth has no pose."""
+    truth, valid = poses_at(groundtruth, estimate.stamps, max_gap)
+    trans = np.full(max(len(estimate) - 1, 0), np.nan)
+    rot = trans.copy()
+    for i in range(1, len(estimate)):
+        if valid[i] and valid[i - 1]:
+            E = (invert(invert(truth[i - 1]) @ truth[i])
+                 @ invert(estimate.poses[i - 1]) @ estimate.poses[i])
+            trans[i - 1] = np.linalg.norm(E[:3, 3])
+            rot[i - 1] = np.degrees(rotation_angle(E))
+    return trans, rot
+
+
+def gross_steps(groundtruth: Trajectory, estimate: Trajectory, max_m: float = 0.03,
+                max_deg: float = 3.0) -> int:
+    """Frame-to-frame motions wrong by more than max_m or max_deg (step_errors)."""
+    trans, rot = step_errors(groundtruth, estimate)
+    return int(np.count_nonzero((trans > max_m) | (rot > max_deg)))
+
+
 def evaluate(groundtruth: Trajectory, estimate: Trajectory, max_diff: float = 0.02) -> dict:
-    """JSON-able summary: ATE (SE(3)-aligned, m) and RPE over 1 s (m/s, deg/s).
+    """JSON-able summary: ATE (SE(3)-aligned, m), RPE over 1 s (m/s, deg/s) and the count of
+    gross steps (frame-to-frame motions wrong by more than 3 cm or 3 degrees).
 
     RPE values are None, with a warning, when the estimate is too short for a 1 s interval.
     Raises DataError when fewer than 2 poses associate.
@@ -249,6 +293,7 @@ def evaluate(groundtruth: Trajectory, estimate: Trajectory, max_diff: float = 0.
         'rpe_rot_rmse_deg_per_s': relative.rot_rmse_deg if relative else None,
         'pairs': absolute.pairs,
         'rpe_pairs': relative.pairs if relative else 0,
+        'gross_steps': gross_steps(groundtruth, estimate),
     }
 
 

@@ -12,7 +12,7 @@ import open3d as o3d
 from kinect_slam.config import Config
 from kinect_slam.frontend.features import FeatureExtractor, Features, Matcher
 from kinect_slam.frontend.ransac import RigidRansac
-from kinect_slam.frontend.registration import Gicp
+from kinect_slam.frontend.registration import TOO_FEW_POINTS, Gicp
 from kinect_slam.frontend.reprojection import refine_pose
 from kinect_slam.geometry import (exp_so3, invert, log_so3, make_pose, orthonormalize,
                                   rotation_angle, transform_points, translation_norm)
@@ -107,6 +107,7 @@ class TrackingResult:
     # which estimate the pose is: 'features', 'gicp', 'fused' (both), 'features+arbiter'
     hypothesis: str = ''
     local_keyframes: int = 0  # keyframes in the local map the features were matched against
+    features_trusted: bool = True  # false: the geometry contradicts them (never a keyframe)
     stage_ms: dict[str, float] = field(default_factory=dict)
 
     def diagnostics(self) -> dict:
@@ -274,7 +275,7 @@ class Odometry:
         # when weak or lost, keep the velocity: an unverified pose must not steer the prior
         result.T_world_cam, result.T_keyframe_cam = T_world_cam, T_keyframe_cam
         result.keyframe_id, result.information = keyframe.id, information
-        result.is_keyframe = (result.status == TrackingStatus.TRACKED
+        result.is_keyframe = (result.status == TrackingStatus.TRACKED and result.features_trusted
                               and self._needs_keyframe(T_keyframe_cam, result, len(features)))
         if result.is_keyframe:
             self._add_keyframe(frame, features, cloud, T_world_cam)
@@ -292,7 +293,15 @@ class Odometry:
 
     def _register(self, frame, features, cloud, keyframe, init_T_keyframe_cam, stages):
         """T_keyframe_cam and its information from features and GICP, and the result: TRACKED
-        when the evidence verifies it, WEAK when it does not, LOST when there is no estimate."""
+        when the evidence verifies it, WEAK when it does not, LOST when there is no estimate.
+
+        GICP refines the feature estimate; when the two disagree (GICP rejects it), or agree
+        but leave the constant-velocity prior far behind (GICP started from a wrong feature
+        estimate may settle right beside it), GICP started from the prior arbitrates: two GICP
+        runs from independent starts that meet verify the geometry's answer. A frame whose
+        features the geometry contradicts never becomes a keyframe (its features would mislead
+        the frames tracked against it).
+        """
         cfg = self.config
         result = TrackingResult(frame.stamp, np.eye(4), np.eye(4), keyframe.id,
                                 TrackingStatus.TRACKED, False)
@@ -302,7 +311,7 @@ class Odometry:
             result.status = TrackingStatus.LOST
             return init_T_keyframe_cam, np.eye(6), result
         if self.gicp is None or keyframe.cloud is None:
-            return self._judge(feature, result, 'features', None)
+            return self._judge(feature, result, 'features', geometry=False)
         with _Timer(stages, 'gicp'):
             gicp = self.gicp.register(cloud, keyframe.cloud, feature.T)
         result.gicp_accepted, result.gicp_fitness = gicp.accepted, gicp.fitness
@@ -316,6 +325,9 @@ class Odometry:
                 return feature.T, feature.information, result
             return (*fuse(feature.T, feature.information, gicp_estimate.T,
                           gicp_estimate.information), result)
+        if gicp.reason == TOO_FEW_POINTS:  # no geometry to check the features with
+            result.reason = f'GICP unusable: {gicp.reason}'
+            return self._judge(feature, result, 'features', geometry=False)
         if gicp.accepted:
             if result.inliers < cfg.odometry.min_verified_inliers:
                 # too few features to weigh against the geometry: GICP on its own
@@ -324,31 +336,53 @@ class Odometry:
                 chosen, hypothesis = _Estimate(*fuse(feature.T, feature.information,
                                                      gicp_estimate.T,
                                                      gicp_estimate.information)), 'fused'
-            return self._judge(chosen, result, hypothesis, gicp)
-        if gicp.fitness < cfg.gicp.min_fitness:  # too little geometry to say anything
-            result.reason = f'GICP unusable: {gicp.reason}'
-            return self._judge(feature, result, 'features', None)
-        # GICP moved the feature estimate further than the gates allow: one of the two is wrong.
-        # GICP started from the motion prior (independent of the features) arbitrates.
+            if self._agree(chosen.T, init_T_keyframe_cam, limits='prior'):
+                return self._judge(chosen, result, hypothesis)
         with _Timer(stages, 'arbiter'):
             arbiter = self.gicp.register(cloud, keyframe.cloud, init_T_keyframe_cam)
-        if self._agree(arbiter.T_target_source, gicp.T_target_source, gicp_agreement=True):
+        arbiter_estimate = _Estimate(arbiter.T_target_source,
+                                     arbiter.information * cfg.gicp.weight)
+        arbiter_fits = arbiter.fitness >= cfg.gicp.min_fitness
+        # the geometry overrules the features only where it clearly fits better from the
+        # independent start (on far, noisy depth two GICP runs may settle apart, neither wrong)
+        arbiter_better = (arbiter_fits and arbiter.fitness
+                          >= gicp.fitness + cfg.odometry.arbiter_fitness_margin)
+        if gicp.accepted and (not arbiter_better or self._agree(arbiter.T_target_source,
+                                                                 chosen.T, limits='gicp')):
+            result.reason = (f'far from the motion prior; GICP from the prior '
+                             f'{"agrees" if arbiter_better else "fits no better"}')
+            return self._judge(chosen, result, hypothesis)
+        if not gicp.accepted and gicp.fitness >= cfg.gicp.min_fitness and self._agree(
+                arbiter.T_target_source, gicp.T_target_source, limits='gicp'):
             result.reason = 'features disagreed with GICP; GICP from the motion prior agrees'
-            return self._judge(gicp_estimate, result, 'gicp', gicp)
-        if arbiter.fitness >= cfg.gicp.min_fitness and self._agree(arbiter.T_target_source,
-                                                                   feature.T):
+            return self._judge(gicp_estimate, result, 'gicp')
+        if not gicp.accepted and arbiter_fits and self._agree(arbiter.T_target_source,
+                                                              feature.T):
             result.reason = 'GICP from the features diverged; GICP from the motion prior agrees'
-            arbiter_estimate = _Estimate(arbiter.T_target_source,
-                                         arbiter.information * cfg.gicp.weight)
             fused = _Estimate(*fuse(feature.T, feature.information, arbiter_estimate.T,
                                     arbiter_estimate.information))
-            return self._judge(fused, result, 'features+arbiter', arbiter)
+            return self._judge(fused, result, 'features+arbiter')
+        if not gicp.accepted and not arbiter_fits and gicp.fitness < cfg.gicp.min_fitness:
+            # neither start finds the depth overlapping: too little common geometry to check
+            # the features with (the camera moved on), not a contradiction
+            result.reason = f'GICP unusable: {gicp.reason}'
+            return self._judge(feature, result, 'features', geometry=False)
+        # the estimates disagree and nothing settles it: the frame keeps the geometry's answer
+        # from the independent start if it has one, but is not verified
         result.status, result.cause = TrackingStatus.WEAK, ESTIMATES_DISAGREE
-        result.reason = (f'features and GICP disagree ({gicp.correction_m:.3f} m, '
-                         f'{gicp.correction_deg:.1f} deg) and GICP from the motion prior '
-                         f'settles with neither')
-        result.hypothesis = 'gicp'
-        return gicp_estimate.T, gicp_estimate.information, result
+        result.features_trusted = False
+        if arbiter_better:
+            result.hypothesis = 'arbiter'
+            result.reason = (f'features ({"with" if gicp.accepted else "against"} GICP, '
+                             f'fitness {gicp.fitness:.2f}) and GICP from the motion prior '
+                             f'(fitness {arbiter.fitness:.2f}) settle apart')
+            return arbiter_estimate.T, arbiter_estimate.information, result
+        usable = gicp.accepted or gicp.fitness >= cfg.gicp.min_fitness
+        result.hypothesis = 'gicp' if usable else 'features'
+        result.reason = (f'features and GICP (fitness {gicp.fitness:.2f}) disagree, and GICP from '
+                         f'the motion prior (fitness {arbiter.fitness:.2f}) settles with neither')
+        estimate = gicp_estimate if usable else feature
+        return estimate.T, estimate.information, result
 
     def local_map(self, reference: Keyframe, T_world_guess: np.ndarray) -> LocalMap:
         """The reference keyframe and up to odometry.local_keyframes - 1 others of the recent
@@ -448,26 +482,28 @@ class Odometry:
             return None
         return estimate
 
-    def _agree(self, T_a: np.ndarray, T_b: np.ndarray, gicp_agreement: bool = False) -> bool:
-        """Two estimates of one pose agree: two GICP runs within odometry.agreement_*, a GICP
-        run and the features within the GICP correction gates."""
+    def _agree(self, T_a: np.ndarray, T_b: np.ndarray, limits: str = 'correction') -> bool:
+        """Two estimates of one pose agree within the limits of: 'gicp' (two GICP runs from
+        different starts, odometry.agreement_*), 'prior' (an estimate and the constant-velocity
+        prior, odometry.prior_agreement_*) or 'correction' (a GICP run and the features, the
+        GICP correction gates)."""
         cfg = self.config
-        limit_m, limit_deg = ((cfg.odometry.agreement_m, cfg.odometry.agreement_deg)
-                              if gicp_agreement else
-                              (cfg.gicp.max_correction_m, cfg.gicp.max_correction_deg))
+        limit_m, limit_deg = {
+            'gicp': (cfg.odometry.agreement_m, cfg.odometry.agreement_deg),
+            'prior': (cfg.odometry.prior_agreement_m, cfg.odometry.prior_agreement_deg),
+            'correction': (cfg.gicp.max_correction_m, cfg.gicp.max_correction_deg)}[limits]
         difference = invert(T_a) @ T_b
         return (translation_norm(difference) <= limit_m
                 and np.degrees(rotation_angle(difference)) <= limit_deg)
 
-    def _judge(self, estimate: '_Estimate', result: TrackingResult, hypothesis: str, gicp
+    def _judge(self, estimate: '_Estimate', result: TrackingResult, hypothesis: str,
+               geometry: bool = True, features_trusted: bool = True
                ) -> tuple[np.ndarray, np.ndarray, TrackingResult]:
         """The chosen estimate, TRACKED if verified, else WEAK with the cause: features without
         usable geometry need odometry.min_verified_inliers."""
         cfg = self.config.odometry
-        result.hypothesis = hypothesis
-        if not cfg.verify:
-            return estimate.T, estimate.information, result
-        if gicp is None and result.inliers < cfg.min_verified_inliers:
+        result.hypothesis, result.features_trusted = hypothesis, features_trusted
+        if not geometry and result.inliers < cfg.min_verified_inliers:
             result.status, result.cause = TrackingStatus.WEAK, FEW_INLIERS
             result.reason = (f'{result.inliers} feature inliers and no usable geometry'
                              + (f' ({result.reason})' if result.reason else ''))

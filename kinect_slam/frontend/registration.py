@@ -51,6 +51,8 @@ from kinect_slam.geometry import invert, rotation_angle
 
 log = logging.getLogger(__name__)
 
+TOO_FEW_POINTS = 'too few points'  # RegistrationResult.reason when a cloud is nearly empty
+
 
 @dataclass
 class RegistrationResult:
@@ -190,7 +192,7 @@ class Gicp:
         cfg = self.config
         if len(source.points) < 50 or len(target.points) < 50:
             return RegistrationResult(init_T_target_source, 0.0, np.inf, np.zeros((6, 6)), False,
-                                      'too few points')
+                                      TOO_FEW_POINTS)
         result = o3d.pipelines.registration.registration_generalized_icp(
             source, target, cfg.max_correspondence_m, init_T_target_source,
             self._estimation, self._criteria)
