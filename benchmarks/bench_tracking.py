@@ -1,0 +1,84 @@
+#!/usr/bin/env python3
+"""Tracking benchmark: the gross-error guard, local map and keyframe window against the tracking
+before them, on every real sequence in ../shared/data and a synthetic loop with depth distortion.
+
+For each sequence, odometry alone (what `rgbd_odometry` publishes) and full SLAM (loop closure),
+each with today's defaults ('new') and with the earlier tracking ('old': features kept whenever
+GICP disagrees, matching into the reference keyframe only, no window, a 1-sigma loop kernel).
+Prints one markdown table: ATE RMSE, RPE over 1 s, gross steps (per-frame motion wrong by more
+than 3 cm or 3 degrees against the ground truth), lost and weak frames, keyframes, loops and fps.
+Usage: python benchmarks/bench_tracking.py [--only NAME ...] [--no-synthetic]
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+from pathlib import Path
+
+from kinect_slam.config import Config
+from kinect_slam.datasets import open_sequence
+from kinect_slam.datasets.synthetic import SyntheticSequence
+from kinect_slam.pipeline import run
+from kinect_slam.progress import RunProgress
+
+DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'
+
+OLD = ['odometry.verify=false', 'odometry.local_keyframes=1', 'window.enabled=false',
+       'loop_closure.cauchy_scale=1.0']
+MODES = {'odometry': ['loop_closure.enabled=false'], 'full': []}
+
+
+def sequences(names: list[str] | None, synthetic: bool) -> dict:
+    """name -> a callable opening the sequence afresh (a sequence is read once per run)."""
+    found = {}
+    if DATA.is_dir():
+        for path in sorted(DATA.iterdir()):
+            if path.name.startswith('rgbd_dataset') and (path.is_dir() or path.suffix == '.bag'):
+                found[path.name.removeprefix('rgbd_dataset_')] = (
+                    lambda path=path: open_sequence(str(path)))
+    if synthetic:
+        found['synthetic loop, 0.5 % depth distortion'] = lambda: SyntheticSequence(
+            num_frames=300, width=320, height=240, trajectory='loop', depth_distortion=0.005)
+    if names:
+        found = {name: opener for name, opener in found.items()
+                 if any(wanted in name for wanted in names)}
+    return found
+
+
+def cell(value, fmt: str) -> str:
+    return '-' if value is None else format(value, fmt)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--only', nargs='*', help='sequences whose name holds one of these')
+    parser.add_argument('--no-synthetic', action='store_true')
+    args = parser.parse_args()
+    found = sequences(args.only, not args.no_synthetic)
+    print(f'{datetime.date.today()}; {platform.node()} ({os.cpu_count()} cores, load '
+          f'{os.getloadavg()[0]:.1f}); Python {platform.python_version()}; ground truth: '
+          'motion capture (TUM), exact (synthetic)')
+    print('| sequence | mode | tracking | ATE [cm] | RPE [cm/s] | RPE [deg/s] | gross steps | '
+          'lost | weak | keyframes | loops | fps |')
+    print('|---' * 12 + '|')
+    for name, opener in found.items():
+        for mode, overrides in MODES.items():
+            for tracking, extra in (('old', OLD), ('new', [])):
+                config = Config().apply_overrides(['mapping.enabled=false', *overrides, *extra])
+                sequence = opener()
+                progress = RunProgress(len(sequence), f'{name} {mode} {tracking}')
+                metrics = run(sequence, config, observers=[progress]).metrics
+                ate = metrics.get('ate_rmse_m')
+                rpe = metrics.get('rpe_trans_rmse_m_per_s')
+                print(f"| {name} | {mode} | {tracking} | {cell(ate and 100 * ate, '.2f')} | "
+                      f"{cell(rpe and 100 * rpe, '.2f')} | "
+                      f"{cell(metrics.get('rpe_rot_rmse_deg_per_s'), '.2f')} | "
+                      f"{cell(metrics.get('gross_steps'), 'd')} | {metrics['lost_frames']} | "
+                      f"{metrics['weak_frames']} | {metrics['keyframes']} | "
+                      f"{metrics['loop_closures_accepted']} | {metrics['fps']:.1f} |", flush=True)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,156 @@
+"""Tracking that holds: the gross-error guard, the keyframe window and the local map on scenes
+with exact poses, and the per-frame diagnostics.
+
+The guard's cases are constructed so that the truth is known: a frame whose colour image is
+another view's (its depth the frame's own) gives feature matches that are wrong but agree with
+each other, so RANSAC finds a confident wrong pose; only the geometry and the motion prior can
+tell.
+"""
+import csv
+import dataclasses
+
+import numpy as np
+import pytest
+
+from kinect_slam.config import Config
+from kinect_slam.datasets.synthetic import SyntheticSequence
+from kinect_slam.evaluation import ate, gross_steps, poses_at, step_errors
+from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle, translation_norm
+from kinect_slam.pipeline import run
+from kinect_slam.slam import Slam
+from kinect_slam.types import TrackingStatus, Trajectory
+
+ODOMETRY_ONLY = ['loop_closure.enabled=false', 'mapping.enabled=false']
+
+
+@pytest.fixture(scope='module')
+def sweep():
+    sequence = SyntheticSequence(num_frames=60, width=320, height=240, trajectory='sweep')
+    return sequence, list(sequence)
+
+
+def _track(frames, overrides):
+    slam = Slam(Config().apply_overrides(overrides))
+    return slam, [slam.process(frame) for frame in frames]
+
+
+def _truth(sequence, index):
+    """T_world_cam of frame `index` in the SLAM world (the first camera)."""
+    return invert(sequence.groundtruth.poses[0]) @ sequence.groundtruth.poses[index]
+
+
+@pytest.mark.parametrize('frame, other', [(20, 28), (20, 24), (30, 40), (30, 22)])
+def test_a_swapped_colour_image_never_becomes_a_tracked_keyframe(sweep, frame, other):
+    sequence, frames = sweep
+    swapped = list(frames)
+    swapped[frame] = dataclasses.replace(frames[frame], rgb=frames[other].rgb.copy(), _gray=None)
+    slam, results = _track(swapped, ODOMETRY_ONLY)
+    result = results[frame]
+    assert result.status == TrackingStatus.WEAK and not result.is_keyframe
+    assert result.cause == 'features and GICP disagree'
+    assert slam.counters.weak_causes == {'features and GICP disagree': 1}
+    # the frames after it are tracked as if nothing had happened
+    trajectory = slam.trajectory()
+    later = [translation_norm(invert(_truth(sequence, i)) @ trajectory.poses[i])
+             for i in range(frame + 1, len(frames))]
+    assert max(later) < 0.015
+    assert all(r.status == TrackingStatus.TRACKED for r in results[frame + 1:])
+
+    # the old behaviour (features kept whenever GICP disagrees) takes the wrong pose as a keyframe
+    _, old = _track(swapped, ODOMETRY_ONLY + ['odometry.verify=false'])
+    error = invert(_truth(sequence, frame)) @ old[frame].T_world_cam
+    assert old[frame].status == TrackingStatus.TRACKED and old[frame].is_keyframe
+    assert translation_norm(error) > 0.03 or np.degrees(rotation_angle(error)) > 3
+
+
+def test_features_without_geometry_need_enough_inliers(sweep):
+    """GICP off: a frame is verified by its feature inliers alone, and weak below
+    odometry.min_verified_inliers."""
+    _, frames = sweep
+    _, results = _track(frames[:10], ODOMETRY_ONLY + ['gicp.enabled=false'])
+    assert all(r.status == TrackingStatus.TRACKED for r in results[1:])
+    _, strict = _track(frames[:10], ODOMETRY_ONLY + ['gicp.enabled=false',
+                                                     'odometry.min_verified_inliers=100000'])
+    assert all(r.status == TrackingStatus.WEAK and not r.is_keyframe for r in strict[1:])
+    assert strict[1].cause == 'few feature inliers, no usable geometry'
+
+
+def test_the_local_map_matches_the_reference_and_its_neighbour(sweep):
+    sequence, frames = sweep
+    slam, results = _track(frames, ODOMETRY_ONLY)
+    assert max(r.local_keyframes for r in results[1:]) == 2
+    later = [r for r in results if r.keyframe_id >= 2]
+    assert all(r.local_keyframes == 2 for r in later)
+    local = slam.odometry.local_map(slam.keyframes[-1], slam.keyframes[-1].T_world_cam)
+    reference, neighbour = local.keyframes
+    # a neighbour's points are expressed in the reference keyframe: the same world points
+    points = local.points[local.offsets[1]:]
+    np.testing.assert_allclose(
+        reference.T_world_cam[:3, :3] @ points.T + reference.T_world_cam[:3, 3:],
+        neighbour.T_world_cam[:3, :3] @ neighbour.features.points_cam.T
+        + neighbour.T_world_cam[:3, 3:], atol=1e-9)
+    assert ate(sequence.groundtruth, slam.trajectory()).rmse < 0.01
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('trajectory, distortion, loop_closure', [
+    ('sweep', 0.0, False), ('loop', 0.005, False), ('loop', 0.005, True)])
+def test_the_window_never_makes_a_synthetic_trajectory_worse(trajectory, distortion,
+                                                             loop_closure):
+    """About 25 s each (320x240, 2026-12-17)."""
+    sequence = SyntheticSequence(num_frames=300 if trajectory == 'loop' else 120, width=320,
+                                 height=240, trajectory=trajectory, depth_distortion=distortion)
+    base = ['mapping.enabled=false', f'loop_closure.enabled={str(loop_closure).lower()}']
+    with_window = run(sequence, Config().apply_overrides(base)).metrics
+    without = run(sequence, Config().apply_overrides(base + ['window.enabled=false'])).metrics
+    assert with_window['window_edges'] > 0
+    assert with_window['ate_rmse_m'] <= without['ate_rmse_m'] + 5e-4
+
+
+def test_frames_csv_holds_the_diagnostics_of_every_frame(tmp_path, sweep):
+    sequence, frames = sweep
+    swapped = list(frames[:30])
+    swapped[20] = dataclasses.replace(frames[20], rgb=frames[28].rgb.copy(), _gray=None)
+
+    class Frames(type(sequence)):
+        def __iter__(self):
+            return iter(swapped)
+
+    frames_only = Frames(num_frames=30, width=320, height=240, trajectory='sweep')
+    result = run(frames_only, Config().apply_overrides(ODOMETRY_ONLY), tmp_path)
+    with open(tmp_path / 'frames.csv') as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 30
+    for column in ('stamp', 'status', 'cause', 'reason', 'keyframe', 'keyframe_id', 'matches',
+                   'inliers', 'inlier_ratio', 'gicp_accepted', 'gicp_fitness', 'gicp_rmse_m',
+                   'gicp_correction_m', 'gicp_correction_deg', 'hypothesis', 'local_keyframes',
+                   'features_ms', 'matching_ms', 'ransac_ms', 'gicp_ms', 'decode_ms'):
+        assert column in rows[0], column
+    weak = rows[20]
+    assert weak['status'] == 'weak' and weak['keyframe'] == 'False'
+    assert weak['cause'] == 'features and GICP disagree' and weak['hypothesis'] == 'arbiter'
+    assert float(weak['arbiter_ms']) > 0
+    assert {row['hypothesis'] for row in rows[1:] if row['status'] == 'tracked'} <= {
+        'fused', 'gicp', 'features', 'features+arbiter'}
+    assert result.metrics['weak_frames'] == 1
+    assert result.metrics['weak_causes'] == {'features and GICP disagree': 1}
+
+
+def test_step_errors_and_gross_steps_against_interpolated_truth():
+    stamps = np.arange(0.0, 2.0, 0.01)
+    truth = Trajectory(stamps, [make_pose(exp_so3([0, 0, 0.5 * t]), [t, 0, 0]) for t in stamps])
+    frames = stamps[5::3]
+    poses, valid = poses_at(truth, frames + 0.004)  # between two motion-capture samples
+    assert valid.all()
+    expected = [make_pose(exp_so3([0, 0, 0.5 * t]), [t, 0, 0]) for t in frames + 0.004]
+    np.testing.assert_allclose(poses, expected, atol=1e-9)
+    estimate = Trajectory(frames, poses_at(truth, frames)[0].copy())
+    estimate.poses[40:, 0, 3] += 0.05  # one wrong step of 5 cm, the rest moved with it
+    estimate.poses[60] = estimate.poses[60] @ make_pose(exp_so3([0.1, 0, 0]), [0, 0, 0])
+    trans, rot = step_errors(truth, estimate)
+    assert np.argmax(trans) == 39 and trans[39] == pytest.approx(0.05, abs=1e-9)
+    assert rot[59] == pytest.approx(np.degrees(0.1), abs=1e-6)  # a spike: into frame 60
+    assert rot[60] == pytest.approx(np.degrees(0.1), abs=1e-6)  # and out of it
+    assert gross_steps(truth, estimate) == 3
+    outside = Trajectory(np.array([5.0, 5.1]), np.tile(np.eye(4), (2, 1, 1)))
+    assert np.isnan(step_errors(truth, outside)[0]).all()
