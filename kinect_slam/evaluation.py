@@ -244,7 +244,8 @@ def poses_at(trajectory: Trajectory, stamps: np.ndarray, max_gap: float = 0.05
         if times[b] - times[a] > max_gap:
             valid[i] = False
             continue
-        out[i] = interpolate_pose(poses[a], poses[b], (stamps[i] - times[a]) / (times[b] - times[a]))
+        fraction = (stamps[i] - times[a]) / (times[b] - times[a])
+        out[i] = interpolate_pose(poses[a], poses[b], fraction)
     return out, valid
 
 

@@ -399,7 +399,8 @@ class Odometry:
                 if distance <= cfg.window.max_distance_m and angle <= cfg.window.max_angle_deg:
                     near.append((distance + cfg.window.max_distance_m * angle
                                  / cfg.window.max_angle_deg, other.id, other))
-        keyframes = [reference] + [k for _, _, k in sorted(near)[:cfg.odometry.local_keyframes - 1]]
+        nearest = sorted(near)[:cfg.odometry.local_keyframes - 1]
+        keyframes = [reference] + [k for _, _, k in nearest]
         parts = {'points': [], 'uv': [], 'level_scale': [], 'descriptors': [], 'views': []}
         T_reference_world = invert(reference.T_world_cam)
         for keyframe in keyframes:
