@@ -4,9 +4,12 @@ before them, on every real sequence in ../shared/data and a synthetic loop with 
 
 For each sequence, odometry alone (what `rgbd_odometry` publishes) and full SLAM (loop closure),
 each with today's defaults ('new') and with the earlier tracking ('old': features kept whenever
-GICP disagrees, matching into the reference keyframe only, no window, a 1-sigma loop kernel).
-Prints one markdown table: ATE RMSE, RPE over 1 s, gross steps (per-frame motion wrong by more
-than 3 cm or 3 degrees against the ground truth), lost and weak frames, keyframes, loops and fps.
+GICP disagrees, matching into the reference keyframe only, no window, a 1-sigma loop kernel,
+loop edges that GICP may correct by up to 5 cm / 3 degrees).
+Prints one markdown table: ATE RMSE of the final trajectory and of the poses as they were
+published frame by frame (before the window and loop closures moved them: what a robot got),
+RPE over 1 s, gross steps (per-frame motion wrong by more than 3 cm or 3 degrees against the
+ground truth), lost and weak frames, keyframes, loops and fps.
 Usage: python benchmarks/bench_tracking.py [--only NAME ...] [--no-synthetic]
 """
 from __future__ import annotations
@@ -26,7 +29,8 @@ from kinect_slam.progress import RunProgress
 DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'
 
 OLD = ['odometry.verify=false', 'odometry.local_keyframes=1', 'window.enabled=false',
-       'loop_closure.cauchy_scale=1.0']
+       'loop_closure.cauchy_scale=1.0', 'loop_closure.max_gicp_correction_m=0.05',
+       'loop_closure.max_gicp_correction_deg=3.0']  # the loop gate was gicp.max_correction_*
 MODES = {'odometry': ['loop_closure.enabled=false'], 'full': []}
 
 
@@ -60,9 +64,9 @@ def main() -> None:
     print(f'{datetime.date.today()}; {platform.node()} ({os.cpu_count()} cores, load '
           f'{os.getloadavg()[0]:.1f}); Python {platform.python_version()}; ground truth: '
           'motion capture (TUM), exact (synthetic)')
-    print('| sequence | mode | tracking | ATE [cm] | RPE [cm/s] | RPE [deg/s] | gross steps | '
-          'lost | weak | keyframes | loops | fps |')
-    print('|---' * 12 + '|')
+    print('| sequence | mode | tracking | ATE [cm] | ATE as published [cm] | RPE [cm/s] | '
+          'RPE [deg/s] | gross steps | lost | weak | keyframes | loops | fps |')
+    print('|---' * 13 + '|')
     for name, opener in found.items():
         for mode, overrides in MODES.items():
             for tracking, extra in (('old', OLD), ('new', [])):
@@ -72,7 +76,9 @@ def main() -> None:
                 metrics = run(sequence, config, observers=[progress]).metrics
                 ate = metrics.get('ate_rmse_m')
                 rpe = metrics.get('rpe_trans_rmse_m_per_s')
+                online = metrics.get('online_ate_rmse_m')
                 print(f"| {name} | {mode} | {tracking} | {cell(ate and 100 * ate, '.2f')} | "
+                      f"{cell(online and 100 * online, '.2f')} | "
                       f"{cell(rpe and 100 * rpe, '.2f')} | "
                       f"{cell(metrics.get('rpe_rot_rmse_deg_per_s'), '.2f')} | "
                       f"{cell(metrics.get('gross_steps'), 'd')} | {metrics['lost_frames']} | "

@@ -141,6 +141,10 @@ class LoopClosureConfig:
     max_gicp_rmse_m: float = 0.04  # of correspondences within gicp.max_correspondence_m
     min_gicp_fitness: float = 0.3
     fuse_gicp: bool = False  # the loop edge fuses GICP's estimate (else features only)
+    # A loop edge is the features' estimate; GICP from it must land this close (stricter than
+    # gicp.max_correction_*: a loop is optional, an imprecise one bends the whole graph)
+    max_gicp_correction_m: float = 0.03
+    max_gicp_correction_deg: float = 2.0
     drift_per_metre: float = 0.1  # the loop may correct at most this much drift per metre
     drift_base_m: float = 0.05
     drift_base_deg: float = 3.0

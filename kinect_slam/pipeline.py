@@ -26,7 +26,7 @@ from kinect_slam.datasets.synthetic import SyntheticSequence, write_tum_folder
 from kinect_slam.datasets.tum import TumSequence
 from kinect_slam.errors import KinectSlamError, first_line
 from kinect_slam.evaluation import evaluate as evaluate_trajectory
-from kinect_slam.evaluation import evaluate_files
+from kinect_slam.evaluation import ate, evaluate_files
 from kinect_slam.frontend.odometry import TrackingResult
 from kinect_slam.io.trajectory import write_tum_trajectory
 from kinect_slam.slam import Slam
@@ -213,6 +213,9 @@ def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], e
     if evaluate and sequence.groundtruth is not None and counters.frames >= 2:
         try:
             metrics.update(evaluate_trajectory(sequence.groundtruth, slam.trajectory()))
+            # the poses as they were published, before later corrections moved them
+            metrics['online_ate_rmse_m'] = ate(sequence.groundtruth,
+                                               slam.online_trajectory()).rmse
         except KinectSlamError as failure:
             log.warning('evaluation skipped: %s', failure)
             metrics['evaluation_error'] = str(failure)

@@ -78,6 +78,8 @@ class Slam:
         # latest FRAMES_KEPT only
         frames_kept = FRAMES_KEPT if keep else None
         self._stamps: deque[float] = deque(maxlen=frames_kept)
+        # (stamp, T_world_cam) as process() returned them: what a live consumer received
+        self._online: deque[tuple[float, np.ndarray]] = deque(maxlen=frames_kept)
         self._anchors: deque[tuple[int, np.ndarray]] = deque(maxlen=frames_kept)
         self._released_below, self._outside_window = 0, []
         self._lost_streak = 0
@@ -155,6 +157,7 @@ class Slam:
             self._lost_run.append(self._appended - 1)
         elif self._lost_run:
             self._bridge_lost_run()
+        self._online.append((result.stamp, result.T_world_cam.copy()))
         self.last_result = result
         return result
 
@@ -512,6 +515,12 @@ class Slam:
         (with odometry.keep_keyframes: of the latest FRAMES_KEPT frames)."""
         poses = [self.keyframes[k].T_world_cam @ T for k, T in self._anchors]
         return Trajectory(np.array(self._stamps), np.array(poses).reshape(-1, 4, 4))
+
+    def online_trajectory(self) -> Trajectory:
+        """T_world_cam of every frame processed in this session as process() returned it (what
+        rgbd_odometry publishes): before the keyframe window and loop closures moved it."""
+        return Trajectory(np.array([stamp for stamp, _ in self._online]),
+                          np.array([T for _, T in self._online]).reshape(-1, 4, 4))
 
     def keyframe_trajectory(self) -> Trajectory:
         return Trajectory(np.array([k.stamp for k in self.keyframes]),

@@ -65,6 +65,15 @@ class Intrinsics:
     def with_size(self, width: int, height: int) -> 'Intrinsics':
         return Intrinsics(self.fx, self.fy, self.cx, self.cy, int(width), int(height))
 
+    def scaled(self, width: int, height: int, from_size: tuple[int, int] = (640, 480)
+               ) -> 'Intrinsics':
+        """The same camera at another image size (a Kinect in QVGA mode, a downscaled
+        dataset): the focal lengths scale with the size, the principal point about the image
+        corner (pixel centres at integers)."""
+        sx, sy = width / from_size[0], height / from_size[1]
+        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5,
+                          (self.cy + 0.5) * sy - 0.5, int(width), int(height))
+
     @classmethod
     def parse(cls, text: str, width: int | None = None, height: int | None = None
               ) -> 'Intrinsics':
@@ -89,7 +98,9 @@ TUM_INTRINSICS = {
     'freiburg3': Intrinsics(535.4, 539.2, 320.1, 247.6),
 }
 # The benchmark's default when a folder name names no sensor (ROS's default Kinect calibration).
+# These calibrations are for 640x480 images (CALIBRATED_SIZE).
 DEFAULT_INTRINSICS = Intrinsics(525.0, 525.0, 319.5, 239.5)
+CALIBRATED_SIZE = (640, 480)
 
 
 @dataclass

@@ -61,11 +61,12 @@ def play(executor, player, timeout=120.0):
 
 @pytest.fixture(scope='module')
 def offline_synthetic(small_synthetic_folder):
-    """The offline pipeline on the 20-frame synthetic TUM folder, odometry only."""
+    """The offline pipeline on the 20-frame synthetic TUM folder, odometry only: the poses as
+    Slam.process returned them (what rgbd_odometry publishes; the window moves them later)."""
     from kinect_slam.datasets import open_sequence
     from kinect_slam.pipeline import run
     result = run(open_sequence(small_synthetic_folder), odometry_config(), evaluate=False)
-    return result.slam.trajectory()
+    return result.slam.online_trajectory()
 
 
 def test_lockstep_synthetic_equals_offline(executor, small_synthetic_folder, offline_synthetic):
@@ -96,7 +97,7 @@ def test_bag_lockstep_equals_offline(executor, teddy_bag):
     from kinect_slam.pipeline import run
     bag = open_sequence(teddy_bag)
     frames = FrameList(list(bag), bag.intrinsics, bag.name)
-    expected = run(frames, odometry_config(), evaluate=False).slam.trajectory()
+    expected = run(frames, odometry_config(), evaluate=False).slam.online_trajectory()
     odometry = make(RgbdOdometryNode, executor)
     ears, received = listener(executor, Odometry, 'odom')
     player = make(RgbdPlayerNode, executor, sequence=frames,

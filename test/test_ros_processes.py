@@ -111,7 +111,7 @@ def test_console_scripts_end_to_end(ros2_run, small_synthetic_folder, tmp_path):
                 env=env, stdout=player_out, stderr=subprocess.STDOUT)
         try:
             expected = run(open_sequence(small_synthetic_folder), ros_env.odometry_config(),
-                           evaluate=False).slam.trajectory()
+                           evaluate=False).slam.online_trajectory()
             assert spin_until(executor, lambda: player.poll() is not None, 90), \
                 player_log.read_text()
             assert spin_until(executor, lambda: len(received) >= len(expected), 10)

@@ -426,7 +426,7 @@ def synthetic_frames(small_synthetic_folder):
     from kinect_slam.types import Intrinsics
     sequence = open_sequence(small_synthetic_folder, intrinsics=Intrinsics.parse(SMALL_INTRINSICS))
     frames = ros_env.FrameList(list(sequence), sequence.intrinsics)
-    return frames, run(frames, ros_env.odometry_config(), evaluate=False).slam.trajectory()
+    return frames, run(frames, ros_env.odometry_config(), evaluate=False).slam.online_trajectory()
 
 
 # a camera 0.4 m up and 0.1 m ahead on the base, pitched 15 degrees down: x y z qx qy qz qw

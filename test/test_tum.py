@@ -29,6 +29,9 @@ def test_reads_synthetic_folder_exactly(small_synthetic_folder):
     np.testing.assert_allclose(frames[3].depth_m, reference.depth_m, atol=1.01e-4)
     assert (frames[3].depth_m == 0).sum() == (reference.depth_m == 0).sum()
     assert sequence.groundtruth is not None and len(sequence.groundtruth) == 20
+    # 320x240 images without a calibration: the 640x480 Kinect calibration scaled to them, the
+    # synthetic camera exactly (the unscaled one put the principal point at the image's edge)
+    assert sequence.intrinsics == truth.intrinsics
 
 
 def test_association_window(small_synthetic_folder):

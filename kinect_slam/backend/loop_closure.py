@@ -60,13 +60,16 @@ class KeyframeVerifier:
 
     def __init__(self, odometry: Odometry, min_inliers: int, min_inlier_ratio: float,
                  use_gicp: bool = True, min_gicp_fitness: float = 0.5,
-                 max_gicp_rmse_m: float = 0.03, fuse_gicp: bool = False):
-        """use_gicp: GICP must confirm the feature estimate (when both have clouds);
+                 max_gicp_rmse_m: float = 0.03, fuse_gicp: bool = False,
+                 max_gicp_correction: tuple[float, float] | None = None):
+        """use_gicp: GICP must confirm the feature estimate (when both have clouds), moving it
+        by at most max_gicp_correction (m, deg) when given (else gicp.max_correction_*);
         fuse_gicp: the result is then the information-weighted fusion of both estimates."""
         self.odometry = odometry
         self.min_inliers, self.min_inlier_ratio = min_inliers, min_inlier_ratio
         self.use_gicp = use_gicp and odometry.gicp is not None
         self.fuse_gicp = fuse_gicp
+        self.max_gicp_correction = max_gicp_correction
         self.min_gicp_fitness, self.max_gicp_rmse_m = min_gicp_fitness, max_gicp_rmse_m
         self.rejections: dict[str, int] = {}
 
@@ -93,6 +96,11 @@ class KeyframeVerifier:
             if (not gicp.accepted or gicp.fitness < self.min_gicp_fitness
                     or gicp.inlier_rmse > self.max_gicp_rmse_m):
                 self._reject('GICP disagrees')
+                return None
+            if self.max_gicp_correction is not None and (
+                    gicp.correction_m > self.max_gicp_correction[0]
+                    or gicp.correction_deg > self.max_gicp_correction[1]):
+                self._reject('GICP corrects the features too much')
                 return None
             gicp_rmse = gicp.inlier_rmse
             if self.fuse_gicp:
@@ -121,7 +129,9 @@ class LoopCloser:
         cfg = self.config
         self.verifier = KeyframeVerifier(odometry, cfg.min_inliers, cfg.min_inlier_ratio, True,
                                          cfg.min_gicp_fitness, cfg.max_gicp_rmse_m,
-                                         fuse_gicp=cfg.fuse_gicp)
+                                         fuse_gicp=cfg.fuse_gicp,
+                                         max_gicp_correction=(cfg.max_gicp_correction_m,
+                                                              cfg.max_gicp_correction_deg))
         self.index: PlaceIndex | None = None
         self._trained_on = 0
         self._pending: list[Match] = []  # verified hypotheses waiting for a consistent second

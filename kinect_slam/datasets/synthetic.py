@@ -507,9 +507,7 @@ class SyntheticSequence(Sequence):
             raise ConfigError(f'synthetic num_frames: need at least 2, got {num_frames}')
         self.seed, self.noise, self.trajectory_kind = seed, noise, trajectory
         self.name = f'synthetic-{scene}-{trajectory}-{seed}'
-        d, sx, sy = DEFAULT_INTRINSICS, width / 640.0, height / 480.0
-        self.intrinsics = Intrinsics(d.fx * sx, d.fy * sy, (d.cx + 0.5) * sx - 0.5,
-                                     (d.cy + 0.5) * sy - 0.5, width, height).validate('synthetic')
+        self.intrinsics = DEFAULT_INTRINSICS.scaled(width, height).validate('synthetic')
         poses = camera_trajectory(trajectory, num_frames, seed)
         self.groundtruth = Trajectory(START_STAMP + np.arange(num_frames) / FRAME_RATE_HZ, poses)
         self.scene = make_scene(scene, seed)

@@ -16,7 +16,8 @@ from kinect_slam.io.association import associate
 from kinect_slam.io.images import read_image, read_raw_depth
 from kinect_slam.io.messages import depth_to_metres
 from kinect_slam.io.trajectory import read_tum_trajectory
-from kinect_slam.types import DEFAULT_INTRINSICS, TUM_INTRINSICS, Intrinsics, RgbdFrame
+from kinect_slam.types import (CALIBRATED_SIZE, DEFAULT_INTRINSICS, TUM_INTRINSICS, Intrinsics,
+                               RgbdFrame)
 
 log = logging.getLogger(__name__)
 
@@ -114,7 +115,12 @@ class TumSequence(Sequence):
                 image = read_image(self.path / rgb_name, cv2.IMREAD_UNCHANGED)
             except DataError:
                 continue
-            return base.with_size(image.shape[1], image.shape[0]).validate(
+            height, width = image.shape[:2]
+            if override is None and (width, height) != CALIBRATED_SIZE:
+                log.info('%s: %dx%d images, the %dx%d calibration scaled to them', self.path,
+                         width, height, *CALIBRATED_SIZE)
+                return base.scaled(width, height, CALIBRATED_SIZE).validate(str(self.path))
+            return base.with_size(width, height).validate(
                 '--intrinsics' if override else str(self.path))
         raise DataError(f'{self.path}: none of the first colour images can be read')
 
