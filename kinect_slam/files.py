@@ -1,0 +1,87 @@
+"""Result files written atomically, and output folders checked before a run starts.
+
+Every result file is written under a temporary name beside its final one and renamed over it
+(os.replace) only when complete, so a reader, a crash or a signal never leaves half a file: the
+file is the new one whole or the previous one. Temporary names start with `.` and carry the
+final suffix (libraries choose the format by it); they never outlive the write.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import uuid
+from pathlib import Path
+from typing import Iterable, Iterator
+
+from kinect_slam.errors import DataError
+from kinect_slam.native import display, native_path
+
+
+def temporary_name(path: Path) -> Path:
+    """A hidden, unique name beside `path` with its suffix."""
+    return path.with_name(f'.{uuid.uuid4().hex[:12]}.partial{path.suffix}')
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike, native: bool = False) -> Iterator[str]:
+    """Yield a temporary path to write `path`'s new content to; when the block ends normally
+    it replaces `path`, when it raises (or is interrupted) it is removed and `path` keeps its
+    previous content. native: the yielded path is one native libraries can take (see
+    native_path), for writers such as OpenCV, open3d and OctoMap."""
+    final = Path(path)
+    temporary = temporary_name(final)
+    try:
+        if native:
+            with native_path(temporary) as alias:
+                yield alias
+        else:
+            yield str(temporary)
+        os.replace(temporary, final)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(temporary)
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write `data` as the whole content of `path` (atomically); returns the path."""
+    with atomic_output(path) as temporary, open(temporary, 'wb') as handle:
+        handle.write(data)
+    return Path(path)
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    """Write `text` as UTF-8 (atomically). Characters that stand for bytes of a file name that
+    is not UTF-8 are written as \\x escapes, so the file stays valid UTF-8."""
+    return write_bytes_atomic(path, text.encode('utf-8', 'backslashreplace'))
+
+
+def prepare_output_folder(folder: str | os.PathLike, files: Iterable[str] = (),
+                          folders: Iterable[str] = (), flag: str = '--out') -> Path:
+    """Create `folder` if needed and make sure results can be written into it, before any work
+    is done: DataError in one line when it is a file, cannot be created or written (read-only
+    mount, permissions), or holds a folder where one of `files` goes or a non-folder where one
+    of `folders` goes."""
+    out = Path(folder)
+    name = f'{flag} {display(out)}' if flag else display(out)
+    if out.exists() and not out.is_dir():
+        raise DataError(f'{name}: exists and is not a folder')
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = temporary_name(out / 'probe')
+        probe.write_bytes(b'')
+        probe.unlink()
+    except OSError as error:
+        raise DataError(f'{name}: cannot write results there '
+                        f'({error.strerror or error})') from None
+    for entry in files:
+        if (out / entry).is_dir():
+            raise DataError(f'{name}: holds a folder {entry!r} where the result file '
+                            f'{entry} goes')
+    for entry in folders:
+        target = out / entry
+        if target.exists() and not target.is_dir():
+            raise DataError(f'{name}: holds a file {entry!r} where the folder {entry}/ '
+                            f'goes')
+        if target.is_dir() and not os.access(target, os.W_OK):
+            raise DataError(f'{name}: the folder {entry}/ is not writable')
+    return out
