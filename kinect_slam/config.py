@@ -1,10 +1,15 @@
 """Typed configuration: one section per stage, loaded from YAML, unknown keys rejected.
 
-The same dotted names (`section.key`) serve the YAML file, the CLI and ROS parameters.
+The same dotted names (`section.key`) serve the YAML file, the CLI and ROS parameters. Each key
+declares its allowed values beside its default (`setting(default, rule)`); numbers must be
+finite. `Config.set` checks a key's type and rule, `Config.validate` every key and the rules
+that tie keys together, so a YAML file, `--set`, a CLI flag and a ROS parameter all get the
+same one-line ConfigError naming the key, the value and what is allowed.
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,46 +17,99 @@ from typing import Any, Iterable
 
 import yaml
 
-from kinect_slam.errors import ConfigError, KinectSlamError
+from kinect_slam.errors import ConfigError, KinectSlamError, first_line
+from kinect_slam.files import write_text_atomic
+
+
+@dataclass(frozen=True)
+class Rule:
+    """The values a config key allows: numbers from low to high (either end open or absent),
+    or one of `choices`."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+
+    def allows(self, value: Any) -> bool:
+        if self.choices:
+            return value in self.choices
+        if self.low is not None and (value <= self.low if self.low_open else value < self.low):
+            return False
+        return self.high is None or (value < self.high if self.high_open else value <= self.high)
+
+    def describe(self) -> str:
+        """'> 0', '>= 1', 'in (0, 1)', 'one of orb, sift, surf'."""
+        if self.choices:
+            return 'one of ' + ', '.join(self.choices)
+        if self.high is None:
+            return f'{">" if self.low_open else ">="} {self.low:g}'
+        return (f'in {"(" if self.low_open else "["}{self.low:g}, {self.high:g}'
+                f'{")" if self.high_open else "]"}')
+
+
+def above(low: float) -> Rule:
+    return Rule(low, low_open=True)
+
+
+def at_least(low: float) -> Rule:
+    return Rule(low)
+
+
+def one_of(*choices: str) -> Rule:
+    return Rule(choices=choices)
+
+
+PROBABILITY = Rule(0, 1, low_open=True, high_open=True)
+FRACTION = Rule(0, 1)
+
+
+def setting(default: Any, rule: Rule) -> Any:
+    """A config field with its default and its rule (read back by Config.set)."""
+    return field(default=default, metadata={'rule': rule})
 
 
 @dataclass
 class DataConfig:
     """How sources are read."""
 
-    association_max_diff: float = 0.02  # s, colour/depth association window (TUM's default)
-    depth_scale: float | None = None  # depth units per metre; None = source default
-    max_frames: int | None = None  # stop after this many frames
+    # s, colour/depth association window (TUM's default)
+    association_max_diff: float = setting(0.02, above(0))
+    # depth units per metre; None = source default
+    depth_scale: float | None = setting(None, above(0))
+    max_frames: int | None = setting(None, at_least(1))  # read only the source's first N frames
 
 
 @dataclass
 class FeaturesConfig:
     """Keypoints and descriptors, and how they are matched."""
 
-    type: str = 'orb'  # orb | sift | surf
-    max_features: int = 1000
+    type: str = setting('orb', one_of('orb', 'sift', 'surf'))
+    max_features: int = setting(1000, at_least(1))
     grid: bool = False  # spatially even detection (grid bucketing)
-    orb_scale_factor: float = 1.2
-    orb_levels: int = 8
-    orb_fast_threshold: int = 20
-    surf_hessian_threshold: float = 100.0
+    orb_scale_factor: float = setting(1.2, above(1))
+    orb_levels: int = setting(8, at_least(1))
+    orb_fast_threshold: int = setting(20, at_least(0))
+    surf_hessian_threshold: float = setting(100.0, at_least(0))
     surf_isotropic: bool = True  # own SURF: Hessian also from the image turned 45 degrees
-    ratio: float = 0.8  # Lowe's ratio test
+    ratio: float = setting(0.8, Rule(0, 1, low_open=True))  # Lowe's ratio test
     mutual: bool = True  # keep only mutual nearest neighbours
-    min_depth_m: float = 0.3
-    max_depth_m: float = 5.0
+    min_depth_m: float = setting(0.3, at_least(0))
+    max_depth_m: float = setting(5.0, above(0))
 
 
 @dataclass
 class RansacConfig:
     """3D-3D RANSAC with a closed-form rigid fit."""
 
-    method: str = 'umeyama'  # umeyama | horn
-    inlier_threshold_m: float = 0.03  # at 1 m; grows with depth squared like Kinect noise
-    max_iterations: int = 500
-    confidence: float = 0.999
-    min_inliers: int = 15
-    seed: int = 0
+    method: str = setting('umeyama', one_of('umeyama', 'horn'))
+    # at 1 m; grows with depth squared like Kinect noise
+    inlier_threshold_m: float = setting(0.03, above(0))
+    max_iterations: int = setting(500, at_least(1))
+    confidence: float = setting(0.999, PROBABILITY)
+    min_inliers: int = setting(15, at_least(3))
+    seed: int = setting(0, at_least(0))
 
 
 @dataclass
@@ -59,8 +117,8 @@ class RefinementConfig:
     """Motion-only refinement on reprojection error of the RANSAC inliers."""
 
     enabled: bool = True
-    pixel_sigma: float = 1.0  # px, keypoint position noise
-    iterations: int = 10
+    pixel_sigma: float = setting(1.0, above(0))  # px, keypoint position noise
+    iterations: int = setting(10, at_least(1))
 
 
 @dataclass
@@ -73,41 +131,52 @@ class GicpConfig:
     """
 
     enabled: bool = True
-    grid_step_deg: float = 0.43  # depth grid the local planes are fitted on (4 px at fx 535)
-    sample_every: int = 3  # one point per sample_every grid cells (both axes): 12 px at fx 535
-    normal_window: int = 5  # grid cells per side of the local-plane window (covers a sample cell)
-    min_depth_m: float = 0.3
-    max_depth_m: float = 4.0
-    max_incidence_deg: float = 75.0  # drop surfaces seen more obliquely, and depth edges
-    lateral_sigma_px: float = 1.0  # depth-pixel position noise across the ray
-    tangent_scale: float = 3.0  # sliding freedom within the local plane, in sample spacings
-    roughness_scale: float = 1.0  # weight of the plane fit's residual along the normal
-    robust_k: float = 3.0  # Tukey kernel on whitened residuals (sigmas); 0 = least squares
-    max_correspondence_m: float = 0.04
-    max_iterations: int = 5  # the feature estimate is a close initial guess
-    min_fitness: float = 0.3  # fraction of source points with a correspondence
-    max_correction_m: float = 0.05  # larger GICP corrections of the feature estimate are rejected
-    max_correction_deg: float = 3.0
+    # depth grid the local planes are fitted on (4 px at fx 535)
+    grid_step_deg: float = setting(0.43, above(0))
+    # one point per sample_every grid cells (both axes): 12 px at fx 535
+    sample_every: int = setting(3, at_least(1))
+    # grid cells per side of the local-plane window (covers a sample cell)
+    normal_window: int = setting(5, at_least(3))
+    min_depth_m: float = setting(0.3, at_least(0))
+    max_depth_m: float = setting(4.0, above(0))
+    # drop surfaces seen more obliquely, and depth edges
+    max_incidence_deg: float = setting(75.0, Rule(0, 90, True, True))
+    lateral_sigma_px: float = setting(1.0, above(0))  # depth-pixel position noise across the ray
+    # sliding freedom within the local plane, in sample spacings
+    tangent_scale: float = setting(3.0, above(0))
+    # weight of the plane fit's residual along the normal
+    roughness_scale: float = setting(1.0, at_least(0))
+    # Tukey kernel on whitened residuals (sigmas); 0 = least squares
+    robust_k: float = setting(3.0, at_least(0))
+    max_correspondence_m: float = setting(0.04, above(0))
+    max_iterations: int = setting(5, at_least(1))  # the feature estimate is a close initial guess
+    min_fitness: float = setting(0.3, FRACTION)  # fraction of source points with a correspondence
+    # larger GICP corrections of the feature estimate are rejected
+    max_correction_m: float = setting(0.05, above(0))
+    max_correction_deg: float = setting(3.0, above(0))
     variance_factor: bool = True  # rescale the information by the a-posteriori noise level
-    min_variance_factor: float = 0.05  # so the information grows at most 20x over the model's
-    weight: float = 1.0  # extra factor on the GICP information when fusing
+    # so the information grows at most 20x over the model's
+    min_variance_factor: float = setting(0.05, above(0))
+    weight: float = setting(1.0, at_least(0))  # extra factor on the GICP information when fusing
 
 
 @dataclass
 class OdometryConfig:
     """Frame-to-keyframe tracking and keyframe selection."""
 
-    keyframe_translation_m: float = 0.10
-    keyframe_rotation_deg: float = 10.0
-    keyframe_min_inlier_ratio: float = 0.2  # new keyframe when inliers fall below this share
+    keyframe_translation_m: float = setting(0.10, above(0))
+    keyframe_rotation_deg: float = setting(10.0, above(0))
+    # new keyframe when inliers fall below this share
+    keyframe_min_inlier_ratio: float = setting(0.2, FRACTION)
     constant_velocity: bool = True
-    max_translation_per_frame_m: float = 0.3  # larger jumps are treated as tracking failures
-    max_rotation_per_frame_deg: float = 30.0
+    # larger jumps are treated as tracking failures
+    max_translation_per_frame_m: float = setting(0.3, above(0))
+    max_rotation_per_frame_deg: float = setting(30.0, above(0))
     # 0: every keyframe keeps its features and cloud. N > 0: only the last N do, older ones keep
     # their pose (bounded memory for odometry running for hours, as in the rgbd_odometry node);
     # needs loop_closure and mapping off; such a Slam cannot be saved, and its trajectory holds
     # the latest 10 000 frames.
-    keep_keyframes: int = 0
+    keep_keyframes: int = setting(0, at_least(0))
 
 
 @dataclass
@@ -115,27 +184,35 @@ class LoopClosureConfig:
     """Place recognition, geometric verification and the pose graph."""
 
     enabled: bool = True
-    vocabulary_size: int = 500  # visual words, trained on the fly from the map's descriptors
-    vocabulary_min_keyframes: int = 5
-    top_k: int = 5  # BoW candidates per query
-    min_score: float = 0.05  # cosine similarity of tf-idf histograms
-    exclude_recent: int = 8  # keyframes just before the query are neighbours anyway
-    spatial_radius_m: float = 0.6  # candidates near the current pose estimate too
-    spatial_angle_deg: float = 35.0
-    min_inliers: int = 40  # feature RANSAC inliers to accept a loop
-    min_inlier_ratio: float = 0.3  # inliers per match
-    max_gicp_rmse_m: float = 0.04  # of correspondences within gicp.max_correspondence_m
-    min_gicp_fitness: float = 0.3
-    drift_per_metre: float = 0.1  # the loop may correct at most this much drift per metre
-    drift_base_m: float = 0.05
-    drift_base_deg: float = 3.0
-    drift_deg_per_metre: float = 5.0
-    consistency_m: float = 0.05  # two loop hypotheses must agree this well through odometry
-    consistency_deg: float = 2.0
-    cauchy_scale: float = 1.0
-    information_scale: float = 0.01  # registration information assumes independent residuals
-    max_loop_residual_m: float = 0.1  # loop edges worse than this after optimization are removed
-    max_loop_residual_deg: float = 5.0
+    # visual words, trained on the fly from the map's descriptors
+    vocabulary_size: int = setting(500, at_least(2))
+    vocabulary_min_keyframes: int = setting(5, at_least(1))
+    top_k: int = setting(5, at_least(1))  # BoW candidates per query
+    min_score: float = setting(0.05, FRACTION)  # cosine similarity of tf-idf histograms
+    # keyframes just before the query are neighbours anyway
+    exclude_recent: int = setting(8, at_least(0))
+    # candidates near the current pose estimate too
+    spatial_radius_m: float = setting(0.6, at_least(0))
+    spatial_angle_deg: float = setting(35.0, at_least(0))
+    min_inliers: int = setting(40, at_least(3))  # feature RANSAC inliers to accept a loop
+    min_inlier_ratio: float = setting(0.3, FRACTION)  # inliers per match
+    # of correspondences within gicp.max_correspondence_m
+    max_gicp_rmse_m: float = setting(0.04, above(0))
+    min_gicp_fitness: float = setting(0.3, FRACTION)
+    # the loop may correct at most this much drift per metre
+    drift_per_metre: float = setting(0.1, at_least(0))
+    drift_base_m: float = setting(0.05, at_least(0))
+    drift_base_deg: float = setting(3.0, at_least(0))
+    drift_deg_per_metre: float = setting(5.0, at_least(0))
+    # two loop hypotheses must agree this well through odometry
+    consistency_m: float = setting(0.05, at_least(0))
+    consistency_deg: float = setting(2.0, at_least(0))
+    cauchy_scale: float = setting(1.0, above(0))
+    # registration information assumes independent residuals
+    information_scale: float = setting(0.01, above(0))
+    # loop edges worse than this after optimization are removed
+    max_loop_residual_m: float = setting(0.1, above(0))
+    max_loop_residual_deg: float = setting(5.0, above(0))
 
 
 @dataclass
@@ -143,32 +220,37 @@ class RelocalizationConfig:
     """Recovery after tracking is lost: the frame is verified against the keyframe database."""
 
     enabled: bool = True
-    after_lost_frames: int = 1
-    min_inliers: int = 30
-    min_inlier_ratio: float = 0.3  # RANSAC inliers per feature match
+    after_lost_frames: int = setting(1, at_least(1))
+    min_inliers: int = setting(30, at_least(3))
+    min_inlier_ratio: float = setting(0.3, FRACTION)  # RANSAC inliers per feature match
 
 
 @dataclass
 class LocalizationConfig:
     """Localization of single images in a saved map (kinect_slam.localization)."""
 
-    top_k: int = 3  # keyframes whose points are pooled
-    min_inliers: int = 30
-    min_inlier_ratio: float = 0.3
-    reprojection_px: float = 3.0  # PnP RANSAC threshold at the finest pyramid level
-    max_distance_from_keyframe_m: float = 1.5  # the image must be taken near what it matched
+    top_k: int = setting(3, at_least(1))  # keyframes whose points are pooled
+    min_inliers: int = setting(30, at_least(4))  # PnP needs 4 points
+    min_inlier_ratio: float = setting(0.3, FRACTION)
+    # PnP RANSAC threshold at the finest pyramid level
+    reprojection_px: float = setting(3.0, above(0))
+    # the image must be taken near what it matched
+    max_distance_from_keyframe_m: float = setting(1.5, above(0))
 
 
 @dataclass
 class OctreeConfig:
     """OctoMap parameters (defaults: octomap_server's)."""
 
-    resolution: float = 0.05  # m, edge of the finest voxel
+    resolution: float = setting(0.05, above(0))  # m, edge of the finest voxel
     max_range: float = 4.0  # m; longer rays are cut here and only mark free space; <= 0: unlimited
-    prob_hit: float = 0.7  # probability an endpoint's voxel is occupied, per measurement
-    prob_miss: float = 0.4  # probability a crossed voxel is occupied, per measurement
-    clamp_min: float = 0.12  # probabilities are clamped to [clamp_min, clamp_max]
-    clamp_max: float = 0.97
+    # probability an endpoint's voxel is occupied, per measurement
+    prob_hit: float = setting(0.7, Rule(0.5, 1, True, True))
+    # probability a crossed voxel is occupied, per measurement
+    prob_miss: float = setting(0.4, Rule(0, 0.5, True, True))
+    # probabilities are clamped to [clamp_min, clamp_max]
+    clamp_min: float = setting(0.12, PROBABILITY)
+    clamp_max: float = setting(0.97, PROBABILITY)
     # One endpoint per voxel before ray casting (what OctoMap's `discretize` option does, done in
     # numpy): the same occupied voxels, and 3-10x fewer rays for a dense depth image.
     prefilter: bool = True
@@ -183,8 +265,8 @@ class GridConfig:
     """How the octree becomes a 2D grid for a ground robot (world z, metres)."""
 
     floor_clearance: float = 0.05  # bottom of the height band: voxels below (floor) are ignored
-    robot_height: float = 1.0  # top of the height band
-    robot_radius: float = 0.2  # obstacles are inflated by this for planning
+    robot_height: float = setting(1.0, above(0))  # top of the height band
+    robot_radius: float = setting(0.2, at_least(0))  # obstacles are inflated by this for planning
 
 
 @dataclass
@@ -199,18 +281,23 @@ class MappingConfig:
     """
 
     enabled: bool = True
-    depth_stride: int = 4  # depth pixels sampled per keyframe for the octree
-    camera_height_m: float = 1.0  # first camera above the floor, until the floor is found
+    depth_stride: int = setting(4, at_least(1))  # depth pixels sampled per keyframe for the octree
+    # first camera above the floor, until the floor is found
+    camera_height_m: float = setting(1.0, at_least(0))
     level_floor: bool = True  # at the end of a run, put the map frame on the floor plane
-    floor_max_tilt_deg: float = 35.0  # floor normals sought within this of the first camera's up
+    # floor normals sought within this of the first camera's up
+    floor_max_tilt_deg: float = setting(35.0, Rule(0, 90, True, True))
     rebuild_on_loop: bool = True  # re-insert keyframes at their optimized poses after a loop
     keep_images: bool = True  # keyframe images for cloud.ply / mesh.ply
-    cloud_voxel_m: float = 0.01
-    cloud_max_depth_m: float = 3.0  # Kinect depth noise grows with z^2: the cloud uses near depth
+    cloud_voxel_m: float = setting(0.01, above(0))
+    # Kinect depth noise grows with z^2: the cloud uses near depth
+    cloud_max_depth_m: float = setting(3.0, above(0))
     mesh: bool = True
-    mesh_voxel_m: float = 0.02  # Poisson runs on this coarser cloud (time grows with points)
-    poisson_depth: int = 8
-    density_quantile: float = 0.05  # share of lowest-density mesh vertices trimmed
+    # Poisson runs on this coarser cloud (time grows with points)
+    mesh_voxel_m: float = setting(0.02, above(0))
+    poisson_depth: int = setting(8, Rule(1, 16))
+    # share of lowest-density mesh vertices trimmed
+    density_quantile: float = setting(0.05, Rule(0, 1, high_open=True))
 
 
 @dataclass
@@ -239,21 +326,35 @@ class Config:
                 for section, values in self.to_dict().items() for key, value in values.items()}
 
     def set(self, dotted: str, value: Any) -> None:
-        """Set one key by its dotted name, checking the type."""
-        section_name, _, key = dotted.partition('.')
-        section = getattr(self, section_name, None)
-        if section is None or not dataclasses.is_dataclass(section) or not key:
-            raise ConfigError(_unknown_key(dotted))
+        """Set one key by its dotted name, checking its type and rule. Rules that tie keys
+        together are checked by validate(), once a batch of keys is set."""
+        section_name, _, key = dotted.partition('.') if isinstance(dotted, str) else ('', '', '')
+        if section_name not in SECTIONS or not key:
+            raise ConfigError(_unknown_key(str(dotted)))
+        section = getattr(self, section_name)
         fields = {f.name: f for f in dataclasses.fields(section)}
         if key not in fields:
             raise ConfigError(_unknown_key(dotted))
-        hint = typing.get_type_hints(type(section))[key]
-        setattr(section, key, coerce_value(dotted, value, hint))
-        _validate_choice(self)
+        setattr(section, key, checked_value(dotted, value, fields[key], type(section)))
+
+    def validate(self) -> 'Config':
+        """Check every key (also those assigned as attributes) and the rules between keys;
+        returns self. ConfigError names the key, its value and what is allowed."""
+        for section_field in dataclasses.fields(self):
+            section = getattr(self, section_field.name)
+            for key_field in dataclasses.fields(section):
+                dotted = f'{section_field.name}.{key_field.name}'
+                checked_value(dotted, getattr(section, key_field.name), key_field, type(section))
+        flat = self.flat()
+        for low, high in ORDERED_KEYS:
+            if not flat[low] < flat[high]:
+                raise ConfigError(f'{low} ({shown(flat[low])}) must be below {high} '
+                                  f'({shown(flat[high])})')
+        return self
 
     def apply_overrides(self, overrides: Iterable[str]) -> 'Config':
         """Apply 'section.key=value' overrides (the value in YAML syntax: 0.5, true, orb, null)
-        in order; returns self. ConfigError names the override at fault."""
+        in order, then validate(); returns self. ConfigError names the override at fault."""
         for item in overrides:
             key, sep, value = item.partition('=')
             if not sep or not key.strip():
@@ -263,22 +364,35 @@ class Config:
             except yaml.YAMLError:
                 raise ConfigError(f'--set {item!r}: the value is not valid YAML') from None
             self.set(key.strip(), parsed)
-        return self
+        return self.validate()
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any] | None, source: str = 'config') -> 'Config':
+    def from_dict(cls, values: dict[str, Any] | None, source: str = 'config',
+                  lines: dict[str, int] | None = None) -> 'Config':
+        """The defaults updated by {section: {key: value}}, validated. ConfigError names
+        `source` (with the line of the key, from `lines`: {'section.key': line})."""
+        lines = lines or {}
         config = cls()
+        if not isinstance(values, (dict, type(None))):
+            raise ConfigError(f'{source}: expected a mapping of sections, got '
+                              f'{type(values).__name__}')
         for section_name, section_values in (values or {}).items():
+            where = _where(source, lines, str(section_name))
             if not isinstance(section_values, dict):
-                raise ConfigError(f'{source}: section {section_name!r} must be a mapping')
+                raise ConfigError(f'{where}: section {section_name!r} must be a mapping')
             for key, value in section_values.items():
+                dotted = f'{section_name}.{key}'
                 try:
-                    config.set(f'{section_name}.{key}', value)
+                    config.set(dotted, value)
                 except ConfigError as error:
-                    raise ConfigError(f'{source}: {error}') from None
-        return config
+                    raise ConfigError(f'{_where(source, lines, dotted)}: {error}') from None
+        try:
+            return config.validate()
+        except ConfigError as error:
+            raise ConfigError(f'{source}: {error}') from None
 
 
+SECTIONS = frozenset(f.name for f in dataclasses.fields(Config))
 # Sections renamed when the vocabulary was made one (-ize, as ROS writes it): old configs and
 # saved maps are refused with the new name.
 RENAMED_SECTIONS = {'relocalisation': 'relocalization', 'localisation': 'localization'}
@@ -304,57 +418,110 @@ def coerce_value(name: str, value: Any, hint: Any) -> Any:
     if hint is bool:
         if isinstance(value, bool):
             return value
-        raise ConfigError(f'{name} must be true or false, got {value!r}')
+        raise ConfigError(f'{name} must be true or false, got {shown(value)}')
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f'{name} must be an integer, got {value!r}')
+            raise ConfigError(f'{name} must be an integer, got {shown(value)}')
+        if not -2 ** 31 <= value < 2 ** 31:  # what the C libraries below take
+            raise ConfigError(f'{name} must be a 32-bit integer, got {shown(value)}')
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f'{name} must be a number, got {value!r}')
-        return float(value)
+            raise ConfigError(f'{name} must be a number, got {shown(value)}')
+        try:
+            return float(value)
+        except OverflowError:  # an integer beyond any float
+            raise ConfigError(f'{name} must be a finite number, got {shown(value)}') from None
     if hint is str:
         if not isinstance(value, str):
-            raise ConfigError(f'{name} must be a string, got {value!r}')
+            raise ConfigError(f'{name} must be a string, got {shown(value)}')
         return value
     raise ConfigError(f'{name}: unsupported type {hint}')
 
 
-_CHOICES = {('features', 'type'): ('orb', 'sift', 'surf'),
-            ('ransac', 'method'): ('umeyama', 'horn')}
+def checked_value(name: str, value: Any, key_field: dataclasses.Field, section: type) -> Any:
+    """value coerced to the key's type (coerce_value), finite if a number, within the key's
+    rule. ConfigError names `name`, the value and what is allowed."""
+    value = coerce_value(name, value, typing.get_type_hints(section)[key_field.name])
+    rule = key_field.metadata.get('rule')
+    if isinstance(value, float) and not math.isfinite(value):
+        wanted = 'a finite number' + (f' {rule.describe()}' if rule is not None else '')
+        raise ConfigError(f'{name} must be {wanted}, got {shown(value)}')
+    if value is not None and rule is not None and not rule.allows(value):
+        raise ConfigError(f'{name} must be {rule.describe()}, got {shown(value)}')
+    return value
 
 
-def _validate_choice(config: Config) -> None:
-    for (section, key), choices in _CHOICES.items():
-        value = getattr(getattr(config, section), key)
-        if value not in choices:
-            raise ConfigError(f'{section}.{key} must be one of {", ".join(choices)}, '
-                              f'got {value!r}')
+# (low, high): the first key must stay below the second (checked by Config.validate)
+ORDERED_KEYS = (('features.min_depth_m', 'features.max_depth_m'),
+                ('gicp.min_depth_m', 'gicp.max_depth_m'),
+                ('octree.clamp_min', 'octree.clamp_max'),
+                ('grid.floor_clearance', 'grid.robot_height'))
+
+
+def shown(value: Any, limit: int = 40) -> str:
+    """repr of a value for a one-line message, shortened."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + '...'
+
+
+def _where(source: str, lines: dict[str, int], dotted: str) -> str:
+    """`source:line` of a key when its line is known, else `source`."""
+    return f'{source}:{lines[dotted]}' if dotted in lines else source
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """Config from a YAML file (None: defaults). Unknown keys raise ConfigError naming them."""
+    """Config from a YAML file (None: defaults), validated. ConfigError names the file and the
+    line of the key at fault (unknown keys, wrong types, values outside their rule)."""
     if path is None:
         return Config()
     path = Path(path)
-    values = read_yaml(path, ConfigError, 'config')
+    values, lines = read_yaml(path, ConfigError, 'config', with_lines=True)
     if values is not None and not isinstance(values, dict):
         raise ConfigError(f'{path}: top level must be a mapping of sections')
-    return Config.from_dict(values, source=str(path))
+    return Config.from_dict(values, source=str(path), lines=lines)
 
 
-def read_yaml(path: Path, error: type[KinectSlamError], what: str) -> Any:
-    """The parsed YAML file; `error` naming the file (and `what` it should hold) when it cannot
-    be read or parsed."""
+def read_yaml(path: Path, error: type[KinectSlamError], what: str, with_lines: bool = False
+              ) -> Any:
+    """The parsed YAML file; `error` naming the file (and `what` it should hold) in one line,
+    with the line and column of a syntax error, when it cannot be read or parsed.
+
+    with_lines: return (parsed, {'key.subkey': line}) with the 1-based line of every mapping key
+    (nested keys dotted), for messages about a key's value.
+    """
     try:
-        return yaml.safe_load(path.read_text(encoding='utf-8'))
+        text = Path(path).read_bytes().decode('utf-8')
+        parsed = yaml.safe_load(text)
+        lines = _key_lines(yaml.compose(text, Loader=yaml.SafeLoader)) if with_lines else {}
     except OSError as failure:
-        raise error(f'{path}: cannot read {what} ({failure.strerror})') from None
+        raise error(f'{path}: cannot read {what} ({failure.strerror or failure})') from None
     except UnicodeDecodeError:
         raise error(f'{path}: not a UTF-8 text file') from None
+    except yaml.MarkedYAMLError as failure:
+        mark = failure.problem_mark or failure.context_mark
+        where = f'{path}:{mark.line + 1}:{mark.column + 1}' if mark is not None else str(path)
+        problem = ': '.join(part for part in (failure.context, failure.problem) if part)
+        raise error(f'{where}: not valid YAML ({problem or "syntax error"})') from None
     except yaml.YAMLError as failure:
-        raise error(f'{path}: not valid YAML ({failure})') from None
+        raise error(f'{path}: not valid YAML ({first_line(failure)})') from None
+    except RecursionError:  # a pathologically nested document
+        raise error(f'{path}: not valid YAML (nested too deeply)') from None
+    return (parsed, lines) if with_lines else parsed
+
+
+def _key_lines(node: Any, prefix: str = '') -> dict[str, int]:
+    """{'key.subkey': 1-based line} of the mapping keys in a composed YAML node."""
+    lines: dict[str, int] = {}
+    if isinstance(node, yaml.MappingNode):
+        for key, value in node.value:
+            if isinstance(key, yaml.ScalarNode):
+                name = prefix + str(key.value)
+                lines[name] = key.start_mark.line + 1
+                lines.update(_key_lines(value, name + '.'))
+    return lines
 
 
 def save_config(config: Config, path: str | Path) -> None:
-    Path(path).write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+    """Write the configuration as YAML (atomically: the file is whole or the previous one)."""
+    write_text_atomic(path, yaml.safe_dump(config.to_dict(), sort_keys=False))

@@ -10,14 +10,14 @@ ConfigError naming the parameter: the node's main() turns that into one line and
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Iterable
 
-import yaml
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
-from kinect_slam.config import Config, coerce_value, load_config
+from kinect_slam.config import Config, coerce_value, load_config, read_yaml
 from kinect_slam.errors import ConfigError
 
 CONFIG_FILE = 'config_file'
@@ -57,34 +57,38 @@ def declare_config(node: Node, sections: Iterable[str] | None = None,
             description=description, dynamic_typing=True)).value
         config.set(name, value)
         names.append(name)
+    config.validate()  # the rules between keys, once all are set
     _freeze(node, names)
     return config
 
 
 def _keys_in_file(path: str) -> set[str]:
     """Dotted keys a config file sets (load_config has already checked it)."""
-    values = yaml.safe_load(Path(path).read_text()) or {}
-    return {f'{section}.{key}' for section, keys in values.items() if isinstance(keys, dict)
-            for key in keys}
+    _, lines = read_yaml(Path(path), ConfigError, 'config', with_lines=True)
+    return {name for name in lines if name.count('.') == 1}
 
 
 def reject_unknown_overrides(node: Node) -> None:
-    """Call after declaring every parameter: an override of an undeclared config-like name
-    (`gicp.max_iteration:=5`, a typo) is an error; other undeclared names are warned about."""
+    """Call after declaring every parameter: an override of an undeclared dotted name
+    (`gicp.max_iteration:=5`, `bogus.key:=1`: config keys are the dotted names) is an error;
+    undotted names a node does not use (perhaps meant for another node of a shared params
+    file) are warned about; rclpy's `qos_overrides.` are left to rclpy."""
     keys = Config().flat()
-    sections = {key.partition('.')[0] for key in keys}
+    sections = sorted({key.partition('.')[0] for key in keys})
     # rclpy keeps the overrides given to this node (command line, params files) here; there is
     # no public accessor.
     overrides = getattr(node, '_parameter_overrides', {})
     for name in sorted(overrides):
-        if node.has_parameter(name):
+        if node.has_parameter(name) or name.startswith('qos_overrides.'):
             continue
         section = name.partition('.')[0]
-        if section in sections and name not in keys:
+        if section in sections:
             raise ConfigError(f'unknown parameter {name!r}: config section {section!r} has no '
                               f'such key')
-        if not name.startswith('qos_overrides.'):
-            node.get_logger().warning(f'parameter {name!r} is not used by this node')
+        if '.' in name:
+            raise ConfigError(f'unknown parameter {name!r}: no config section {section!r} '
+                              f'(sections: {", ".join(sections)})')
+        node.get_logger().warning(f'parameter {name!r} is not used by this node')
 
 
 def _freeze(node: Node, names: list[str]) -> None:
@@ -116,15 +120,20 @@ def node_parameter(node: Node, name: str, default: Any, description: str) -> Any
 
 
 def coerce(name: str, value: Any, default: Any) -> Any:
-    """value checked against the type of default (lists: of numbers)."""
+    """value checked against the type of default (lists: of numbers); numbers must be
+    finite."""
     kind = type(default)
     if kind in (list, tuple):
         if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
             values = list(value)
-            if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            if all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                   for v in values):
                 return [float(v) for v in values]
-        raise ConfigError(f'parameter {name} must be a list of numbers, got {value!r}')
-    return coerce_value(f'parameter {name}', value, kind)
+        raise ConfigError(f'parameter {name} must be a list of finite numbers, got {value!r}')
+    value = coerce_value(f'parameter {name}', value, kind)
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f'parameter {name} must be a finite number, got {value!r}')
+    return value
 
 
 def positive(name: str, value: float, allow_zero: bool = False) -> float:

@@ -18,7 +18,7 @@ def test_defaults_round_trip(tmp_path):
 def test_unknown_key_is_named(tmp_path):
     path = tmp_path / 'bad.yaml'
     path.write_text('ransac:\n  seed: 1\n  iterationz: 5\n')
-    with pytest.raises(ConfigError, match=r"bad.yaml: unknown config key 'ransac.iterationz'"):
+    with pytest.raises(ConfigError, match=r"bad.yaml:3: unknown config key 'ransac.iterationz'"):
         load_config(path)
     path.write_text('ransack:\n  seed: 1\n')
     with pytest.raises(ConfigError, match=r"'ransack.seed'"):

@@ -522,13 +522,18 @@ def test_slam_map_parameters_are_the_config_keys(executor, tmp_path):
             assert node.get_parameter('mapping.keep_images').value is True
         finally:
             node.destroy_node()
-    with pytest.raises(ConfigError, match='octree resolution must be positive'):
+    with pytest.raises(ConfigError, match=r'octree.resolution must be > 0, got 0.0'):
         make(RgbdSlamNode, executor, parameter_overrides=params(octree__resolution=0.0))
 
 
 @pytest.mark.parametrize('overrides, message', [
     (dict(gicp__max_iterations='many'), 'gicp.max_iterations must be an integer'),
     (dict(gicp__max_iteration=3), "unknown parameter 'gicp.max_iteration'"),
+    (dict(bogus__key=1), "unknown parameter 'bogus.key': no config section 'bogus'"),
+    (dict(gicp__max_correspondence_m=float('nan')),
+     'gicp.max_correspondence_m must be a finite number > 0, got nan'),
+    (dict(octree__clamp_min=0.99), 'octree.clamp_min .0.99. must be below octree.clamp_max'),
+    (dict(path_period=float('inf')), 'parameter path_period must be a finite number'),
     (dict(features__type='brisk'), 'features.type must be one of'),
     (dict(queue_size=0), 'queue_size must be at least 1'),
     (dict(base_to_camera=[0.0, 1.0]), 'base_to_camera must be 7 numbers'),

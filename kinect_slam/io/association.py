@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from kinect_slam.errors import ConfigError
+
 
 def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = 0.02,
               offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -13,6 +15,9 @@ def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = 0.02
     order of that difference (ties by a, then b) and a pair is kept when neither stamp is used
     yet. Returns index arrays (idx_a, idx_b) into the inputs, ordered by stamps_a.
     """
+    if not (np.isfinite(max_diff) and max_diff > 0 and np.isfinite(offset)):
+        raise ConfigError(f'association window must be a finite number of seconds > 0 (and the '
+                          f'offset finite), got {max_diff} (offset {offset})')
     a = np.asarray(stamps_a, dtype=np.float64).reshape(-1)
     b_raw = np.asarray(stamps_b, dtype=np.float64).reshape(-1)
     b = b_raw + offset
