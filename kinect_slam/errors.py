@@ -11,6 +11,13 @@ def first_line(error: BaseException) -> str:
     return text.splitlines()[0] if text else ''
 
 
+def worth_logging(count: int) -> bool:
+    """Whether the count-th (1-based) skipped frame gets a warning: the first three, then the
+    10th, 100th, 1000th..., so a long run of bad frames logs a few lines, not one per frame
+    (they are all counted)."""
+    return count <= 3 or (count >= 10 and str(count).rstrip('0') == '1')
+
+
 class KinectSlamError(Exception):
     """Base class of every error the library raises on purpose."""
 

@@ -7,6 +7,7 @@ or Ctrl-C are still written.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
 import queue
@@ -18,6 +19,7 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
+from kinect_slam import interrupts
 from kinect_slam.config import Config, save_config
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.datasets.synthetic import SyntheticSequence, write_tum_folder
@@ -26,18 +28,24 @@ from kinect_slam.errors import KinectSlamError, first_line
 from kinect_slam.evaluation import evaluate as evaluate_trajectory
 from kinect_slam.evaluation import evaluate_files
 from kinect_slam.frontend.odometry import TrackingResult
+from kinect_slam.files import prepare_output_folder, write_text_atomic
+from kinect_slam.io import map_store
 from kinect_slam.io.trajectory import write_tum_trajectory
+from kinect_slam.native import display
 from kinect_slam.slam import Slam
 from kinect_slam.types import RgbdFrame
 
 log = logging.getLogger(__name__)
 
 
-def prefetch(frames: Iterable[RgbdFrame], depth: int = 4) -> Iterator[tuple[RgbdFrame, float]]:
+def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
+             should_stop: Callable[[], bool] = lambda: False
+             ) -> Iterator[tuple[RgbdFrame, float]]:
     """Yield (frame, decode ms) while a background thread reads ahead.
 
     Image decoding (OpenCV, zlib) releases the GIL, so on two cores it overlaps with tracking.
-    An exception in the reader is re-raised in the consumer.
+    An exception in the reader is re-raised in the consumer. While waiting for a slow reader
+    the consumer looks at should_stop() every 0.1 s and ends when it says so.
     """
     items: queue.Queue = queue.Queue(maxsize=depth)
     done = object()
@@ -61,7 +69,12 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4) -> Iterator[tuple[Rgbd
     thread.start()
     try:
         while True:
-            item = items.get()
+            try:
+                item = items.get(timeout=0.1)
+            except queue.Empty:
+                if should_stop():
+                    return
+                continue
             if item is done:
                 return
             if isinstance(item, BaseException):
@@ -90,16 +103,29 @@ class RunResult:
 def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         on_frame: Callable[[TrackingResult | None], None] | None = None,
         evaluate: bool = True) -> RunResult:
-    """Process every frame of `sequence`, then evaluate and write results into out_dir."""
-    slam = Slam(config)
+    """Process the frames of `sequence` (its first config.data.max_frames, usable or not),
+    then evaluate and write the results into out_dir.
+
+    out_dir is checked before the first frame (DataError when results cannot be written
+    there). The run ends early on an error, on Ctrl-C (KeyboardInterrupt) and on a signal the
+    command line handles (interrupts.stop_requested()); what was computed is written either
+    way. A run in which no frame was usable reports it as its error.
+    """
+    slam = Slam(config)  # checks the config first
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        prepare_output_folder(out, RESULT_FILES, (MAP_FOLDER,))
     stage_ms: dict[str, list[float]] = {}
     records: list[dict] = []
     interrupted, error = False, None
     max_frames = config.data.max_frames
+    previous_limit = sequence.frame_limit
+    if max_frames is not None:
+        sequence.limit(max_frames)
     start = time.perf_counter()
     try:
-        for frame, decode_ms in prefetch(sequence):
-            if (max_frames is not None
+        for frame, decode_ms in prefetch(sequence, should_stop=interrupts.stop_requested):
+            if (max_frames is not None  # a source that does not honour limit()
                     and slam.counters.frames + slam.counters.skipped >= max_frames):
                 break
             result = slam.process(frame)
@@ -110,9 +136,10 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
                     stage_ms.setdefault(stage, []).append(ms)
             if on_frame is not None:
                 on_frame(result)
+            if interrupts.stop_requested():
+                break
     except KeyboardInterrupt:
         interrupted = True
-        log.warning('interrupted: writing the %d frames processed so far', slam.counters.frames)
     except KinectSlamError as failure:
         error = str(failure)
         log.error('%s: stopping, writing the %d frames processed so far', error,
@@ -121,6 +148,11 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         error = _one_line(failure)
         log.exception('unexpected error: stopping, writing the %d frames processed so far',
                       slam.counters.frames)
+    finally:
+        sequence.limit(previous_limit)
+    interrupted = interrupted or interrupts.stop_requested()
+    if interrupted:
+        log.warning('interrupted: writing the %d frames processed so far', slam.counters.frames)
     try:
         slam.finish()
     except KeyboardInterrupt:
@@ -131,12 +163,29 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     elapsed = time.perf_counter() - start
     metrics = _metrics(sequence, slam, stage_ms, elapsed, evaluate)
     metrics['interrupted'] = interrupted
+    if error is None and not interrupted and slam.counters.frames == 0:
+        error = no_usable_frame(sequence, slam)
     if error:
         metrics['error'] = error
-    out = Path(out_dir) if out_dir is not None else None
     if out is not None:
-        write_results(out, slam, config, metrics, sequence, records)
+        problems = write_results(out, slam, config, metrics, sequence, records,
+                                 stop=interrupts.abandon_requested)
+        if problems and interrupts.abandon_requested():
+            log.warning('interrupted again while writing: %d result(s) not written, listed in '
+                        '%s', len(problems), display(out / INCOMPLETE))
+        elif problems and not error:
+            error = (f'{display(out / INCOMPLETE)}: {len(problems)} result(s) not written: '
+                     f'{problems[0]}')
     return RunResult(out, metrics, slam, interrupted, error, stage_ms, records)
+
+
+def no_usable_frame(sequence: Sequence, slam: Slam) -> str:
+    """The error of a run in which every frame was skipped: the counts and the first reason."""
+    reasons = list(sequence.skipped) + list(slam.counters.skip_reasons)
+    read, rejected = len(sequence.skipped), slam.counters.skipped
+    first = f'; first: {reasons[0]}' if reasons else ''
+    return (f'no usable frame in {display(sequence.name or "the sequence")}: {read + rejected} '
+            f'frames skipped ({read} by the reader, {rejected} by tracking){first}')
 
 
 def frame_record(frame: RgbdFrame, result: TrackingResult | None, slam: Slam,
@@ -154,16 +203,25 @@ def frame_record(frame: RgbdFrame, result: TrackingResult | None, slam: Slam,
 
 def write_frames_csv(path: Path, records: list[dict]) -> None:
     """One row per frame; the columns are the union of the records' keys in first-seen order
-    (stage columns only where a stage ran)."""
+    (stage columns only where a stage ran). Written atomically."""
     columns: dict[str, None] = {}
     for record in records:
         columns.update(dict.fromkeys(record))
-    with open(path, 'w', newline='') as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(columns), restval='')
-        writer.writeheader()
-        for record in records:
-            writer.writerow({key: (f'{value:.6f}' if isinstance(value, float) else value)
-                             for key, value in record.items()})
+    text = io.StringIO(newline='')
+    writer = csv.DictWriter(text, fieldnames=list(columns), restval='')
+    writer.writeheader()
+    for record in records:
+        writer.writerow({key: (f'{value:.6f}' if isinstance(value, float) else value)
+                         for key, value in record.items()})
+    write_text_atomic(path, text.getvalue())
+
+
+def _reason(failure: Exception) -> str:
+    """An error's message for a one-line report (an OSError's reason and file)."""
+    if isinstance(failure, OSError) and failure.strerror:
+        where = f' ({display(failure.filename)})' if failure.filename else ''
+        return f'{failure.strerror}{where}'
+    return str(failure) if isinstance(failure, KinectSlamError) else _one_line(failure)
 
 
 def _one_line(failure: Exception) -> str:
@@ -197,37 +255,117 @@ def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], e
     return metrics
 
 
+# What write_results may put into a run folder (checked before a run, stale ones removed).
+RESULT_FILES = ('trajectory.tum', 'keyframes.tum', 'frames.csv', 'config.yaml', 'metrics.json',
+                'map.bt', 'map.pgm', 'map.yaml', 'map.png', 'cloud.ply', 'mesh.ply',
+                'trajectory.png')
+MAP_FOLDER = 'map'
+# Present while results are written, and after a write that did not finish (lists why).
+INCOMPLETE = 'INCOMPLETE'
+
+
 def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
-                  sequence: Sequence | None = None, records: list[dict] | None = None) -> None:
+                  sequence: Sequence | None = None, records: list[dict] | None = None,
+                  stop: Callable[[], bool] = lambda: False) -> list[str]:
+    """Write the results into `out`, each file atomically, the most valuable first; returns the
+    problems, one line each (empty when every result was written).
+
+    A file that cannot be written (disk full, a library error) is reported and the others are
+    still written. stop() is asked before each file: when it says so (a second signal) the
+    rest are not written. `out/INCOMPLETE` exists from the start and is removed only when every
+    result was written; otherwise it lists what is missing. Files of an earlier run in `out`
+    that this run does not produce are removed then, so a folder without INCOMPLETE holds one
+    run's results only.
+    """
     out.mkdir(parents=True, exist_ok=True)
+    problems = []
+    try:
+        write_text_atomic(out / INCOMPLETE, 'kinect-slam is writing results into this folder '
+                          '(or was, and stopped before it had written all of them)\n')
+    except OSError as failure:  # a full disk: the results may still fit, or say why not
+        problems.append(f'{INCOMPLETE}: {_reason(failure)}')
     trajectory = slam.trajectory()
-    write_tum_trajectory(out / 'trajectory.tum', trajectory)
+    title = display(metrics.get('sequence') or '')
+    groundtruth = sequence.groundtruth if sequence is not None else None
+    # (name, write, slow): the small text files take milliseconds and are always written;
+    # stop() can leave out the slow ones
+    steps: list[tuple[str, Callable[[], object], bool]] = [
+        ('trajectory.tum', lambda: write_tum_trajectory(out / 'trajectory.tum', trajectory),
+         False),
+        ('metrics.json', lambda: write_text_atomic(out / 'metrics.json',
+                                                   json.dumps(metrics, indent=2) + '\n'), False),
+        ('keyframes.tum', lambda: write_tum_trajectory(out / 'keyframes.tum',
+                                                       slam.keyframe_trajectory()), False),
+        ('config.yaml', lambda: save_config(config, out / 'config.yaml'), False),
+    ]
     if records is not None:
-        write_frames_csv(out / 'frames.csv', records)
-    write_tum_trajectory(out / 'keyframes.tum', slam.keyframe_trajectory())
-    save_config(config, out / 'config.yaml')
+        steps.append(('frames.csv', lambda: write_frames_csv(out / 'frames.csv', records),
+                      False))
     if slam.config.odometry.keep_keyframes:
         log.warning('odometry.keep_keyframes is set: no map/ folder (older keyframes kept their '
                     'pose only), trajectory.tum holds the latest frames')
     elif slam.keyframes:
-        slam.save(out / 'map')
+        steps.append((f'{MAP_FOLDER}/', lambda: slam.save(out / MAP_FOLDER), True))
+    written: set[str] = set()
     if slam.mapper is not None:
         from kinect_slam.mapping.export import write_map_outputs  # pyoctomap: only when mapping
-        write_map_outputs(out, slam.mapper, slam.keyframes)
-    (out / 'metrics.json').write_text(json.dumps(metrics, indent=2) + '\n')
+
+        def map_files():
+            paths = sorted(path.name for path in write_map_outputs(
+                out, slam.mapper, slam.keyframes, stop).values())
+            written.update(paths)
+            if stop():  # it may have left some out
+                raise KinectSlamError(f'interrupted while writing; written: {", ".join(paths)}')
+        steps.append(('map files', map_files, True))
     if len(trajectory) >= 2:
-        from kinect_slam.plotting import plot_trajectory
-        groundtruth = sequence.groundtruth if sequence is not None else None
+        steps.append(('trajectory.png', lambda: _plot(out / 'trajectory.png', trajectory,
+                                                      groundtruth, slam, title), True))
+    for name, step, slow in steps:
+        if slow and stop():
+            problems.append(f'{name}: not written (interrupted while writing)')
+            continue
         try:
-            plot_trajectory(out / 'trajectory.png', trajectory, groundtruth,
-                            keyframes=slam.keyframe_trajectory(),
-                            title=metrics.get('sequence', ''))
-        except KinectSlamError as failure:  # e.g. no overlap with the ground truth
-            log.warning('plot against ground truth failed (%s), plotting the estimate alone',
-                        failure)
-            plot_trajectory(out / 'trajectory.png', trajectory, None,
-                            keyframes=slam.keyframe_trajectory(),
-                            title=metrics.get('sequence', ''))
+            step()
+            written.add(name.rstrip('/'))
+        except (KinectSlamError, OSError) as failure:
+            problems.append(f'{name}: {_reason(failure)}')
+            (log.warning if stop() else log.error)('not written: %s', problems[-1])
+        except Exception as failure:  # a library below: the other results are still written
+            problems.append(f'{name}: {_one_line(failure)}')
+            log.exception('%s not written', name)
+    if problems:
+        text = ('These results were not written (each file present is whole, but may be from '
+                'an earlier run):\n' + ''.join(f'{problem}\n' for problem in problems))
+        try:
+            write_text_atomic(out / INCOMPLETE, text)
+        except OSError:  # a full disk: overwriting the small marker in place still fits
+            try:
+                (out / INCOMPLETE).write_bytes(text.encode('utf-8', 'backslashreplace'))
+            except OSError as failure:  # the marker written first stays
+                log.error('%s not updated: %s', display(out / INCOMPLETE), _reason(failure))
+    else:
+        for name in RESULT_FILES:
+            if name not in written:
+                (out / name).unlink(missing_ok=True)
+        if MAP_FOLDER not in written:
+            map_store.remove_map(out / MAP_FOLDER)
+        (out / INCOMPLETE).unlink()
+    return problems
+
+
+def _plot(path: Path, trajectory, groundtruth, slam: Slam, title: str) -> None:
+    """trajectory.png, against the ground truth when they overlap."""
+    from kinect_slam.plotting import plot_trajectory
+    try:
+        plot_trajectory(path, trajectory, groundtruth, keyframes=slam.keyframe_trajectory(),
+                        title=title)
+    except KinectSlamError as failure:  # e.g. no overlap with the ground truth
+        if groundtruth is None:
+            raise
+        log.warning('plot against ground truth failed (%s), plotting the estimate alone',
+                    failure)
+        plot_trajectory(path, trajectory, None, keyframes=slam.keyframe_trajectory(),
+                        title=title)
 
 
 def demo_sequence(folder: str | Path, frames: int = 120, seed: int = 0) -> TumSequence:

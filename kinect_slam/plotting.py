@@ -11,8 +11,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from kinect_slam.evaluation import ate, transform_trajectory
+from kinect_slam.files import atomic_output
 from kinect_slam.mapping.grid import FREE, OCCUPIED, OccupancyGrid2D
 from kinect_slam.mapping.planning import PlanResult
+from kinect_slam.native import display
 from kinect_slam.types import Trajectory
 
 FIGURE_SIZE_IN = (6.4, 6.4)
@@ -75,8 +77,9 @@ def plot_trajectory(path_png: Union[str, os.PathLike, IO[bytes]], estimate: Traj
     axes.set_aspect('equal', adjustable='datalim')
     axes.grid(True, linewidth=0.3)
     axes.legend(loc='best', fontsize='small')
-    axes.set_title('\n'.join(text for text in (title, suffix) if text), fontsize='medium')
-    figure.savefig(path_png, format='png')
+    axes.set_title('\n'.join(display(text) for text in (title, suffix) if text),
+                   fontsize='medium')
+    _save(figure, path_png)
 
 
 def plot_path(png: str | Path, grid: OccupancyGrid2D, path=None, start=None, goal=None) -> Path:
@@ -114,5 +117,14 @@ def plot_path(png: str | Path, grid: OccupancyGrid2D, path=None, start=None, goa
     figure.tight_layout()
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(png, dpi=100)
+    _save(figure, png, dpi=100)
     return png
+
+
+def _save(figure: Figure, target, **options) -> None:
+    """PNG of the figure into a binary handle, or into a path atomically."""
+    if not isinstance(target, (str, os.PathLike)):
+        figure.savefig(target, format='png', **options)
+        return
+    with atomic_output(target) as temporary:
+        figure.savefig(temporary, format='png', **options)

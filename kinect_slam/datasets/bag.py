@@ -159,7 +159,7 @@ class BagSequence(Sequence):
                             or self._file_groundtruth())
 
     def __len__(self) -> int:
-        return len(self._pairs)
+        return self.limited(len(self._pairs))
 
     def _check_topics(self, topic_types: dict[str, str], rgb_topic, depth_topic, info_topic):
         listing = ', '.join(f'{t} ({m})' for t, m in sorted(topic_types.items())) or 'none'
@@ -307,11 +307,13 @@ class BagSequence(Sequence):
             counts = {c.id: 0 for c in connections}
             parts: dict[int, dict] = {}  # pair -> {'rgb' | 'depth': array or error text}
             ready: dict[int, RgbdFrame | None] = {}  # complete pairs waiting for earlier ones
-            next_pair = 0
+            next_pair, wanted = 0, len(self)
             for connection, raw in _messages(reader, self.path, connections):
+                if next_pair >= wanted:  # the limit is reached: the rest of the bag is not read
+                    break
                 pair = self._pair_of.get((connection.id, counts[connection.id]))
                 counts[connection.id] += 1
-                if pair is None:
+                if pair is None or pair >= wanted:
                     continue
                 slot = parts.setdefault(pair, {})
                 slot['rgb' if connection.topic == self.rgb_topic else 'depth'] = self._decode(

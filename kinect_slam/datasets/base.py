@@ -5,6 +5,7 @@ import abc
 import logging
 from typing import Iterator
 
+from kinect_slam.errors import worth_logging
 from kinect_slam.types import Intrinsics, RgbdFrame, Trajectory
 
 log = logging.getLogger(__name__)
@@ -21,9 +22,20 @@ class Sequence(abc.ABC):
     name: str = ''
     intrinsics: Intrinsics
     groundtruth: Trajectory | None = None
+    frame_limit: int | None = None  # see limit()
 
     def __init__(self) -> None:
         self.skipped: list[str] = []
+
+    def limit(self, frames: int | None) -> 'Sequence':
+        """Read only the source's first `frames` frames (colour/depth pairs, usable or not, as
+        `--max-frames` counts them); None: all. Returns self."""
+        self.frame_limit = frames
+        return self
+
+    def limited(self, available: int) -> int:
+        """How many of `available` frames the limit leaves (for __len__)."""
+        return available if self.frame_limit is None else min(available, self.frame_limit)
 
     @abc.abstractmethod
     def __len__(self) -> int:
@@ -34,6 +46,9 @@ class Sequence(abc.ABC):
         ...
 
     def skip(self, message: str) -> None:
-        """Record one unusable frame."""
-        log.warning('skipping frame: %s', message)
+        """Record one unusable frame (logged as errors.worth_logging says)."""
         self.skipped.append(message)
+        count = len(self.skipped)
+        if worth_logging(count):
+            log.warning('skipping frame%s: %s', f' ({count} so far)' if count > 3 else '',
+                        message)

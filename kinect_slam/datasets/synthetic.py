@@ -20,7 +20,9 @@ import numpy as np
 
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import ConfigError, DataError
+from kinect_slam.files import prepare_output_folder
 from kinect_slam.geometry import invert, make_pose, pose_to_tum
+from kinect_slam.native import display
 from kinect_slam.types import DEFAULT_INTRINSICS, Intrinsics, RgbdFrame, Trajectory
 
 log = logging.getLogger(__name__)
@@ -515,7 +517,7 @@ class SyntheticSequence(Sequence):
         self.scene = make_scene(scene, seed)
 
     def __len__(self) -> int:
-        return len(self.groundtruth)
+        return self.limited(len(self.groundtruth))
 
     def _distortion_gain(self) -> np.ndarray:
         h, w = self.intrinsics.height, self.intrinsics.width
@@ -529,8 +531,8 @@ class SyntheticSequence(Sequence):
 
     def render(self, i: int) -> RgbdFrame:
         """Frame i (0 <= i < len(self)), the same on every call."""
-        if not 0 <= i < len(self):
-            raise IndexError(f'{self.name}: frame {i} outside 0..{len(self) - 1}')
+        if not 0 <= i < len(self.groundtruth):
+            raise IndexError(f'{self.name}: frame {i} outside 0..{len(self.groundtruth) - 1}')
         rgb, depth = render_view(self.scene, self.groundtruth.poses[i], self.intrinsics)
         rng = np.random.default_rng([self.seed, 2, i])
         if self.depth_distortion:
@@ -549,8 +551,9 @@ def write_tum_folder(sequence: Sequence, out_dir, depth_scale: float = 5000.0) -
     rgb/<stamp>.png (8-bit colour), depth/<stamp>.png (16-bit, depth * depth_scale, 0 invalid)
     stamped DEPTH_DELAY_S after the colour, rgb.txt, depth.txt and groundtruth.txt (colour stamps).
     """
-    out = Path(out_dir)
-    (out / 'rgb').mkdir(parents=True, exist_ok=True)
+    out = prepare_output_folder(out_dir, files=('rgb.txt', 'depth.txt', 'groundtruth.txt'),
+                                folders=('rgb', 'depth'), flag='')
+    (out / 'rgb').mkdir(exist_ok=True)
     (out / 'depth').mkdir(exist_ok=True)
     header = ['# file: ' + sequence.name, '# timestamp filename']
     rgb_lines, depth_lines = ['# color images'] + header, ['# depth maps'] + header
@@ -560,8 +563,10 @@ def write_tum_folder(sequence: Sequence, out_dir, depth_scale: float = 5000.0) -
         depth = np.clip(np.round(frame.depth_m * depth_scale), 0, 65535).astype(np.uint16)
         for name, image in ((rgb_name, cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)),
                             (depth_name, depth)):
-            if not cv2.imwrite(str(out / name), image):
-                raise DataError(f'{out / name}: could not be written')
+            encoded, data = cv2.imencode('.png', image)
+            if not encoded:
+                raise DataError(f'{display(out / name)}: could not be encoded')
+            (out / name).write_bytes(data.tobytes())  # any path the OS accepts
         rgb_lines.append(f'{frame.stamp:.6f} {rgb_name}')
         depth_lines.append(f'{depth_stamp:.6f} {depth_name}')
     (out / 'rgb.txt').write_text('\n'.join(rgb_lines) + '\n')

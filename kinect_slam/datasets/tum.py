@@ -119,10 +119,10 @@ class TumSequence(Sequence):
         raise DataError(f'{self.path}: none of the first colour images can be read')
 
     def __len__(self) -> int:
-        return len(self._pairs)
+        return self.limited(len(self._pairs))
 
     def __iter__(self) -> Iterator[RgbdFrame]:
-        for index, pair in enumerate(self._pairs):
+        for index, pair in enumerate(self._pairs[:len(self)]):
             try:
                 yield self.read(index, *pair)
             except FrameError as error:
@@ -142,6 +142,8 @@ class TumSequence(Sequence):
             raise FrameError(f'{rgb_path}: size {bgr.shape[1]}x{bgr.shape[0]} differs from the '
                              f'sequence ({self.intrinsics.width}x{self.intrinsics.height})')
         depth_m = depth_to_metres(raw_depth, self.depth_scale)
+        if not depth_m.any():  # named here by its own file (RgbdFrame only knows the colour's)
+            raise FrameError(f'{depth_path}: depth image has no valid pixel')
         return RgbdFrame(float(rgb_stamp), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth_m,
                          self.intrinsics, index=index, source=str(rgb_path),
                          depth_stamp=float(depth_stamp))

@@ -14,7 +14,9 @@ import yaml
 
 from kinect_slam.config import read_yaml
 from kinect_slam.errors import DataError
+from kinect_slam.files import write_bytes_atomic, write_text_atomic
 from kinect_slam.io.images import read_image
+from kinect_slam.native import display
 
 FREE, OCCUPIED, UNKNOWN = 0, 100, -1
 PGM_FREE, PGM_OCCUPIED, PGM_UNKNOWN = 254, 0, 205  # map_server's trinary pixel values
@@ -43,13 +45,16 @@ def write_map_server(directory: str | Path, name: str, cells: np.ndarray, resolu
     paths = {'pgm': directory / f'{name}.pgm', 'yaml': directory / f'{name}.yaml',
              'png': directory / f'{name}.png'}
     header = f'P5\n# CREATOR: kinect_slam {resolution:.3f} m/pix\n{cols} {rows}\n255\n'
-    paths['pgm'].write_bytes(header.encode('ascii') + image.tobytes())
+    write_bytes_atomic(paths['pgm'], header.encode('ascii') + image.tobytes())
     meta = {'image': paths['pgm'].name, 'mode': 'trinary', 'resolution': float(resolution),
             'origin': [float(origin[0]), float(origin[1]), 0.0], 'negate': 0,
             'occupied_thresh': OCCUPIED_THRESH, 'free_thresh': FREE_THRESH}
-    paths['yaml'].write_text(yaml.safe_dump(meta, sort_keys=False, default_flow_style=None))
-    if not cv2.imwrite(str(paths['png']), image):
-        raise DataError(f'{paths["png"]}: cannot write the map image')
+    write_text_atomic(paths['yaml'], yaml.safe_dump(meta, sort_keys=False,
+                                                    default_flow_style=None))
+    encoded, png = cv2.imencode('.png', image)
+    if not encoded:
+        raise DataError(f'{display(paths["png"])}: cannot encode the map image')
+    write_bytes_atomic(paths['png'], png.tobytes())
     return paths
 
 

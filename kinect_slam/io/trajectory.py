@@ -13,13 +13,16 @@ from typing import IO, Iterator, Union
 import numpy as np
 
 from kinect_slam.errors import DataError
+from kinect_slam.files import write_text_atomic
 from kinect_slam.geometry import pose_from_tum, pose_to_tum
+from kinect_slam.native import display
 from kinect_slam.types import Trajectory
 
 log = logging.getLogger(__name__)
 
 PathOrFile = Union[str, os.PathLike, IO[str]]
 TUM_COLUMNS = 'timestamp tx ty tz qx qy qz qw'
+MAX_POSITION_M = 1e9  # no camera trajectory goes further; squares and sums stay finite
 
 
 @contextlib.contextmanager
@@ -57,6 +60,8 @@ def parse_tum_row(line: str, where: str) -> np.ndarray | None:
             raise DataError(f'{where}: {token!r} is not a number') from None
     if not np.all(np.isfinite(values)):
         raise DataError(f'{where}: non-finite value in {text!r}')
+    if np.abs(values[1:4]).max() > MAX_POSITION_M:  # arithmetic on it would overflow
+        raise DataError(f'{where}: position beyond {MAX_POSITION_M:g} m in {text[:80]!r}')
     if np.linalg.norm(values[4:8]) < 1e-9:
         raise DataError(f'{where}: quaternion (qx qy qz qw) has zero norm')
     return values
@@ -95,7 +100,8 @@ def format_tum_row(stamp: float, T_world_cam: np.ndarray) -> str:
 
 def write_tum_trajectory(path_or_file: PathOrFile, trajectory: Trajectory,
                          header: str | None = None) -> None:
-    """Write a TUM trajectory (qw >= 0), in the trajectory's row order.
+    """Write a TUM trajectory (qw >= 0), in the trajectory's row order; a path is written
+    atomically (the file is the new one whole, or the previous one).
 
     header: comment text, each of its lines written as `# line`; None writes the column names,
     '' writes no comment.
@@ -103,5 +109,11 @@ def write_tum_trajectory(path_or_file: PathOrFile, trajectory: Trajectory,
     header = TUM_COLUMNS if header is None else header
     lines = [f'# {line}' for line in header.splitlines()]
     lines += [format_tum_row(s, T) for s, T in zip(trajectory.stamps, trajectory.poses)]
-    with open_text(path_or_file, 'w') as (handle, _):
-        handle.write(''.join(line + '\n' for line in lines))
+    text = ''.join(line + '\n' for line in lines)
+    if not isinstance(path_or_file, (str, os.PathLike)):
+        path_or_file.write(text)
+        return
+    try:
+        write_text_atomic(path_or_file, text)
+    except OSError as error:
+        raise DataError(f'{display(path_or_file)}: cannot write: {error.strerror}') from None

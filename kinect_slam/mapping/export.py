@@ -4,6 +4,7 @@ map frame."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -11,19 +12,21 @@ from kinect_slam.mapping import dense
 from kinect_slam.mapping.mapper import Mapper
 
 
-def write_map_outputs(out: Path, mapper: Mapper, keyframes) -> dict[str, Path]:
-    """Write the map files of `mapper` into out (after its pending work); returns them by kind
-    ('octree', 'pgm', 'yaml', 'png', 'cloud', 'mesh')."""
+def write_map_outputs(out: Path, mapper: Mapper, keyframes,
+                      stop: Callable[[], bool] = lambda: False) -> dict[str, Path]:
+    """Write the map files of `mapper` into out (after its pending work), each atomically;
+    returns them by kind ('octree', 'pgm', 'yaml', 'png', 'cloud', 'mesh'). stop() is asked
+    between files: when it says so, the rest are not written."""
     octree = mapper.octree  # waits for pending insertions and rebuilds
     written = {'octree': octree.save(out / 'map.bt')}
-    if octree.bounds() is not None:
+    if octree.bounds() is not None and not stop():
         written.update(mapper.grid().save_map_server(out, 'map'))
-    items = mapper.dense_items(keyframes)
+    items = mapper.dense_items(keyframes) if not stop() else []
     if items:
         cfg = mapper.config.mapping
         cloud = dense.build_cloud(items, voxel=cfg.cloud_voxel_m, max_depth=cfg.cloud_max_depth_m)
         written['cloud'] = dense.write_ply(out / 'cloud.ply', cloud)
-        if cfg.mesh and len(cloud.points) > 100:
+        if cfg.mesh and len(cloud.points) > 100 and not stop():
             cameras = np.array([item[3][:3, 3] for item in items])
             mesh = dense.build_mesh(cloud.voxel_down_sample(cfg.mesh_voxel_m), cameras,
                                     depth=cfg.poisson_depth,
