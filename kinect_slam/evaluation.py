@@ -83,9 +83,13 @@ def align_umeyama(model_points: np.ndarray, data_points: np.ndarray,
     if len(model) != len(data) or len(model) == 0:
         raise ValueError(f'align_umeyama: need equal non-zero point counts, got '
                          f'{len(model)} and {len(data)}')
-    mu_m, mu_d = model.mean(axis=0), data.mean(axis=0)
-    model_c, data_c = model - mu_m, data - mu_d
-    U, D, Vt = np.linalg.svd(data_c.T @ model_c / len(model))
+    with np.errstate(over='ignore', invalid='ignore'):  # checked below instead
+        mu_m, mu_d = model.mean(axis=0), data.mean(axis=0)
+        model_c, data_c = model - mu_m, data - mu_d
+        covariance = data_c.T @ model_c / len(model)
+    if not np.all(np.isfinite(covariance)):  # LAPACK's SVD may never return on inf or NaN
+        raise DataError('alignment: positions too large to align (their products overflow)')
+    U, D, Vt = np.linalg.svd(covariance)
     S = np.diag([1.0, 1.0, -1.0 if np.linalg.det(U) * np.linalg.det(Vt) < 0 else 1.0])
     R = U @ S @ Vt
     scale = 1.0

@@ -18,7 +18,8 @@ import numpy as np
 
 from kinect_slam.backend.loop_closure import KeyframeVerifier, LoopCloser
 from kinect_slam.config import Config
-from kinect_slam.errors import ConfigError, DataError, FrameError, KinectSlamError, first_line
+from kinect_slam.errors import (ConfigError, DataError, FrameError, KinectSlamError, first_line,
+                                worth_logging)
 from kinect_slam.frontend.odometry import Keyframe, Odometry, TrackingResult
 from kinect_slam.io import map_store
 from kinect_slam.io.map_store import MapState
@@ -31,6 +32,15 @@ log = logging.getLogger(__name__)
 LEVEL_AFTER_KEYFRAMES = (3, 6, 10, 15, 25, 40)
 SKIP_REASONS_KEPT = 1000  # the counters keep the latest reasons of skipped frames
 FRAMES_KEPT = 10000  # frames in trajectory() when odometry.keep_keyframes bounds the memory
+
+
+def _deterministic_open3d() -> None:
+    """One thread for open3d (process-wide): its TBB threads sum GICP's normal equations in an
+    order that changes from run to run, so two runs of the same input differed by ~1e-16 m per
+    frame and drifted apart; with one thread they are identical. Measured on fr3/teddy
+    (odometry, 2 cores): 8.2 fps against 8.1 fps with open3d's default threads."""
+    import open3d as o3d  # already loaded by the frontend
+    o3d.utility.set_max_threads(1)
 
 
 @dataclass
@@ -58,12 +68,12 @@ class Slam:
 
     def __init__(self, config: Config | None = None, T_map_world: np.ndarray | None = None):
         """T_map_world: frame of the occupancy map (see Mapper); world = first camera."""
-        self.config = config or Config()
+        self.config = (config or Config()).validate()  # also keys assigned as attributes
+        if self.config.gicp.enabled:
+            _deterministic_open3d()
         self.odometry = Odometry(self.config)
         self.counters = SlamCounters()
         keep = self.config.odometry.keep_keyframes
-        if keep < 0:
-            raise ConfigError(f'odometry.keep_keyframes must be >= 0, got {keep}')
         if keep and (self.config.loop_closure.enabled or self.config.mapping.enabled):
             raise ConfigError('odometry.keep_keyframes needs loop_closure.enabled and '
                               'mapping.enabled false: both use every keyframe')
@@ -98,8 +108,11 @@ class Slam:
         return self.odometry.keyframes
 
     def process(self, frame: RgbdFrame) -> TrackingResult | None:
-        """Track one frame. An unusable frame is skipped (warning, counted) and None returned."""
+        """Track one frame. An unusable frame (see RgbdFrame.validate, or a stamp not after
+        the previous frame's) is skipped (warning, counted) and None returned."""
         try:
+            if not isinstance(frame, RgbdFrame):
+                raise FrameError(f'expected an RgbdFrame, got {type(frame).__name__}')
             frame.validate()
             if self._stamps and frame.stamp <= self._stamps[-1]:
                 raise FrameError(f'{frame.source or f"frame {frame.index}"}: timestamp '
@@ -131,10 +144,13 @@ class Slam:
         return result
 
     def skip(self, reason: str) -> None:
-        """Count a frame that never reached tracking (reader or validation failure)."""
-        log.warning('skipped: %s', reason)
+        """Count a frame that never reached tracking (reader or validation failure); logged as
+        errors.worth_logging says."""
         self.counters.skipped += 1
         self.counters.skip_reasons.append(reason)
+        count = self.counters.skipped
+        if worth_logging(count):
+            log.warning('skipped%s: %s', f' ({count} so far)' if count > 3 else '', reason)
 
     # --- back-end ----------------------------------------------------------------------
     def _add_keyframe(self, result: TrackingResult, frame: RgbdFrame) -> None:

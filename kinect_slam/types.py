@@ -91,6 +91,9 @@ TUM_INTRINSICS = {
 DEFAULT_INTRINSICS = Intrinsics(525.0, 525.0, 319.5, 239.5)
 
 
+MAX_STAMP_S = 1e12  # seconds; later stamps (year 33658) are garbage, and lose precision
+
+
 @dataclass
 class RgbdFrame:
     """One registered colour + depth pair.
@@ -117,17 +120,41 @@ class RgbdFrame:
         return self._gray
 
     def validate(self) -> 'RgbdFrame':
-        """Raise FrameError naming the frame when it cannot be used."""
-        name = self.source or f'frame {self.index}'
-        if self.rgb.ndim != 3 or self.rgb.shape[2] != 3 or self.rgb.dtype != np.uint8:
+        """Raise FrameError naming the frame when it cannot be used: a stamp that is not a
+        finite number, colour that is not HxWx3 uint8, depth that is not HxW float32 metres of
+        the same size (finite, >= 0) or has no valid pixel, intrinsics that are not a camera."""
+        name = self.source if isinstance(self.source, str) and self.source else \
+            f'frame {self.index}'
+        if (isinstance(self.stamp, bool) or not isinstance(self.stamp, (int, float, np.floating))
+                or not -MAX_STAMP_S < self.stamp < MAX_STAMP_S):  # NaN fails too
+            raise FrameError(f'{name}: stamp must be a finite number of seconds (below '
+                             f'{MAX_STAMP_S:g}), got {self.stamp!r}')
+        for label, array, wanted in (('rgb', self.rgb, 'HxWx3 uint8 colour image'),
+                                     ('depth_m', self.depth_m, 'HxW float32 depth in metres')):
+            if not isinstance(array, np.ndarray):
+                raise FrameError(f'{name}: {label} must be a {wanted}, got '
+                                 f'{type(array).__name__}')
+        rgb, depth = self.rgb, self.depth_m
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8 or 0 in rgb.shape:
             raise FrameError(f'{name}: colour image must be HxWx3 uint8, got '
-                             f'{self.rgb.shape} {self.rgb.dtype}')
-        if self.depth_m.shape != self.rgb.shape[:2]:
-            raise FrameError(f'{name}: colour {self.rgb.shape[1]}x{self.rgb.shape[0]} and depth '
-                             f'{self.depth_m.shape[1]}x{self.depth_m.shape[0]} sizes differ')
-        if self.depth_m.dtype != np.float32:
-            raise FrameError(f'{name}: depth must be float32 metres, got {self.depth_m.dtype}')
-        if not np.any(self.depth_m > 0):
+                             f'{rgb.shape} {rgb.dtype}')
+        if depth.ndim != 2 or depth.dtype != np.float32:
+            raise FrameError(f'{name}: depth must be HxW float32 metres, got {depth.shape} '
+                             f'{depth.dtype}')
+        if depth.shape != rgb.shape[:2]:
+            raise FrameError(f'{name}: colour {rgb.shape[1]}x{rgb.shape[0]} and depth '
+                             f'{depth.shape[1]}x{depth.shape[0]} sizes differ')
+        if not isinstance(self.intrinsics, Intrinsics):
+            raise FrameError(f'{name}: intrinsics must be an Intrinsics, got '
+                             f'{type(self.intrinsics).__name__}')
+        try:
+            self.intrinsics.validate(name, image_size=False)
+        except DataError as error:
+            raise FrameError(str(error)) from None
+        if not np.isfinite(depth).all() or (depth < 0).any():
+            raise FrameError(f'{name}: depth holds NaN, infinite or negative values (0 marks '
+                             f'invalid depth)')
+        if not (depth > 0).any():
             raise FrameError(f'{name}: depth image has no valid pixel')
         return self
 

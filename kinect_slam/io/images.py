@@ -12,18 +12,26 @@ import numpy as np
 
 from kinect_slam.errors import DataError
 from kinect_slam.io.messages import depth_to_metres
+from kinect_slam.native import captured_stderr, display, noise_text
 
 
 def read_image(path: str | Path, flags: int, error: type[DataError] = DataError) -> np.ndarray:
-    """The decoded image (OpenCV's channel order); `error` (naming the file) when it is missing
-    or cannot be decoded."""
+    """The decoded image (OpenCV's channel order); `error` (naming the file, with what the
+    decoder said) when it is missing or cannot be decoded. What OpenCV and libpng print about a
+    damaged file goes into that message, not onto stderr."""
     try:
         data = np.fromfile(path, dtype=np.uint8)
-    except OSError:
-        data = None
-    image = cv2.imdecode(data, flags) if data is not None and data.size else None
+    except OSError as failure:
+        raise error(f'{display(path)}: cannot read ({failure.strerror or failure})') from None
+    image, said = None, []
+    if data.size:
+        with captured_stderr() as said:
+            try:
+                image = cv2.imdecode(data, flags)
+            except cv2.error:  # a decoder that throws instead of returning None
+                image = None
     if image is None:
-        raise error(f'{path}: missing or not a readable image')
+        raise error(f'{display(path)}: not a readable image{noise_text(said)}')
     return image
 
 
@@ -36,8 +44,8 @@ def read_raw_depth(path: str | Path, error: type[DataError] = DataError) -> np.n
     """The stored values of a depth image: single-channel uint16 (units) or float32 (metres)."""
     raw = read_image(path, cv2.IMREAD_UNCHANGED, error)
     if raw.ndim != 2 or raw.dtype not in (np.uint16, np.float32):
-        raise error(f'{path}: depth must be a single-channel 16-bit (or 32-bit float, metres) '
-                    f'image, got {raw.dtype} with shape {raw.shape}')
+        raise error(f'{display(path)}: depth must be a single-channel 16-bit (or 32-bit '
+                    f'float, metres) image, got {raw.dtype} with shape {raw.shape}')
     return raw
 
 
@@ -46,10 +54,8 @@ def read_depth(path: str | Path, units_per_metre: float, size: tuple[int, int] |
     """HxW float32 metres (0 = invalid) of a depth image file: 16-bit images hold
     `units_per_metre` units per metre (TUM: 5000), float images metres. size: the (width,
     height) it must have (the colour image's)."""
-    if not (np.isfinite(units_per_metre) and units_per_metre > 0):
-        raise error(f'depth scale must be a positive number, got {units_per_metre}')
     raw = read_raw_depth(path, error)
     if size is not None and (raw.shape[1], raw.shape[0]) != tuple(size):
-        raise error(f'{path}: depth {raw.shape[1]}x{raw.shape[0]} does not match the colour '
-                    f'image {size[0]}x{size[1]}')
+        raise error(f'{display(path)}: depth {raw.shape[1]}x{raw.shape[0]} does not match the '
+                    f'colour image {size[0]}x{size[1]}')
     return depth_to_metres(raw, units_per_metre)

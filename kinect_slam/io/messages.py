@@ -85,7 +85,12 @@ def image_to_rgb(msg, topic: str) -> np.ndarray:
 
 def depth_to_metres(raw: np.ndarray, units_per_metre: float) -> np.ndarray:
     """A depth image as RgbdFrame.depth_m: integer images hold `units_per_metre` units per
-    metre; float images hold metres already. Zero, negative and non-finite depths become 0."""
+    metre; float images hold metres already. Zero, negative and non-finite depths become 0.
+    DataError when units_per_metre is not a positive number."""
+    if not (isinstance(units_per_metre, (int, float, np.number)) and not isinstance(
+            units_per_metre, bool) and 0 < units_per_metre < np.inf):
+        raise DataError(f'depth scale must be a positive number of units per metre, got '
+                        f'{units_per_metre}')
     depth = raw.astype(np.float32)  # a native-endian copy we may write into
     if raw.dtype.kind in 'ui':
         depth /= np.float32(units_per_metre)  # correctly rounded, as TUM's 32FC1 bags hold it

@@ -13,7 +13,9 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from kinect_slam.errors import DataError
+from kinect_slam.files import atomic_output
 from kinect_slam.geometry import backproject
+from kinect_slam.native import captured_stderr, display, native_path, noise_text
 from kinect_slam.types import Intrinsics
 
 
@@ -105,27 +107,49 @@ def write_ply(path: str | Path, geometry) -> Path:
     """Write an open3d PointCloud or TriangleMesh as a binary PLY."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if isinstance(geometry, o3d.geometry.TriangleMesh):
-        ok = o3d.io.write_triangle_mesh(str(path), geometry, write_ascii=False)
-    else:
-        ok = o3d.io.write_point_cloud(str(path), geometry, write_ascii=False)
-    if not ok:
-        raise DataError(f'{path}: cannot write PLY')
+    with atomic_output(path, native=True) as temporary:
+        with captured_stderr() as said:
+            if isinstance(geometry, o3d.geometry.TriangleMesh):
+                ok = o3d.io.write_triangle_mesh(temporary, geometry, write_ascii=False)
+            else:
+                ok = o3d.io.write_point_cloud(temporary, geometry, write_ascii=False)
+        if not ok:
+            raise DataError(f'{display(path)}: cannot write PLY{noise_text(said)}')
+        # open3d does not notice a write cut short (a full disk): read it back
+        try:
+            complete = _counts(read_geometry(temporary)) == _counts(geometry)
+        except DataError:
+            complete = False
+        if not complete:
+            raise DataError(f'{display(path)}: written incompletely (is the disk full?)')
     return path
+
+
+def _counts(geometry) -> tuple[int, int]:
+    """(points or vertices, triangles) of an open3d geometry."""
+    if isinstance(geometry, o3d.geometry.TriangleMesh):
+        return len(geometry.vertices), len(geometry.triangles)
+    return len(geometry.points), 0
 
 
 def read_geometry(path: str | Path):
     """A TriangleMesh if the file has faces, else a PointCloud (PLY, PCD, OBJ, ... via open3d)."""
     path = Path(path)
     if not path.is_file():
-        raise DataError(f'{path}: no such file')
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(str(path))
-        if len(mesh.triangles):
-            return mesh
-        cloud = o3d.io.read_point_cloud(str(path))
+        raise DataError(f'{display(path)}: no such file')
+    # open3d's own messages are switched off; its PLY reader (RPly) prints on its own
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), \
+            captured_stderr() as said, native_path(path) as readable:
+        mesh = o3d.io.read_triangle_mesh(readable)
+        cloud = None if len(mesh.triangles) else o3d.io.read_point_cloud(readable)
+    # a damaged PLY still yields its declared number of (garbage) points: RPly's complaint is
+    # the only sign
+    if any(line.startswith('RPly') for line in said):
+        raise DataError(f'{display(path)}: damaged file{noise_text(said)}')
+    if cloud is None:
+        return mesh
     if not len(cloud.points):
-        raise DataError(f'{path}: no points or faces found')
+        raise DataError(f'{display(path)}: no points or faces found{noise_text(said)}')
     return cloud
 
 

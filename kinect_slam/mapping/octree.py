@@ -35,8 +35,10 @@ import pyoctomap
 
 from kinect_slam.config import OctreeConfig
 from kinect_slam.errors import DataError
+from kinect_slam.files import atomic_output
 from kinect_slam.geometry import transform_points
 from kinect_slam.mapping import octree_native
+from kinect_slam.native import captured_stderr, display, native_path, noise_text
 
 log = logging.getLogger(__name__)
 
@@ -329,37 +331,41 @@ class OctreeMap:
         """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        if path.suffix == '.ot':
-            ok = self._tree.write(str(path))
-        else:
-            # OctoMap's writeBinary turns the tree it writes into its maximum-likelihood version;
-            # write a copy so this map keeps its probabilities.
-            handle, scratch = tempfile.mkstemp(suffix='.ot', dir=path.parent)
-            os.close(handle)
-            try:
-                self._tree.write(scratch)
-                copy = pyoctomap.OcTree(0.1).read(scratch)
-                ok = copy is not None and copy.writeBinary(str(path))
-            finally:
-                os.unlink(scratch)
-        if not ok:
-            raise DataError(f'{path}: cannot write the octree map')
+        binary = path.suffix != '.ot'
+        with atomic_output(path, native=True) as temporary:
+            with captured_stderr() as said:
+                # OctoMap does not notice a write cut short (a full disk): read it back
+                ok = self._write(temporary, binary) and _read_tree(temporary, binary) is not None
+            if not ok or said:
+                raise DataError(f'{display(path)}: cannot write the octree map (is the disk '
+                                f'full?){noise_text(said)}')
         return path
+
+    def _write(self, path: str, binary: bool) -> bool:
+        """OctoMap's writer: `.ot` (full probabilities) or binary `.bt`; whether it succeeded."""
+        if not binary:
+            return self._tree.write(path)
+        # OctoMap's writeBinary turns the tree it writes into its maximum-likelihood version;
+        # write a copy so this map keeps its probabilities.
+        handle, scratch = tempfile.mkstemp(suffix='.ot')
+        os.close(handle)
+        try:
+            self._tree.write(scratch)
+            copy = pyoctomap.OcTree(0.1).read(scratch)
+            return copy is not None and copy.writeBinary(path)
+        finally:
+            os.unlink(scratch)
 
     @classmethod
     def load(cls, path: str | Path, config: OctreeConfig | None = None) -> 'OctreeMap':
         """Read a `.bt` or `.ot` OctoMap file (its resolution overrides config.resolution)."""
         path = Path(path)
         if not path.is_file():
-            raise DataError(f'{path}: no such octree map file')
-        if path.suffix == '.ot':
-            tree = pyoctomap.OcTree(0.1).read(str(path))
-            ok = tree is not None
-        else:
-            tree = pyoctomap.OcTree(0.1)
-            ok = tree.readBinary(str(path))
-        if not ok or tree.getTreeType() != 'OcTree':
-            raise DataError(f'{path}: not an OctoMap OcTree file')
+            raise DataError(f'{display(path)}: no such octree map file')
+        with captured_stderr() as said, native_path(path) as readable:
+            tree = _read_tree(readable, binary=path.suffix != '.ot')
+        if tree is None or tree.getTreeType() != 'OcTree':
+            raise DataError(f'{display(path)}: not an OctoMap OcTree file{noise_text(said)}')
         config = config or OctreeConfig()
         if abs(config.resolution - tree.getResolution()) > 1e-9:
             config = dataclasses.replace(config, resolution=float(tree.getResolution()))
@@ -370,3 +376,12 @@ class OctreeMap:
         tree.updateInnerOccupancy()
         octree_map._tree = tree
         return octree_map
+
+
+def _read_tree(path: str, binary: bool):
+    """The pyoctomap tree of a `.bt` (binary) or `.ot` file, or None when OctoMap cannot read
+    it."""
+    if not binary:
+        return pyoctomap.OcTree(0.1).read(path)
+    tree = pyoctomap.OcTree(0.1)
+    return tree if tree.readBinary(path) else None
