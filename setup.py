@@ -47,7 +47,7 @@ setup(
             'ros-jazzy-visualization-msgs',
             'ros-jazzy-ament-index-python',  # how `ros2 run` finds lib/kinect_slam/<node>
         ],
-        'test': ['pytest', 'evo'],
+        'test': ['pytest', 'evo', 'hypothesis'],
     },
     zip_safe=False,
     maintainer='kinect_slam developers',
@@ -56,7 +56,7 @@ setup(
     license='BSD-3-Clause',
     entry_points={
         'console_scripts': [
-            'kinect-slam = kinect_slam.cli:main',
+            'kinect-slam = kinect_slam.__main__:main',
             'rgbd_odometry = kinect_slam_ros.rgbd_odometry:main',
             'rgbd_slam = kinect_slam_ros.rgbd_slam:main',
             'rgbd_player = kinect_slam_ros.rgbd_player:main',

@@ -7,16 +7,21 @@ does not wait for the others' (open3d alone takes about 2 s to import).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
+import math
 import sys
+import warnings
 from pathlib import Path
 
+from kinect_slam import interrupts
 from kinect_slam.config import Config, load_config
 from kinect_slam.datasets import open_sequence
 from kinect_slam.errors import ConfigError, KinectSlamError
 from kinect_slam.evaluation import evaluate_files
 from kinect_slam.geometry import pose_to_tum
+from kinect_slam.native import display
 from kinect_slam.types import Intrinsics
 
 log = logging.getLogger('kinect_slam')
@@ -27,7 +32,8 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         'results/<sequence name>)')
     parser.add_argument('--config', type=Path, help='YAML configuration file')
     parser.add_argument('--features', choices=('orb', 'sift', 'surf'))
-    parser.add_argument('--max-frames', type=int)
+    parser.add_argument('--max-frames', type=int, help='read only the first N colour/depth pairs '
+                        'of the source (unusable ones included)')
     parser.add_argument('--intrinsics', help='fx,fy,cx,cy in pixels (overrides the source)')
     parser.add_argument('--depth-scale', type=float, help='depth units per metre (TUM: 5000)')
     parser.add_argument('--association', type=float, help='colour/depth association window, s')
@@ -40,11 +46,36 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help='override one config key (repeatable)')
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors in one line (`kinect-slam run: error: ...`), exit code 2."""
+
+    def error(self, message: str):
+        self.exit(2, f'{self.prog}: error: {one_line(message)} (see {self.prog} --help)\n')
+
+
+def _number(kind: type, low: float, strict: bool):
+    """argparse type: a finite `kind` above (strict) or at least `low`."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            wanted = 'an integer' if kind is int else 'a number'
+            raise argparse.ArgumentTypeError(f'expected {wanted}, got {text!r}') from None
+        if not math.isfinite(value) or (value <= low if strict else value < low):
+            raise argparse.ArgumentTypeError(f'must be {">" if strict else ">="} {low:g}, got '
+                                             f'{text!r}')
+        return value
+    return parse
+
+
+POSITIVE, COUNT, SEED = _number(float, 0, True), _number(int, 1, False), _number(int, 0, False)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog='kinect-slam', description='RGB-D SLAM for Kinect-class '
-                                     'cameras: offline replay, evaluation and synthetic data.')
+    parser = _Parser(prog='kinect-slam', description='RGB-D SLAM for Kinect-class '
+                     'cameras: offline replay, evaluation and synthetic data.')
     parser.add_argument('-v', '--verbose', action='store_true', help='debug logging')
-    commands = parser.add_subparsers(dest='command', required=True)
+    commands = parser.add_subparsers(dest='command', required=True, parser_class=_Parser)
 
     run = commands.add_parser('run', help='run on a TUM folder, a bag or "synthetic[:loop]"')
     run.add_argument('data', help='TUM RGB-D folder, ROS 1/2 bag, or synthetic[:loop|:repeated]')
@@ -54,18 +85,19 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument('groundtruth', type=Path)
     evaluate.add_argument('estimate', type=Path)
     evaluate.add_argument('--json', action='store_true', help='print JSON')
-    evaluate.add_argument('--max-diff', type=float, default=0.02, help='association window, s')
+    evaluate.add_argument('--max-diff', type=POSITIVE, default=0.02,
+                          help='association window, s')
 
     demo = commands.add_parser('demo', help='synthetic sequence -> run -> eval')
     demo.add_argument('dir', nargs='?', type=Path, default=Path('results/demo'))
-    demo.add_argument('--frames', type=int, default=120)
-    demo.add_argument('--seed', type=int, default=0)
+    demo.add_argument('--frames', type=COUNT, default=120)
+    demo.add_argument('--seed', type=SEED, default=0)
 
     localize = commands.add_parser('localize', help='localize one colour image in a saved map')
     localize.add_argument('map', type=Path, help='map folder (or the run folder holding map/)')
     localize.add_argument('image', type=Path, help='colour image (PNG or JPEG)')
     localize.add_argument('--depth', type=Path, help='registered depth image (16-bit PNG)')
-    localize.add_argument('--depth-scale', type=float, default=5000.0,
+    localize.add_argument('--depth-scale', type=POSITIVE, default=5000.0,
                           help='depth units per metre (default 5000, TUM)')
     localize.add_argument('--intrinsics', help='fx,fy,cx,cy (default: the map camera)')
     localize.add_argument('--json', action='store_true', help='print JSON')
@@ -87,8 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     synth = commands.add_parser('synth', help='write a synthetic sequence as a TUM folder')
     synth.add_argument('out', type=Path)
-    synth.add_argument('--frames', type=int, default=120)
-    synth.add_argument('--seed', type=int, default=0)
+    synth.add_argument('--frames', type=COUNT, default=120)
+    synth.add_argument('--seed', type=SEED, default=0)
     synth.add_argument('--trajectory', choices=('sweep', 'loop'), default='sweep')
     synth.add_argument('--scene', choices=('room', 'repeated'), default='room')
     return parser
@@ -123,21 +155,29 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _run_with_progress(sequence, config: Config, out: Path):
-    """pipeline.run with a progress bar, then the summary table."""
+    """pipeline.run with a progress bar, then the summary table. A signal during the run ends
+    it with its results written (interrupts.saving_on_signal)."""
     from kinect_slam.pipeline import run
     total = len(sequence) if config.data.max_frames is None else min(len(sequence),
                                                                      config.data.max_frames)
-    progress = _progress(total, sequence.name)
-    result = run(sequence, config, out, on_frame=lambda _: progress.update(1))
-    progress.close()
-    print_summary(result.metrics, out)
+    progress = _progress(total, display(sequence.name))
+    with interrupts.saving_on_signal():
+        try:
+            result = run(sequence, config, out, on_frame=lambda _: progress.update(1))
+        finally:
+            progress.close()
+    with contextlib.suppress(OSError):  # stdout gone (a closed terminal): the results are saved
+        print_summary(result.metrics, out)
     return result
 
 
 def _exit_status(result) -> int:
+    """1 after an error, 128 + the signal (130 Ctrl-C) or 130 after an interruption, else 0."""
     if result.error:
-        print(f'kinect-slam: error: {result.error}', file=sys.stderr)
+        print(f'kinect-slam: error: {one_line(result.error)}', file=sys.stderr)
         return 1
+    if interrupts.received() is not None:
+        return interrupts.exit_code(interrupts.received())
     return 130 if result.interrupted else 0
 
 
@@ -165,7 +205,7 @@ def print_summary(metrics: dict, out: Path | None = None) -> None:
     for stage, ms in metrics['stage_ms'].items():
         rows.append((f'{stage} [ms, median]', f'{ms:.1f}'))
     if out is not None:
-        rows.append(('results', str(out)))
+        rows.append(('results', display(out)))
     width = max(len(name) for name, _ in rows)
     for name, value in rows:
         print(f'{name:<{width}}  {value}')
@@ -217,8 +257,9 @@ def _point(text: str, flag: str):
         values = [float(v) for v in text.split(',')]
     except ValueError:
         values = []
-    if len(values) not in (2, 3):
-        raise ConfigError(f'{flag}: expected x,y or x,y,z in metres, got {text!r}')
+    if len(values) not in (2, 3) or not all(abs(v) <= 1e6 for v in values):  # NaN fails too
+        raise ConfigError(f'{flag}: expected x,y or x,y,z in metres (finite, within 1e6), got '
+                          f'{text!r}')
     return values
 
 
@@ -283,14 +324,31 @@ COMMANDS = {'run': cmd_run, 'eval': cmd_eval, 'demo': cmd_demo, 'synth': cmd_syn
             'localize': cmd_localize, 'plan': cmd_plan, 'eval-map': cmd_eval_map}
 
 
+def one_line(message: object) -> str:
+    """A message as one printable line: line breaks escaped, bytes of file names that are not
+    UTF-8 shown as \\x escapes."""
+    text = str(message).encode('utf-8', 'surrogateescape').decode('utf-8', 'backslashreplace')
+    return text.replace('\r', '\\r').replace('\n', '\\n')
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Exit codes: 0 done; 1 bad input or a failure (one line on stderr); 2 a command line that
+    cannot be parsed; 2 also `localize` without a pose; 128 + the signal after SIGINT (130),
+    SIGTERM (143) or SIGHUP (129)."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format='%(levelname)s: %(message)s')
+    if not args.verbose:  # numpy's overflow notes would break the one line; inputs are checked
+        warnings.filterwarnings('ignore', category=RuntimeWarning)
     try:
         return COMMANDS[args.command](args)
     except KinectSlamError as error:
-        print(f'kinect-slam: error: {error}', file=sys.stderr)
+        print(f'kinect-slam: error: {one_line(error)}', file=sys.stderr)
+        return 1
+    except OSError as error:  # a file the command reads or writes, named by the OS
+        where = f'{display(error.filename)}: ' if error.filename else ''
+        print(f'kinect-slam: error: {one_line(where + (error.strerror or str(error)))}',
+              file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print('kinect-slam: interrupted', file=sys.stderr)
