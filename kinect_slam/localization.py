@@ -18,7 +18,7 @@ import numpy as np
 from kinect_slam.backend.loop_closure import KeyframeVerifier
 from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary
 from kinect_slam.config import Config, LocalizationConfig
-from kinect_slam.errors import DataError
+from kinect_slam.errors import DataError, FrameError
 from kinect_slam.geometry import invert, make_pose, transform_points
 from kinect_slam.io.images import read_color, read_depth
 from kinect_slam.slam import Slam
@@ -75,7 +75,9 @@ class Localizer:
 
     def localize(self, rgb: np.ndarray, intrinsics: Intrinsics,
                  depth_m: np.ndarray | None = None) -> Localization:
-        """rgb: HxWx3 uint8 RGB; depth_m: optional HxW float32 metres registered to it."""
+        """rgb: HxWx3 uint8 RGB; depth_m: optional HxW float32 metres registered to it.
+        FrameError when they are not."""
+        check_image(rgb, depth_m)
         odometry = self.slam.odometry
         frame = RgbdFrame(0.0, rgb, depth_m if depth_m is not None else
                           np.zeros(rgb.shape[:2], np.float32), intrinsics)
@@ -182,6 +184,19 @@ class Localizer:
         return self.localize(rgb, intrinsics, depth)
 
 
+def check_image(rgb, depth_m=None) -> None:
+    """FrameError unless rgb is HxWx3 uint8 and depth_m None or HxW float32 of its size."""
+    if not (isinstance(rgb, np.ndarray) and rgb.ndim == 3 and rgb.shape[2] == 3
+            and rgb.dtype == np.uint8 and rgb.size):
+        raise FrameError(f'image: rgb must be an HxWx3 uint8 array, got '
+                         f'{getattr(rgb, "shape", type(rgb).__name__)}')
+    if depth_m is not None and not (isinstance(depth_m, np.ndarray)
+                                    and depth_m.shape == rgb.shape[:2]
+                                    and depth_m.dtype == np.float32):
+        raise FrameError(f'image: depth_m must be an HxW float32 array of the image\'s size, '
+                         f'got {getattr(depth_m, "shape", type(depth_m).__name__)}')
+
+
 def localize_image(map_path, rgb: np.ndarray, intrinsics: Intrinsics | None = None,
                    depth_m: np.ndarray | None = None, config: Config | None = None
                    ) -> Localization:
@@ -189,6 +204,7 @@ def localize_image(map_path, rgb: np.ndarray, intrinsics: Intrinsics | None = No
 
     `intrinsics` default to the map camera's, which needs the image to have its size.
     """
+    check_image(rgb, depth_m)
     localizer = Localizer(Slam.load(map_path, config))
     height, width = rgb.shape[:2]
     if intrinsics is None:

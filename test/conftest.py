@@ -31,3 +31,13 @@ def small_synthetic_folder(tmp_path_factory) -> Path:
 
 
 SMALL_INTRINSICS = '262.5,262.5,159.5,119.5'  # the 320x240 synthetic camera
+
+
+@pytest.fixture(scope='session')
+def small_run(tmp_path_factory, small_synthetic_folder) -> Path:
+    """A run folder (with its saved map, octree and cloud) of the small synthetic sequence."""
+    from kinect_slam.cli import main
+    out = tmp_path_factory.mktemp('small_run')
+    assert main(['run', str(small_synthetic_folder), '--out', str(out), '--intrinsics',
+                 SMALL_INTRINSICS, '--no-loop-closure']) == 0
+    return out

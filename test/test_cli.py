@@ -160,15 +160,6 @@ def test_demo_command(tmp_path, capsys):
     assert metrics['frames'] == 12 and metrics['ate_rmse_m'] < 0.02
 
 
-@pytest.fixture(scope='module')
-def small_run(tmp_path_factory, small_synthetic_folder):
-    """A run folder (with its saved map) of the small synthetic sequence."""
-    out = tmp_path_factory.mktemp('small_run')
-    assert main(['run', str(small_synthetic_folder), '--out', str(out), '--intrinsics',
-                 SMALL_INTRINSICS, '--no-loop-closure']) == 0
-    return out
-
-
 def _copy_run(small_run, target):
     import shutil
     return shutil.copytree(small_run, target)
@@ -198,9 +189,9 @@ def test_map_save_leaves_no_partial_files_and_no_stale_vocabulary(tmp_path, smal
      'keyframes.npz: unreadable'),
     (lambda m: (m / 'map.json').write_text(json.dumps(
         {k: v for k, v in json.loads((m / 'map.json').read_text()).items() if k != 'odometry'})),
-     "incomplete or corrupt map (KeyError: 'odometry')"),
+     "map.json: the document: expected the field 'odometry'"),
     (lambda m: _drop_array(m / 'keyframes.npz', 'k0_points'),
-     'incomplete or corrupt map (KeyError'),
+     "keyframes.npz: k0_points: expected the array (the keyframe's features)"),
 ])
 def test_damaged_map_is_one_line_and_exit_1(tmp_path, small_run, small_synthetic_folder,
                                             damage, message, capsys):

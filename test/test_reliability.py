@@ -1,0 +1,634 @@
+"""Reliability, one test per failure class of issue 14: bad values, outputs that cannot be
+written, signals, paths that are not UTF-8, runs without a usable frame, damaged saved maps, bad
+input through the Python API, and native libraries' noise around the one error line.
+
+Signals are real (sent to a real `kinect-slam` process); read-only folders and full disks are
+real mounts (tmpfs, as root; skipped where mounting is not allowed).
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import SMALL_INTRINSICS
+from kinect_slam.cli import main
+from kinect_slam.errors import DataError, KinectSlamError
+
+PYTHON = sys.executable
+
+
+def cli(capfd, *args) -> tuple[int, list[str]]:
+    """(exit code, stderr lines) of `kinect-slam args` run in this process; stderr is read at
+    the file descriptor, so what native libraries print counts too."""
+    capfd.readouterr()
+    try:
+        status = main([os.fspath(a) if isinstance(a, Path) else a for a in args])
+    except SystemExit as exit_:  # argparse
+        status = exit_.code
+    return status, capfd.readouterr().err.strip().splitlines()
+
+
+def one_line(lines: list[str], *expected: str) -> str:
+    assert len(lines) == 1, lines
+    assert 'Traceback' not in lines[0]
+    for text in expected:
+        assert text in lines[0], lines[0]
+    return lines[0]
+
+
+# ------------------------------------------------------------------------------ bad values
+
+@pytest.mark.parametrize('args, message', [
+    (['--association', '-0.5'], 'data.association_max_diff must be > 0, got -0.5'),
+    (['--set', 'octree.resolution=0'], 'octree.resolution must be > 0, got 0.0'),
+    (['--set', 'mapping.depth_stride=0'], 'mapping.depth_stride must be >= 1, got 0'),
+    (['--depth-scale', 'nan'], 'data.depth_scale must be a finite number > 0, got nan'),
+    (['--depth-scale', 'inf'], 'data.depth_scale must be a finite number > 0, got inf'),
+    (['--max-frames', '-1'], 'data.max_frames must be >= 1, got -1'),
+    (['--set', 'octree.prob_hit=1.5'], 'octree.prob_hit must be in (0.5, 1), got 1.5'),
+    (['--set', 'octree.clamp_min=0.99'],
+     'octree.clamp_min (0.99) must be below octree.clamp_max (0.97)'),
+    (['--set', 'grid.floor_clearance=2'],
+     'grid.floor_clearance (2.0) must be below grid.robot_height (1.0)'),
+    (['--set', 'ransac.max_iterations=99999999999'], 'must be a 32-bit integer'),
+])
+def test_bad_values_are_refused_in_one_line_before_any_work(tmp_path, small_synthetic_folder,
+                                                            capfd, args, message):
+    """Fails on the code before issue 14: tracebacks, or runs that end with an empty map."""
+    out = tmp_path / 'out'
+    status, err = cli(capfd, 'run', small_synthetic_folder, '--out', out, *args)
+    assert status == 1
+    one_line(err, message)
+    assert not out.exists()
+
+
+def test_bad_values_in_a_config_file_name_the_file_and_line(tmp_path, capfd):
+    """Fails before issue 14: a 7-line YAML parser message, and prob_hit 2 accepted."""
+    config = tmp_path / 'c.yaml'
+    config.write_text('octree:\n  resolution: 0.1\n  prob_hit: 2\n')
+    status, err = cli(capfd, 'run', 'synthetic', '--config', config)
+    assert status == 1
+    one_line(err, f'{config}:3: octree.prob_hit must be in (0.5, 1), got 2.0')
+    config.write_text('octree:\n  resolution: 0.1\n   prob_hit: 2\n')
+    status, err = cli(capfd, 'run', 'synthetic', '--config', config)
+    assert status == 1
+    one_line(err, f'{config}:3:12: not valid YAML (mapping values are not allowed here)')
+
+
+def test_attribute_assigned_values_are_checked_by_slam():
+    from kinect_slam.config import Config
+    from kinect_slam.errors import ConfigError
+    from kinect_slam.slam import Slam
+    config = Config()
+    config.octree.resolution = float('nan')
+    with pytest.raises(ConfigError, match='octree.resolution must be a finite number > 0'):
+        Slam(config)
+
+
+@pytest.mark.parametrize('args, message', [
+    (['eval', 'gt.txt', 'gt.txt', '--max-diff', '-1'],
+     'kinect-slam eval: error: argument --max-diff: must be > 0'),
+    (['run', 'synthetic', '--max-frames', 'abc'],
+     "kinect-slam run: error: argument --max-frames: invalid int value: 'abc'"),
+    (['synth', 'x', '--frames', '0'], 'argument --frames: must be >= 1'),
+])
+def test_command_line_errors_are_one_line(capfd, args, message):
+    """Fails before issue 14: argparse's usage block (8 lines), and a traceback for
+    --max-diff -1."""
+    status, err = cli(capfd, *args)
+    assert status == 2
+    one_line(err, message)
+
+
+def test_synth_into_an_existing_file_is_one_line(tmp_path, capfd):
+    """Fails before issue 14: a FileExistsError traceback."""
+    existing = tmp_path / 'existing'
+    existing.write_text('keep me')
+    status, err = cli(capfd, 'synth', existing, '--frames', '2')
+    assert status == 1
+    one_line(err, f'{existing}: exists and is not a folder')
+    assert existing.read_text() == 'keep me'
+
+
+# ------------------------------------------------------------------------------ outputs
+
+@contextlib.contextmanager
+def mounted_tmpfs(folder: Path, options: str):
+    """A tmpfs at `folder` (root only); skips the test where mounting is not allowed."""
+    folder.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0 or shutil.which('mount') is None:
+        pytest.skip('mounting a tmpfs needs root')
+    done = subprocess.run(['mount', '-t', 'tmpfs', '-o', options, 'tmpfs', str(folder)],
+                          capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f'cannot mount a tmpfs here: {done.stderr.decode().strip()}')
+    try:
+        yield folder
+    finally:
+        subprocess.run(['umount', '-l', str(folder)], check=False)
+
+
+def _existing_file(out: Path) -> Path:
+    out.write_text('a file')
+    return out
+
+
+def _map_file_inside(out: Path) -> Path:
+    out.mkdir()
+    (out / 'map').write_text('not a folder')
+    return out
+
+
+def _folder_where_a_file_goes(out: Path) -> Path:
+    (out / 'trajectory.tum').mkdir(parents=True)
+    return out
+
+
+@pytest.mark.parametrize('make, message', [
+    (_existing_file, 'exists and is not a folder'),
+    (_map_file_inside, "holds a file 'map' where the folder map/ goes"),
+    (_folder_where_a_file_goes, "holds a folder 'trajectory.tum' where the result file"),
+])
+def test_unusable_output_folders_are_refused_before_the_first_frame(
+        tmp_path, small_synthetic_folder, capfd, make, message):
+    """Fails before issue 14: a traceback after the whole run, nothing or part saved."""
+    out = make(tmp_path / 'out')
+    before = sorted(p.name for p in out.iterdir()) if out.is_dir() else None
+    status, err = cli(capfd, 'run', small_synthetic_folder, '--out', out, '--intrinsics',
+                      SMALL_INTRINSICS)
+    assert status == 1
+    one_line(err, f'--out {out}', message)
+    assert (sorted(p.name for p in out.iterdir()) if out.is_dir() else None) == before
+
+
+def test_a_read_only_output_folder_is_refused_before_the_first_frame(
+        tmp_path, small_synthetic_folder, capfd):
+    with mounted_tmpfs(tmp_path / 'ro', 'ro,size=1m') as folder:
+        status, err = cli(capfd, 'run', small_synthetic_folder, '--out', folder / 'run',
+                          '--intrinsics', SMALL_INTRINSICS)
+        assert status == 1
+        one_line(err, 'cannot write results there (Read-only file system)')
+        status, err = cli(capfd, 'run', small_synthetic_folder, '--out', folder)
+        one_line(err, 'cannot write results there (Read-only file system)')
+
+
+def test_a_full_disk_leaves_whole_files_and_an_incomplete_marker(
+        tmp_path, small_synthetic_folder, capfd):
+    """A disk that fills up while results are written: each file is whole or absent, the
+    folder holds INCOMPLETE naming what is missing, and the run reports it in one line."""
+    with mounted_tmpfs(tmp_path / 'small_disk', 'size=200k') as disk:
+        out = disk / 'run'
+        status, err = cli(capfd, 'run', small_synthetic_folder, '--out', out, '--intrinsics',
+                          SMALL_INTRINSICS, '--no-loop-closure')
+        assert status == 1
+        assert 'result(s) not written' in err[-1] and 'No space left on device' in err[-1]
+        missing = (out / 'INCOMPLETE').read_text()
+        assert 'No space left on device' in missing
+        _assert_whole_results(out)
+        assert not [p.name for p in out.iterdir() if '.partial' in p.name]
+
+
+def test_an_interrupted_write_keeps_the_previous_file(tmp_path):
+    from kinect_slam.files import atomic_output, write_text_atomic
+    target = write_text_atomic(tmp_path / 'metrics.json', '{"frames": 1}\n')
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_output(target) as temporary:
+            Path(temporary).write_text('{"fra')
+            raise KeyboardInterrupt
+    assert target.read_text() == '{"frames": 1}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['metrics.json']
+
+
+def _assert_whole_results(out: Path) -> None:
+    """Every result file present in `out` reads back completely."""
+    from kinect_slam.config import load_config
+    from kinect_slam.io import map_store
+    from kinect_slam.io.trajectory import read_tum_trajectory
+    for name in ('trajectory.tum', 'keyframes.tum'):
+        if (out / name).exists():
+            read_tum_trajectory(out / name)
+    if (out / 'metrics.json').exists():
+        json.loads((out / 'metrics.json').read_text())
+    if (out / 'config.yaml').exists():
+        load_config(out / 'config.yaml')
+    if (out / 'map' / 'map.json').exists():
+        try:
+            map_store.load_map(out / 'map')
+        except DataError as error:  # a save cut between its renames is refused, not mixed
+            assert 'come from different saves' in str(error)
+    if (out / 'map.bt').exists():
+        from kinect_slam.mapping.octree import OctreeMap
+        OctreeMap.load(out / 'map.bt')
+    for name in ('cloud.ply', 'mesh.ply'):
+        if (out / name).exists():
+            from kinect_slam.mapping.dense import read_geometry
+            read_geometry(out / name)
+    for name in ('trajectory.png', 'map.png'):
+        if (out / name).exists():
+            assert cv2.imdecode(np.fromfile(out / name, np.uint8), cv2.IMREAD_COLOR) is not None
+
+
+# ------------------------------------------------------------------------------ signals
+
+@pytest.fixture(scope='module')
+def signal_folder(tmp_path_factory) -> Path:
+    """A 90-frame 320x240 synthetic TUM folder: long enough to be signalled mid-run."""
+    from kinect_slam.datasets.synthetic import SyntheticSequence, write_tum_folder
+    return write_tum_folder(SyntheticSequence(num_frames=90, width=320, height=240),
+                            tmp_path_factory.mktemp('signals') / 'seq')
+
+
+def _start(folder: Path, out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([PYTHON, '-m', 'kinect_slam', 'run', str(folder), '--out', str(out),
+                             '--intrinsics', SMALL_INTRINSICS, *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(condition, process: subprocess.Popen, timeout: float = 300.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert process.poll() is None, process.communicate()
+        assert time.monotonic() < deadline, 'timed out'
+        time.sleep(0.01)
+
+
+def _frames_started(out: Path):
+    """The run is past its start-up: the output folder is checked just before the first frame."""
+    return lambda: out.is_dir()
+
+
+@pytest.mark.slow  # 29-37 s each on two shared cores (start-up, 90 frames, writing)
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM, signal.SIGHUP],
+                         ids=lambda signum: signum.name)
+def test_a_signal_ends_the_run_with_its_results_saved(tmp_path, signal_folder, signum):
+    """Fails before issue 14: SIGTERM and SIGHUP saved nothing and printed nothing."""
+    out = tmp_path / 'out'
+    process = _start(signal_folder, out)
+    _wait_for(_frames_started(out), process)
+    time.sleep(2.0)
+    process.send_signal(signum)
+    stdout, stderr = process.communicate(timeout=300)
+    assert process.returncode == 128 + signum, stderr
+    assert 'Traceback' not in stderr
+    assert not (out / 'INCOMPLETE').exists()
+    metrics = json.loads((out / 'metrics.json').read_text())
+    assert metrics['interrupted'] and 0 < metrics['frames'] < 90
+    from kinect_slam.io.trajectory import read_tum_trajectory
+    assert len(read_tum_trajectory(out / 'trajectory.tum')) == metrics['frames']
+    _assert_whole_results(out)
+    for name in ('map.bt', 'cloud.ply', 'metrics.json', 'map/map.json'):
+        assert (out / name).is_file(), name
+
+
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM], ids=lambda signum: signum.name)
+def test_a_signal_during_start_up_exits_quietly(tmp_path, signal_folder, signum):
+    """Fails before issue 14: Ctrl-C during the imports printed a 22-line ImportError."""
+    out = tmp_path / 'out'
+    process = _start(signal_folder, out)
+    time.sleep(0.6)  # importing: past Python's own start-up, before the first frame
+    process.send_signal(signum)
+    stdout, stderr = process.communicate(timeout=60)
+    assert process.returncode == 128 + signum
+    assert stderr.strip().splitlines() == [f'kinect-slam: interrupted ({signum.name})']
+    assert not out.exists()
+
+
+@pytest.mark.slow  # 18 s on two shared cores
+def test_a_second_signal_while_writing_leaves_whole_files_marked_incomplete(
+        tmp_path, signal_folder):
+    """Fails before issue 14: no metrics.json, map/ empty or map.bt missing."""
+    out = tmp_path / 'out'
+    process = _start(signal_folder, out)
+    _wait_for(_frames_started(out), process)
+    time.sleep(1.0)
+    process.send_signal(signal.SIGINT)
+    _wait_for(lambda: (out / 'INCOMPLETE').exists(), process)
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=300)
+    assert process.returncode == 130, stderr
+    assert 'Traceback' not in stderr
+    # the small files are always written; whatever else is there is whole
+    for name in ('trajectory.tum', 'metrics.json', 'keyframes.tum', 'config.yaml',
+                 'frames.csv'):
+        assert (out / name).is_file(), name
+    _assert_whole_results(out)
+    if (out / 'INCOMPLETE').exists():  # unless the writer was already past the slow files
+        assert 'not written (interrupted while writing)' in (out / 'INCOMPLETE').read_text()
+
+
+@pytest.mark.slow  # 80 s on two shared cores (two runs)
+def test_a_kill_while_writing_over_a_complete_run_leaves_whole_files(tmp_path, signal_folder):
+    """SIGKILL (nothing can be handled) while a second run writes over a complete first one:
+    every file is the first run's or the second's, whole; the folder says INCOMPLETE."""
+    out = tmp_path / 'out'
+    first = _start(signal_folder, out, '--max-frames', '30')
+    first.communicate(timeout=300)
+    assert first.returncode == 0 and not (out / 'INCOMPLETE').exists()
+    second = _start(signal_folder, out)
+    _wait_for(lambda: (out / 'INCOMPLETE').exists(), second)
+    time.sleep(0.2)
+    second.kill()
+    second.communicate(timeout=60)
+    assert (out / 'INCOMPLETE').exists()
+    _assert_whole_results(out)
+
+
+# ------------------------------------------------------------------------------ paths
+
+@pytest.mark.slow  # 22 s on two shared cores
+def test_paths_that_are_not_utf8_work_everywhere(tmp_path, small_synthetic_folder):
+    """A TUM folder, an output folder, a config file and a query image whose names hold bytes
+    that are not UTF-8. Fails before issue 14: a segfault in the TUM reader (cv2.imread), then
+    UnicodeEncodeError in OctoMap's writer and matplotlib's title."""
+    name = os.fsdecode(b'rgbd_dataset_freiburg3_\xff\xe9')
+    folder = Path(shutil.copytree(small_synthetic_folder, tmp_path / name))
+    out = tmp_path / os.fsdecode(b'out_\xff')
+    config = tmp_path / os.fsdecode(b'c\xfe.yaml')
+    config.write_text('mapping:\n  mesh: true\n')
+    query = tmp_path / os.fsdecode(b'q\xff.png')
+    shutil.copy(sorted((folder / 'rgb').iterdir())[5], query)
+
+    def command(*args):
+        return subprocess.run([PYTHON, '-m', 'kinect_slam', *map(os.fsencode, args)],
+                              capture_output=True, timeout=600)
+
+    done = command('run', folder, '--out', out, '--intrinsics', SMALL_INTRINSICS, '--config',
+                   config, '--no-loop-closure')
+    assert done.returncode == 0, done.stderr.decode(errors='replace')
+    for result in ('trajectory.tum', 'map.bt', 'cloud.ply', 'mesh.ply', 'map.png',
+                   'trajectory.png', 'map/map.json'):
+        assert (out / result).is_file(), result
+    assert not (out / 'INCOMPLETE').exists()
+    done = command('localize', out, query, '--json')
+    assert done.returncode == 0 and json.loads(done.stdout)['localized'], done.stderr
+    done = command('plan', out, '--start', '0.5,0', '--goal', '0.6,0')
+    assert done.returncode in (0, 1) and b'Traceback' not in done.stderr, done.stderr
+    done = command('eval-map', out / 'cloud.ply', out / 'cloud.ply', '--json')
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)['rmse'] == pytest.approx(0, abs=1e-9)
+
+
+# ------------------------------------------------------------------- unusable runs, counts
+
+def _folder_with_depth(tmp_path: Path, source: Path, make_depth) -> Path:
+    folder = Path(shutil.copytree(source, tmp_path / 'broken'))
+    for path in (folder / 'depth').iterdir():
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(path), make_depth(raw))
+    return folder
+
+
+@pytest.mark.parametrize('make_depth, reason', [
+    (lambda raw: (raw // 256).astype(np.uint8), 'depth must be a single-channel 16-bit'),
+    (np.zeros_like, 'depth image has no valid pixel'),
+])
+def test_a_run_without_a_usable_frame_is_exit_1_with_the_counts(
+        tmp_path, small_synthetic_folder, capfd, make_depth, reason):
+    """Fails before issue 14: 0 frames and exit 0 (and --max-frames ignored)."""
+    folder = _folder_with_depth(tmp_path, small_synthetic_folder, make_depth)
+    out = tmp_path / 'out'
+    status, err = cli(capfd, 'run', folder, '--out', out, '--intrinsics', SMALL_INTRINSICS)
+    assert status == 1
+    assert 'no usable frame in broken: 20 frames skipped (20 by the reader, 0 by tracking)' \
+        in err[-1] and reason in err[-1] and '/depth/' in err[-1], err
+    assert len(err) <= 6, err  # the first few skips, one count line, the error
+    status, err = cli(capfd, 'run', folder, '--out', out, '--intrinsics', SMALL_INTRINSICS,
+                      '--max-frames', '5')
+    assert status == 1 and '5 frames skipped' in err[-1], err
+    assert json.loads((out / 'metrics.json').read_text())['skipped_frames'] == 5
+
+
+def test_max_frames_counts_the_source_frames_usable_or_not(tmp_path, small_synthetic_folder):
+    """--max-frames 6 with frames 1 and 2 unreadable: 6 frames read, 4 tracked. Fails before
+    issue 14: reader skips were not counted (6 tracked, 8 read)."""
+    folder = Path(shutil.copytree(small_synthetic_folder, tmp_path / 'seq'))
+    for path in sorted((folder / 'rgb').iterdir())[1:3]:
+        path.write_bytes(b'not a png')
+    out = tmp_path / 'out'
+    assert main(['run', str(folder), '--out', str(out), '--intrinsics', SMALL_INTRINSICS,
+                 '--no-loop-closure', '--set', 'mapping.enabled=false',
+                 '--max-frames', '6']) == 0
+    metrics = json.loads((out / 'metrics.json').read_text())
+    assert (metrics['frames'], metrics['skipped_frames']) == (4, 2)
+
+
+def test_a_skipped_all_zero_depth_frame_is_named_by_its_depth_file(
+        tmp_path, small_synthetic_folder):
+    from kinect_slam.datasets.tum import TumSequence
+    folder = Path(shutil.copytree(small_synthetic_folder, tmp_path / 'seq'))
+    depth = sorted((folder / 'depth').iterdir())[3]
+    cv2.imwrite(str(depth), np.zeros((240, 320), np.uint16))
+    sequence = TumSequence(folder)
+    assert len(list(sequence)) == 19
+    assert sequence.skipped == [f'{depth}: depth image has no valid pixel']
+
+
+# ------------------------------------------------------------------------------ saved maps
+
+def _edit_document(edit):
+    def damage(folder: Path):
+        document = json.loads((folder / 'map.json').read_text())
+        (folder / 'map.json').write_text(json.dumps(edit(document)))
+    return damage
+
+
+def _set(document, path, value):
+    target = document
+    for key in path[:-1]:
+        target = target[key]
+    target[path[-1]] = value
+    return document
+
+
+def _edit_arrays(edit):
+    def damage(folder: Path):
+        with np.load(folder / 'keyframes.npz') as stored:
+            arrays = {name: stored[name] for name in stored.files}
+        edit(arrays)
+        np.savez(folder / 'keyframes.npz', **arrays)
+    return damage
+
+
+@pytest.mark.parametrize('damage, message', [
+    (_edit_document(lambda d: _set(d, ('keyframes', 1, 'T_world_cam', 0, 3), float('nan'))),
+     'map.json: keyframes[1].T_world_cam: expected a 4x4 matrix of finite numbers'),
+    (lambda folder: (folder / 'map.json').write_text('[1, 2]'),
+     'map.json: not a kinect_slam map'),
+    (_edit_document(lambda d: _set(d, ('keyframes',), [])),
+     'map.json: keyframes: expected at least one keyframe'),
+    (_edit_document(lambda d: _set(d, ('frames', 0, 1), 99)),
+     'map.json: frames[0] keyframe: expected a keyframe id'),
+    (_edit_document(lambda d: _set(d, ('frames', 2, 2), [[1, 0], [0, 1]])),
+     'map.json: frames[2] T_keyframe_cam: expected a 4x4 matrix'),
+    (_edit_document(lambda d: _set(d, ('odometry', 'velocity'), np.diag([2, 2, 2, 1]).tolist())),
+     'map.json: odometry.velocity: expected a rigid transform'),
+    (_edit_document(lambda d: _set(d, ('config', 'octree', 'resolution'), -1)),
+     'map.json: octree.resolution must be > 0, got -1'),
+    (_edit_arrays(lambda a: a.update(k0_points=np.full_like(a['k0_points'], np.nan))),
+     'keyframes.npz: k0_points: expected a'),
+    (_edit_arrays(lambda a: a.update(k0_uv=np.array([None, 'x'], dtype=object))),
+     'keyframes.npz: damaged or not a kinect_slam map file (it holds Python objects'),
+])
+def test_a_damaged_map_is_refused_in_one_line(tmp_path, small_run, small_synthetic_folder,
+                                              capfd, damage, message):
+    """Fails before issue 14: a 31-line GTSAM traceback for a NaN pose, AttributeError for a
+    JSON list, IndexError for no keyframes, numpy's allow_pickle hint."""
+    from kinect_slam.slam import Slam
+    run = Path(shutil.copytree(small_run, tmp_path / 'run'))
+    damage(run / 'map')
+    image = sorted((small_synthetic_folder / 'rgb').iterdir())[3]
+    status, err = cli(capfd, 'localize', run, image)
+    assert status == 1
+    one_line(err, message)
+    with pytest.raises(KinectSlamError, match=message.split(': ', 1)[1][:30].replace('(', r'\(')
+                       .replace('[', r'\[').replace(']', r'\]')):
+        Slam.load(run)
+
+
+# ------------------------------------------------------------------------------ Python API
+
+def test_slam_process_skips_and_counts_bad_frames():
+    """Fails before issue 14: AttributeError for rgb=None / depth_m=None; a NaN stamp was
+    accepted, written as nan, and switched the order check off."""
+    import dataclasses
+
+    from kinect_slam.config import Config
+    from kinect_slam.datasets.synthetic import SyntheticSequence
+    from kinect_slam.slam import Slam
+    config = Config()
+    config.set('loop_closure.enabled', False)
+    config.set('mapping.enabled', False)
+    frames = list(SyntheticSequence(num_frames=4, width=320, height=240))
+    slam = Slam(config)
+    assert slam.process(frames[0]) is not None
+    template = frames[1]
+    bad = [dataclasses.replace(template, rgb=None), dataclasses.replace(template, depth_m=None),
+           dataclasses.replace(template, stamp=float('nan')),
+           dataclasses.replace(template, stamp=float('inf')),
+           dataclasses.replace(template, rgb=template.rgb.astype(np.float64)),
+           dataclasses.replace(template, depth_m=template.depth_m[:, :10]),
+           dataclasses.replace(template, depth_m=np.full_like(template.depth_m, np.nan)),
+           dataclasses.replace(template, intrinsics=None), None, 'a frame']
+    for frame in bad:
+        assert slam.process(frame) is None
+    assert slam.counters.skipped == len(bad) and slam.counters.frames == 1
+    assert slam.process(frames[2]) is not None
+    # the order check still holds after the NaN stamp
+    assert slam.process(dataclasses.replace(frames[3], stamp=frames[1].stamp)) is None
+    trajectory = slam.trajectory()
+    assert np.all(np.isfinite(trajectory.stamps)) and len(trajectory) == 2
+    assert [reason.split(': ', 1)[-1][:25] for reason in list(slam.counters.skip_reasons)[:4]] \
+        == ['rgb must be a HxWx3 uint8', 'depth_m must be a HxW flo', 'stamp must be a finite '
+            'nu', 'stamp must be a finite nu']
+
+
+def test_localization_refuses_images_that_are_not_images(small_run):
+    """Fails before issue 14: AttributeError for rgb=None."""
+    from kinect_slam.errors import FrameError
+    from kinect_slam.localization import Localizer, localize_image
+    from kinect_slam.slam import Slam
+    with pytest.raises(FrameError, match='rgb must be an HxWx3 uint8 array, got NoneType'):
+        localize_image(small_run, None)
+    localizer = Localizer(Slam.load(small_run))
+    camera = localizer.slam.keyframes[0].intrinsics
+    rgb = np.zeros((camera.height, camera.width, 3), np.uint8)
+    with pytest.raises(FrameError, match='rgb must be an HxWx3 uint8 array, got \\(240, 320\\)'):
+        localizer.localize(rgb[:, :, 0], camera)
+    with pytest.raises(FrameError, match='depth_m must be an HxW float32 array'):
+        localizer.localize(rgb, camera, np.zeros((2, 2)))
+
+
+# ------------------------------------------------------------------------------ noise
+
+def test_a_damaged_png_is_one_line_with_libpng_s_reason(tmp_path, small_run,
+                                                        small_synthetic_folder, capfd):
+    """Fails before issue 14: libpng's own `libpng error:` line before the error line."""
+    data = np.fromfile(sorted((small_synthetic_folder / 'rgb').iterdir())[3], np.uint8)
+    data[len(data) // 2] ^= 0xFF
+    damaged = tmp_path / 'damaged.png'
+    data.tofile(damaged)
+    status, err = cli(capfd, 'localize', small_run, damaged)
+    assert status == 1
+    one_line(err, 'damaged.png: not a readable image (libpng error:')
+
+
+def test_a_damaged_octree_is_one_line_with_octomap_s_reason(tmp_path, small_run, capfd):
+    """Fails before issue 14: OctoMap's `ERROR:` lines before the error line."""
+    run = Path(shutil.copytree(small_run, tmp_path / 'run'))
+    (run / 'map.bt').write_bytes((run / 'map.bt').read_bytes()[:3000])
+    status, err = cli(capfd, 'plan', run, '--start', '0,0', '--goal', '1,0')
+    assert status == 1
+    one_line(err, 'map.bt: not an OctoMap OcTree file (ERROR:')
+
+
+def test_a_damaged_ply_is_refused_in_one_line(tmp_path, small_run, capfd):
+    """Fails before issue 14: RPly's lines, and the garbage points of the damaged file were
+    evaluated (exit 0)."""
+    damaged = tmp_path / 'cloud.ply'
+    damaged.write_bytes((small_run / 'cloud.ply').read_bytes()[:3000])
+    status, err = cli(capfd, 'eval-map', damaged, small_run / 'cloud.ply')
+    assert status == 1
+    one_line(err, 'cloud.ply: damaged file (RPly: Error reading')
+
+
+def test_numbers_too_large_to_align_are_one_line_not_a_hang(tmp_path, capfd):
+    """Fails before issue 14: numpy's overflow warnings, then LAPACK's SVD never returned."""
+    big = tmp_path / 'big.txt'
+    big.write_text('1 0 0 0 0 0 0 1\n2 1e300 1e300 0 0 0 0 1\n3 -1e300 0 0 0 0 0 1\n')
+    status, err = cli(capfd, 'eval', big, big)
+    assert status == 1
+    one_line(err, 'big.txt:2: position beyond 1e+09 m')
+
+
+# ------------------------------------------------------------------------------ bags
+
+def _chunk_checksums(path: Path) -> None:
+    """Write each uncompressed mcap chunk's CRC-32, as `ros2 bag record` (the mcap library)
+    does; rosbags' writer leaves them 0 (unchecked)."""
+    data = bytearray(path.read_bytes())
+    position = 8  # magic
+    while position < len(data) - 8:
+        opcode, length = data[position], int.from_bytes(data[position + 1:position + 9],
+                                                        'little')
+        body = position + 9
+        if opcode == 0x06:  # Chunk: start, end, uncompressed size, crc, compression, records
+            compression_length = int.from_bytes(data[body + 28:body + 32], 'little')
+            assert compression_length == 0, 'the test writes uncompressed chunks'
+            records_at = body + 32 + 8
+            records_length = int.from_bytes(data[body + 32:body + 40], 'little')
+            crc = zlib.crc32(bytes(data[records_at:records_at + records_length]))
+            data[body + 24:body + 28] = crc.to_bytes(4, 'little')
+        position = body + length
+    path.write_bytes(bytes(data))
+
+
+def test_corrupted_bytes_in_an_mcap_with_checksums_are_detected(tmp_path):
+    """Fails before issue 14 only in that nothing tested it: rosbags checks chunk CRCs, so a
+    bag that carries them (as `ros2 bag record` writes) is refused in one line naming it.
+    Bags without checksums (rosbags' own writer) cannot be checked for flipped pixel bytes."""
+    from test_bag import Messages, scene, write_bag
+
+    from kinect_slam.datasets.bag import BagSequence
+    messages = Messages(ros1=False)
+    records, _ = scene(messages, frames=3)
+    bag = write_bag(tmp_path / 'scene', 'ros2-mcap', messages, records)
+    mcap = next(bag.glob('*.mcap'))
+    _chunk_checksums(mcap)
+    assert len(list(BagSequence(bag))) == 3
+    data = bytearray(mcap.read_bytes())
+    data[len(data) // 3] ^= 0xFF
+    mcap.write_bytes(bytes(data))
+    with pytest.raises(DataError, match=f'{bag}: cannot read the bag .*checksum'):
+        list(BagSequence(bag))
