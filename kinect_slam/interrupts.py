@@ -9,7 +9,8 @@ pipeline ends after the frame at hand and writes its results (stop_requested());
 signal, while they are written, makes the writer stop after the file at hand
 (abandon_requested()): every file written is whole, the others keep their previous content, and
 the folder is marked INCOMPLETE. Handlers only record the signal, so no library call is ever
-cut in the middle.
+cut in the middle. Inside `raising_on_signal()` (a batch, which cancels its tasks and writes
+its tables on Ctrl-C) the first signal raises KeyboardInterrupt instead.
 
 Library users who never call install() keep Python's default: Ctrl-C raises
 KeyboardInterrupt, which pipeline.run also answers by writing what it has.
@@ -26,6 +27,7 @@ SIGNALS = tuple(getattr(signal, name) for name in ('SIGINT', 'SIGTERM', 'SIGHUP'
 
 _received: list[int] = []
 _saving = False
+_raising = False
 
 
 def install() -> None:
@@ -35,6 +37,11 @@ def install() -> None:
 
 
 def _on_signal(number: int, frame) -> None:
+    if _raising:  # a command that answers Ctrl-C itself (batch: cancel, tables, clean-up)
+        _received.append(number)
+        if len(_received) == 1:
+            raise KeyboardInterrupt
+        return
     if not _saving:  # start-up or a command that keeps nothing: leave now, quietly
         with contextlib.suppress(OSError):  # a closed terminal (SIGHUP)
             os.write(2, f'kinect-slam: interrupted ({signal.Signals(number).name})\n'.encode())
@@ -59,6 +66,19 @@ def saving_on_signal() -> Iterator[None]:
         _saving = False
 
 
+@contextlib.contextmanager
+def raising_on_signal() -> Iterator[None]:
+    """Within the block the first SIGINT, SIGTERM or SIGHUP raises KeyboardInterrupt (as
+    Python's own SIGINT handler does), later ones are recorded only; received() tells which."""
+    global _raising
+    _received.clear()
+    _raising = True
+    try:
+        yield
+    finally:
+        _raising = False
+
+
 def stop_requested() -> bool:
     """A signal arrived inside saving_on_signal(): stop working and write the results."""
     return bool(_received)
@@ -70,5 +90,5 @@ def abandon_requested() -> bool:
 
 
 def received() -> int | None:
-    """The first signal received inside saving_on_signal(), or None."""
+    """The first signal received inside saving_on_signal() or raising_on_signal(), or None."""
     return _received[0] if _received else None

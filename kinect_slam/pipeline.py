@@ -1,8 +1,10 @@
 """Offline replay: iterate a sequence, time every stage, evaluate, write the results.
 
 Outputs in the run folder: trajectory.tum, keyframes.tum, frames.csv (per-frame diagnostics),
-metrics.json, config.yaml, trajectory.png, and the map files. Results computed before an error
-or Ctrl-C are still written.
+metrics.json, config.yaml, trajectory.png, groundtruth.tum (when the sequence has one), the map
+files and report.html (kinect_slam.report). Results computed before an error or Ctrl-C are still
+written. Observers (RunObserver: the CLI's progress display, the live viewer) are told about
+every frame and the end of the run.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Iterable, Iterator, Protocol
 
 import numpy as np
 
@@ -33,7 +35,7 @@ from kinect_slam.io import map_store
 from kinect_slam.io.trajectory import write_tum_trajectory
 from kinect_slam.native import display
 from kinect_slam.slam import Slam
-from kinect_slam.types import RgbdFrame
+from kinect_slam.types import RgbdFrame, Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +91,17 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
                 thread.join(0.05)
 
 
+class RunObserver(Protocol):
+    """What run() tells about a run while it goes (the CLI's progress display, the viewer)."""
+
+    def on_frame(self, frame: RgbdFrame, result: TrackingResult | None, slam: Slam) -> None:
+        """After Slam.process of `frame` (result None: the frame was skipped)."""
+
+    def on_finish(self, result: 'RunResult') -> None:
+        """After the final optimization and the results are written (the command line also
+        calls it with None when run() raised before the first frame)."""
+
+
 @dataclass
 class RunResult:
     out_dir: Path | None
@@ -102,7 +115,7 @@ class RunResult:
 
 def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         on_frame: Callable[[TrackingResult | None], None] | None = None,
-        evaluate: bool = True) -> RunResult:
+        evaluate: bool = True, observers: Iterable[RunObserver] = ()) -> RunResult:
     """Process the frames of `sequence` (its first config.data.max_frames, usable or not),
     then evaluate and write the results into out_dir.
 
@@ -111,10 +124,11 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     command line handles (interrupts.stop_requested()); what was computed is written either
     way. A run in which no frame was usable reports it as its error.
     """
+    observers = tuple(observers)
     slam = Slam(config)  # checks the config first
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
-        prepare_output_folder(out, RESULT_FILES, (MAP_FOLDER,))
+        prepare_run_folder(out)
     stage_ms: dict[str, list[float]] = {}
     records: list[dict] = []
     interrupted, error = False, None
@@ -136,6 +150,8 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
                     stage_ms.setdefault(stage, []).append(ms)
             if on_frame is not None:
                 on_frame(result)
+            for observer in observers:
+                observer.on_frame(frame, result, slam)
             if interrupts.stop_requested():
                 break
     except KeyboardInterrupt:
@@ -176,7 +192,14 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         elif problems and not error:
             error = (f'{display(out / INCOMPLETE)}: {len(problems)} result(s) not written: '
                      f'{problems[0]}')
-    return RunResult(out, metrics, slam, interrupted, error, stage_ms, records)
+    outcome = RunResult(out, metrics, slam, interrupted, error, stage_ms, records)
+    for observer in observers:
+        try:
+            observer.on_finish(outcome)
+        except Exception as failure:  # the results are written; a viewer's failure is not theirs
+            log.warning('%s at the end of the run: %s', type(observer).__name__,
+                        _one_line(failure))
+    return outcome
 
 
 def no_usable_frame(sequence: Sequence, slam: Slam) -> str:
@@ -257,11 +280,18 @@ def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], e
 
 # What write_results may put into a run folder (checked before a run, stale ones removed).
 RESULT_FILES = ('trajectory.tum', 'keyframes.tum', 'frames.csv', 'config.yaml', 'metrics.json',
-                'map.bt', 'map.pgm', 'map.yaml', 'map.png', 'cloud.ply', 'mesh.ply',
-                'trajectory.png')
+                'groundtruth.tum', 'map.bt', 'map.pgm', 'map.yaml', 'map.png', 'cloud.ply',
+                'mesh.ply', 'trajectory.png', 'report.html')
+REPORT = 'report.html'  # kinect_slam.report.REPORT, its figures in report/ (FIGURE_DIR)
 MAP_FOLDER = 'map'
 # Present while results are written, and after a write that did not finish (lists why).
 INCOMPLETE = 'INCOMPLETE'
+
+
+def prepare_run_folder(out: str | Path) -> Path:
+    """Create the run folder and check results can be written there, before any work
+    (DataError in one line otherwise; files.prepare_output_folder)."""
+    return prepare_output_folder(out, RESULT_FILES, (MAP_FOLDER, 'report'))
 
 
 def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
@@ -301,6 +331,9 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     if records is not None:
         steps.append(('frames.csv', lambda: write_frames_csv(out / 'frames.csv', records),
                       False))
+    if groundtruth is not None and len(trajectory):
+        steps.append(('groundtruth.tum', lambda: write_tum_trajectory(
+            out / 'groundtruth.tum', groundtruth_window(groundtruth, trajectory)), False))
     if slam.config.odometry.keep_keyframes:
         log.warning('odometry.keep_keyframes is set: no map/ folder (older keyframes kept their '
                     'pose only), trajectory.tum holds the latest frames')
@@ -333,6 +366,16 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
         except Exception as failure:  # a library below: the other results are still written
             problems.append(f'{name}: {_one_line(failure)}')
             log.exception('%s not written', name)
+    if stop():
+        problems.append(f'{REPORT}: not written (interrupted while writing)')
+    elif len(trajectory):  # last: it reads the files above (and has nothing to show without)
+        from kinect_slam.report import write_report
+        try:
+            write_report(out)
+            written.add(REPORT)
+        except Exception as failure:  # the results are what matters; the report can be rebuilt
+            log.warning('%s not written (%s); `kinect-slam report %s` tries again', REPORT,
+                        _one_line(failure), display(out))
     if problems:
         text = ('These results were not written (each file present is whole, but may be from '
                 'an earlier run):\n' + ''.join(f'{problem}\n' for problem in problems))
@@ -366,6 +409,15 @@ def _plot(path: Path, trajectory, groundtruth, slam: Slam, title: str) -> None:
                     failure)
         plot_trajectory(path, trajectory, None, keyframes=slam.keyframe_trajectory(),
                         title=title)
+
+
+def groundtruth_window(groundtruth: Trajectory, trajectory: Trajectory,
+                       margin_s: float = 1.0) -> Trajectory:
+    """The ground-truth poses within margin_s of the trajectory's time span (a run folder keeps
+    what its evaluation needs, not a whole recording's motion capture)."""
+    start, end = trajectory.stamps.min() - margin_s, trajectory.stamps.max() + margin_s
+    keep = (groundtruth.stamps >= start) & (groundtruth.stamps <= end)
+    return Trajectory(groundtruth.stamps[keep], groundtruth.poses[keep])
 
 
 def demo_sequence(folder: str | Path, frames: int = 120, seed: int = 0) -> TumSequence:

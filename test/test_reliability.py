@@ -103,6 +103,7 @@ def test_attribute_assigned_values_are_checked_by_slam():
     (['run', 'synthetic', '--max-frames', 'abc'],
      "kinect-slam run: error: argument --max-frames: invalid int value: 'abc'"),
     (['synth', 'x', '--frames', '0'], 'argument --frames: must be >= 1'),
+    (['synth', 'x', '--progress-every', 'nan'], "argument --progress-every: must be >= 0"),
 ])
 def test_command_line_errors_are_one_line(capfd, args, message):
     """Fails before issue 14: argparse's usage block (8 lines), and a traceback for
@@ -382,6 +383,17 @@ def test_paths_that_are_not_utf8_work_everywhere(tmp_path, small_synthetic_folde
 
 # ------------------------------------------------------------------- unusable runs, counts
 
+def _error_line(err: list[str]) -> str:
+    """The one error line of a run's stderr: after the warnings and the progress line, before
+    the command's count of the warnings it held back (kinect_slam.progress)."""
+    errors = [k for k, line in enumerate(err) if line.startswith('kinect-slam: error: ')]
+    assert len(errors) == 1, err
+    assert all(line.startswith('WARNING: skipping frame') or ' frames/s, ' in line
+               for line in err[:errors[0]]), err
+    assert all(' warnings like ' in line for line in err[errors[0] + 1:]), err
+    return err[errors[0]]
+
+
 def _folder_with_depth(tmp_path: Path, source: Path, make_depth) -> Path:
     folder = Path(shutil.copytree(source, tmp_path / 'broken'))
     for path in (folder / 'depth').iterdir():
@@ -401,12 +413,13 @@ def test_a_run_without_a_usable_frame_is_exit_1_with_the_counts(
     out = tmp_path / 'out'
     status, err = cli(capfd, 'run', folder, '--out', out, '--intrinsics', SMALL_INTRINSICS)
     assert status == 1
+    error = _error_line(err)
     assert 'no usable frame in broken: 20 frames skipped (20 by the reader, 0 by tracking)' \
-        in err[-1] and reason in err[-1] and '/depth/' in err[-1], err
-    assert len(err) <= 6, err  # the first few skips, one count line, the error
+        in error and reason in error and '/depth/' in error, err
+    assert len(err) <= 6, err  # the first few skips, the error, the count of those held back
     status, err = cli(capfd, 'run', folder, '--out', out, '--intrinsics', SMALL_INTRINSICS,
                       '--max-frames', '5')
-    assert status == 1 and '5 frames skipped' in err[-1], err
+    assert status == 1 and '5 frames skipped' in _error_line(err), err
     assert json.loads((out / 'metrics.json').read_text())['skipped_frames'] == 5
 
 
@@ -632,3 +645,70 @@ def test_corrupted_bytes_in_an_mcap_with_checksums_are_detected(tmp_path):
     mcap.write_bytes(bytes(data))
     with pytest.raises(DataError, match=f'{bag}: cannot read the bag .*checksum'):
         list(BagSequence(bag))
+
+
+# ------------------------------------------- report, viewer and batch (merged from main)
+
+def test_the_viewer_recording_is_written_whole_or_not_at_all(tmp_path, small_synthetic_folder,
+                                                             capfd):
+    """The default recording (RUN/recording.rrd) of --viewer is checked with the run folder and
+    goes there under a temporary name; a complete run renames it, a run refused before its first
+    frame leaves nothing (no partial file, no progress line)."""
+    pytest.importorskip('rerun')
+    from kinect_slam.viewer import RECORDING
+    out = tmp_path / 'out'
+    (out / 'trajectory.tum').mkdir(parents=True)  # an unusable run folder
+    status, err = cli(capfd, 'run', small_synthetic_folder, '--out', out, '--intrinsics',
+                      SMALL_INTRINSICS, '--viewer', 'rerun', '--set', 'data.max_frames=3')
+    assert status == 1
+    one_line(err, "holds a folder 'trajectory.tum' where the result file")
+    assert sorted(p.name for p in out.iterdir()) == ['trajectory.tum']
+    (out / 'trajectory.tum').rmdir()
+    recording = tmp_path / 'live.rrd'
+    status, err = cli(capfd, 'run', small_synthetic_folder, '--out', out, '--intrinsics',
+                      SMALL_INTRINSICS, '--viewer', f'rerun:{recording}', '--no-loop-closure',
+                      '--set', 'data.max_frames=5', '-q')
+    assert status == 0, err
+    assert recording.stat().st_size > 0
+    assert [p.name for p in tmp_path.iterdir() if '.partial' in p.name] == []
+    assert not (out / RECORDING).exists() and (out / 'report.html').is_file()
+    assert not [p.name for p in out.iterdir() if p.name.startswith('.')]
+
+
+def test_a_run_folder_marked_incomplete_is_not_a_finished_batch_task(tmp_path):
+    """metrics.json is written before the slow results: a folder whose writing stopped (a
+    killed worker) has a metrics.json that says done, and INCOMPLETE."""
+    pytest.importorskip('distributed')
+    from kinect_slam.batch import run_finished
+    (tmp_path / 'metrics.json').write_text('{"frames": 3, "interrupted": false}')
+    assert run_finished(tmp_path)
+    (tmp_path / 'INCOMPLETE').write_text('map/: not written\n')
+    assert not run_finished(tmp_path)
+
+
+@pytest.mark.slow  # 17 s on two shared cores (a local Dask cluster, one 30-frame run)
+def test_sigterm_cancels_a_batch_like_ctrl_c(tmp_path):
+    """SIGTERM to `kinect-slam batch` on its local cluster: the unfinished tasks are cancelled,
+    the tables written for what finished, exit 143, no traceback. Before, the handlers for
+    `run` ended the batch at once (no tables, the cluster not shut down)."""
+    pytest.importorskip('distributed')
+    import yaml
+    spec = tmp_path / 'spec.yaml'
+    spec.write_text(yaml.safe_dump({
+        'set': {'mapping.mesh': False},
+        'sequences': [{'synthetic': 'sweep', 'seed': seed, 'frames': 30, 'size': '320x240'}
+                      for seed in range(4)]}))
+    out = tmp_path / 'batch'
+    with open(tmp_path / 'stderr', 'w') as stderr:
+        process = subprocess.Popen([PYTHON, '-m', 'kinect_slam', 'batch', str(spec), '--out',
+                                    str(out), '--workers', '1'], stdout=subprocess.PIPE,
+                                   stderr=stderr, text=True)
+        _wait_for(lambda: '[1/4] done' in (tmp_path / 'stderr').read_text(), process)
+        process.send_signal(signal.SIGTERM)
+        stdout, _ = process.communicate(timeout=120)
+    err = (tmp_path / 'stderr').read_text()
+    assert process.returncode == 143, err
+    assert 'Traceback' not in err
+    assert 'kinect-slam: interrupted:' in err and 'runs not computed' in err
+    assert (out / 'results.md').is_file() and (out / 'results.csv').is_file()
+    assert not [p for p in out.rglob('.*partial*')]

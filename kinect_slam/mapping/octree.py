@@ -342,19 +342,36 @@ class OctreeMap:
         return path
 
     def _write(self, path: str, binary: bool) -> bool:
-        """OctoMap's writer: `.ot` (full probabilities) or binary `.bt`; whether it succeeded."""
+        """OctoMap's writer: `.ot` (full probabilities) or binary `.bt` (of a copy, see _copy);
+        whether it succeeded."""
         if not binary:
             return self._tree.write(path)
-        # OctoMap's writeBinary turns the tree it writes into its maximum-likelihood version;
-        # write a copy so this map keeps its probabilities.
+        copy = self._copy()
+        return copy is not None and copy.writeBinary(path)
+
+    def _copy(self):
+        """A pyoctomap copy of the tree (through a scratch .ot file), or None.
+        OctoMap's writeBinary turns the tree it writes into its maximum-likelihood version:
+        it is given a copy, so this map keeps its probabilities."""
         handle, scratch = tempfile.mkstemp(suffix='.ot')
         os.close(handle)
         try:
-            self._tree.write(scratch)
-            copy = pyoctomap.OcTree(0.1).read(scratch)
-            return copy is not None and copy.writeBinary(path)
+            return pyoctomap.OcTree(0.1).read(scratch) if self._tree.write(scratch) else None
         finally:
             os.unlink(scratch)
+
+    @_locked
+    def stream(self, binary: bool = True) -> bytes:
+        """The tree in OctoMap's stream format without the file header: what octomap_msgs puts
+        in an Octomap message's `data`. binary: OcTree::writeBinaryData (free / occupied only,
+        the `.bt` body, octomap_binary); else OcTree::writeData (full probabilities, the `.ot`
+        body, octomap_full)."""
+        data = (self._copy() or pyoctomap.OcTree(self.resolution)).writeBinary() if binary \
+            else self._tree.write()
+        if not data:
+            raise DataError('cannot serialize the octree map')
+        # the header ends with its `data` line; the body is the data stream itself
+        return data[data.index(b'\ndata\n') + len(b'\ndata\n'):]
 
     @classmethod
     def load(cls, path: str | Path, config: OctreeConfig | None = None) -> 'OctreeMap':
