@@ -91,9 +91,11 @@ def build_mesh(cloud: o3d.geometry.PointCloud, camera_positions: np.ndarray, dep
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius,
                                                                 max_nn=normal_max_nn))
     orient_normals_to_cameras(cloud, camera_positions)
+    # one thread: PoissonRecon's threads crash at random on a saturated machine (a segfault in
+    # this suite; Open3D issues 6828, 7229)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud,
-                                                                                    depth=depth)
+        mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            cloud, depth=depth, n_threads=1)
     densities = np.asarray(densities)
     if density_quantile > 0 and len(densities):
         mesh.remove_vertices_by_mask(densities < np.quantile(densities, density_quantile))
