@@ -79,7 +79,7 @@ def soak(config: Config, frames: int, capsys) -> tuple[dict, list[tuple[int, flo
     return result.metrics, samples
 
 
-@pytest.mark.slow  # 1000 frames: 92 s (load 2-8); 5000: 8.5 min (load 7-10), 2026-12-17
+@pytest.mark.slow  # 1000 frames: 52-97 s (load 2-8); 5000: 8.5 min (load 7-10), 2026-12-17
 def test_odometry_soak_in_bounded_memory(capsys):
     config = Config()
     config.set('loop_closure.enabled', False)
@@ -97,7 +97,7 @@ def test_odometry_soak_in_bounded_memory(capsys):
     assert growth_mb < 20, samples
 
 
-@pytest.mark.slow  # 500 frames: ~90 s; 5000: 15.5 min (load 7-10), 2026-12-17
+@pytest.mark.slow  # 500 frames: 62 s (load 2-6); 5000: 15.5 min (load 7-10), 2026-12-17
 def test_full_slam_soak(capsys):
     config = Config()
     config.set('mapping.keep_images', False)  # the images only serve cloud.ply and mesh.ply
