@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import csv
 import glob
+import io
 import itertools
 import json
 import logging
@@ -35,6 +36,7 @@ from kinect_slam.config import Config, load_config, read_yaml
 from kinect_slam.datasets import SYNTHETIC_KINDS, open_sequence, synthetic_sequence
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import ConfigError, KinectSlamError, first_line
+from kinect_slam.files import write_text_atomic
 from kinect_slam.types import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -355,10 +357,13 @@ def _scalar_text(value: Any) -> str:
 
 def run_finished(run_dir: Path) -> bool:
     """Whether run_dir holds a finished run: its metrics.json parses, counts `frames`, says
-    `interrupted: false` and records no `error`. A partial run (a worker killed while writing,
-    an error, Ctrl-C) is computed again."""
+    `interrupted: false` and records no `error`, and no INCOMPLETE marks the folder (results
+    not all written). A partial run (a worker killed while writing, an error, Ctrl-C) is
+    computed again."""
+    from kinect_slam.pipeline import INCOMPLETE
     metrics = read_metrics(run_dir)
-    return (metrics is not None and 'frames' in metrics and metrics.get('interrupted') is False
+    return (metrics is not None and not (run_dir / INCOMPLETE).exists()
+            and 'frames' in metrics and metrics.get('interrupted') is False
             and 'error' not in metrics)
 
 
@@ -409,7 +414,8 @@ def run_task(task: Task) -> dict:
     if error is None:
         record = {'sequence': task.sequence.name, 'configuration': task.configuration.name,
                   'overrides': task.configuration.overrides, 'worker': worker, 'wall_s': wall_s}
-        (task.run_dir / TASK_FILE).write_text(json.dumps(record, indent=2, default=str) + '\n')
+        write_text_atomic(task.run_dir / TASK_FILE,
+                          json.dumps(record, indent=2, default=str) + '\n')
     return {'status': 'failed' if error else 'done', 'error': error, 'wall_s': wall_s,
             'worker': worker}
 
@@ -634,12 +640,13 @@ def write_tables(spec: BatchSpec, outcomes: list[TaskOutcome], rows: list[dict]
     spec.out.mkdir(parents=True, exist_ok=True)
     files = {'csv': spec.out / 'results.csv', 'md': spec.out / 'results.md',
              'png': spec.out / 'results.png'}
-    with open(files['csv'], 'w', newline='') as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ['sequence'])
-        writer.writeheader()
-        writer.writerows({key: '' if value is None else value for key, value in row.items()}
-                         for row in rows)
-    files['md'].write_text(markdown_table(spec, outcomes, rows))
+    table = io.StringIO(newline='')
+    writer = csv.DictWriter(table, fieldnames=list(rows[0]) if rows else ['sequence'])
+    writer.writeheader()
+    writer.writerows({key: '' if value is None else value for key, value in row.items()}
+                     for row in rows)
+    write_text_atomic(files['csv'], table.getvalue())
+    write_text_atomic(files['md'], markdown_table(spec, outcomes, rows))
     from kinect_slam.plotting import plot_batch_results
     plot_batch_results(files['png'], rows, [c.name for c in spec.configurations],
                        title=spec.path.name)

@@ -67,14 +67,17 @@ class Progress:
         elif self.enabled and time.perf_counter() - self._last_line >= self.interval_s:
             self._write_line()
 
-    def close(self) -> None:
-        """End the bar, or write the last line (also when nothing was done)."""
+    def close(self, failed: bool = False) -> None:
+        """End the bar, or write the last line (also when nothing was done, unless the work
+        failed before its first unit: then the error's one line says it all)."""
         if self._closed:
             return
         self._closed = True
         if self._bar is not None:
+            if failed and self.count == 0:
+                self._bar.leave = False  # tqdm clears its line
             self._bar.close()
-        elif self.enabled:
+        elif self.enabled and not (failed and self.count == 0):
             self._write_line(final=True)
 
     def _write_line(self, final: bool = False) -> None:
@@ -98,8 +101,8 @@ class Progress:
     def __enter__(self) -> 'Progress':
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, kind, value, traceback) -> None:
+        self.close(failed=kind is not None)
 
 
 def track(items: Iterable[Item], description: str, total: int | None = None,
@@ -135,7 +138,7 @@ class RunProgress:
         self.progress.update(1, **fields)
 
     def on_finish(self, result) -> None:
-        self.progress.close()
+        self.progress.close(failed=result is None)  # None: the run failed before a frame
 
 
 def _is_terminal(stream) -> bool:

@@ -35,6 +35,7 @@ import yaml
 
 from kinect_slam.errors import DataError
 from kinect_slam.evaluation import AteResult, RpeResult, ate, rpe
+from kinect_slam.files import write_text_atomic
 from kinect_slam.io.map_server import read_map_server
 from kinect_slam.io.trajectory import read_tum_trajectory
 from kinect_slam.mapping.floor import level_map_frame
@@ -410,7 +411,7 @@ def write_report(folder: str | Path) -> Path:
         png = save_png(item.figure, run.path / FIGURE_DIR / f'{item.name}.png')
         images[item.name] = base64.b64encode(png.read_bytes()).decode('ascii')
     page = run.path / REPORT
-    page.write_text(render_page(run, figures, images), encoding='utf-8')
+    write_text_atomic(page, render_page(run, figures, images))
     return page
 
 
@@ -448,7 +449,10 @@ def render_page(run: RunFolder, figures: list[ReportFigure], images: dict[str, s
                   e('\n'.join(str(r) for r in reasons[:50])), '</pre>']
     parts += ['<h2>Files</h2><ul>',
               *[f'<li><a href="{e(path.name)}">{e(path.name)}</a></li>'
-                for path in sorted(run.path.iterdir()) if path.name != REPORT], '</ul>']
+                for path in sorted(run.path.iterdir())
+                # not the marker of a run writing its results, nor a file being written
+                if path.name not in (REPORT, 'INCOMPLETE') and not path.name.startswith('.')],
+              '</ul>']
     if run.config_text:
         parts += ['<details><summary>config.yaml</summary><pre>', e(run.config_text),
                   '</pre></details>']

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from kinect_slam.errors import ConfigError
+from kinect_slam.files import temporary_name
 from kinect_slam.geometry import invert
 
 log = logging.getLogger(__name__)
@@ -68,12 +69,14 @@ class RerunViewer:
         import rerun as rr
         self.rr = rr
         self.recording = rr.RecordingStream(APPLICATION_ID)
+        self.path = None if path is None else Path(path)
+        self._writing = None  # the recording goes under a temporary name until on_finish
         if path is None:
             self.recording.spawn()
         else:
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-            self.recording.save(str(path))
-        self.path = None if path is None else Path(path)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._writing = temporary_name(self.path)
+            self.recording.save(str(self._writing))
         self.recording.log('world', rr.ViewCoordinates.RDF, static=True)
         self._first_stamp: float | None = None
         self._intrinsics = None
@@ -115,10 +118,13 @@ class RerunViewer:
 
     def on_finish(self, result) -> None:
         """The optimized trajectory, keyframes, map and loop closures; then the recording is
-        flushed and closed (a spawned viewer stays open)."""
-        rr, recording, slam = self.rr, self.recording, result.slam
-        trajectory = slam.trajectory()
+        flushed, closed (a spawned viewer stays open) and renamed to its path, so the file is
+        a whole recording or the previous one (result None: the run failed before its first
+        frame, the recording is dropped)."""
+        rr, recording = self.rr, self.recording
+        trajectory = result.slam.trajectory() if result is not None else []
         if len(trajectory):
+            slam = result.slam
             recording.log('world/trajectory', rr.LineStrips3D([trajectory.positions],
                                                               colors=[40, 120, 255]))
             self._log_keyframes(slam)
@@ -126,6 +132,12 @@ class RerunViewer:
             self._log_loops(slam)
         recording.flush()
         recording.disconnect()
+        if self._writing is not None:
+            if result is None:
+                self._writing.unlink(missing_ok=True)
+            else:
+                os.replace(self._writing, self.path)
+            self._writing = None
 
     def _log_keyframes(self, slam) -> None:
         positions = np.array([k.T_world_cam[:3, 3] for k in slam.keyframes]).reshape(-1, 3)

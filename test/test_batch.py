@@ -113,7 +113,7 @@ def test_a_spec_that_is_not_yaml_or_not_there(tmp_path, capsys):
     assert 'none.yaml: cannot read a batch SPEC' in capsys.readouterr().err
     (tmp_path / 'bad.yaml').write_text('sequences: [synthetic\n')
     assert main(['batch', str(tmp_path / 'bad.yaml')]) == 1
-    assert 'bad.yaml: not valid YAML' in capsys.readouterr().err
+    assert 'bad.yaml:2:1: not valid YAML' in capsys.readouterr().err
 
 
 @pytest.mark.parametrize('options, message', [
