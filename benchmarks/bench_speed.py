@@ -1,0 +1,178 @@
+#!/usr/bin/env python3
+"""Speed benchmark: the project against Open3D's RGB-D odometry on the same frames, one process.
+
+    .venv/bin/python benchmarks/bench_speed.py [--open3d-frames N] [--skip-cli]
+
+Data: TUM fr3/teddy 0-149 and its 40-frame ROS 1 bag (bz2 chunks) in ../shared/data; without
+them the benchmark says so and exits 0. Everything below runs in one invocation, so the ratios
+compare figures taken under the same load (absolute figures on a shared 2-core machine move by
+up to 1.5x between runs):
+
+- Open3D: `compute_rgbd_odometry` with the hybrid (photometric + geometric) term between
+  consecutive frames, on the first N frames (default 30: at about 0.5 s a pair the whole
+  sequence would dominate the benchmark). Its time counts the RGBDImage creation and the
+  odometry, not the file decoding (the frames are decoded beforehand): a ratio in Open3D's
+  favour.
+- odometry: `pipeline.run` with loop closure off (map on), decoding included (reader thread).
+- full SLAM: `pipeline.run` with the default configuration (loop closure and octree on).
+- bag vs folder: the default pipeline on the 40-frame bag against the same 40 frames read from
+  the folder.
+- command line: `kinect-slam run` on teddy as a user runs it (imports, start-up, final
+  optimization, every output), wall time against its tracking time (metrics.json elapsed_s:
+  the frame loop and the final optimization), and `kinect-slam run synthetic --max-frames 1`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / 'shared' / 'data'
+STAGES = ('decode', 'features', 'cloud', 'matching', 'ransac', 'refine', 'gicp')
+
+
+def open3d_odometry(frames: list, count: int) -> dict:
+    """Seconds per pair of Open3D's hybrid RGB-D odometry over the first `count` frames."""
+    import open3d as o3d
+    odometry = o3d.pipelines.odometry
+    K = frames[0].intrinsics
+    camera = o3d.camera.PinholeCameraIntrinsic(K.width, K.height, K.fx, K.fy, K.cx, K.cy)
+    option = odometry.OdometryOption()
+    jacobian = odometry.RGBDOdometryJacobianFromHybridTerm()
+
+    def rgbd(frame):
+        return o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(frame.rgb)),
+            o3d.geometry.Image(np.ascontiguousarray(frame.depth_m)), depth_scale=1.0,
+            depth_trunc=4.0, convert_rgb_to_intensity=True)
+
+    start = time.perf_counter()
+    target, successes = rgbd(frames[0]), 0
+    for frame in frames[1:count]:
+        source = rgbd(frame)
+        success, _, _ = odometry.compute_rgbd_odometry(source, target, camera, np.eye(4),
+                                                       jacobian, option)
+        successes += bool(success)
+        target = source
+    elapsed = time.perf_counter() - start
+    pairs = max(1, min(count, len(frames)) - 1)
+    return {'pairs': pairs, 's_per_pair': elapsed / pairs, 'fps': pairs / elapsed,
+            'successes': successes}
+
+
+def project_run(data: str | Path, overrides: dict, max_frames: int | None = None) -> dict:
+    """metrics of pipeline.run (no output folder) with the default config and `overrides`."""
+    from kinect_slam.config import Config
+    from kinect_slam.datasets import open_sequence
+    from kinect_slam.pipeline import run
+    config = Config()
+    for key, value in overrides.items():
+        config.set(key, value)
+    if max_frames is not None:
+        config.set('data.max_frames', max_frames)
+    return run(open_sequence(data), config).metrics
+
+
+def command_line(arguments: list[str]) -> tuple[float, dict | None]:
+    """Wall time (s) of `kinect-slam ARGUMENTS --out TMP -q` and its metrics.json."""
+    executable = Path(sys.executable).with_name('kinect-slam')
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / 'run'
+        start = time.perf_counter()
+        done = subprocess.run([str(executable), 'run', *arguments, '--out', str(out), '-q'],
+                              capture_output=True, text=True)
+        wall = time.perf_counter() - start
+        if done.returncode != 0:
+            raise SystemExit(f'kinect-slam run {" ".join(arguments)} failed: '
+                             f'{done.stderr.strip()}')
+        metrics_file = out / 'metrics.json'
+        return wall, json.loads(metrics_file.read_text()) if metrics_file.is_file() else None
+
+
+def stage_row(name: str, metrics: dict) -> str:
+    ms = metrics['stage_ms']
+    ate = metrics.get('ate_rmse_m')
+    return (f"| {name} | {metrics['frames']} | {metrics['fps']:.1f} | "
+            f"{'-' if ate is None else f'{ate * 100:.2f}'} | "
+            + ' | '.join(f'{ms[s]:.1f}' if s in ms else '-' for s in STAGES) + ' |')
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--open3d-frames', type=int, default=30,
+                        help='frames of teddy Open3D runs on (default 30)')
+    parser.add_argument('--skip-cli', action='store_true', help='no `kinect-slam run` timings')
+    parser.add_argument('--data', type=Path, default=DATA, help=f'data folder (default {DATA})')
+    args = parser.parse_args()
+    teddy = args.data / 'rgbd_dataset_freiburg3_teddy_0-149'
+    teddy_bag = args.data / 'rgbd_dataset_freiburg3_teddy_0-39.bag'
+    if not (teddy / 'rgb.txt').is_file():
+        print(f'bench_speed: {teddy} not found, nothing to measure')
+        return 0
+    import kinect_slam
+    from kinect_slam.datasets import open_sequence
+    print(f'machine: {platform.machine()}, {os.cpu_count()} cores, Python '
+          f'{platform.python_version()}; load average {os.getloadavg()[0]:.2f}; '
+          f'{time.strftime("%Y-%m-%d %H:%M")}; kinect_slam from '
+          f'{Path(kinect_slam.__file__).parent}')
+
+    frames = []
+    for frame in open_sequence(teddy):
+        frames.append(frame)
+        if len(frames) >= args.open3d_frames:
+            break
+    open3d = open3d_odometry(frames, args.open3d_frames)
+    del frames
+    odometry = project_run(teddy, {'loop_closure.enabled': False})
+    full = project_run(teddy, {})
+    rows = [('odometry (no loop closure, map on)', odometry), ('full SLAM (default)', full)]
+    bag = folder = None
+    if teddy_bag.is_file():
+        start = time.perf_counter()
+        open_sequence(teddy_bag)  # the pass over the bag that learns stamps, topics, tf
+        bag_open_s = time.perf_counter() - start
+        bag = project_run(teddy_bag, {})
+        folder = project_run(teddy, {}, max_frames=bag['frames'])
+        rows += [(f'teddy bag ({bag["frames"]} frames, bz2)', bag),
+                 (f'teddy folder, same {folder["frames"]} frames', folder)]
+
+    print('\nStage medians [ms] (decode: reader thread, overlapping tracking)\n')
+    print('| run | frames | fps | ATE [cm] | ' + ' | '.join(STAGES) + ' |')
+    print('|---' * (4 + len(STAGES)) + '|')
+    for name, metrics in rows:
+        print(stage_row(name, metrics))
+
+    print(f'\nOpen3D RGB-D odometry (hybrid term), teddy frames 0-{open3d["pairs"]} '
+          f'({open3d["pairs"]} pairs, {open3d["successes"]} converged): '
+          f'{open3d["s_per_pair"]:.3f} s per pair, {open3d["fps"]:.2f} fps\n')
+    print('| measure | value | target |')
+    print('|---|---|---|')
+    print(f"| odometry incl. decoding / Open3D | {odometry['fps'] / open3d['fps']:.1f}x "
+          f"({odometry['fps']:.1f} fps) | >= 30x |")
+    print(f"| full SLAM / Open3D | {full['fps'] / open3d['fps']:.1f}x ({full['fps']:.1f} fps) "
+          f"| >= 25x |")
+    if bag is not None:
+        print(f"| bag fps / folder fps (same frames) | {bag['fps'] / folder['fps']:.2f} "
+              f"({bag['fps']:.1f} / {folder['fps']:.1f}) | >= 0.80 |")
+        print(f'| opening the bag (before the first frame) | {bag_open_s:.1f} s | - |')
+    if not args.skip_cli:
+        wall, metrics = command_line([str(teddy)])
+        tracking = metrics['elapsed_s']
+        print(f'| `kinect-slam run` teddy: wall / tracking time | {wall / tracking:.2f} '
+              f'({wall:.1f} s / {tracking:.1f} s, {metrics["frames"]} frames) | <= 1.3 |')
+        wall, _ = command_line(['synthetic', '--max-frames', '1'])
+        print(f'| `kinect-slam run synthetic --max-frames 1` | {wall:.2f} s | <= 2.5 s |')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
