@@ -26,12 +26,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from pathlib import Path
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -82,20 +83,44 @@ def project_run(data: str | Path, overrides: dict, max_frames: int | None = None
     return run(open_sequence(data), config).metrics
 
 
-def command_line(arguments: list[str]) -> tuple[float, dict | None]:
-    """Wall time (s) of `kinect-slam ARGUMENTS --out TMP -q` and its metrics.json."""
+def command_line(arguments: list[str]) -> tuple[float, float, dict | None]:
+    """Wall time and CPU time (s, user + system, the command and its children) of
+    `kinect-slam run ARGUMENTS --out TMP -q`, and its metrics.json. On a shared machine the CPU
+    time moves less than the wall time."""
     executable = Path(sys.executable).with_name('kinect-slam')
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / 'run'
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         start = time.perf_counter()
         done = subprocess.run([str(executable), 'run', *arguments, '--out', str(out), '-q'],
                               capture_output=True, text=True)
         wall = time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
         if done.returncode != 0:
             raise SystemExit(f'kinect-slam run {" ".join(arguments)} failed: '
                              f'{done.stderr.strip()}')
         metrics_file = out / 'metrics.json'
-        return wall, json.loads(metrics_file.read_text()) if metrics_file.is_file() else None
+        return wall, cpu, json.loads(metrics_file.read_text()) if metrics_file.is_file() else None
+
+
+RUN_IMPORTS = {  # what `kinect-slam run` imports before and after tracking
+    'open3d (GICP, clouds, mesh)': ['open3d'],
+    'the whole run': ['kinect_slam.cli', 'kinect_slam.pipeline', 'kinect_slam.backend.pose_graph',
+                      'kinect_slam.mapping.mapper', 'kinect_slam.mapping.export',
+                      'kinect_slam.plotting', 'kinect_slam.report'],
+}
+
+
+def import_seconds(modules: list[str]) -> float:
+    """Seconds a fresh interpreter takes to import `modules` (the interpreter's own start not
+    counted)."""
+    code = ('import time; start = time.perf_counter(); '
+            + '; '.join(f'import {module}' for module in modules)
+            + '; print(time.perf_counter() - start)')
+    done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          check=True)
+    return float(done.stdout.split()[-1])
 
 
 def stage_row(name: str, metrics: dict) -> str:
@@ -165,12 +190,20 @@ def main() -> int:
               f"({bag['fps']:.1f} / {folder['fps']:.1f}) | >= 0.80 |")
         print(f'| opening the bag (before the first frame) | {bag_open_s:.1f} s | - |')
     if not args.skip_cli:
-        wall, metrics = command_line([str(teddy)])
+        for name, modules in RUN_IMPORTS.items():
+            print(f'| imports: {name} | {import_seconds(modules):.2f} s | - |')
+        wall, cpu, metrics = command_line([str(teddy)])
         tracking = metrics['elapsed_s']
         print(f'| `kinect-slam run` teddy: wall / tracking time | {wall / tracking:.2f} '
-              f'({wall:.1f} s / {tracking:.1f} s, {metrics["frames"]} frames) | <= 1.3 |')
-        wall, _ = command_line(['synthetic', '--max-frames', '1'])
-        print(f'| `kinect-slam run synthetic --max-frames 1` | {wall:.2f} s | <= 2.5 s |')
+              f'({wall:.1f} s / {tracking:.1f} s, {metrics["frames"]} frames; CPU {cpu:.1f} s) '
+              f'| <= 1.3 |')
+        wall, cpu, _ = command_line(['synthetic', '--max-frames', '1'])
+        print(f'| `kinect-slam run synthetic --max-frames 1` | {wall:.2f} s (CPU {cpu:.1f} s) '
+              f'| <= 2.5 s |')
+        wall, cpu, _ = command_line(['synthetic', '--max-frames', '1', '--set',
+                                     'mapping.mesh=false'])
+        print(f'| the same, `--set mapping.mesh=false` (the mesh is optional) | {wall:.2f} s '
+              f'(CPU {cpu:.1f} s) | - |')
     return 0
 
 
