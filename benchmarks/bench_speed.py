@@ -20,6 +20,8 @@ up to 1.5x between runs):
 - command line: `kinect-slam run` on teddy as a user runs it (imports, start-up, final
   optimization, every output), wall time against its tracking time (metrics.json elapsed_s:
   the frame loop and the final optimization), and `kinect-slam run synthetic --max-frames 1`.
+- `--long 3000`: only full SLAM on a 3000-frame synthetic loop: frame times per tenth of the
+  run (median, 95th percentile) and resident memory per keyframe.
 """
 from __future__ import annotations
 
@@ -123,6 +125,55 @@ def import_seconds(modules: list[str]) -> float:
     return float(done.stdout.split()[-1])
 
 
+class FrameClock:
+    """A RunObserver: wall time between consecutive frames (ms; decoding, tracking, back-end and
+    mapping of the frame) and the process's resident memory (MiB) after each."""
+
+    def __init__(self) -> None:
+        self.times_ms: list[float] = []
+        self.rss_mib: list[float] = []
+        self.keyframes: list[int] = []
+        self._last = time.perf_counter()
+        self._page_mib = os.sysconf('SC_PAGE_SIZE') / 2**20
+
+    def on_frame(self, frame, result, slam) -> None:
+        now = time.perf_counter()
+        self.times_ms.append((now - self._last) * 1e3)
+        self._last = now
+        with open('/proc/self/statm') as statm:
+            self.rss_mib.append(int(statm.read().split()[1]) * self._page_mib)
+        self.keyframes.append(len(slam.keyframes))
+
+    def on_finish(self, result) -> None:
+        pass
+
+
+def long_run(frames: int) -> None:
+    """Full SLAM on the synthetic loop of `frames` frames: frame-time percentiles over each
+    tenth of the run (flat means the cost does not grow with the map) and memory per keyframe."""
+    from kinect_slam.config import Config
+    from kinect_slam.datasets import synthetic_sequence
+    from kinect_slam.pipeline import run
+    clock = FrameClock()
+    metrics = run(synthetic_sequence('loop', frames=frames), Config(), observers=[clock]).metrics
+    times, tenth = np.array(clock.times_ms), max(1, len(clock.times_ms) // 10)
+    print(f'\nFull SLAM on synthetic:loop, {metrics["frames"]} frames, '
+          f'{metrics["keyframes"]} keyframes, {metrics["fps"]:.1f} fps, ATE '
+          f'{metrics.get("ate_rmse_m", float("nan")) * 100:.2f} cm\n')
+    print('| frames | keyframes at the end | median [ms] | 95th percentile [ms] | RSS [MiB] |')
+    print('|---|---|---|---|---|')
+    for start in range(0, len(times) - tenth + 1, tenth):
+        part = slice(start, start + tenth)
+        print(f'| {start}-{start + tenth - 1} | {clock.keyframes[part][-1]} | '
+              f'{np.median(times[part]):.1f} | {np.percentile(times[part], 95):.1f} | '
+              f'{clock.rss_mib[part][-1]:.0f} |')
+    first = len(times) // 10
+    grown = clock.keyframes[-1] - clock.keyframes[first]
+    if grown > 0:
+        print(f'\nmemory per keyframe (RSS from frame {first} to the end / keyframes added): '
+              f'{(clock.rss_mib[-1] - clock.rss_mib[first]) / grown:.2f} MiB')
+
+
 def stage_row(name: str, metrics: dict) -> str:
     ms = metrics['stage_ms']
     ate = metrics.get('ate_rmse_m')
@@ -137,7 +188,13 @@ def main() -> int:
                         help='frames of teddy Open3D runs on (default 30)')
     parser.add_argument('--skip-cli', action='store_true', help='no `kinect-slam run` timings')
     parser.add_argument('--data', type=Path, default=DATA, help=f'data folder (default {DATA})')
+    parser.add_argument('--long', type=int, default=0, metavar='FRAMES',
+                        help='only the flat-cost run: full SLAM on a synthetic loop of FRAMES '
+                        'frames (issue 13 asks for 3000)')
     args = parser.parse_args()
+    if args.long:
+        long_run(args.long)
+        return 0
     teddy = args.data / 'rgbd_dataset_freiburg3_teddy_0-149'
     teddy_bag = args.data / 'rgbd_dataset_freiburg3_teddy_0-39.bag'
     if not (teddy / 'rgb.txt').is_file():
