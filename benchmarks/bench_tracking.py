@@ -9,7 +9,8 @@ loop edges that GICP may correct by up to 5 cm / 3 degrees).
 Prints one markdown table: ATE RMSE of the final trajectory and of the poses as they were
 published frame by frame (before the window and loop closures moved them: what a robot got),
 RPE over 1 s, gross steps (per-frame motion wrong by more than 3 cm or 3 degrees against the
-ground truth), lost and weak frames, keyframes, loops and fps.
+ground truth), lost and weak frames, keyframes, loops, fps and the CPU time of the run (all
+threads: steadier than fps on a shared machine).
 Usage: python benchmarks/bench_tracking.py [--only NAME ...] [--no-synthetic]
 """
 from __future__ import annotations
@@ -18,6 +19,7 @@ import argparse
 import datetime
 import os
 import platform
+import time
 from pathlib import Path
 
 from kinect_slam.config import Config
@@ -65,15 +67,17 @@ def main() -> None:
           f'{os.getloadavg()[0]:.1f}); Python {platform.python_version()}; ground truth: '
           'motion capture (TUM), exact (synthetic)')
     print('| sequence | mode | tracking | ATE [cm] | ATE as published [cm] | RPE [cm/s] | '
-          'RPE [deg/s] | gross steps | lost | weak | keyframes | loops | fps |')
-    print('|---' * 13 + '|')
+          'RPE [deg/s] | gross steps | lost | weak | keyframes | loops | fps | CPU [s] |')
+    print('|---' * 14 + '|')
     for name, opener in found.items():
         for mode, overrides in MODES.items():
             for tracking, extra in (('old', OLD), ('new', [])):
                 config = Config().apply_overrides(['mapping.enabled=false', *overrides, *extra])
                 sequence = opener()
                 progress = RunProgress(len(sequence), f'{name} {mode} {tracking}')
+                cpu = time.process_time()
                 metrics = run(sequence, config, observers=[progress]).metrics
+                cpu = time.process_time() - cpu
                 ate = metrics.get('ate_rmse_m')
                 rpe = metrics.get('rpe_trans_rmse_m_per_s')
                 online = metrics.get('online_ate_rmse_m')
@@ -83,7 +87,8 @@ def main() -> None:
                       f"{cell(metrics.get('rpe_rot_rmse_deg_per_s'), '.2f')} | "
                       f"{cell(metrics.get('gross_steps'), 'd')} | {metrics['lost_frames']} | "
                       f"{metrics['weak_frames']} | {metrics['keyframes']} | "
-                      f"{metrics['loop_closures_accepted']} | {metrics['fps']:.1f} |", flush=True)
+                      f"{metrics['loop_closures_accepted']} | {metrics['fps']:.1f} | {cpu:.1f} |",
+                      flush=True)
 
 
 if __name__ == '__main__':

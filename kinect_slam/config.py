@@ -178,6 +178,8 @@ class OdometryConfig:
     verify: bool = True
     # keyframes the features are matched against (1: the reference)
     local_keyframes: int = setting(2, at_least(1))
+    # the others are matched too only when the reference gives fewer matches (0: always)
+    local_map_below_matches: int = setting(200, at_least(0))
     # fewer feature inliers cannot verify a pose on their own
     min_verified_inliers: int = setting(40, at_least(3))
     agreement_m: float = setting(0.01, above(0))  # two GICP runs from different starts agree

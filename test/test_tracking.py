@@ -77,10 +77,16 @@ def test_features_without_geometry_need_enough_inliers(sweep):
 
 def test_the_local_map_matches_the_reference_and_its_neighbour(sweep):
     sequence, frames = sweep
-    slam, results = _track(frames, ODOMETRY_ONLY)
+    slam, results = _track(frames, ODOMETRY_ONLY + ['odometry.local_map_below_matches=0'])
     assert max(r.local_keyframes for r in results[1:]) == 2
     later = [r for r in results if r.keyframe_id >= 2]
     assert all(r.local_keyframes == 2 for r in later)
+    # with local_map_below_matches the neighbour is matched only where the reference gives
+    # fewer matches: a frame matched against the reference alone had at least that many
+    rich_slam, rich = _track(frames, ODOMETRY_ONLY + ['odometry.local_map_below_matches=150'])
+    alone = [r for r in rich if r.keyframe_id >= 1 and r.local_keyframes == 1]
+    assert alone and all(r.matches >= 150 for r in alone)
+    assert ate(sequence.groundtruth, rich_slam.trajectory()).rmse < 0.01
     local = slam.odometry.local_map(slam.keyframes[-1], slam.keyframes[-1].T_world_cam)
     reference, neighbour = local.keyframes
     # a neighbour's points are expressed in the reference keyframe: the same world points

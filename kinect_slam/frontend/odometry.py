@@ -417,25 +417,30 @@ class Odometry:
                         np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int),
                         np.concatenate(parts['views']) if len(keyframes) > 1 else None)
 
-    def _match_local_map(self, features: Features, local: LocalMap) -> np.ndarray:
-        """Mx2 (frame feature, local-map point): each frame feature's best match over the local
-        map's keyframes (each matched on its own: a point seen by two keyframes would defeat the
-        ratio test on their union)."""
-        if len(local.keyframes) == 1:
-            return self.matcher.match(features.descriptors, local.descriptors)
+    def _match_local_map(self, features: Features, local: LocalMap) -> tuple[np.ndarray, int]:
+        """(Mx2 (frame feature, local-map point), keyframes matched): each frame feature's best
+        match over the local map's keyframes (each matched on its own: a point seen by two
+        keyframes would defeat the ratio test on their union). The other keyframes are matched
+        only when the reference gives fewer than odometry.local_map_below_matches: their cost
+        (matching, and refinement on more points) buys nothing where the reference is rich."""
+        below = self.config.odometry.local_map_below_matches
         found, distances = [], []
         for keyframe, offset in zip(local.keyframes, local.offsets):
+            if offset and below and len(found[0]) >= below:
+                break
             matches, distance = self.matcher.match(features.descriptors,
                                                    keyframe.features.descriptors,
                                                    with_distance=True)
             found.append(matches + [0, offset])
             distances.append(distance)
+        if len(found) == 1:
+            return found[0], 1
         matches, distances = np.concatenate(found), np.concatenate(distances)
         order = np.lexsort((distances, matches[:, 0]))  # per frame feature, the nearest first
         matches = matches[order]
         first = np.ones(len(matches), bool)
         first[1:] = matches[1:, 0] != matches[:-1, 0]
-        return matches[first]
+        return matches[first], len(found)
 
     def _feature_estimate(self, frame, features, keyframe, init_T_keyframe_cam, stages,
                           result) -> '_Estimate | None':
@@ -444,9 +449,8 @@ class Odometry:
         cfg = self.config
         with _Timer(stages, 'matching'):
             local = self.local_map(keyframe, keyframe.T_world_cam @ init_T_keyframe_cam)
-            matches = self._match_local_map(features, local)
+            matches, result.local_keyframes = self._match_local_map(features, local)
         result.matches = len(matches)
-        result.local_keyframes = len(local.keyframes)
         if len(matches) < cfg.ransac.min_inliers:
             result.cause, result.reason = FEW_MATCHES, f'{len(matches)} matches'
             return None
