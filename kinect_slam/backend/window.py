@@ -36,24 +36,12 @@ class KeyframeWindow:
                                          fuse_gicp=True)
         self.rejected_disagreement = 0
 
-    def candidates(self, keyframe: Keyframe, reference_id: int | None) -> list[Keyframe]:
-        """Window keyframes near `keyframe` (still holding their features), nearest first."""
-        cfg = self.config
-        near = []
-        for other in self.odometry.keyframes[-cfg.size - 1:]:
-            if other.id in (keyframe.id, reference_id) or other.features is None:
-                continue
-            delta = invert(other.T_world_cam) @ keyframe.T_world_cam
-            distance, angle = translation_norm(delta), np.degrees(rotation_angle(delta))
-            if distance <= cfg.max_distance_m and angle <= cfg.max_angle_deg:
-                near.append((distance + cfg.max_distance_m * angle / cfg.max_angle_deg, other))
-        return [other for _, other in sorted(near, key=lambda item: item[0])][:cfg.links]
-
     def links(self, keyframe: Keyframe, reference_id: int | None) -> list[Match]:
         """Verified relative poses T_other_keyframe of `keyframe` to its window keyframes."""
         cfg = self.config
         found = []
-        for other in self.candidates(keyframe, reference_id):
+        for other in self.odometry.nearby_keyframes(keyframe.T_world_cam,
+                                                    (keyframe.id, reference_id), cfg.links):
             match = self.verifier.verify(keyframe.features, keyframe.cloud,
                                          keyframe.intrinsics.K, other, keyframe.id)
             if match is None:

@@ -107,7 +107,6 @@ class TrackingResult:
     # which estimate the pose is: 'features', 'gicp', 'fused' (both), 'features+arbiter'
     hypothesis: str = ''
     local_keyframes: int = 0  # keyframes in the local map the features were matched against
-    features_trusted: bool = True  # false: the geometry contradicts them (never a keyframe)
     stage_ms: dict[str, float] = field(default_factory=dict)
 
     def diagnostics(self) -> dict:
@@ -275,7 +274,7 @@ class Odometry:
         # when weak or lost, keep the velocity: an unverified pose must not steer the prior
         result.T_world_cam, result.T_keyframe_cam = T_world_cam, T_keyframe_cam
         result.keyframe_id, result.information = keyframe.id, information
-        result.is_keyframe = (result.status == TrackingStatus.TRACKED and result.features_trusted
+        result.is_keyframe = (result.status == TrackingStatus.TRACKED
                               and self._needs_keyframe(T_keyframe_cam, result, len(features)))
         if result.is_keyframe:
             self._add_keyframe(frame, features, cloud, T_world_cam)
@@ -370,7 +369,6 @@ class Odometry:
         # the estimates disagree and nothing settles it: the frame keeps the geometry's answer
         # from the independent start if it has one, but is not verified
         result.status, result.cause = TrackingStatus.WEAK, ESTIMATES_DISAGREE
-        result.features_trusted = False
         if arbiter_better:
             result.hypothesis = 'arbiter'
             result.reason = (f'features ({"with" if gicp.accepted else "against"} GICP, '
@@ -384,23 +382,38 @@ class Odometry:
         estimate = gicp_estimate if usable else feature
         return estimate.T, estimate.information, result
 
-    def local_map(self, reference: Keyframe, T_world_guess: np.ndarray) -> LocalMap:
-        """The reference keyframe and up to odometry.local_keyframes - 1 others of the recent
-        window (window.size) near the predicted pose (window.max_distance_m, max_angle_deg),
-        nearest first, that still hold their features."""
-        cfg = self.config
+    def nearby_keyframes(self, T_world_cam: np.ndarray, exclude: tuple, count: int
+                         ) -> list[Keyframe]:
+        """Up to `count` of the recent keyframes (the last window.size, still holding their
+        features, none whose id is in `exclude`) within window.max_distance_m and
+        window.max_angle_deg of T_world_cam, nearest first (distance, plus the angle scaled by
+        max_distance_m / max_angle_deg)."""
+        cfg = self.config.window
         near = []
-        if cfg.odometry.local_keyframes > 1:
-            for other in self.keyframes[-cfg.window.size - 1:]:
-                if other is reference or other.features is None:
-                    continue
-                delta = invert(other.T_world_cam) @ T_world_guess
-                distance, angle = translation_norm(delta), np.degrees(rotation_angle(delta))
-                if distance <= cfg.window.max_distance_m and angle <= cfg.window.max_angle_deg:
-                    near.append((distance + cfg.window.max_distance_m * angle
-                                 / cfg.window.max_angle_deg, other.id, other))
-        nearest = sorted(near)[:cfg.odometry.local_keyframes - 1]
-        keyframes = [reference] + [k for _, _, k in nearest]
+        for other in self.keyframes[-cfg.size - 1:] if count > 0 else ():
+            if other.id in exclude or other.features is None:
+                continue
+            delta = invert(other.T_world_cam) @ T_world_cam
+            distance, angle = translation_norm(delta), np.degrees(rotation_angle(delta))
+            if distance <= cfg.max_distance_m and angle <= cfg.max_angle_deg:
+                near.append((distance + cfg.max_distance_m * angle / cfg.max_angle_deg,
+                             other.id, other))
+        return [other for _, _, other in sorted(near)[:count]]
+
+    def local_map(self, reference: Keyframe, T_world_guess: np.ndarray) -> LocalMap:
+        """The reference keyframe and up to odometry.local_keyframes - 1 others near the
+        predicted pose (nearby_keyframes), all in the reference's optical frame."""
+        return self._local_map(self._local_keyframes(reference, T_world_guess))
+
+    def _local_keyframes(self, reference: Keyframe, T_world_guess: np.ndarray) -> list[Keyframe]:
+        """The local map's keyframes, reference first."""
+        return [reference] + self.nearby_keyframes(T_world_guess, (reference.id,),
+                                                   self.config.odometry.local_keyframes - 1)
+
+    @staticmethod
+    def _local_map(keyframes: list[Keyframe]) -> LocalMap:
+        """The points of `keyframes` (reference first) in the reference's optical frame."""
+        reference = keyframes[0]
         parts = {'points': [], 'uv': [], 'level_scale': [], 'descriptors': [], 'views': []}
         T_reference_world = invert(reference.T_world_cam)
         for keyframe in keyframes:
@@ -417,22 +430,25 @@ class Odometry:
                         np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int),
                         np.concatenate(parts['views']) if len(keyframes) > 1 else None)
 
-    def _match_local_map(self, features: Features, local: LocalMap) -> tuple[np.ndarray, int]:
-        """(Mx2 (frame feature, local-map point), keyframes matched): each frame feature's best
-        match over the local map's keyframes (each matched on its own: a point seen by two
-        keyframes would defeat the ratio test on their union). The other keyframes are matched
-        only when the reference gives fewer than odometry.local_map_below_matches: their cost
-        (matching, and refinement on more points) buys nothing where the reference is rich."""
+    def _match_keyframes(self, features: Features, keyframes: list[Keyframe]
+                         ) -> tuple[np.ndarray, int]:
+        """(Mx2 (frame feature, point of the local map of the matched keyframes), how many of
+        `keyframes` were matched): each frame feature's best match over the keyframes (each
+        matched on its own: a point seen by two keyframes would defeat the ratio test on their
+        union). The others are matched only when the reference gives fewer than
+        odometry.local_map_below_matches: their cost (matching, and refinement on more points)
+        buys nothing where the reference is rich."""
         below = self.config.odometry.local_map_below_matches
-        found, distances = [], []
-        for keyframe, offset in zip(local.keyframes, local.offsets):
-            if offset and below and len(found[0]) >= below:
+        found, distances, offset = [], [], 0
+        for keyframe in keyframes:
+            if found and below and len(found[0]) >= below:
                 break
             matches, distance = self.matcher.match(features.descriptors,
                                                    keyframe.features.descriptors,
                                                    with_distance=True)
             found.append(matches + [0, offset])
             distances.append(distance)
+            offset += len(keyframe.features)
         if len(found) == 1:
             return found[0], 1
         matches, distances = np.concatenate(found), np.concatenate(distances)
@@ -448,8 +464,10 @@ class Odometry:
         (result.reason says why) when they give no estimate or one far from the motion prior."""
         cfg = self.config
         with _Timer(stages, 'matching'):
-            local = self.local_map(keyframe, keyframe.T_world_cam @ init_T_keyframe_cam)
-            matches, result.local_keyframes = self._match_local_map(features, local)
+            keyframes = self._local_keyframes(keyframe,
+                                              keyframe.T_world_cam @ init_T_keyframe_cam)
+            matches, result.local_keyframes = self._match_keyframes(features, keyframes)
+            local = self._local_map(keyframes[:result.local_keyframes])
         result.matches = len(matches)
         if len(matches) < cfg.ransac.min_inliers:
             result.cause, result.reason = FEW_MATCHES, f'{len(matches)} matches'
@@ -502,12 +520,11 @@ class Odometry:
                 and np.degrees(rotation_angle(difference)) <= limit_deg)
 
     def _judge(self, estimate: '_Estimate', result: TrackingResult, hypothesis: str,
-               geometry: bool = True, features_trusted: bool = True
-               ) -> tuple[np.ndarray, np.ndarray, TrackingResult]:
+               geometry: bool = True) -> tuple[np.ndarray, np.ndarray, TrackingResult]:
         """The chosen estimate, TRACKED if verified, else WEAK with the cause: features without
         usable geometry need odometry.min_verified_inliers."""
         cfg = self.config.odometry
-        result.hypothesis, result.features_trusted = hypothesis, features_trusted
+        result.hypothesis = hypothesis
         if not geometry and result.inliers < cfg.min_verified_inliers:
             result.status, result.cause = TrackingStatus.WEAK, FEW_INLIERS
             result.reason = (f'{result.inliers} feature inliers and no usable geometry'
