@@ -41,6 +41,11 @@ def main() -> int:
     parser.add_argument('--frames', type=int, default=147)
     parser.add_argument('--rate', type=float, default=30.0, help='frames per second sent')
     parser.add_argument('--reliable', action='store_true', help='reliable image QoS')
+    parser.add_argument('--camera-transport', choices=('kinect_slam', 'default'),
+                        default='kinect_slam',
+                        help='DDS transport of this process, the camera: the nodes\' own '
+                             '(kinect_slam_ros.transport) or Fast DDS\'s defaults, as a '
+                             'camera driver that is not configured for large data has it')
     args = parser.parse_args()
     os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
@@ -64,6 +69,11 @@ def main() -> int:
     load_before = os.getloadavg()
     busy_before = busy_processes()
 
+    from kinect_slam_ros.transport import use_large_data_profile
+    if args.camera_transport == 'kinect_slam':
+        use_large_data_profile()  # the node does the same for itself
+    print(f'camera transport: {args.camera_transport}, '
+          f'FASTRTPS_DEFAULT_PROFILES_FILE={os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")}')
     log = Path(tempfile.mkdtemp()) / 'rgbd_odometry.log'
     node_args = ['-p', f'reliable:={"true" if args.reliable else "false"}']
     with open(log, 'w') as out:

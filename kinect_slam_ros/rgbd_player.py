@@ -8,6 +8,9 @@ camera_frame. Parameters:
                source's, for a TUM folder the freiburg1/2/3 calibration its name gives)
   rate         speed factor on the recorded stamps (1: real time, 0: as fast as possible)
   start, stop  seconds from the first frame (stop 0: to the end)
+  delay        seconds to wait after the consumers are found, before the first frame (as
+               `ros2 bag play --delay`: lets other subscribers, e.g. a recorder, discover the
+               consumer's outputs too)
   loop         start again at the end (stamps keep increasing)
   lockstep     after each frame wait for the consumer's message on lockstep_topic (nav_msgs/
                Odometry, default odom) with the frame's stamp, at most lockstep_timeout s
@@ -105,6 +108,8 @@ class RgbdPlayerNode(Node):
                               allow_zero=True)
         self.stop = positive('stop', p('stop', 0.0, 'seconds from the first frame (0: end)'),
                              allow_zero=True)
+        self.delay = positive('delay', p('delay', 0.0, 'seconds to wait before the first frame, '
+                                         'after the consumers are found'), allow_zero=True)
         self.loop = p('loop', False, 'start again after the last frame')
         self.lockstep = p('lockstep', False, 'wait for the consumer after each frame')
         self.lockstep_topic = p('lockstep_topic', 'odom',
@@ -162,6 +167,8 @@ class RgbdPlayerNode(Node):
     def _run(self) -> None:
         try:
             self._wait_for_consumers()
+            if self.delay and self._stopping.wait(self.delay):
+                return
             offset = 0.0
             while not self._stopping.is_set():
                 published = self.published
@@ -195,12 +202,15 @@ class RgbdPlayerNode(Node):
                         for pub in (self.rgb_pub, self.depth_pub, self.info_pub))
                     and self.ack_sub.get_publisher_count() > 0)
 
+        start = time.monotonic()
         while not ready() and not self._stopping.is_set():
             if time.monotonic() > deadline:
                 self.get_logger().warning(f'no consumer after {self.wait_for_subscribers:g} s; '
                                           f'playing anyway')
                 return
             time.sleep(0.02)
+        self.get_logger().info(f'consumer found after {time.monotonic() - start:.1f} s'
+                               + (f'; playing in {self.delay:g} s' if self.delay else ''))
 
     def _play_once(self, offset: float) -> float | None:
         """One pass over the sequence; the last frame's seconds from the first, None if none."""

@@ -14,6 +14,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from kinect_slam.errors import KinectSlamError
+from kinect_slam_ros.transport import use_large_data_profile
 
 SPIN_PERIOD_S = 0.2  # how often the main thread looks for Ctrl-C between callbacks
 # A Ctrl-C in the terminal of `ros2 launch` reaches the node twice: from the terminal (the
@@ -56,7 +57,9 @@ def run_node(name: str, factory: Callable[[], Node], args: list[str] | None = No
 
     Signals are handled here rather than by rclpy so that the node is destroyed (workers
     stopped, summary logged) while its context is still valid, then rclpy is shut down.
+    Images travel through shared memory (transport.use_large_data_profile).
     """
+    use_large_data_profile()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     interrupts = _Interrupts()
     signal.signal(signal.SIGINT, interrupts)

@@ -25,6 +25,8 @@ def generate_launch_description() -> LaunchDescription:
                               description='wait for each frame\'s odometry'),
         DeclareLaunchArgument('rate', default_value='1.0',
                               description='speed factor (0: as fast as possible)'),
+        DeclareLaunchArgument('delay', default_value='0.0',
+                              description='seconds between finding the SLAM node and playing'),
         DeclareLaunchArgument('exit_when_done', default_value='true',
                               description='shut the launch down when the player is done'),
     ]
@@ -37,6 +39,7 @@ def generate_launch_description() -> LaunchDescription:
                   parameters=[{'source': LaunchConfiguration('source'),
                                'lockstep': LaunchConfiguration('lockstep'),
                                'rate': LaunchConfiguration('rate'),
+                               'delay': LaunchConfiguration('delay'),
                                'publish_clock': LaunchConfiguration('use_sim_time'),
                                'wait_for_subscribers': 60.0, **topics}])
     shutdown = RegisterEventHandler(

@@ -163,3 +163,33 @@ def test_python_dash_m_without_ros2_run(tmp_path):
     assert 'no such file' in lines[0]
     rc, lines, _ = _one_line_error([sys.executable, '-m', 'kinect_slam_ros'], env)
     assert rc == 2 and 'rgbd_odometry' in lines[0]
+
+
+def test_best_effort_vga_images_cross_processes(ros2_run, tmp_path):
+    """rgbd_player -> rgbd_odometry, 640x480 colour + float depth (2.1 MB a frame) with the
+    node's default best-effort QoS, at 8 frames/s (the node has time for each): through the
+    nodes' shared-memory profile (transport.py) every frame arrives and is tracked. (With
+    FASTDDS_BUILTIN_TRANSPORTS=DEFAULT, Fast DDS's own defaults, 11 of the 24 arrived here:
+    UDP fragments lost.)"""
+    executable, env = ros2_run
+    frames = 24
+    node_log, player_log = tmp_path / 'node.log', tmp_path / 'player.log'
+    with open(node_log, 'w') as node_out:
+        node = subprocess.Popen([executable('rgbd_odometry')], env=env, stdout=node_out,
+                                stderr=subprocess.STDOUT)
+    try:
+        with open(player_log, 'w') as player_out:
+            player = subprocess.run(
+                [executable('rgbd_player'), '--ros-args', '-p', 'source:=synthetic',
+                 '-p', f'synthetic.frames:={frames}', '-p', 'rate:=0.27',
+                 '-p', 'wait_for_subscribers:=60.0', '-p', 'delay:=1.0'],
+                env=env, stdout=player_out, stderr=subprocess.STDOUT, timeout=120)
+        assert player.returncode == 0, player_log.read_text()
+        time.sleep(2.0)  # the last frame's tracking
+    finally:
+        node.send_signal(signal.SIGINT)
+        node_rc = node.wait(15)
+    assert node_rc == 0, node_log.read_text()
+    assert f'played {frames} frames' in player_log.read_text()
+    assert f'stopped: {frames} frames tracked, 0 dropped' in node_log.read_text(), \
+        node_log.read_text()[-2000:]

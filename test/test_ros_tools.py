@@ -314,14 +314,17 @@ def test_tum_replay_launch_equals_the_cli_tf_octomap_params(workspace, teddy_bag
     echo = RosProcess(['ros2', 'topic', 'echo', '--once', '/diagnostics',
                        'diagnostic_msgs/msg/DiagnosticArray'], tmp_path / 'echo.log', env)
     launch = RosProcess(['ros2', 'launch', PACKAGE, 'tum_replay.launch.py',
-                         f'source:={teddy_bag}', 'lockstep:=true', 'exit_when_done:=false'],
+                         f'source:={teddy_bag}', 'lockstep:=true', 'exit_when_done:=false',
+                         'delay:=3.0'],  # this listener discovers rgbd_slam's topics meanwhile
                         tmp_path / 'launch.log', env)
     map_dir = tmp_path / 'kinect_slam_map'  # the params file's relative map_dir, in the cwd
     try:
         assert ros_env.spin_until(executor, lambda: 'played 40 frames' in launch.text()
                                   or not launch.running(), 300), launch.text()[-3000:]
         assert ros_env.spin_until(executor, lambda: len(odometry) >= len(expected)
-                                  and len(poses) >= len(expected), 20), launch.text()[-3000:]
+                                  and len(poses) >= len(expected), 20), (
+            f'{len(odometry)} odometry and {len(poses)} poses of {len(expected)} frames '
+            f'received\n' + launch.text()[-3000:])
         assert 'lockstep timeouts' not in launch.text()
         dump = ros2('param', 'dump', '/rgbd_slam', env=env).stdout
         saved = ros2('service', 'call', '/rgbd_slam/save', 'std_srvs/srv/Trigger', env=env,
