@@ -49,6 +49,9 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--info-topic')
     parser.add_argument('--no-loop-closure', action='store_true',
                         help='odometry only (no loop closure or pose-graph optimization)')
+    parser.add_argument('--mesh', action='store_true',
+                        help='also write mesh.ply, a Poisson surface of the cloud (optional: '
+                        'seconds at the end of a run; mapping.mesh)')
     parser.add_argument('--set', action='append', default=[], metavar='SECTION.KEY=VALUE',
                         help='override one config key (repeatable)')
     parser.add_argument('--viewer', metavar='rerun[:FILE.rrd]',
@@ -188,6 +191,8 @@ def resolve_config(args: argparse.Namespace) -> Config:
         config.set('data.association_max_diff', args.association)
     if args.no_loop_closure:
         config.set('loop_closure.enabled', False)
+    if args.mesh:
+        config.set('mapping.mesh', True)
     return config.apply_overrides(args.set)
 
 

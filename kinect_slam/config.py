@@ -343,7 +343,9 @@ class MappingConfig:
     cloud_voxel_m: float = setting(0.01, above(0))
     # Kinect depth noise grows with z^2: the cloud uses near depth
     cloud_max_depth_m: float = setting(3.0, above(0))
-    mesh: bool = True
+    # mesh.ply (Poisson) too: optional, it costs seconds at the end of a run (teddy 0-149: 3-7 s,
+    # more than writing every other result)
+    mesh: bool = False
     # Poisson runs on this coarser cloud (time grows with points)
     mesh_voxel_m: float = setting(0.02, above(0))
     poisson_depth: int = setting(8, Rule(1, 16))

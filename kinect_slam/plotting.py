@@ -5,6 +5,7 @@ per-stage time, the grid with the trajectory, loop closures, the 3D map, runs co
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 from dataclasses import dataclass, field
 from typing import IO, Union
@@ -22,6 +23,8 @@ from kinect_slam.types import Trajectory
 
 FIGURE_SIZE_IN = (6.4, 6.4)
 DPI = 100  # 640x640 pixels
+# matplotlib widens an axis whose data has no extent (a run of one frame) itself, and says so
+SINGULAR_LIMITS = 'Attempting to set identical'
 AXIS_NAMES = 'xyz'
 
 
@@ -113,7 +116,9 @@ def plot_path(png: str | Path, grid: OccupancyGrid2D, path=None, start=None, goa
 
 def save_png(figure: Figure, png: str | Path) -> Path:
     """Write `figure` (laid out tightly) as a PNG at DPI; the folder is created."""
-    figure.tight_layout()
+    with warnings.catch_warnings():
+        warnings.filterwarnings('ignore', SINGULAR_LIMITS)
+        figure.tight_layout()
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
     _save(figure, png, dpi=DPI)
@@ -391,8 +396,10 @@ def plot_batch_results(png: str | Path, rows: list[dict], configurations: list[s
 
 def _save(figure: Figure, target, **options) -> None:
     """PNG of the figure into a binary handle, or into a path atomically."""
-    if not isinstance(target, (str, os.PathLike)):
-        figure.savefig(target, format='png', **options)
-        return
-    with atomic_output(target) as temporary:
-        figure.savefig(temporary, format='png', **options)
+    with warnings.catch_warnings():
+        warnings.filterwarnings('ignore', SINGULAR_LIMITS)
+        if not isinstance(target, (str, os.PathLike)):
+            figure.savefig(target, format='png', **options)
+            return
+        with atomic_output(target) as temporary:
+            figure.savefig(temporary, format='png', **options)

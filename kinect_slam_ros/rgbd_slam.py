@@ -27,10 +27,11 @@ mapping.keep_images defaults to false here (see its description).
 ~/save writes what `kinect-slam run --out` writes (kinect_slam.pipeline.write_results), so the
 CLI works on it (`kinect-slam localize MAP_DIR image.png`, `kinect-slam plan MAP_DIR ...`):
 map/ (the saved Slam: keyframes, pose graph, descriptors), map.bt (OctoMap), map.pgm/map.yaml
-(map_server) and map.png, cloud.ply/mesh.ply (only with mapping.keep_images), trajectory.tum and
-keyframes.tum (camera optical frame poses in the library's world frame, the first camera, as the
-CLI reports them), config.yaml, metrics.json, trajectory.png, and frames.yaml: map_frame and
-T_map_world, which relates the world frame to map_frame (the frame of map.bt and the grid).
+(map_server) and map.png, cloud.ply (only with mapping.keep_images; mesh.ply also with
+mapping.mesh), trajectory.tum and keyframes.tum (camera optical frame poses in the library's
+world frame, the first camera, as the CLI reports them), config.yaml, metrics.json,
+trajectory.png, and frames.yaml: map_frame and T_map_world, which relates the world frame to
+map_frame (the frame of map.bt and the grid).
 """
 from __future__ import annotations
 
@@ -86,8 +87,8 @@ class RgbdSlamNode(RgbdTrackerNode):
     CONFIG_DEFAULTS = {
         'mapping.keep_images': (False, 'rgbd_slam defaults it to false (the library to true): a '
                                 'long-running robot should not keep every keyframe\'s colour '
-                                'and depth image in memory; true also writes cloud.ply and '
-                                'mesh.ply on ~/save'),
+                                'and depth image in memory; true also writes cloud.ply (and '
+                                'mesh.ply with mapping.mesh) on ~/save'),
     }
 
     def __init__(self, node_name: str = NAME, **kwargs):

@@ -35,7 +35,7 @@ def test_grid_and_named_configurations_combine(tmp_path):
     spec = load_spec(write_spec(tmp_path, {
         'sequences': ['synthetic', {'synthetic': 'loop', 'frames': 30, 'size': '160x120',
                                     'seed': 3}],
-        'set': {'mapping.mesh': False},
+        'set': {'mapping.cloud_voxel_m': 0.02},
         'configurations': {'default': {}, 'no-loops': {'loop_closure.enabled': False}},
         'grid': {'features.type': ['orb', 'sift'], 'gicp.enabled': [True, False]}}))
     assert [s.name for s in spec.sequences] == ['synthetic-sweep-120f-640x480-seed0',
@@ -46,7 +46,7 @@ def test_grid_and_named_configurations_combine(tmp_path):
     last = spec.configurations[-1].config
     assert (last.loop_closure.enabled, last.features.type, last.gicp.enabled) == \
         (False, 'sift', False)
-    assert all(c.config.mapping.mesh is False for c in spec.configurations)  # `set`
+    assert all(c.config.mapping.cloud_voxel_m == 0.02 for c in spec.configurations)  # `set`
     assert spec.out == (Path('results') / 'spec').resolve()
     tasks = spec.tasks()
     assert len(tasks) == 16 and tasks[0].run_dir == spec.out / spec.sequences[0].name / names[0]

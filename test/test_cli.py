@@ -93,6 +93,21 @@ def test_python_m_entry_point(tmp_path):
     assert result.stderr.strip() == f'kinect-slam: error: {tmp_path / "x"}: no such file or folder'
 
 
+def test_one_frame_run_says_its_summary_and_nothing_else(tmp_path):
+    """`run synthetic --max-frames 1` (the start-up benchmark): every result and the report,
+    and on stderr only the progress line and the table (no library warnings, e.g. matplotlib's
+    about an axis without extent)."""
+    out = tmp_path / 'one'
+    result = subprocess.run([sys.executable, '-m', 'kinect_slam', 'run', 'synthetic',
+                             '--max-frames', '1', '--out', str(out)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert 'warn' not in result.stderr.lower(), result.stderr
+    assert result.stderr.splitlines()[0].startswith('synthetic-room-sweep-0: 1/1 frames')
+    assert json.loads((out / 'metrics.json').read_text())['frames'] == 1
+    assert (out / 'report.html').is_file() and not (out / 'mesh.ply').exists()
+
+
 class InterruptedSequence(Sequence):
     """Yields some frames of a synthetic sequence, then raises KeyboardInterrupt (a Ctrl-C) or
     another exception."""
