@@ -19,7 +19,8 @@ up to 1.5x between runs):
   the folder.
 - command line: `kinect-slam run` on teddy as a user runs it (imports, start-up, final
   optimization, every output), wall time against its tracking time (metrics.json elapsed_s:
-  the frame loop and the final optimization), and `kinect-slam run synthetic --max-frames 1`.
+  the frame loop and the final optimization), the same with the optional `--mesh`, and
+  `kinect-slam run synthetic --max-frames 1`.
 - `--long 3000`: only full SLAM on a 3000-frame synthetic loop: frame times per tenth of the
   run (median, 95th percentile) and resident memory per keyframe.
 """
@@ -254,13 +255,12 @@ def main() -> int:
         print(f'| `kinect-slam run` teddy: wall / tracking time | {wall / tracking:.2f} '
               f'({wall:.1f} s / {tracking:.1f} s, {metrics["frames"]} frames; CPU {cpu:.1f} s) '
               f'| <= 1.3 |')
+        wall, cpu, _ = command_line([str(teddy), '--mesh'])
+        print(f'| the same with `--mesh` (the optional Poisson mesh) | {wall / tracking:.2f} '
+              f'({wall:.1f} s) | - |')
         wall, cpu, _ = command_line(['synthetic', '--max-frames', '1'])
         print(f'| `kinect-slam run synthetic --max-frames 1` | {wall:.2f} s (CPU {cpu:.1f} s) '
               f'| <= 2.5 s |')
-        wall, cpu, _ = command_line(['synthetic', '--max-frames', '1', '--set',
-                                     'mapping.mesh=false'])
-        print(f'| the same, `--set mapping.mesh=false` (the mesh is optional) | {wall:.2f} s '
-              f'(CPU {cpu:.1f} s) | - |')
     return 0
 
 
