@@ -183,10 +183,13 @@ class Matcher:
         pairs = pairs[pairs[:, 2] < self.ratio * pairs[:, 3]]
         matches = pairs[:, :2].astype(int)
         if self.mutual and len(matches):
-            backward = self._matcher.match(train, query)
+            # the best query of each matched train descriptor (only those: the ratio test left
+            # about half of them)
+            matched = np.unique(matches[:, 1])
+            backward = self._matcher.match(train[matched], query)
             best_query_of_train = np.full(len(train), -1)
             for m in backward:
-                best_query_of_train[m.queryIdx] = m.trainIdx
+                best_query_of_train[matched[m.queryIdx]] = m.trainIdx
             mutual = best_query_of_train[matches[:, 1]] == matches[:, 0]
             matches, pairs = matches[mutual], pairs[mutual]
         return (matches, pairs[:, 2]) if with_distance else matches
