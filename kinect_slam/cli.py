@@ -231,7 +231,9 @@ def _run_with_progress(sequence, config: Config, out: Path, args: argparse.Names
                     observer.on_finish(None)
             raise
     with contextlib.suppress(OSError):  # stdout gone (a closed terminal): the results are saved
-        print_summary(result.metrics, out)
+        mapping = config.mapping
+        print_summary(result.metrics, out, optional_mesh=mapping.enabled and mapping.keep_images
+                      and not mapping.mesh)
     return result
 
 
@@ -245,7 +247,8 @@ def _exit_status(result) -> int:
     return 130 if result.interrupted else 0
 
 
-def print_summary(metrics: dict, out: Path | None = None) -> None:
+def print_summary(metrics: dict, out: Path | None = None, optional_mesh: bool = False) -> None:
+    """The table after a run; optional_mesh: say that mesh.ply was left out on purpose."""
     rows = [('frames', metrics['frames']), ('lost frames', metrics['lost_frames']),
             ('skipped frames', metrics['skipped_frames']), ('keyframes', metrics['keyframes']),
             ('fps', f"{metrics['fps']:.1f}")]
@@ -258,6 +261,8 @@ def print_summary(metrics: dict, out: Path | None = None) -> None:
         rows.append((f'{stage} [ms, median]', f'{ms:.1f}'))
     if out is not None:
         rows.append(('results', display(out)))
+        if optional_mesh:
+            rows.append(('mesh.ply', 'not built (optional: --mesh)'))
     width = max(len(name) for name, _ in rows)
     for name, value in rows:
         print(f'{name:<{width}}  {value}')

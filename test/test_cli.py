@@ -106,6 +106,7 @@ def test_one_frame_run_says_its_summary_and_nothing_else(tmp_path):
     assert result.stderr.splitlines()[0].startswith('synthetic-room-sweep-0: 1/1 frames')
     assert json.loads((out / 'metrics.json').read_text())['frames'] == 1
     assert (out / 'report.html').is_file() and not (out / 'mesh.ply').exists()
+    assert 'mesh.ply' in result.stdout and '--mesh' in result.stdout  # optional, and said so
 
 
 class InterruptedSequence(Sequence):
