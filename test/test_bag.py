@@ -1,16 +1,18 @@
 """Message converters and BagSequence: synthetic bags in every format, then the real TUM bag."""
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
-from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag1 import Reader as Reader1, Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from kinect_slam.datasets import chunks
 from kinect_slam.datasets.bag import BagSequence
 from kinect_slam.errors import DataError, FrameError
 from kinect_slam.geometry import (exp_so3, invert, make_pose, quat_to_rotation, rotation_angle,
@@ -83,12 +85,16 @@ class Messages:
         return t[self.tf_type](transforms)
 
 
-def write_bag(path: Path, kind: str, messages: Messages, records) -> Path:
+def write_bag(path: Path, kind: str, messages: Messages, records,
+              chunk_bytes: int | None = None) -> Path:
     """Write records [(topic, msgtype, record_ns, msg)] as `kind`:
-    ros1, ros1-bz2, ros1-lz4, ros2-sqlite3 or ros2-mcap. Returns the bag path."""
+    ros1, ros1-bz2, ros1-lz4, ros2-sqlite3 or ros2-mcap (ROS 1: a chunk ends past chunk_bytes).
+    Returns the bag path."""
     if kind.startswith('ros1'):
         path = path.with_suffix('.bag')
         writer = Writer1(path)
+        if chunk_bytes is not None:
+            writer.chunk_threshold = chunk_bytes
         if kind != 'ros1':
             writer.set_compression(Writer1.CompressionFormat[kind.split('-')[1].upper()])
         serialize = messages.store.serialize_ros1
@@ -200,6 +206,63 @@ def test_bag_round_trip(tmp_path, kind, color_encoding, depth_encoding):
     groundtruth = sequence.groundtruth
     np.testing.assert_allclose(groundtruth.stamps, expected['groundtruth'].stamps, atol=1e-9)
     np.testing.assert_allclose(groundtruth.poses, expected['groundtruth'].poses, atol=1e-9)
+
+
+def _chunk_threads() -> list:
+    return [t for t in threading.enumerate() if t.name.startswith('kinect_slam-bag-chunks')]
+
+
+@pytest.mark.parametrize('kind', ['ros1-bz2', 'ros1-lz4', 'ros1', 'ros2-mcap'])
+def test_compressed_chunks_are_decompressed_ahead(tmp_path, kind):
+    """A compressed ROS 1 bag's chunks, one message each, go through ChunksAhead's pool in
+    the reader's order (every chunk the pool's, none decompressed inline), reading back the
+    exact frames; uncompressed and ROS 2 bags are read as rosbags reads them. No pool thread
+    is left afterwards."""
+    messages = Messages(ros1=kind.startswith('ros1'))
+    records, expected = scene(messages, frames=6)
+    path = write_bag(tmp_path / 'scene', kind, messages, records, chunk_bytes=1)
+    taken = []
+    original = chunks._Plan.take
+
+    def take(plan, chunk, raw, decompress):
+        with plan.lock:
+            taken.append(chunk in plan.futures)
+        return original(plan, chunk, raw, decompress)
+
+    chunks._Plan.take = take
+    try:
+        sequence = BagSequence(path)
+        frames = list(sequence)
+    finally:
+        chunks._Plan.take = original
+    assert [f.index for f in frames] == list(range(6))
+    for frame, rgb, depth_m in zip(frames, expected['rgb'], expected['depth']):
+        np.testing.assert_array_equal(frame.rgb, rgb)
+        np.testing.assert_array_equal(frame.depth_m, np.where(depth_m > 0, depth_m, 0))
+    if kind in ('ros1-bz2', 'ros1-lz4'):
+        # the opening pass reads every message (images, infos, tf), iterating the 12 images
+        assert len(taken) > 12 + 6 and all(taken)
+    else:
+        assert taken == []
+    assert _chunk_threads() == []
+
+
+def test_a_damaged_compressed_chunk_is_one_line(tmp_path):
+    """A bz2 chunk whose bytes were overwritten: a DataError naming the bag, from the pool's
+    thread as from rosbags' own reading, and the pool ends."""
+    messages = Messages(ros1=True)
+    records, _ = scene(messages, frames=6)
+    path = write_bag(tmp_path / 'scene', 'ros1-bz2', messages, records, chunk_bytes=1)
+    sequence = BagSequence(path)
+    with Reader1(path) as reader:  # the data of the chunk of the third colour image
+        colour = next(c for c in reader.connections if c.topic == RGB)
+        chunk = reader.chunks[reader.indexes[colour.id][2].chunk_pos]
+    data = bytearray(path.read_bytes())
+    data[chunk.datapos + 10:chunk.datapos + 74] = bytes(64)
+    path.write_bytes(bytes(data))
+    with pytest.raises(DataError, match=f'{path}: cannot read the bag'):
+        list(sequence)
+    assert _chunk_threads() == []
 
 
 def test_unreadable_frame_is_skipped(tmp_path):

@@ -21,6 +21,7 @@ from rosbags.rosbag2 import ReaderError as Rosbag2Error
 from rosbags.typesys import Stores, get_typestore
 
 from kinect_slam.datasets.base import Sequence
+from kinect_slam.datasets.chunks import ChunksAhead
 from kinect_slam.errors import DataError, FrameError
 from kinect_slam.geometry import make_pose, quat_to_rotation
 from kinect_slam.io.association import associate
@@ -70,10 +71,12 @@ def _open_bag(path: Path) -> Iterator[AnyReader]:
 
 
 def _messages(reader: AnyReader, path: Path, connections) -> Iterator[tuple]:
-    """(connection, raw bytes) in bag order; an unreadable chunk is a DataError naming the bag."""
+    """(connection, raw bytes) in bag order; an unreadable chunk is a DataError naming the bag.
+    Compressed ROS 1 chunks are decompressed ahead on other threads (ChunksAhead)."""
     try:
-        for connection, _, raw in reader.messages(connections=connections):
-            yield connection, raw
+        with ChunksAhead(connections):
+            for connection, _, raw in reader.messages(connections=connections):
+                yield connection, raw
     except _READ_ERRORS as error:
         raise DataError(f'{path}: cannot read the bag ({error})') from None
 

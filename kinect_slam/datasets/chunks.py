@@ -1,0 +1,148 @@
+"""Compressed ROS 1 bag chunks decompressed ahead of rosbags' reader, on a pool of threads.
+
+rosbags reads a ROS 1 bag chunk by chunk and decompresses each one when its first message is
+wanted, on the reading thread. A bz2 chunk of a TUM bag costs about 60 ms of CPU per frame it
+holds, more than tracking the frame, and CPython's bz2 and lz4 release the GIL while they
+work, so the chunks the reader will want next can be decompressed meanwhile on other threads.
+ChunksAhead computes that order from the bag's index (the order rosbags merges the selected
+connections' entries in) and puts a decompressor in front of rosbags' own for each chunk; a
+chunk asked for out of that order is decompressed as before. Errors (a damaged chunk) reach the
+reader as they would have without it.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import heapq
+import os
+import threading
+from typing import Callable, Collection
+
+from rosbags.rosbag1 import Reader as Rosbag1Reader
+
+try:  # rosbags' own decompressor of uncompressed chunks: nothing to do ahead for those
+    from rosbags.rosbag1.reader import Compression, decompressors
+    _UNCOMPRESSED = decompressors[Compression.NONE.value]
+except (ImportError, AttributeError, KeyError):
+    _UNCOMPRESSED = None
+
+
+class ChunksAhead:
+    """Context manager: while active, `connections`' chunks are decompressed `ahead` chunks
+    ahead of the reader on `workers` threads. Bags other than compressed ROS 1 ones are left
+    alone."""
+
+    def __init__(self, connections: Collection, workers: int = 2, ahead: int = 4):
+        self.workers, self.ahead = workers, ahead
+        self._plans: list[_Plan] = []
+        owners: dict[int, tuple[Rosbag1Reader, list]] = {}
+        for connection in connections:
+            owner = getattr(connection, 'owner', None)
+            if isinstance(owner, Rosbag1Reader):
+                owners.setdefault(id(owner), (owner, []))[1].append(connection)
+        for reader, chosen in owners.values():
+            plan = _Plan.of(reader, chosen)
+            if plan is not None:
+                self._plans.append(plan)
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
+
+    def __enter__(self) -> 'ChunksAhead':
+        if self._plans:
+            self._pool = concurrent.futures.ThreadPoolExecutor(
+                self.workers, thread_name_prefix='kinect_slam-bag-chunks')
+            for plan in self._plans:
+                plan.start(self._pool, self.ahead)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for plan in self._plans:
+            plan.stop()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        for plan in self._plans:
+            plan.close()
+
+
+class _Plan:
+    """One reader's chunks in reading order, their futures, and rosbags' chunk records."""
+
+    def __init__(self, reader: Rosbag1Reader, order: list[int]):
+        self.reader, self.order = reader, order
+        self.position = {chunk: n for n, chunk in enumerate(order)}
+        self.original = {chunk: reader.chunks[chunk] for chunk in order}
+        self.futures: dict[int, concurrent.futures.Future] = {}
+        self.submitted = 0
+        self.lock = threading.Lock()
+        self.pool = None
+        self.fd: int | None = None
+
+    @classmethod
+    def of(cls, reader: Rosbag1Reader, connections: list) -> '_Plan | None':
+        try:
+            chunks, indexes = reader.chunks, reader.indexes
+            order: list[int] = []
+            for entry in heapq.merge(*(indexes[c.id] for c in connections)):
+                if not order or order[-1] != entry.chunk_pos:
+                    order.append(entry.chunk_pos)
+            order = list(dict.fromkeys(order))  # a chunk read again later is read inline
+            compressed = any(chunks[c].decompressor is not _UNCOMPRESSED for c in order)
+            path = os.fspath(reader.path)
+        except (AttributeError, KeyError, TypeError):  # another rosbags: read as it reads
+            return None
+        if not order or not compressed or _UNCOMPRESSED is None or not os.path.isfile(path):
+            return None
+        return cls(reader, order)
+
+    def start(self, pool, ahead: int) -> None:
+        self.pool, self.ahead = pool, ahead
+        self.fd = os.open(self.reader.path, os.O_RDONLY)
+        for chunk, record in self.original.items():
+            self.reader.chunks[chunk] = record._replace(
+                decompressor=_Redirect(self, chunk, record.decompressor))
+        self._submit_until(ahead)
+
+    def stop(self) -> None:
+        for chunk, record in self.original.items():
+            self.reader.chunks[chunk] = record
+        with self.lock:
+            for future in self.futures.values():
+                future.cancel()
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+    def _submit_until(self, end: int) -> None:
+        with self.lock:
+            while self.submitted < min(end, len(self.order)):
+                chunk = self.order[self.submitted]
+                self.futures[chunk] = self.pool.submit(self._decompress, chunk)
+                self.submitted += 1
+
+    def _decompress(self, chunk: int) -> bytes:
+        record = self.original[chunk]
+        raw = os.pread(self.fd, record.datasize, record.datapos)
+        if len(raw) != record.datasize:
+            raise OSError(f'chunk at {chunk}: {len(raw)} of {record.datasize} bytes')
+        return record.decompressor(raw)
+
+    def take(self, chunk: int, raw: bytes, decompress: Callable[[bytes], bytes]) -> bytes:
+        """The reader wants `chunk` (its compressed bytes `raw`): the pool's result, else
+        decompressed here."""
+        with self.lock:
+            future = self.futures.pop(chunk, None)
+        self._submit_until(self.position[chunk] + 1 + self.ahead)
+        if future is None or future.cancelled():
+            return decompress(raw)
+        return future.result()
+
+
+class _Redirect:
+    """A chunk record's decompressor while ChunksAhead is active."""
+
+    def __init__(self, plan: _Plan, chunk: int, decompress: Callable[[bytes], bytes]):
+        self.plan, self.chunk, self.decompress = plan, chunk, decompress
+
+    def __call__(self, raw: bytes) -> bytes:
+        return self.plan.take(self.chunk, raw, self.decompress)
