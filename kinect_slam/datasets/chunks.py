@@ -49,8 +49,12 @@ class ChunksAhead:
         if self._plans:
             self._pool = concurrent.futures.ThreadPoolExecutor(
                 self.workers, thread_name_prefix='kinect_slam-bag-chunks')
-            for plan in self._plans:
-                plan.start(self._pool, self.ahead)
+            for plan in list(self._plans):
+                try:
+                    plan.start(self._pool, self.ahead)
+                except OSError:  # the bag cannot be opened a second time: read as rosbags does
+                    plan.stop()
+                    self._plans.remove(plan)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -94,8 +98,8 @@ class _Plan:
         return cls(reader, order)
 
     def start(self, pool, ahead: int) -> None:
-        self.pool, self.ahead = pool, ahead
         self.fd = os.open(self.reader.path, os.O_RDONLY)
+        self.pool, self.ahead = pool, ahead
         for chunk, record in self.original.items():
             self.reader.chunks[chunk] = record._replace(
                 decompressor=_Redirect(self, chunk, record.decompressor))
