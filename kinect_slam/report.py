@@ -40,6 +40,7 @@ from kinect_slam.io.map_server import read_map_server
 from kinect_slam.io.trajectory import read_tum_trajectory
 from kinect_slam.mapping.floor import level_map_frame
 from kinect_slam.mapping.grid import OccupancyGrid2D
+from kinect_slam.native import display
 from kinect_slam.types import Trajectory
 
 log = logging.getLogger(__name__)
@@ -404,6 +405,9 @@ pre { background: #f6f6f6; padding: 0.6em; overflow-x: auto; font-size: 0.85em; 
 def write_report(folder: str | Path) -> Path:
     """Write report.html and report/*.png of a run folder from its files; returns the page."""
     run = RunFolder.read(folder)
+    if not len(run.trajectory):
+        raise DataError(f'{display(run.path / "trajectory.tum")}: no pose (the run tracked no '
+                        f'frame): nothing to report')
     figures = build_figures(run)
     from kinect_slam.plotting import save_png
     images = {}

@@ -192,6 +192,18 @@ def test_a_folder_with_only_a_trajectory_still_gets_a_report(small_run, tmp_path
     assert main(['report', str(tmp_path / 'nothing')]) == 1
 
 
+def test_a_run_folder_without_poses_is_one_line(small_run, tmp_path, capsys):
+    """trajectory.tum with its header only (a run that tracked nothing; such runs write no
+    report themselves): `kinect-slam report` says so in one line, exit 1."""
+    folder = shutil.copytree(small_run, tmp_path / 'empty')
+    (folder / 'trajectory.tum').write_text('# timestamp tx ty tz qx qy qz qw\n')
+    capsys.readouterr()
+    assert main(['report', str(folder)]) == 1
+    assert capsys.readouterr().err.strip() == (
+        f'kinect-slam: error: {folder / "trajectory.tum"}: no pose (the run tracked no frame): '
+        f'nothing to report')
+
+
 def test_report_command_rebuilds_the_page(small_run, tmp_path, capsys):
     run_copy = shutil.copytree(small_run, tmp_path / 'run')
     shutil.rmtree(run_copy / 'report')
