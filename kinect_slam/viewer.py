@@ -17,6 +17,7 @@ otherwise saves RUN_FOLDER/recording.rrd; `--viewer rerun:FILE.rrd` saves to FIL
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 from pathlib import Path
@@ -26,6 +27,7 @@ import numpy as np
 from kinect_slam.errors import ConfigError
 from kinect_slam.files import temporary_name
 from kinect_slam.geometry import invert
+from kinect_slam.native import native_path
 
 log = logging.getLogger(__name__)
 
@@ -71,12 +73,13 @@ class RerunViewer:
         self.recording = rr.RecordingStream(APPLICATION_ID)
         self.path = None if path is None else Path(path)
         self._writing = None  # the recording goes under a temporary name until on_finish
+        self._aliases = contextlib.ExitStack()  # rerun takes UTF-8 paths only (native_path)
         if path is None:
             self.recording.spawn()
         else:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._writing = temporary_name(self.path)
-            self.recording.save(str(self._writing))
+            self.recording.save(self._aliases.enter_context(native_path(self._writing)))
         self.recording.log('world', rr.ViewCoordinates.RDF, static=True)
         self._first_stamp: float | None = None
         self._intrinsics = None
@@ -132,6 +135,7 @@ class RerunViewer:
             self._log_loops(slam)
         recording.flush()
         recording.disconnect()
+        self._aliases.close()
         if self._writing is not None:
             if result is None:
                 self._writing.unlink(missing_ok=True)

@@ -77,3 +77,18 @@ def test_the_viewer_is_spawned_only_where_a_display_exists(tmp_path):
         'file', tmp_path.__class__('x/live.rrd'))
     with pytest.raises(ConfigError, match='--viewer open3d: expected rerun or rerun:FILE.rrd'):
         viewer_sink('open3d', tmp_path)
+
+
+def test_a_recording_in_a_folder_whose_name_is_not_utf8(tmp_path, small_synthetic_folder):
+    """rerun takes UTF-8 paths only: the recording goes through an alias (native_path) and
+    ends, whole, under the folder's own name."""
+    pytest.importorskip('rerun')
+    import os
+    out = tmp_path / os.fsdecode(b'run_\xff')
+    assert main(['run', str(small_synthetic_folder), '--out', str(out), '--intrinsics',
+                 SMALL_INTRINSICS, '--no-loop-closure', '--viewer', f'rerun:{out / "live.rrd"}',
+                 '-q']) == 0
+    with open(out / 'live.rrd', 'rb') as source, open(tmp_path / 'copy.rrd', 'wb') as copy:
+        copy.write(source.read())  # rerun's reader takes UTF-8 paths only as well
+    assert sorted(_read_recording(tmp_path / 'copy.rrd')['/world/camera']) == list(range(20))
+    assert not [name for name in os.listdir(out) if '.partial' in name]
