@@ -240,7 +240,7 @@ def _run_with_progress(sequence, config: Config, out: Path, args: argparse.Names
 def _exit_status(result) -> int:
     """1 after an error, 128 + the signal (130 Ctrl-C) or 130 after an interruption, else 0."""
     if result.error:
-        print(f'kinect-slam: error: {one_line(result.error)}', file=sys.stderr)
+        _print_error(one_line(result.error))
         return 1
     if interrupts.received() is not None:
         return interrupts.exit_code(interrupts.received())
@@ -313,8 +313,8 @@ def cmd_localize(args: argparse.Namespace) -> int:
         not_localized += not result.localized
         print_localization(result, args.json, image if several else None)
     if failed:
-        print(f'kinect-slam: error: {failed} of {len(pairs)} images could not be localized '
-              f'(see the warnings above)', file=sys.stderr)
+        _print_error(f'{failed} of {len(pairs)} images could not be localized (see the '
+                     f'warnings above)')
         return 1
     return 2 if not_localized else 0
 
@@ -448,6 +448,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
         progress.close()
     print(result.files['md'].read_text(), end='')
     print(f'\ntables: {result.files["csv"]} {result.files["md"]} {result.files["png"]}')
+    _warning_summary()
     for outcome in result.failed:
         print(f'kinect-slam: error: {outcome.task.label}: {outcome.error}', file=sys.stderr)
     if result.interrupted:
@@ -482,6 +483,23 @@ COMMANDS = {'run': cmd_run, 'eval': cmd_eval, 'demo': cmd_demo, 'synth': cmd_syn
             'batch': cmd_batch, 'report': cmd_report, 'compare': cmd_compare}
 
 
+_held_back: list = []  # the command's WarningThrottle, until its summary is printed
+
+
+def _warning_summary() -> None:
+    """Print, once, how many warnings were held back: before the error line (which stays the
+    last line), or at the end of the command."""
+    while _held_back:
+        for line in _held_back.pop().summary():
+            print(f'kinect-slam: {line}', file=sys.stderr)
+
+
+def _print_error(text: str) -> None:
+    """`kinect-slam: error: TEXT` as the last line on stderr."""
+    _warning_summary()
+    print(f'kinect-slam: error: {text}', file=sys.stderr)
+
+
 def one_line(message: object) -> str:
     """A message as one printable line: line breaks escaped, bytes of file names that are not
     UTF-8 shown as \\x escapes."""
@@ -496,24 +514,24 @@ def main(argv: list[str] | None = None) -> int:
     from kinect_slam.progress import configure_logging
     args = build_parser().parse_args(argv)
     throttle = configure_logging(args.quiet, args.verbose)
+    _held_back[:] = [throttle] if throttle is not None and not args.quiet else []
     if not args.verbose:  # numpy's overflow notes would break the one line; inputs are checked
         warnings.filterwarnings('ignore', category=RuntimeWarning)
     try:
         return COMMANDS[args.command](args)
     except KinectSlamError as error:
-        print(f'kinect-slam: error: {one_line(error)}', file=sys.stderr)
+        _print_error(one_line(error))
         return 1
     except OSError as error:  # a file the command reads or writes, named by the OS
         where = f'{display(error.filename)}: ' if error.filename else ''
-        print(f'kinect-slam: error: {one_line(where + (error.strerror or str(error)))}',
-              file=sys.stderr)
+        _print_error(one_line(where + (error.strerror or str(error))))
         return 1
     except KeyboardInterrupt:
+        _warning_summary()
         print('kinect-slam: interrupted', file=sys.stderr)
         return 130
     finally:
-        for line in throttle.summary() if throttle is not None and not args.quiet else ():
-            print(f'kinect-slam: {line}', file=sys.stderr)
+        _warning_summary()
 
 
 if __name__ == '__main__':

@@ -384,14 +384,13 @@ def test_paths_that_are_not_utf8_work_everywhere(tmp_path, small_synthetic_folde
 # ------------------------------------------------------------------- unusable runs, counts
 
 def _error_line(err: list[str]) -> str:
-    """The one error line of a run's stderr: after the warnings and the progress line, before
-    the command's count of the warnings it held back (kinect_slam.progress)."""
+    """The one error line of a run's stderr, its last line: after the warnings, the progress
+    line and the command's count of the warnings it held back (kinect_slam.progress)."""
     errors = [k for k, line in enumerate(err) if line.startswith('kinect-slam: error: ')]
-    assert len(errors) == 1, err
+    assert errors == [len(err) - 1], err
     assert all(line.startswith('WARNING: skipping frame') or ' frames/s, ' in line
-               for line in err[:errors[0]]), err
-    assert all(' warnings like ' in line for line in err[errors[0] + 1:]), err
-    return err[errors[0]]
+               or ' warnings like ' in line for line in err[:-1]), err
+    return err[-1]
 
 
 def _folder_with_depth(tmp_path: Path, source: Path, make_depth) -> Path:
