@@ -163,6 +163,9 @@ class WarningThrottle(logging.Filter):
 
     A cause is the logger and the message's format string (`'frame %d: tracking lost (%s)'`),
     so a warning repeated for every frame of a bad stretch is one cause. Other levels pass.
+    A record with an `occurrences` attribute (logging's `extra`) says how many times its cause
+    has happened, logged or not: the library samples some warnings itself (errors.worth_logging)
+    and the summary counts them all.
     """
 
     def __init__(self, shown_per_cause: int = SHOWN_PER_CAUSE,
@@ -175,7 +178,7 @@ class WarningThrottle(logging.Filter):
         if record.levelno != logging.WARNING:
             return True
         cause = self.causes.setdefault((record.name, str(record.msg)), _Cause())
-        cause.count += 1
+        cause.count = max(cause.count + 1, getattr(record, 'occurrences', 0))
         cause.example = record.getMessage()
         now = time.monotonic()
         if cause.shown < self.shown_per_cause or now - cause.last_shown >= self.report_s:

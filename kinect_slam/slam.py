@@ -204,7 +204,8 @@ class Slam:
         self.counters.skip_reasons.append(reason)
         count = self.counters.skipped
         if worth_logging(count):
-            log.warning('skipped%s: %s', f' ({count} so far)' if count > 3 else '', reason)
+            log.warning('skipped%s: %s', f' ({count} so far)' if count > 3 else '', reason,
+                        extra={'occurrences': count})
 
     # --- back-end ----------------------------------------------------------------------
     def _add_keyframe(self, result: TrackingResult, frame: RgbdFrame) -> None:

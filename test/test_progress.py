@@ -169,6 +169,24 @@ def test_the_throttle_counts_per_cause_and_shows_held_back_ones_again():
     assert isinstance(throttle, WarningThrottle)
 
 
+def test_the_summary_counts_what_the_library_sampled_itself(small_synthetic_folder, tmp_path,
+                                                             capsys):
+    """A reader skips a frame 10 times and logs the 1st-3rd and the 10th (worth_logging),
+    each with its occurrence count: the command's summary says 10 skips, 7 of them not shown
+    (it said '4 warnings like ...' before)."""
+    folder = shutil.copytree(small_synthetic_folder, tmp_path / 'half')
+    for path in sorted((folder / 'depth').iterdir())[::2]:
+        cv2.imwrite(str(path), np.zeros((240, 320), np.uint16))
+    assert main(['run', str(folder), '--out', str(tmp_path / 'out'), '--intrinsics',
+                 SMALL_INTRINSICS, '--no-loop-closure']) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert sum(line.startswith('WARNING: skipping frame') for line in err) == 3
+    summary = [line for line in err if ' warnings like ' in line]
+    assert len(summary) == 1 and summary[0].startswith(
+        'kinect-slam: 10 warnings like "skipping frame (10 so far): ') \
+        and summary[0].endswith('(7 not shown)'), err
+
+
 def test_synth_and_localize_over_several_images_show_progress(tmp_path, small_synthetic_folder,
                                                               capsys):
     assert main(['synth', str(tmp_path / 'synthetic'), '--frames', '6',

@@ -51,4 +51,4 @@ class Sequence(abc.ABC):
         count = len(self.skipped)
         if worth_logging(count):
             log.warning('skipping frame%s: %s', f' ({count} so far)' if count > 3 else '',
-                        message)
+                        message, extra={'occurrences': count})
