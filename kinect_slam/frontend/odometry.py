@@ -297,9 +297,10 @@ class Odometry:
         GICP refines the feature estimate; when the two disagree (GICP rejects it), or agree
         but leave the constant-velocity prior far behind (GICP started from a wrong feature
         estimate may settle right beside it), GICP started from the prior arbitrates: two GICP
-        runs from independent starts that meet verify the geometry's answer. A frame whose
-        features the geometry contradicts never becomes a keyframe (its features would mislead
-        the frames tracked against it).
+        runs from independent starts that meet verify the geometry's answer, and the frame is
+        TRACKED with it (it may become a keyframe: keeping such frames out raised fr1/rpy's
+        odometry ATE from 3.68 to 4.77 cm, as the next frames then track against an older
+        keyframe). Estimates that nothing settles leave the frame WEAK, never a keyframe.
         """
         cfg = self.config
         result = TrackingResult(frame.stamp, np.eye(4), np.eye(4), keyframe.id,
