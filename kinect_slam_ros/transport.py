@@ -4,7 +4,9 @@ Fast DDS (the default RMW of Jazzy) puts a message into shared memory only when 
 segment, 512 KB by default; a 640x480 colour image is 0.9 MB and a float depth image 1.2 MB, so
 between processes they travel over UDP loopback in fragments, and a burst of them overflows the
 socket buffer: best-effort images are then lost and reliable ones wait for the next heartbeat
-(about 3 s). fastdds_large_data.xml gives each participant a 32 MiB segment.
+(about 3 s). fastdds_large_data.xml gives each participant a 16 MiB segment: a publisher's
+five queued VGA colour + float depth pairs (10.5 MB), and three participants within Docker's
+default 64 MB /dev/shm (where a segment does not fit, Fast DDS logs an error and uses UDP).
 
 use_large_data_profile() selects it for this process before rclpy.init, unless the user
 configured DDS already (a profiles file, FASTDDS_BUILTIN_TRANSPORTS, or another RMW).
