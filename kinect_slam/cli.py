@@ -262,7 +262,7 @@ def print_summary(metrics: dict, out: Path | None = None, optional_mesh: bool = 
     if out is not None:
         rows.append(('results', display(out)))
         if optional_mesh:
-            rows.append(('mesh.ply', 'not built (optional: --mesh)'))
+            rows.append(('mesh.ply', 'not built (optional: `kinect-slam run --mesh`)'))
     width = max(len(name) for name, _ in rows)
     for name, value in rows:
         print(f'{name:<{width}}  {value}')
