@@ -247,21 +247,39 @@ def test_compressed_chunks_are_decompressed_ahead(tmp_path, kind):
     assert _chunk_threads() == []
 
 
-def test_a_damaged_compressed_chunk_is_one_line(tmp_path):
-    """A bz2 chunk whose bytes were overwritten: a DataError naming the bag, from the pool's
-    thread as from rosbags' own reading, and the pool ends."""
-    messages = Messages(ros1=True)
-    records, _ = scene(messages, frames=6)
-    path = write_bag(tmp_path / 'scene', 'ros1-bz2', messages, records, chunk_bytes=1)
-    sequence = BagSequence(path)
-    with Reader1(path) as reader:  # the data of the chunk of the third colour image
-        colour = next(c for c in reader.connections if c.topic == RGB)
-        chunk = reader.chunks[reader.indexes[colour.id][2].chunk_pos]
+def _damage_chunk_of(path: Path, topic: str, message: int) -> None:
+    """Overwrite 64 bytes of the compressed data of the chunk holding a topic's n-th message."""
+    with Reader1(path) as reader:
+        connection = next(c for c in reader.connections if c.topic == topic)
+        chunk = reader.chunks[reader.indexes[connection.id][message].chunk_pos]
     data = bytearray(path.read_bytes())
     data[chunk.datapos + 10:chunk.datapos + 74] = bytes(64)
     path.write_bytes(bytes(data))
-    with pytest.raises(DataError, match=f'{path}: cannot read the bag'):
-        list(sequence)
+
+
+@pytest.mark.parametrize('when', ['before opening', 'while playing'])
+def test_a_damaged_compressed_chunk_costs_only_its_frames(tmp_path, caplog, when):
+    """A bz2 chunk that no longer decompresses (one colour image in it): that frame is skipped
+    and counted with the chunk named, every other frame is read exactly, and the pool ends.
+    Before, the first damaged chunk ended the reading of the whole bag."""
+    messages = Messages(ros1=True)
+    records, expected = scene(messages, frames=6)
+    path = write_bag(tmp_path / 'scene', 'ros1-bz2', messages, records, chunk_bytes=1)
+    if when == 'before opening':
+        _damage_chunk_of(path, RGB, 2)
+    sequence = BagSequence(path)
+    if when == 'while playing':
+        _damage_chunk_of(path, RGB, 2)
+    frames = list(sequence)
+    assert [f.index for f in frames] == [0, 1, 3, 4, 5] if when == 'while playing' \
+        else [f.stamp for f in frames] == pytest.approx([expected['stamps'][k]
+                                                         for k in (0, 1, 3, 4, 5)])
+    for frame in frames:
+        k = expected['stamps'].index(min(expected['stamps'], key=lambda t: abs(t - frame.stamp)))
+        np.testing.assert_array_equal(frame.rgb, expected['rgb'][k])
+    assert len(sequence.skipped) == 1 and 'is damaged' in sequence.skipped[0] \
+        and 'chunk at byte' in sequence.skipped[0], sequence.skipped
+    assert any('1 message(s) in it skipped' in r.getMessage() for r in caplog.records)
     assert _chunk_threads() == []
 
 

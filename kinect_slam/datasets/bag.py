@@ -71,12 +71,14 @@ def _open_bag(path: Path) -> Iterator[AnyReader]:
 
 
 def _messages(reader: AnyReader, path: Path, connections) -> Iterator[tuple]:
-    """(connection, raw bytes) in bag order; an unreadable chunk is a DataError naming the bag.
-    Compressed ROS 1 chunks are decompressed ahead on other threads (ChunksAhead)."""
+    """(connection, raw bytes, damage) in bag order. Compressed ROS 1 chunks are decompressed
+    ahead on other threads (ChunksAhead); the messages of one that does not decompress come
+    with no data and `damage` saying why (else it is ''). A bag that cannot be read on is a
+    DataError naming it."""
     try:
-        with ChunksAhead(connections):
-            for connection, _, raw in reader.messages(connections=connections):
-                yield connection, raw
+        with ChunksAhead(connections) as ahead:
+            for connection, time_ns, raw in reader.messages(connections=connections):
+                yield connection, raw, ahead.damage(connection, time_ns)
     except _READ_ERRORS as error:
         raise DataError(f'{path}: cannot read the bag ({error})') from None
 
@@ -185,7 +187,7 @@ class BagSequence(Sequence):
                        or c.msgtype == CAMERA_INFO_TYPE or c.msgtype in TF_TYPES]
         images: dict[str, _ImageTopic] = {}
         infos, tf_edges, counts = {}, {}, {}
-        for connection, raw in _messages(reader, self.path, connections):
+        for connection, raw, damage in _messages(reader, self.path, connections):
             topic, msgtype = connection.topic, connection.msgtype
             if msgtype == IMAGE_TYPE:
                 scan = images.setdefault(topic, _ImageTopic())
@@ -193,7 +195,11 @@ class BagSequence(Sequence):
                 counts[connection.id] += 1
             elif msgtype == CAMERA_INFO_TYPE and topic in infos:
                 continue
+            if damage and msgtype != IMAGE_TYPE:
+                continue  # ChunksAhead said which chunk and why, once
             try:
+                if damage:
+                    raise AnyReaderError(damage)
                 msg = reader.deserialize(raw, msgtype)
             except AnyReaderError as error:
                 message = f'{self.path.name}: unreadable {topic} message ({error})'
@@ -311,7 +317,7 @@ class BagSequence(Sequence):
             parts: dict[int, dict] = {}  # pair -> {'rgb' | 'depth': array or error text}
             ready: dict[int, RgbdFrame | None] = {}  # complete pairs waiting for earlier ones
             next_pair, wanted = 0, len(self)
-            for connection, raw in _messages(reader, self.path, connections):
+            for connection, raw, damage in _messages(reader, self.path, connections):
                 if next_pair >= wanted:  # the limit is reached: the rest of the bag is not read
                     break
                 pair = self._pair_of.get((connection.id, counts[connection.id]))
@@ -319,8 +325,9 @@ class BagSequence(Sequence):
                 if pair is None or pair >= wanted:
                     continue
                 slot = parts.setdefault(pair, {})
-                slot['rgb' if connection.topic == self.rgb_topic else 'depth'] = self._decode(
-                    reader, connection, raw)
+                slot['rgb' if connection.topic == self.rgb_topic else 'depth'] = (
+                    f'{connection.topic}: {damage}' if damage
+                    else self._decode(reader, connection, raw))
                 if len(slot) == 2:
                     ready[pair] = self._make_frame(pair, parts.pop(pair))
                 while next_pair in ready:

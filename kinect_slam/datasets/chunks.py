@@ -6,18 +6,27 @@ holds, more than tracking the frame, and CPython's bz2 and lz4 release the GIL w
 work, so the chunks the reader will want next can be decompressed meanwhile on other threads.
 ChunksAhead computes that order from the bag's index (the order rosbags merges the selected
 connections' entries in) and puts a decompressor in front of rosbags' own for each chunk; a
-chunk asked for out of that order is decompressed as before. Errors (a damaged chunk) reach the
-reader as they would have without it.
+chunk asked for out of that order is decompressed as before.
+
+A chunk that does not decompress (damaged: bz2 and lz4 check their data) would end rosbags'
+reading of the whole bag. ChunksAhead hands rosbags a stand-in instead: at each offset the bag's
+index gives for the chunk's messages, a message record with the same connection and time and no
+data. The reader goes on; `damage(connection, time)` names the chunk and the error of each such
+message, so the bag's frames in it are skipped and counted, the others read.
 """
 from __future__ import annotations
 
 import concurrent.futures
 import heapq
+import logging
 import os
+import struct
 import threading
 from typing import Callable, Collection
 
 from rosbags.rosbag1 import Reader as Rosbag1Reader
+
+log = logging.getLogger(__name__)
 
 try:  # rosbags' own decompressor of uncompressed chunks: nothing to do ahead for those
     from rosbags.rosbag1.reader import Compression, decompressors
@@ -57,6 +66,13 @@ class ChunksAhead:
                     self._plans.remove(plan)
         return self
 
+    def damage(self, connection, time_ns: int) -> str:
+        """Why the message of `connection` at `time_ns` has no data ('' when it was read)."""
+        for plan in self._plans:
+            if plan.reader is getattr(connection, 'owner', None):
+                return plan.damaged.get((connection.id, time_ns), '')
+        return ''
+
     def __exit__(self, *exc) -> None:
         for plan in self._plans:
             plan.stop()
@@ -75,6 +91,7 @@ class _Plan:
         self.position = {chunk: n for n, chunk in enumerate(order)}
         self.original = {chunk: reader.chunks[chunk] for chunk in order}
         self.futures: dict[int, concurrent.futures.Future] = {}
+        self.damaged: dict[tuple[int, int], str] = {}  # (connection id, time) -> why
         self.submitted = 0
         self.lock = threading.Lock()
         self.pool = None
@@ -133,13 +150,44 @@ class _Plan:
 
     def take(self, chunk: int, raw: bytes, decompress: Callable[[bytes], bytes]) -> bytes:
         """The reader wants `chunk` (its compressed bytes `raw`): the pool's result, else
-        decompressed here."""
+        decompressed here; a stand-in when it does not decompress."""
         with self.lock:
             future = self.futures.pop(chunk, None)
         self._submit_until(self.position[chunk] + 1 + self.ahead)
-        if future is None or future.cancelled():
-            return decompress(raw)
-        return future.result()
+        try:
+            if future is None or future.cancelled():
+                return decompress(raw)
+            return future.result()
+        except Exception as error:  # noqa: BLE001 - bz2: OSError, lz4: RuntimeError, ...
+            return self._stand_in(chunk, f'{type(error).__name__}: {error}')
+
+    def _stand_in(self, chunk: int, error: str) -> bytes:
+        """Empty message records where the index has the chunk's messages."""
+        entries = sorted((entry.offset, connection, entry.time)
+                         for connection, index in self.reader.indexes.items()
+                         for entry in index if entry.chunk_pos == chunk)
+        why = f'chunk at byte {chunk} of the bag is damaged ({error})'
+        log.warning('%s: %s: %d message(s) in it skipped', self.reader.path.name, why,
+                    len(entries))
+        data = bytearray(entries[-1][0] + _RECORD_BYTES if entries else 0)
+        for offset, connection, time_ns in entries:
+            data[offset:offset + _RECORD_BYTES] = _empty_record(connection, time_ns)
+            self.damaged[(connection, time_ns)] = why
+        return bytes(data)
+
+
+def _field(name: bytes, value: bytes) -> bytes:
+    return struct.pack('<I', len(name) + 1 + len(value)) + name + b'=' + value
+
+
+def _empty_record(connection: int, time_ns: int) -> bytes:
+    """A ROS 1 message data record (op 2) without data, as rosbags reads it."""
+    header = (_field(b'op', b'\x02') + _field(b'conn', struct.pack('<I', connection))
+              + _field(b'time', struct.pack('<II', *divmod(time_ns, 1_000_000_000))))
+    return struct.pack('<I', len(header)) + header + struct.pack('<I', 0)
+
+
+_RECORD_BYTES = len(_empty_record(0, 0))  # a real message record is no smaller
 
 
 class _Redirect:
