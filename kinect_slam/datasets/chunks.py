@@ -11,8 +11,8 @@ chunk asked for out of that order is decompressed as before.
 A chunk that does not decompress (damaged: bz2 checks a CRC; lz4 only its framing) would end
 rosbags' reading of the whole bag. ChunksAhead hands rosbags a stand-in instead: at each offset
 the bag's index gives for the chunk's messages, a message record with the same connection and
-time and no data. The reader goes on; `damage(connection, time)` names the chunk and the error of each such
-message, so the bag's frames in it are skipped and counted, the others read.
+time and no data. The reader goes on; `damage(connection, time)` names the chunk and the error
+of each such message, so the bag's frames in it are skipped and counted, the others read.
 """
 from __future__ import annotations
 
