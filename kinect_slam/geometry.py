@@ -45,6 +45,11 @@ def translation_norm(T: np.ndarray) -> float:
     return float(np.linalg.norm(T[:3, 3]))
 
 
+def within(T: np.ndarray, max_m: float, max_deg: float) -> bool:
+    """A motion (or the difference of two poses) of at most max_m metres and max_deg degrees."""
+    return translation_norm(T) <= max_m and np.degrees(rotation_angle(T)) <= max_deg
+
+
 def orthonormalize(R: np.ndarray) -> np.ndarray:
     """Nearest rotation matrix (SVD), to stop round-off from accumulating in chained poses."""
     U, _, Vt = np.linalg.svd(R)

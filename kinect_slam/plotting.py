@@ -4,11 +4,12 @@ against ground truth, planned paths on the 2D grid, and the figures of a run's r
 per-stage time, the grid with the trajectory, loop closures, the 3D map, runs compared."""
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 from pathlib import Path
 from dataclasses import dataclass, field
-from typing import IO, Union
+from typing import IO, Iterator, Union
 
 import cv2
 import numpy as np
@@ -116,10 +117,17 @@ def plot_path(png: str | Path, grid: OccupancyGrid2D, path=None, start=None, goa
     return save_png(figure, png)
 
 
-def save_png(figure: Figure, png: str | Path) -> Path:
-    """Write `figure` (laid out tightly) as a PNG at DPI; the folder is created."""
+@contextlib.contextmanager
+def _quiet_singular_limits() -> Iterator[None]:
+    """A context in which matplotlib's warning about an axis without extent is not shown."""
     with warnings.catch_warnings():
         warnings.filterwarnings('ignore', SINGULAR_LIMITS)
+        yield
+
+
+def save_png(figure: Figure, png: str | Path) -> Path:
+    """Write `figure` (laid out tightly) as a PNG at DPI; the folder is created."""
+    with _quiet_singular_limits():
         figure.tight_layout()
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
@@ -414,8 +422,7 @@ def png_bytes(figure: Figure, dpi: float | None = None) -> bytes:
         figure.set_dpi(dpi)
     canvas = figure.canvas if isinstance(figure.canvas, FigureCanvasAgg) \
         else FigureCanvasAgg(figure)
-    with warnings.catch_warnings():
-        warnings.filterwarnings('ignore', SINGULAR_LIMITS)
+    with _quiet_singular_limits():
         canvas.draw()
     rgb = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)
     ok, encoded = cv2.imencode('.png', rgb, [cv2.IMWRITE_PNG_COMPRESSION, 3])

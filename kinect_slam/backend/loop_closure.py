@@ -20,7 +20,7 @@ from kinect_slam.config import Config
 from kinect_slam.frontend.features import Features
 from kinect_slam.frontend.odometry import Keyframe, Odometry, fuse
 from kinect_slam.frontend.reprojection import refine_matches
-from kinect_slam.geometry import invert, rotation_angle, translation_norm
+from kinect_slam.geometry import invert, rotation_angle, translation_norm, within
 
 log = logging.getLogger(__name__)
 
@@ -242,9 +242,8 @@ class LoopCloser:
         T_world_query_loop = poses[match.match] @ match.T_match_query
         correction = invert(poses[match.query]) @ T_world_query_loop
         travelled = abs(path_length[match.query] - path_length[match.match])
-        ok = (translation_norm(correction) <= cfg.drift_base_m + cfg.drift_per_metre * travelled
-              and np.degrees(rotation_angle(correction))
-              <= cfg.drift_base_deg + cfg.drift_deg_per_metre * travelled)
+        ok = within(correction, cfg.drift_base_m + cfg.drift_per_metre * travelled,
+                    cfg.drift_base_deg + cfg.drift_deg_per_metre * travelled)
         if not ok:
             log.info('loop %d->%d rejected: correction %.2f m / %.1f deg after %.1f m travelled',
                      match.query, match.match, translation_norm(correction),
@@ -264,8 +263,7 @@ class LoopCloser:
             predicted = (invert(poses[match.match]) @ poses[other.match] @ other.T_match_query
                          @ invert(poses[other.query]) @ poses[match.query])
             error = invert(match.T_match_query) @ predicted
-            if (translation_norm(error) <= cfg.consistency_m
-                    and np.degrees(rotation_angle(error)) <= cfg.consistency_deg):
+            if within(error, cfg.consistency_m, cfg.consistency_deg):
                 return other
         self.rejected_inconsistent += 1
         return None

@@ -21,6 +21,12 @@ ODOMETRY, LOOP, WINDOW = 'odometry', 'loop', 'window'
 ROBUST = (LOOP, WINDOW)  # verified registrations between non-consecutive keyframes
 
 
+def anchor(key: int, T_world_keyframe: np.ndarray) -> gtsam.PriorFactorPose3:
+    """The tight prior that holds a graph's first keyframe where it is (1e-4 rad and m)."""
+    return gtsam.PriorFactorPose3(key, gtsam.Pose3(T_world_keyframe),
+                                  gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-4] * 6)))
+
+
 @dataclass
 class Edge:
     """T_i_j: pose of keyframe j in keyframe i; information 6x6 (rx, ry, rz, tx, ty, tz),
@@ -79,9 +85,7 @@ class PoseGraph:
     def add_keyframe(self, key: int, T_world_keyframe: np.ndarray) -> None:
         """A new variable with its initial guess; the first one also gets the prior."""
         if not self.poses:
-            prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-4] * 3 + [1e-4] * 3))
-            self._pending_graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(T_world_keyframe),
-                                                           prior))
+            self._pending_graph.add(anchor(key, T_world_keyframe))
         self._pending_values.insert(key, gtsam.Pose3(T_world_keyframe))
         self.poses[key] = T_world_keyframe.copy()
 
@@ -98,18 +102,7 @@ class PoseGraph:
         return edge
 
     def _factor(self, edge: Edge, robust: bool = True) -> gtsam.BetweenFactorPose3:
-        information = 0.5 * (edge.information + edge.information.T) * self.information_scale
-        # positive semi-definite (rounding can leave tiny negative eigenvalues, which make
-        # iSAM2's system indeterminate), and degenerate directions kept solvable
-        values, vectors = np.linalg.eigh(information)
-        if values[0] < 0:
-            information = (vectors * np.maximum(values, 0.0)) @ vectors.T
-        information += np.eye(6) * 1e-6
-        noise = gtsam.noiseModel.Gaussian.Information(information)
-        if edge.kind in ROBUST and robust:
-            noise = gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Cauchy.Create(self.loop_cauchy_scale), noise)
-        return gtsam.BetweenFactorPose3(edge.i, edge.j, gtsam.Pose3(edge.T_i_j), noise)
+        return between_factor(edge, self.loop_cauchy_scale, self.information_scale, robust)
 
     def update(self, extra_iterations: int = 0) -> None:
         """One iSAM2 step with what was added since the last one."""
@@ -179,8 +172,7 @@ class PoseGraph:
                       ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         graph = gtsam.NonlinearFactorGraph()
         first = min(self.poses)
-        prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-4] * 6))
-        graph.add(gtsam.PriorFactorPose3(first, gtsam.Pose3(self.poses[first]), prior))
+        graph.add(anchor(first, self.poses[first]))
         for edge in self.edges:
             if edge.active:
                 graph.add(self._factor(edge, robust))
@@ -209,6 +201,24 @@ class PoseGraph:
         self._pending_values = gtsam.Values()
 
 
+def between_factor(edge: Edge, cauchy_scale: float, information_scale: float,
+                   robust: bool = True) -> gtsam.BetweenFactorPose3:
+    """The factor of an edge: its information scaled by information_scale, made positive
+    semi-definite, and under a Cauchy kernel of cauchy_scale for the ROBUST kinds."""
+    information = 0.5 * (edge.information + edge.information.T) * information_scale
+    # positive semi-definite (rounding can leave tiny negative eigenvalues, which make
+    # iSAM2's system indeterminate), and degenerate directions kept solvable
+    values, vectors = np.linalg.eigh(information)
+    if values[0] < 0:
+        information = (vectors * np.maximum(values, 0.0)) @ vectors.T
+    information += np.eye(6) * 1e-6
+    noise = gtsam.noiseModel.Gaussian.Information(information)
+    if edge.kind in ROBUST and robust:
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Cauchy.Create(cauchy_scale), noise)
+    return gtsam.BetweenFactorPose3(edge.i, edge.j, gtsam.Pose3(edge.T_i_j), noise)
+
+
 class LocalWindow:
     """The odometry-only counterpart of the pose graph: the last `size` keyframes with the edges
     among them, solved by Levenberg-Marquardt whenever a keyframe joins. The oldest keyframe
@@ -218,7 +228,7 @@ class LocalWindow:
 
     def __init__(self, size: int, cauchy_scale: float = 1.0, information_scale: float = 1.0):
         self.size = size
-        self._graph = PoseGraph(cauchy_scale, information_scale)  # its factor models only
+        self.cauchy_scale, self.information_scale = cauchy_scale, information_scale
         self.poses: dict[int, np.ndarray] = {}
         self.edges: list[Edge] = []
         self.solve_ms: list[float] = []
@@ -239,10 +249,9 @@ class LocalWindow:
         start = time.perf_counter()
         graph = gtsam.NonlinearFactorGraph()
         oldest = min(self.poses)
-        prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-4] * 6))
-        graph.add(gtsam.PriorFactorPose3(oldest, gtsam.Pose3(self.poses[oldest]), prior))
+        graph.add(anchor(oldest, self.poses[oldest]))
         for edge in self.edges:
-            graph.add(self._graph._factor(edge))
+            graph.add(between_factor(edge, self.cauchy_scale, self.information_scale))
         values = gtsam.Values()
         for k, pose in self.poses.items():
             values.insert(k, gtsam.Pose3(pose))

@@ -18,7 +18,7 @@ import numpy as np
 from kinect_slam.backend.loop_closure import KeyframeVerifier, Match
 from kinect_slam.config import Config
 from kinect_slam.frontend.odometry import Keyframe, Odometry
-from kinect_slam.geometry import invert, rotation_angle, translation_norm
+from kinect_slam.geometry import invert, rotation_angle, translation_norm, within
 
 log = logging.getLogger(__name__)
 
@@ -48,8 +48,7 @@ class KeyframeWindow:
                 continue
             tracked = invert(other.T_world_cam) @ keyframe.T_world_cam
             difference = invert(tracked) @ match.T_match_query
-            if (translation_norm(difference) > cfg.max_disagreement_m
-                    or np.degrees(rotation_angle(difference)) > cfg.max_disagreement_deg):
+            if not within(difference, cfg.max_disagreement_m, cfg.max_disagreement_deg):
                 self.rejected_disagreement += 1
                 log.debug('window edge %d-%d rejected: %.3f m / %.2f deg from the tracked poses',
                           other.id, keyframe.id, translation_norm(difference),

@@ -15,7 +15,7 @@ from kinect_slam.frontend.ransac import RigidRansac
 from kinect_slam.frontend.registration import TOO_FEW_POINTS, Gicp
 from kinect_slam.frontend.reprojection import refine_pose
 from kinect_slam.geometry import (exp_so3, invert, log_so3, make_pose, orthonormalize,
-                                  rotation_angle, transform_points, translation_norm)
+                                  rotation_angle, transform_points, translation_norm, within)
 from kinect_slam.types import Intrinsics, RgbdFrame, TrackingStatus
 
 log = logging.getLogger(__name__)
@@ -516,9 +516,7 @@ class Odometry:
             'gicp': (cfg.odometry.agreement_m, cfg.odometry.agreement_deg),
             'prior': (cfg.odometry.prior_agreement_m, cfg.odometry.prior_agreement_deg),
             'correction': (cfg.gicp.max_correction_m, cfg.gicp.max_correction_deg)}[limits]
-        difference = invert(T_a) @ T_b
-        return (translation_norm(difference) <= limit_m
-                and np.degrees(rotation_angle(difference)) <= limit_deg)
+        return within(invert(T_a) @ T_b, limit_m, limit_deg)
 
     def _judge(self, estimate: '_Estimate', result: TrackingResult, hypothesis: str,
                geometry: bool = True) -> tuple[np.ndarray, np.ndarray, TrackingResult]:
