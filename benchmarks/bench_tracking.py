@@ -4,8 +4,8 @@ before them, on every real sequence in ../shared/data and a synthetic loop with 
 
 For each sequence, odometry alone (what `rgbd_odometry` publishes) and full SLAM (loop closure),
 each with today's defaults ('new') and with the earlier tracking ('old': features kept whenever
-GICP disagrees, matching into the reference keyframe only, no window, a 1-sigma loop kernel,
-loop edges that GICP may correct by up to 5 cm / 3 degrees).
+GICP disagrees, keypoints not undistorted, matching into the reference keyframe only, no
+window, a 1-sigma loop kernel, loop edges that GICP may correct by up to 5 cm / 3 degrees).
 Prints one markdown table: ATE RMSE of the final trajectory and of the poses as they were
 published frame by frame (before the window and loop closures moved them: what a robot got),
 RPE over 1 s, gross steps (per-frame motion wrong by more than 3 cm or 3 degrees against the
@@ -30,9 +30,10 @@ from kinect_slam.progress import RunProgress
 
 DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'
 
-OLD = ['odometry.verify=false', 'odometry.local_keyframes=1', 'window.enabled=false',
-       'loop_closure.cauchy_scale=1.0', 'loop_closure.max_gicp_correction_m=0.05',
-       'loop_closure.max_gicp_correction_deg=3.0']  # the loop gate was gicp.max_correction_*
+# the loop gate was gicp.max_correction_*
+OLD = ['odometry.verify=false', 'features.undistort=false', 'odometry.local_keyframes=1',
+       'window.enabled=false', 'loop_closure.cauchy_scale=1.0',
+       'loop_closure.max_gicp_correction_m=0.05', 'loop_closure.max_gicp_correction_deg=3.0']
 MODES = {'odometry': ['loop_closure.enabled=false'], 'full': []}
 
 

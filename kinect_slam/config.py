@@ -97,6 +97,9 @@ class FeaturesConfig:
     mutual: bool = True  # keep only mutual nearest neighbours
     min_depth_m: float = setting(0.3, at_least(0))
     max_depth_m: float = setting(5.0, above(0))
+    # undistort keypoints with the camera's distortion coefficients (TUM fr1/fr2, --intrinsics
+    # with k1,k2,p1,p2[,k3]); fr1/rpy odometry 4.0 -> 3.0 cm ATE (mean of 4 RANSAC seeds)
+    undistort: bool = True
 
 
 @dataclass

@@ -82,6 +82,7 @@ class Localizer:
         frame = RgbdFrame(0.0, rgb, depth_m if depth_m is not None else
                           np.zeros(rgb.shape[:2], np.float32), intrinsics)
         uv, descriptors, level_scale = odometry.extractor.detect(frame.gray)
+        uv = odometry.extractor.undistort(uv, intrinsics)
         if len(uv) < self.config.min_inliers:
             return Localization(False, reason=f'only {len(uv)} features in the image')
         candidates = self._candidates(descriptors)

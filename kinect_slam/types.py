@@ -24,7 +24,13 @@ class TrackingStatus(str, enum.Enum):
 
 @dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole intrinsics of the colour camera (pixels); depth is registered to it."""
+    """Intrinsics of the colour camera (pixels); depth is registered to it.
+
+    distortion: OpenCV's (k1, k2, p1, p2[, k3]) of the colour image, () for an undistorted one.
+    A Kinect registers its depth image in the colour camera's pinhole geometry (K only), while
+    the colour image itself keeps its lens distortion: keypoints are undistorted with these
+    coefficients (FeatureExtractor) and the depth image is used as it is.
+    """
 
     fx: float
     fy: float
@@ -32,6 +38,11 @@ class Intrinsics:
     cy: float
     width: int = 640
     height: int = 480
+    distortion: tuple[float, ...] = ()
+
+    @property
+    def distorted(self) -> bool:
+        return any(self.distortion)
 
     @property
     def K(self) -> np.ndarray:
@@ -46,6 +57,10 @@ class Intrinsics:
         values = (self.fx, self.fy, self.cx, self.cy)
         if not all(np.isfinite(v) for v in values):
             raise DataError(f'{source}: intrinsics must be finite, got {values}')
+        if self.distortion and (len(self.distortion) not in (4, 5)
+                                or not all(np.isfinite(v) for v in self.distortion)):
+            raise DataError(f'{source}: distortion must be 4 or 5 finite coefficients '
+                            f'(k1, k2, p1, p2[, k3]), got {list(self.distortion)}')
         if self.fx <= 0 or self.fy <= 0:
             raise DataError(f'{source}: focal lengths must be positive, '
                             f'got fx={self.fx} fy={self.fy}')
@@ -63,38 +78,50 @@ class Intrinsics:
         return self
 
     def with_size(self, width: int, height: int) -> 'Intrinsics':
-        return Intrinsics(self.fx, self.fy, self.cx, self.cy, int(width), int(height))
+        return Intrinsics(self.fx, self.fy, self.cx, self.cy, int(width), int(height),
+                          self.distortion)
 
     def scaled(self, width: int, height: int, from_size: tuple[int, int] = (640, 480)
                ) -> 'Intrinsics':
         """The same camera at another image size (a Kinect in QVGA mode, a downscaled
         dataset): the focal lengths scale with the size, the principal point about the image
-        corner (pixel centres at integers)."""
+        corner (pixel centres at integers). The distortion, a function of normalised image
+        coordinates, stays."""
         sx, sy = width / from_size[0], height / from_size[1]
         return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5,
-                          (self.cy + 0.5) * sy - 0.5, int(width), int(height))
+                          (self.cy + 0.5) * sy - 0.5, int(width), int(height), self.distortion)
 
     @classmethod
     def parse(cls, text: str, width: int | None = None, height: int | None = None
               ) -> 'Intrinsics':
-        """Parse 'fx,fy,cx,cy' (the CLI's --intrinsics).
+        """Parse 'fx,fy,cx,cy' or 'fx,fy,cx,cy,k1,k2,p1,p2[,k3]' (the CLI's --intrinsics).
 
         Without an image size the principal point is checked against the image later, by the
         source that knows it (`with_size(...).validate()`).
         """
+        expected = 'fx,fy,cx,cy or fx,fy,cx,cy,k1,k2,p1,p2[,k3]'
         try:
-            fx, fy, cx, cy = (float(v) for v in text.split(','))
+            values = [float(v) for v in text.split(',')]
         except ValueError:
-            raise DataError(f'--intrinsics: expected fx,fy,cx,cy, got {text!r}') from None
+            raise DataError(f'--intrinsics: expected {expected}, got {text!r}') from None
+        if len(values) not in (4, 8, 9):
+            raise DataError(f'--intrinsics: expected {expected}, got {text!r}')
+        fx, fy, cx, cy = values[:4]
+        distortion = tuple(values[4:])
         if width is None or height is None:
-            return cls(fx, fy, cx, cy).validate('--intrinsics', image_size=False)
-        return cls(fx, fy, cx, cy, width, height).validate('--intrinsics')
+            return cls(fx, fy, cx, cy, distortion=distortion).validate('--intrinsics',
+                                                                      image_size=False)
+        return cls(fx, fy, cx, cy, width, height, distortion).validate('--intrinsics')
 
 
 # Calibrations published with the TUM RGB-D benchmark (colour camera, ROS default for fr3).
+# fr1 and fr2 images are not undistorted: their distortion is published with them (fr3's
+# images are).
 TUM_INTRINSICS = {
-    'freiburg1': Intrinsics(517.3, 516.5, 318.6, 255.3),
-    'freiburg2': Intrinsics(520.9, 521.0, 325.1, 249.7),
+    'freiburg1': Intrinsics(517.3, 516.5, 318.6, 255.3,
+                            distortion=(0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
+    'freiburg2': Intrinsics(520.9, 521.0, 325.1, 249.7,
+                            distortion=(0.2312, -0.7849, -0.0033, -0.0001, 0.9172)),
     'freiburg3': Intrinsics(535.4, 539.2, 320.1, 247.6),
 }
 # The benchmark's default when a folder name names no sensor (ROS's default Kinect calibration).

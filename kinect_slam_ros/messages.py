@@ -151,10 +151,11 @@ def compressed_depth_msg(header: Header, depth_m: np.ndarray,
 
 
 def camera_info_msg(header: Header, intrinsics: Intrinsics) -> CameraInfo:
-    """CameraInfo of rectified pinhole intrinsics (plumb_bob, zero distortion)."""
+    """CameraInfo of the intrinsics (plumb_bob: their distortion, zero when they have none)."""
     fx, fy, cx, cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
+    d = [float(v) for v in intrinsics.distortion] + [0.0] * (5 - len(intrinsics.distortion))
     return CameraInfo(header=header, width=intrinsics.width, height=intrinsics.height,
-                      distortion_model='plumb_bob', d=[0.0] * 5,
+                      distortion_model='plumb_bob', d=d,
                       k=[fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
                       r=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
                       p=[fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0])

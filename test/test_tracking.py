@@ -9,6 +9,7 @@ tell.
 import csv
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
@@ -16,9 +17,10 @@ from kinect_slam.config import Config
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.evaluation import ate, gross_steps, poses_at, step_errors
 from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle, translation_norm
+from kinect_slam.frontend.features import FeatureExtractor
 from kinect_slam.pipeline import run
 from kinect_slam.slam import Slam
-from kinect_slam.types import TrackingStatus, Trajectory
+from kinect_slam.types import Intrinsics, TrackingStatus, Trajectory
 
 ODOMETRY_ONLY = ['loop_closure.enabled=false', 'mapping.enabled=false']
 
@@ -111,6 +113,84 @@ def test_the_window_never_makes_a_synthetic_trajectory_worse(trajectory, distort
     without = run(sequence, Config().apply_overrides(base + ['window.enabled=false'])).metrics
     assert with_window['window_edges'] > 0
     assert with_window['ate_rmse_m'] <= without['ate_rmse_m'] + 5e-4
+
+
+FR1_DISTORTION = (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)  # TUM's freiburg1 colour camera
+
+
+def _with_lens_distortion(frames, distortion):
+    """The frames as a Kinect with this lens would give them: the colour image distorted, the
+    depth image registered in the pinhole geometry of K (as the Kinect registers it)."""
+    intrinsics = dataclasses.replace(frames[0].intrinsics, distortion=distortion)
+    K, (height, width) = intrinsics.K, frames[0].rgb.shape[:2]
+    v, u = np.mgrid[0:height, 0:width]
+    pixels = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64).reshape(-1, 1, 2)
+    # each pixel of the distorted image shows what the pinhole image shows at its undistorted
+    # position
+    source = cv2.undistortPoints(pixels, K, np.array(distortion), P=K)
+    source = source.reshape(height, width, 2).astype(np.float32)
+    return [dataclasses.replace(frame, intrinsics=intrinsics, _gray=None,
+                                rgb=cv2.remap(frame.rgb, source[..., 0], source[..., 1],
+                                              cv2.INTER_LINEAR))
+            for frame in frames]
+
+
+def test_keypoints_of_a_distorted_colour_image_are_undistorted(sweep):
+    """fr1's lens moves image points by 3-5 px halfway to the corners, 15-20 px in them. With
+    its coefficients the feature geometry is as good as the pinhole camera's; without them
+    (features alone, so that GICP cannot mend it) the error is several times larger.
+    Measured 2026-12-18: ATE 3.2 mm pinhole; distorted 3.4 mm (GICP) and 4.0 mm (features
+    only) undistorted, 5.0 mm and 10.9 mm without."""
+    sequence, frames = sweep
+    distorted = _with_lens_distortion(frames, FR1_DISTORTION)
+    features_only = ODOMETRY_ONLY + ['gicp.enabled=false']
+
+    def error(frames, overrides):
+        slam, _ = _track(frames, overrides)
+        return ate(sequence.groundtruth, slam.trajectory()).rmse
+
+    pinhole = error(frames, features_only)
+    undistorted = error(distorted, features_only)
+    ignored = error(distorted, features_only + ['features.undistort=false'])
+    assert undistorted < 1.5 * pinhole
+    assert ignored > 2 * undistorted
+    assert error(distorted, ODOMETRY_ONLY) < error(
+        distorted, ODOMETRY_ONLY + ['features.undistort=false'])
+
+
+def test_keypoints_move_to_the_pinhole_image():
+    """A keypoint moves to where the pinhole camera K sees its ray."""
+    intrinsics = Intrinsics(517.3, 516.5, 318.6, 255.3, distortion=FR1_DISTORTION)
+    rays = np.array([[0.0, 0.0, 1.0], [0.3, -0.2, 1.0], [-0.5, 0.35, 1.0]])
+    distorted_uv, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), intrinsics.K,
+                                        np.array(FR1_DISTORTION))
+    extractor = FeatureExtractor(Config().features)
+    pinhole_uv = rays[:, :2] * [intrinsics.fx, intrinsics.fy] + [intrinsics.cx, intrinsics.cy]
+    np.testing.assert_allclose(extractor.undistort(distorted_uv.reshape(-1, 2), intrinsics),
+                               pinhole_uv, atol=1e-3)
+    assert np.abs(distorted_uv.reshape(-1, 2) - pinhole_uv).max() > 4  # a real correction
+    # without coefficients, or with the switch off, keypoints stay where they are
+    plain = dataclasses.replace(intrinsics, distortion=())
+    off = FeatureExtractor(Config().apply_overrides(['features.undistort=false']).features)
+    for extractor_, camera in ((extractor, plain), (off, intrinsics)):
+        assert extractor_.undistort(pinhole_uv, camera) is pinhole_uv
+
+
+def test_a_saved_map_keeps_the_lens_distortion(tmp_path, sweep):
+    """Localizing in the map uses the map camera: its distortion is saved with it and checked
+    on loading."""
+    import json
+
+    from kinect_slam.errors import DataError
+    _, frames = sweep
+    slam, _ = _track(_with_lens_distortion(frames[:3], FR1_DISTORTION), ODOMETRY_ONLY)
+    folder = slam.save(tmp_path / 'map')
+    assert Slam.load(folder).keyframes[0].intrinsics.distortion == FR1_DISTORTION
+    document = json.loads((folder / 'map.json').read_text())
+    document['keyframes'][0]['distortion'] = [0.1, 'x', 0, 0]
+    (folder / 'map.json').write_text(json.dumps(document))
+    with pytest.raises(DataError, match=r'keyframes\[0\]\.distortion'):
+        Slam.load(folder)
 
 
 def test_frames_csv_holds_the_diagnostics_of_every_frame(tmp_path, sweep):

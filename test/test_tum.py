@@ -48,6 +48,21 @@ def test_intrinsics_presets_and_override(tmp_path, small_synthetic_folder):
     assert sequence.intrinsics.fx == 300 and sequence.intrinsics.width == 320
     with pytest.raises(DataError, match='principal point'):
         TumSequence(small_synthetic_folder, intrinsics=Intrinsics(300, 300, 900, 120))
+    # fr1 and fr2 images are not undistorted: their presets carry the published distortion
+    assert TUM_INTRINSICS['freiburg1'].distortion[0] == 0.2624
+    assert TUM_INTRINSICS['freiburg2'].distorted and not TUM_INTRINSICS['freiburg3'].distorted
+    assert TUM_INTRINSICS['freiburg1'].scaled(320, 240).distortion == \
+        TUM_INTRINSICS['freiburg1'].distortion
+
+
+def test_intrinsics_with_distortion_from_the_command_line():
+    camera = Intrinsics.parse('517.3,516.5,318.6,255.3,0.2624,-0.9531,-0.0054,0.0026,1.1633')
+    assert camera.distortion == (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
+    assert Intrinsics.parse('500,500,320,240,0.1,0,0,0', 640, 480).distortion == (0.1, 0, 0, 0)
+    assert Intrinsics.parse('500,500,320,240').distortion == ()
+    for text in ('500,500,320,240,0.1', '500,500,320,240,0.1,0,0,nan', '500,500,320'):
+        with pytest.raises(DataError, match='--intrinsics'):
+            Intrinsics.parse(text)
 
 
 def test_depth_scale_override(small_synthetic_folder):

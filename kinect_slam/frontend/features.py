@@ -3,6 +3,11 @@
 Detectors: ORB (binary, Hamming) and SIFT / SURF (float, L2). A frame's features keep only
 keypoints with a valid, edge-free depth, so every feature carries its 3D point in the camera
 (optical) frame.
+
+Lens distortion: when the camera has distortion coefficients (TUM's fr1 and fr2), keypoints
+are undistorted to the pinhole image K describes, and their depth is read there: a Kinect
+registers its depth image to the colour camera's pinhole model, while the colour image keeps
+the lens's distortion. Everything after the features (RANSAC, reprojection, PnP) is pinhole.
 """
 from __future__ import annotations
 
@@ -15,7 +20,7 @@ import numpy as np
 from kinect_slam.config import FeaturesConfig
 from kinect_slam.frontend.surf import Surf, create_surf
 from kinect_slam.geometry import backproject
-from kinect_slam.types import RgbdFrame
+from kinect_slam.types import Intrinsics, RgbdFrame
 
 log = logging.getLogger(__name__)
 
@@ -130,8 +135,19 @@ class FeatureExtractor:
                            gray.shape, budget)
         return detector.compute(gray, [candidates[i] for i in keep])
 
+    def undistort(self, uv: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+        """Nx2 keypoints of the colour image moved to the pinhole image of intrinsics.K (as
+        they are when the camera has no distortion or `features.undistort` is off)."""
+        if not (self.config.undistort and intrinsics.distorted and len(uv)):
+            return uv
+        K = intrinsics.K
+        moved = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, np.array(intrinsics.distortion),
+                                    P=K)
+        return moved.reshape(-1, 2).astype(np.float64)
+
     def extract(self, frame: RgbdFrame) -> Features:
         uv, descriptors, level_scale = self.detect(frame.gray)
+        uv = self.undistort(uv, frame.intrinsics)
         depth = sample_depth(frame.depth_m, uv)
         valid = (depth >= self.config.min_depth_m) & (depth <= self.config.max_depth_m)
         uv, descriptors, depth = uv[valid], descriptors[valid], depth[valid]

@@ -42,9 +42,12 @@ class Keyframe:
     def to_dict(self) -> dict:
         """The keyframe's scalars and pose, JSON-able (its arrays: to_arrays())."""
         i = self.intrinsics
-        return {'id': self.id, 'frame_index': self.frame_index, 'stamp': self.stamp,
-                'T_world_cam': self.T_world_cam.tolist(),
-                'intrinsics': [i.fx, i.fy, i.cx, i.cy, i.width, i.height]}
+        entry = {'id': self.id, 'frame_index': self.frame_index, 'stamp': self.stamp,
+                 'T_world_cam': self.T_world_cam.tolist(),
+                 'intrinsics': [i.fx, i.fy, i.cx, i.cy, i.width, i.height]}
+        if i.distorted:
+            entry['distortion'] = list(i.distortion)
+        return entry
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Features (uv, descriptors, points, level_scale) and, when present, the GICP cloud
@@ -76,7 +79,8 @@ class Keyframe:
         fx, fy, cx, cy, width, height = entry['intrinsics']
         return cls(entry['id'], entry['frame_index'], entry['stamp'],
                    np.asarray(entry['T_world_cam'], dtype=np.float64), features, cloud,
-                   Intrinsics(fx, fy, cx, cy, int(width), int(height)))
+                   Intrinsics(fx, fy, cx, cy, int(width), int(height),
+                              tuple(entry.get('distortion', ()))))
 
 
 @dataclass

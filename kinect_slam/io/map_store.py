@@ -266,6 +266,12 @@ def check_document(document, file: Path) -> None:
                 or not all(isinstance(v, int) for v in intrinsics[4:])):
             check.fail(f'{where}.intrinsics', 'fx, fy, cx, cy (positive) and an image width and '
                        'height (integers)', intrinsics)
+        distortion = entry.get('distortion', [])
+        if (not isinstance(distortion, list) or len(distortion) not in (0, 4, 5)
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                           and np.isfinite(v) for v in distortion)):
+            check.fail(f'{where}.distortion', '4 or 5 finite coefficients (k1, k2, p1, p2[, k3])',
+                       distortion)
     odometry = check.mapping(document['odometry'], 'odometry',
                              ('reference', 'last_T_reference_cam', 'last_T_world_cam',
                               'velocity', 'last_stamp', 'ransac_rng'))
