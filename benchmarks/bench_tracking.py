@@ -9,8 +9,9 @@ window, a 1-sigma loop kernel, loop edges that GICP may correct by up to 5 cm / 
 Prints one markdown table: ATE RMSE of the final trajectory and of the poses as they were
 published frame by frame (before the window and loop closures moved them: what a robot got),
 RPE over 1 s, gross steps (per-frame motion wrong by more than 3 cm or 3 degrees against the
-ground truth), lost and weak frames, keyframes, loops, fps and the CPU time of the run (all
-threads: steadier than fps on a shared machine).
+ground truth) and of them those tracking accepted (from one tracked frame to the next tracked
+one, weak and lost frames left out), lost and weak frames, keyframes, loops, fps and the CPU
+time of the run (all threads: steadier than fps on a shared machine).
 Usage: python benchmarks/bench_tracking.py [--only NAME ...] [--no-synthetic]
 """
 from __future__ import annotations
@@ -68,8 +69,9 @@ def main() -> None:
           f'{os.getloadavg()[0]:.1f}); Python {platform.python_version()}; ground truth: '
           'motion capture (TUM), exact (synthetic)')
     print('| sequence | mode | tracking | ATE [cm] | ATE as published [cm] | RPE [cm/s] | '
-          'RPE [deg/s] | gross steps | lost | weak | keyframes | loops | fps | CPU [s] |')
-    print('|---' * 14 + '|')
+          'RPE [deg/s] | gross steps | of them tracked | lost | weak | keyframes | loops | fps | '
+          'CPU [s] |')
+    print('|---' * 15 + '|')
     for name, opener in found.items():
         for mode, overrides in MODES.items():
             for tracking, extra in (('old', OLD), ('new', [])):
@@ -86,7 +88,9 @@ def main() -> None:
                       f"{cell(online and 100 * online, '.2f')} | "
                       f"{cell(rpe and 100 * rpe, '.2f')} | "
                       f"{cell(metrics.get('rpe_rot_rmse_deg_per_s'), '.2f')} | "
-                      f"{cell(metrics.get('gross_steps'), 'd')} | {metrics['lost_frames']} | "
+                      f"{cell(metrics.get('gross_steps'), 'd')} | "
+                      f"{cell(metrics.get('gross_steps_tracked'), 'd')} | "
+                      f"{metrics['lost_frames']} | "
                       f"{metrics['weak_frames']} | {metrics['keyframes']} | "
                       f"{metrics['loop_closures_accepted']} | {metrics['fps']:.1f} | {cpu:.1f} |",
                       flush=True)

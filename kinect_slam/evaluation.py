@@ -253,26 +253,37 @@ def poses_at(trajectory: Trajectory, stamps: np.ndarray, max_gap: float = 0.05
     return out, valid
 
 
-def step_errors(groundtruth: Trajectory, estimate: Trajectory, max_gap: float = 0.05
-                ) -> tuple[np.ndarray, np.ndarray]:
+def step_errors(groundtruth: Trajectory, estimate: Trajectory, max_gap: float = 0.05,
+                frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(translation m, rotation deg) error of each frame-to-frame motion of `estimate` against
-    the ground truth interpolated at the same stamps; NaN where the ground truth has no pose."""
+    the ground truth interpolated at the same stamps; NaN where the ground truth has no pose.
+
+    frames: indices into `estimate` (increasing); the motions are then those from each of
+    them to the next (default: every frame).
+    """
     truth, valid = poses_at(groundtruth, estimate.stamps, max_gap)
-    trans = np.full(max(len(estimate) - 1, 0), np.nan)
+    frames = np.arange(len(estimate)) if frames is None else np.asarray(frames, dtype=int)
+    trans = np.full(max(len(frames) - 1, 0), np.nan)
     rot = trans.copy()
-    for i in range(1, len(estimate)):
-        if valid[i] and valid[i - 1]:
-            E = (invert(invert(truth[i - 1]) @ truth[i])
-                 @ invert(estimate.poses[i - 1]) @ estimate.poses[i])
-            trans[i - 1] = np.linalg.norm(E[:3, 3])
-            rot[i - 1] = np.degrees(rotation_angle(E))
+    for k, (a, b) in enumerate(zip(frames[:-1], frames[1:])):
+        if valid[a] and valid[b]:
+            E = (invert(invert(truth[a]) @ truth[b])
+                 @ invert(estimate.poses[a]) @ estimate.poses[b])
+            trans[k] = np.linalg.norm(E[:3, 3])
+            rot[k] = np.degrees(rotation_angle(E))
     return trans, rot
 
 
 def gross_steps(groundtruth: Trajectory, estimate: Trajectory, max_m: float = 0.03,
-                max_deg: float = 3.0) -> int:
-    """Frame-to-frame motions wrong by more than max_m or max_deg (step_errors)."""
-    trans, rot = step_errors(groundtruth, estimate)
+                max_deg: float = 3.0, trusted: np.ndarray | None = None) -> int:
+    """Frame-to-frame motions wrong by more than max_m or max_deg (step_errors).
+
+    trusted: N bool, the frames tracking vouched for (tracked, first, recovered); then only the
+    motions from one trusted frame to the next count: what tracking accepted wrongly, not the
+    frames it flagged weak or lost, nor the step back from them.
+    """
+    frames = None if trusted is None else np.flatnonzero(trusted)
+    trans, rot = step_errors(groundtruth, estimate, frames=frames)
     return int(np.count_nonzero((trans > max_m) | (rot > max_deg)))
 
 

@@ -28,7 +28,7 @@ from kinect_slam.datasets.synthetic import SyntheticSequence, write_tum_folder
 from kinect_slam.datasets.tum import TumSequence
 from kinect_slam.errors import KinectSlamError, first_line
 from kinect_slam.evaluation import evaluate as evaluate_trajectory
-from kinect_slam.evaluation import ate, evaluate_files
+from kinect_slam.evaluation import ate, evaluate_files, gross_steps
 from kinect_slam.frontend.odometry import TrackingResult
 from kinect_slam.files import prepare_output_folder, write_text_atomic
 from kinect_slam.io import map_store
@@ -177,7 +177,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         error = error or f'final optimization failed: {_one_line(failure)}'
         log.exception('final optimization failed; writing the results as they are')
     elapsed = time.perf_counter() - start
-    metrics = _metrics(sequence, slam, stage_ms, elapsed, evaluate)
+    metrics = _metrics(sequence, slam, stage_ms, elapsed, evaluate, records)
     metrics['interrupted'] = interrupted
     if error is None and not interrupted and slam.counters.frames == 0:
         error = no_usable_frame(sequence, slam)
@@ -253,8 +253,11 @@ def _one_line(failure: Exception) -> str:
     return f'{type(failure).__name__}: {text}' if text else type(failure).__name__
 
 
+TRUSTED = ('first', 'tracked', 'recovered')  # statuses whose pose tracking vouched for
+
+
 def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], elapsed: float,
-             evaluate: bool) -> dict:
+             evaluate: bool, records: list[dict]) -> dict:
     counters = slam.counters
     skipped = len(sequence.skipped) + counters.skipped
     metrics = {
@@ -271,7 +274,13 @@ def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], e
     metrics['tracking_ms'] = float(sum(metrics['stage_ms'][k] for k in tracking))
     if evaluate and sequence.groundtruth is not None and counters.frames >= 2:
         try:
-            metrics.update(evaluate_trajectory(sequence.groundtruth, slam.trajectory()))
+            trajectory = slam.trajectory()
+            metrics.update(evaluate_trajectory(sequence.groundtruth, trajectory))
+            # gross steps between frames tracking vouched for: the errors it did not flag
+            trusted = {record['stamp'] for record in records if record['status'] in TRUSTED}
+            metrics['gross_steps_tracked'] = gross_steps(
+                sequence.groundtruth, trajectory,
+                trusted=np.array([stamp in trusted for stamp in trajectory.stamps]))
             # the poses as they were published, before later corrections moved them
             metrics['online_ate_rmse_m'] = ate(sequence.groundtruth,
                                                slam.online_trajectory()).rmse

@@ -238,5 +238,12 @@ def test_step_errors_and_gross_steps_against_interpolated_truth():
     assert rot[59] == pytest.approx(np.degrees(0.1), abs=1e-6)  # a spike: into frame 60
     assert rot[60] == pytest.approx(np.degrees(0.1), abs=1e-6)  # and out of it
     assert gross_steps(truth, estimate) == 3
+    # frame 60 flagged (weak): the steps into and out of it do not count, the one from 59 to
+    # 61 is right
+    trusted = np.ones(len(estimate), bool)
+    trusted[60] = False
+    assert gross_steps(truth, estimate, trusted=trusted) == 1
+    trusted[40] = False  # the wrong step now runs from 39 to 41: still counted
+    assert gross_steps(truth, estimate, trusted=trusted) == 1
     outside = Trajectory(np.array([5.0, 5.1]), np.tile(np.eye(4), (2, 1, 1)))
     assert np.isnan(step_errors(truth, outside)[0]).all()
