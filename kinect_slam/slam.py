@@ -263,24 +263,30 @@ class Slam:
             information = np.eye(6)
         return information
 
+    def _edges(self, result: TrackingResult, keyframe, previous, links: list[Match]) -> list:
+        """The keyframe's tracking edge (from `previous`, its reference) and its window edges,
+        as pose-graph edges."""
+        from kinect_slam.backend.pose_graph import (ODOMETRY, WINDOW, Edge,
+                                                    left_to_right_information)
+        edges = []
+        if previous is not None:
+            edges.append(Edge(previous.id, keyframe.id, result.T_keyframe_cam,
+                              left_to_right_information(
+                                  result.T_keyframe_cam,
+                                  self._tracking_information(result, keyframe)), ODOMETRY))
+        return edges + [match_edge(link, WINDOW) for link in links]
+
     def _update_window(self, result: TrackingResult, keyframe, previous,
                        links: list[Match]) -> None:
         """The keyframe joins the sliding window with its tracking edge and its window edges.
         Odometry only, the window's keyframes move to the optimized poses; with the pose graph,
         the new keyframe's tracking edge becomes the window's estimate of it (result's
         T_keyframe_cam), which the pose graph takes as its odometry edge."""
-        from kinect_slam.backend.pose_graph import WINDOW, Edge, left_to_right_information
+        from kinect_slam.backend.pose_graph import WINDOW
         start = time.perf_counter()
-        edges = []
-        if previous is not None:
-            edges.append(Edge(previous.id, keyframe.id, result.T_keyframe_cam,
-                              left_to_right_information(
-                                  result.T_keyframe_cam,
-                                  self._tracking_information(result, keyframe)), 'odometry'))
-        edges += [Edge(link.match, link.query, link.T_match_query,
-                       left_to_right_information(link.T_match_query, link.information), WINDOW)
-                  for link in links if np.all(np.isfinite(link.information))]
-        self.counters.window_edges += len(edges) - (previous is not None)
+        edges = [edge for edge in self._edges(result, keyframe, previous, links)
+                 if edge.kind != WINDOW or np.all(np.isfinite(edge.information))]
+        self.counters.window_edges += sum(edge.kind == WINDOW for edge in edges)
         current = {key: self.keyframes[key].T_world_cam for key in self.local_window.poses}
         poses = self.local_window.add(keyframe.id, keyframe.T_world_cam, edges, current)
         if self.graph is None:
@@ -294,31 +300,21 @@ class Slam:
 
     def _close_loops(self, result: TrackingResult, keyframe, previous,
                      links: list[Match]) -> list:
-        from kinect_slam.backend.pose_graph import LOOP, WINDOW, left_to_right_information
+        from kinect_slam.backend.pose_graph import LOOP, WINDOW
         start = time.perf_counter()
         self.graph.add_keyframe(keyframe.id, keyframe.T_world_cam)
-        if previous is not None:
-            self.graph.add_edge(previous.id, keyframe.id, result.T_keyframe_cam,
-                                left_to_right_information(
-                                    result.T_keyframe_cam,
-                                    self._tracking_information(result, keyframe)))
-        for link in links:
+        for edge in self._edges(result, keyframe, previous, links):
             try:
-                self.graph.add_edge(link.match, link.query, link.T_match_query,
-                                    left_to_right_information(link.T_match_query,
-                                                              link.information), WINDOW)
-                self.counters.window_edges += 1
+                self.graph.add(edge)
+                self.counters.window_edges += edge.kind == WINDOW
             except ValueError as error:
-                log.warning('window edge %d-%d dropped: %s', link.match, link.query, error)
+                log.warning('%s edge %d-%d dropped: %s', edge.kind, edge.i, edge.j, error)
         self.loop_closer.add_keyframe(keyframe)
         loops = self.loop_closer.detect(keyframe, self.graph.poses, self._path_length)
         loop_edges, kept = [], []
         for loop in loops:
-            # the edge runs match -> query: T_match_query, information in the match frame
             try:
-                loop_edges.append(self.graph.add_edge(
-                    loop.match, loop.query, loop.T_match_query,
-                    left_to_right_information(loop.T_match_query, loop.information), LOOP))
+                loop_edges.append(self.graph.add(match_edge(loop, LOOP)))
             except ValueError as error:
                 log.warning('loop closure %d -> %d dropped: %s', loop.query, loop.match, error)
                 continue
@@ -571,3 +567,12 @@ class Slam:
         if self.mapper is not None:
             metrics.update(self.mapper.metrics())
         return metrics
+
+
+def match_edge(match: Match, kind: str):
+    """The pose-graph edge of a registration between keyframes (window link or loop): it runs
+    match -> query, T_match_query, its information turned from the match frame (left
+    perturbation) to GTSAM's right perturbation."""
+    from kinect_slam.backend.pose_graph import Edge, left_to_right_information
+    return Edge(match.match, match.query, match.T_match_query,
+                left_to_right_information(match.T_match_query, match.information), kind)

@@ -94,9 +94,13 @@ class PoseGraph:
         """Add T_i_j with its (right-perturbation, rotation-first) information.
 
         Raises ValueError (and adds nothing) when either holds a non-finite value."""
-        if not (np.all(np.isfinite(T_i_j)) and np.all(np.isfinite(information))):
-            raise ValueError(f'edge {i}-{j}: non-finite transform or information')
-        edge = Edge(i, j, T_i_j.copy(), information.copy(), kind)
+        return self.add(Edge(i, j, T_i_j, information, kind))
+
+    def add(self, edge: Edge) -> Edge:
+        """Add a copy of `edge` (add_edge); returns the copy the graph holds."""
+        if not (np.all(np.isfinite(edge.T_i_j)) and np.all(np.isfinite(edge.information))):
+            raise ValueError(f'edge {edge.i}-{edge.j}: non-finite transform or information')
+        edge = Edge(edge.i, edge.j, edge.T_i_j.copy(), edge.information.copy(), edge.kind)
         self.edges.append(edge)
         self._pending_graph.add(self._factor(edge))
         return edge
