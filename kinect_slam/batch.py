@@ -78,7 +78,8 @@ class SequenceSource:
         return open_sequence(self.path, max_diff=config.data.association_max_diff,
                              depth_scale=config.data.depth_scale, intrinsics=intrinsics,
                              rgb_topic=self.rgb_topic, depth_topic=self.depth_topic,
-                             info_topic=self.info_topic)
+                             info_topic=self.info_topic,
+                             camera_info_distortion=config.data.camera_info_distortion)
 
 
 @dataclass

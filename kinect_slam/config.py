@@ -79,6 +79,10 @@ class DataConfig:
     # depth units per metre; None = source default
     depth_scale: float | None = setting(None, above(0))
     max_frames: int | None = setting(None, at_least(1))  # read only the source's first N frames
+    # apply a bag's or camera topic's CameraInfo distortion (plumb_bob d) to the keypoints: for
+    # raw colour images. Off by default: a ROS camera_info describes the raw image also when
+    # the rectified one is what is subscribed to
+    camera_info_distortion: bool = False
 
 
 @dataclass

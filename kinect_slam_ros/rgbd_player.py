@@ -160,7 +160,8 @@ class RgbdPlayerNode(Node):
                 raise ConfigError(f'parameter intrinsics: '
                                   f'{str(error).removeprefix("--intrinsics: ")}') from None
         return open_sequence(source, max_diff=data.association_max_diff,
-                             depth_scale=data.depth_scale, intrinsics=intrinsics)
+                             depth_scale=data.depth_scale, intrinsics=intrinsics,
+                             camera_info_distortion=data.camera_info_distortion)
 
     # ---- playing (own thread) ------------------------------------------------------------
 

@@ -422,7 +422,8 @@ class RgbdTrackerNode(Node):
         key = (tuple(info.k), int(info.width), int(info.height), tuple(info.d))
         if self._intrinsics_cache is None or self._intrinsics_cache[0] != key:
             try:
-                intrinsics = camera_info_to_intrinsics(info, self.topics['info_topic'])
+                intrinsics = camera_info_to_intrinsics(
+                    info, self.topics['info_topic'], self.config.data.camera_info_distortion)
             except DataError as error:
                 raise Skip(BAD_CAMERA_INFO, str(error)) from None
             self._intrinsics_cache = (key, intrinsics)

@@ -1,6 +1,7 @@
 """Message converters and BagSequence: synthetic bags in every format, then the real TUM bag."""
 from __future__ import annotations
 
+import dataclasses
 import threading
 from pathlib import Path
 from types import SimpleNamespace
@@ -12,7 +13,7 @@ from rosbags.rosbag1 import Reader as Reader1, Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from kinect_slam.datasets import chunks
+from kinect_slam.datasets import chunks, open_sequence
 from kinect_slam.datasets.bag import BagSequence
 from kinect_slam.errors import DataError, FrameError
 from kinect_slam.geometry import (exp_so3, invert, make_pose, quat_to_rotation, rotation_angle,
@@ -69,7 +70,8 @@ class Messages:
         return self.types['sensor_msgs/msg/CameraInfo'](
             header=self.header(stamp_ns, self.frame(frame)), height=i.height, width=i.width,
             distortion_model='plumb_bob', binning_x=0, binning_y=0, roi=roi,
-            **{d: np.zeros(5), k: K, r: np.eye(3).ravel(), p: P})
+            **{d: np.pad(np.array(i.distortion, float), (0, 5 - len(i.distortion))), k: K,
+               r: np.eye(3).ravel(), p: P})
 
     def tf(self, links):
         """links: [(stamp_ns, parent, child, T_parent_child)]."""
@@ -206,6 +208,23 @@ def test_bag_round_trip(tmp_path, kind, color_encoding, depth_encoding):
     groundtruth = sequence.groundtruth
     np.testing.assert_allclose(groundtruth.stamps, expected['groundtruth'].stamps, atol=1e-9)
     np.testing.assert_allclose(groundtruth.poses, expected['groundtruth'].poses, atol=1e-9)
+
+
+@pytest.mark.parametrize('kind', ['ros1-bz2', 'ros2-mcap'])
+def test_camera_info_distortion_of_a_raw_camera(tmp_path, kind):
+    """A bag's CameraInfo d reaches the keypoints only with data.camera_info_distortion (the
+    CLI's `--set data.camera_info_distortion=true`)."""
+    messages = Messages(ros1=kind.startswith('ros1'))
+    records, _ = scene(messages, frames=2, with_tf=False)
+    lens = (0.2, -0.5, 0.001, -0.002, 0.3)
+    raw = dataclasses.replace(INTRINSICS, distortion=lens)
+    records = [(topic, msgtype, ns, messages.camera_info(ns - 2_000_000, raw))
+               if topic == RGB_INFO else (topic, msgtype, ns, msg)
+               for topic, msgtype, ns, msg in records]
+    path = write_bag(tmp_path / 'raw', kind, messages, records)
+    assert BagSequence(path).intrinsics == INTRINSICS
+    assert BagSequence(path, camera_info_distortion=True).intrinsics == raw
+    assert open_sequence(path, camera_info_distortion=True).intrinsics.distortion == lens
 
 
 def _chunk_threads() -> list:
@@ -428,6 +447,20 @@ def test_camera_info_and_stamps():
     uncalibrated = SimpleNamespace(k=[0.0] * 9, d=[], width=640, height=480)
     with pytest.raises(DataError, match=f'^{RGB_INFO}: focal lengths must be positive'):
         camera_info_to_intrinsics(uncalibrated, RGB_INFO)
+    # a raw camera's distortion: ignored (with a warning) unless asked for
+    fr1 = (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
+    raw = SimpleNamespace(k=K, d=list(fr1), width=640, height=480, distortion_model='plumb_bob')
+    assert camera_info_to_intrinsics(raw, RGB_INFO) == expected
+    assert camera_info_to_intrinsics(raw, RGB_INFO, distortion=True).distortion == fr1
+    rational = SimpleNamespace(k=K, d=[0.1] * 8, width=640, height=480,
+                               distortion_model='rational_polynomial')
+    assert camera_info_to_intrinsics(rational, RGB_INFO, distortion=True) == expected
+    with pytest.raises(DataError, match=f'^{RGB_INFO}: CameraInfo d must be numbers'):
+        camera_info_to_intrinsics(SimpleNamespace(k=K, d=['x'], width=640, height=480),
+                                  RGB_INFO)
+    broken = SimpleNamespace(k=K, d=[0.1, float('nan'), 0, 0, 0], width=640, height=480)
+    with pytest.raises(DataError, match=f'^{RGB_INFO}: distortion must be 4 or 5 finite'):
+        camera_info_to_intrinsics(broken, RGB_INFO, distortion=True)
     assert stamp_to_sec(SimpleNamespace(sec=12, nanosec=500_000_000)) == 12.5
     assert stamp_to_sec(SimpleNamespace(secs=12, nsecs=250_000_000)) == 12.25
 

@@ -427,6 +427,32 @@ def test_time_jump_back_starts_a_new_trajectory(executor, good_frames):
     np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-9)  # the new origin
 
 
+@pytest.mark.parametrize('use', [False, True])
+def test_camera_info_distortion_only_when_asked_for(executor, good_frames, use):
+    """A CameraInfo with d (a raw camera): the keypoints are undistorted with it only with
+    data.camera_info_distortion (ROS's rectified images keep the raw camera's d)."""
+    import dataclasses
+    lens = (0.1, -0.2, 0.0, 0.001, 0.05)
+    name = f'lens{int(use)}'
+    topics = dict(rgb_topic=f'{name}/rgb', depth_topic=f'{name}/depth',
+                  info_topic=f'{name}/info')
+    odometry = make(RgbdOdometryNode, executor, parameter_overrides=params(
+        reliable=True, data__camera_info_distortion=use, **topics))
+    source = rclpy.create_node(f'{name}_source', context=executor.ros_context)
+    pubs = {key: source.create_publisher(Image if key != 'info_topic' else CameraInfo,
+                                         topic, 10) for key, topic in topics.items()}
+    with running(executor, odometry, source):
+        wait_for_match(executor, pubs.values())
+        for k, frame in enumerate(good_frames[:2]):
+            header = Header(stamp=messages.sec_to_stamp(700.0 + k / 30), frame_id='cam')
+            raw = dataclasses.replace(frame.intrinsics, distortion=lens)
+            pubs['info_topic'].publish(messages.camera_info_msg(header, raw))
+            pubs['depth_topic'].publish(messages.depth_image_msg(header, frame.depth_m))
+            pubs['rgb_topic'].publish(messages.rgb_image_msg(header, frame.rgb))
+            assert spin_until(executor, lambda: odometry.queue.stats.processed >= k + 1, 20)
+    assert odometry.slam.keyframes[0].intrinsics.distortion == (lens if use else ())
+
+
 def test_path_stamps_are_the_input_stamps_to_the_nanosecond(executor, good_frames):
     """1700000000.123456789 s does not survive a round trip through float seconds; the path
     keeps the image's stamp as it came."""

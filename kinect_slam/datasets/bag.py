@@ -117,7 +117,7 @@ class BagSequence(Sequence):
     def __init__(self, path: str | Path, rgb_topic: str | None = None,
                  depth_topic: str | None = None, info_topic: str | None = None,
                  max_diff: float = 0.02, depth_scale: float | None = None,
-                 intrinsics: Intrinsics | None = None):
+                 intrinsics: Intrinsics | None = None, camera_info_distortion: bool = False):
         super().__init__()
         self.path = Path(path)
         if not self.path.exists():
@@ -145,7 +145,8 @@ class BagSequence(Sequence):
             self.intrinsics = intrinsics.with_size(rgb.width, rgb.height).validate('--intrinsics')
         else:
             self.info_topic = self._choose_info(info_topic, infos, rgb)
-            self.intrinsics = camera_info_to_intrinsics(infos[self.info_topic], self.info_topic)
+            self.intrinsics = camera_info_to_intrinsics(infos[self.info_topic], self.info_topic,
+                                                        camera_info_distortion)
             if (self.intrinsics.width, self.intrinsics.height) != (rgb.width, rgb.height):
                 raise DataError(f'{self.info_topic}: camera info is {self.intrinsics.width}x'
                                 f'{self.intrinsics.height} but {self.rgb_topic} images are '

@@ -165,23 +165,36 @@ def compressed_depth_to_metres(msg, topic: str, depth_scale_16u: float = 1000.0)
                      f'16UC1 or 32FC1)')
 
 
-def camera_info_to_intrinsics(msg, topic: str) -> Intrinsics:
+def camera_info_to_intrinsics(msg, topic: str, distortion: bool = False) -> Intrinsics:
     """Intrinsics of a sensor_msgs/CameraInfo (`k` in ROS 2, `K` in ROS 1; row-major 3x3).
 
-    Raises DataError naming the topic when the values cannot describe a camera. Distortion is
-    not modelled: the images are assumed rectified (as TUM's are), a non-zero `d` is logged.
+    Raises DataError naming the topic when the values cannot describe a camera. distortion:
+    keep a plumb_bob `d` (4 or 5 coefficients; the images are raw); otherwise the images are
+    taken as rectified and a non-zero `d` is logged (`data.camera_info_distortion`).
     """
     K = getattr(msg, 'k', None)
     if K is None:
         K = getattr(msg, 'K', None)
     if K is None or len(K) != 9:
         raise DataError(f'{topic}: CameraInfo needs a 9-element K matrix, got {K!r}')
-    distortion = getattr(msg, 'd', None)
-    if distortion is None:
-        distortion = getattr(msg, 'D', ())
-    if np.any(np.asarray(distortion, dtype=float) != 0):
-        log.warning('%s: distortion %s is ignored; images are assumed rectified',
-                    topic, list(distortion))
+    d = getattr(msg, 'd', None)
+    if d is None:
+        d = getattr(msg, 'D', ())
+    try:
+        coefficients = tuple(float(v) for v in d)
+    except (TypeError, ValueError):
+        raise DataError(f'{topic}: CameraInfo d must be numbers, got {d!r}') from None
+    model = getattr(msg, 'distortion_model', 'plumb_bob') or 'plumb_bob'
+    kept = ()
+    if any(coefficients):
+        if not distortion:
+            log.warning('%s: distortion %s is ignored; images are assumed rectified (set '
+                        'data.camera_info_distortion for raw images)', topic, list(coefficients))
+        elif model != 'plumb_bob' or len(coefficients) not in (4, 5):
+            log.warning('%s: %s distortion with %d coefficients is not modelled (plumb_bob '
+                        'with 4 or 5 is); it is ignored', topic, model, len(coefficients))
+        else:
+            kept = coefficients
     intrinsics = Intrinsics(float(K[0]), float(K[4]), float(K[2]), float(K[5]),
-                            int(msg.width), int(msg.height))
+                            int(msg.width), int(msg.height), kept)
     return intrinsics.validate(topic)
