@@ -79,7 +79,8 @@ class SequenceSource:
                              depth_scale=config.data.depth_scale, intrinsics=intrinsics,
                              rgb_topic=self.rgb_topic, depth_topic=self.depth_topic,
                              info_topic=self.info_topic,
-                             camera_info_distortion=config.data.camera_info_distortion)
+                             camera_info_distortion=config.data.camera_info_distortion,
+                             bag_cache_mb=config.data.bag_cache_mb)
 
 
 @dataclass

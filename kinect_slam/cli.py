@@ -204,7 +204,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                              depth_scale=config.data.depth_scale, intrinsics=intrinsics,
                              rgb_topic=args.rgb_topic, depth_topic=args.depth_topic,
                              info_topic=args.info_topic,
-                             camera_info_distortion=config.data.camera_info_distortion)
+                             camera_info_distortion=config.data.camera_info_distortion,
+                             bag_cache_mb=config.data.bag_cache_mb)
     out = args.out or Path('results') / (sequence.name or 'run')
     return _exit_status(_run_with_progress(sequence, config, out, args))
 

@@ -83,6 +83,9 @@ class DataConfig:
     # raw colour images. Off by default: a ROS camera_info describes the raw image also when
     # the rectified one is what is subscribed to
     camera_info_distortion: bool = False
+    # MiB of decompressed ROS 1 bag chunks the opening pass keeps for playback (bz2 paid once
+    # for them instead of twice); 256: about 120 VGA frames
+    bag_cache_mb: float = setting(256.0, at_least(0))
 
 
 @dataclass

@@ -161,7 +161,8 @@ class RgbdPlayerNode(Node):
                                   f'{str(error).removeprefix("--intrinsics: ")}') from None
         return open_sequence(source, max_diff=data.association_max_diff,
                              depth_scale=data.depth_scale, intrinsics=intrinsics,
-                             camera_info_distortion=data.camera_info_distortion)
+                             camera_info_distortion=data.camera_info_distortion,
+                             bag_cache_mb=data.bag_cache_mb)
 
     # ---- playing (own thread) ------------------------------------------------------------
 

@@ -250,7 +250,7 @@ def test_compressed_chunks_are_decompressed_ahead(tmp_path, kind):
 
     chunks._Plan.take = take
     try:
-        sequence = BagSequence(path)
+        sequence = BagSequence(path, chunk_cache_mb=0)  # playback decompresses again
         frames = list(sequence)
     finally:
         chunks._Plan.take = original
@@ -264,6 +264,61 @@ def test_compressed_chunks_are_decompressed_ahead(tmp_path, kind):
     else:
         assert taken == []
     assert _chunk_threads() == []
+
+
+def _count_decompressions(monkeypatch) -> list:
+    """Chunks decompressed from here on, on the pool or inline."""
+    done = []
+    pooled, original = chunks._Plan._decompress, chunks._Plan.take
+
+    def on_pool(plan, chunk):
+        done.append(chunk)
+        return pooled(plan, chunk)
+
+    def take(plan, chunk, raw, decompress):
+        def inline(data):
+            done.append(chunk)
+            return decompress(data)
+        return original(plan, chunk, raw, inline)
+
+    monkeypatch.setattr(chunks._Plan, '_decompress', on_pool)
+    monkeypatch.setattr(chunks._Plan, 'take', take)
+    return done
+
+
+def test_playback_takes_the_opening_pass_chunks(tmp_path, monkeypatch):
+    """bz2 is paid once: the chunks the opening pass decompressed serve the first playback,
+    within the cache's budget; the bag changed since opening is read afresh."""
+    messages = Messages(ros1=True)
+    records, expected = scene(messages, frames=6)
+    path = write_bag(tmp_path / 'scene', 'ros1-bz2', messages, records, chunk_bytes=1)
+    with Reader1(path) as reader:
+        image_chunks = {entry.chunk_pos for c in reader.connections if c.topic in (RGB, DEPTH)
+                        for entry in reader.indexes[c.id]}
+    done = _count_decompressions(monkeypatch)
+    sequence = BagSequence(path)
+    assert set(done) >= image_chunks  # the opening pass decompressed each once
+    done.clear()
+    frames = list(sequence)
+    assert done == [] and len(frames) == 6
+    for frame, rgb, depth_m in zip(frames, expected['rgb'], expected['depth']):
+        np.testing.assert_array_equal(frame.rgb, rgb)
+        np.testing.assert_array_equal(frame.depth_m, np.where(depth_m > 0, depth_m, 0))
+    assert sequence._chunk_cache.bytes == 0  # given out once, the rest dropped
+    again = list(sequence)
+    assert sorted(done) == sorted(image_chunks)
+    assert all(np.array_equal(a.rgb, b.rgb) for a, b in zip(frames, again))
+    # a budget of about two chunks: the first ones only
+    budget = 2.5 * max(len(frame.rgb.tobytes()) + len(frame.depth_m.tobytes())
+                       for frame in frames) / 2**20
+    small = BagSequence(path, chunk_cache_mb=budget)
+    done.clear()
+    assert len(list(small)) == 6 and 0 < len(done) < len(image_chunks)
+    # the file rewritten after opening (same size, newer mtime): nothing is taken from before
+    changed = BagSequence(path)
+    path.write_bytes(path.read_bytes())
+    done.clear()
+    assert len(list(changed)) == 6 and sorted(done) == sorted(image_chunks)
 
 
 def _damage_chunk_of(path: Path, topic: str, message: int) -> None:

@@ -39,10 +39,13 @@ def synthetic_sequence(kind: str = 'sweep', frames: int | None = None, seed: int
 def open_sequence(path: str | Path, *, max_diff: float = 0.02, depth_scale: float | None = None,
                   intrinsics: Intrinsics | None = None, rgb_topic: str | None = None,
                   depth_topic: str | None = None, info_topic: str | None = None,
-                  camera_info_distortion: bool = False) -> Sequence:
+                  camera_info_distortion: bool = False, bag_cache_mb: float | None = None
+                  ) -> Sequence:
     """Open a TUM folder, a bag (ROS 1 .bag, ROS 2 folder, .db3 or .mcap) or `synthetic[:kind]`.
 
     camera_info_distortion: a bag's CameraInfo distortion applies (its images are raw).
+    bag_cache_mb: decompressed ROS 1 chunks kept from the opening pass for playback (default
+    bag.CHUNK_CACHE_MB).
 
     `synthetic`, `synthetic:loop` and `synthetic:repeated` generate a sequence on the fly (a
     file or folder of that very name is opened instead).
@@ -58,7 +61,8 @@ def open_sequence(path: str | Path, *, max_diff: float = 0.02, depth_scale: floa
         from kinect_slam.datasets.bag import BagSequence
         return BagSequence(path, rgb_topic=rgb_topic, depth_topic=depth_topic,
                            info_topic=info_topic, max_diff=max_diff, depth_scale=depth_scale,
-                           intrinsics=intrinsics, camera_info_distortion=camera_info_distortion)
+                           intrinsics=intrinsics, camera_info_distortion=camera_info_distortion,
+                           chunk_cache_mb=bag_cache_mb)
     if path.is_dir():
         from kinect_slam.datasets.tum import TumSequence
         return TumSequence(path, max_diff=max_diff, depth_scale=depth_scale, intrinsics=intrinsics)

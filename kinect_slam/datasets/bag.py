@@ -21,7 +21,7 @@ from rosbags.rosbag2 import ReaderError as Rosbag2Error
 from rosbags.typesys import Stores, get_typestore
 
 from kinect_slam.datasets.base import Sequence
-from kinect_slam.datasets.chunks import ChunksAhead
+from kinect_slam.datasets.chunks import ChunkCache, ChunksAhead
 from kinect_slam.errors import DataError, FrameError
 from kinect_slam.geometry import make_pose, quat_to_rotation
 from kinect_slam.io.association import associate
@@ -38,6 +38,9 @@ TF_TYPES = ('tf/msg/tfMessage', 'tf2_msgs/msg/TFMessage')
 GROUNDTRUTH_ROOT = 'world'  # root frame of the motion-capture chain in TUM bags
 DEFAULT_DEPTH_SCALE = 1000.0  # 16UC1 units per metre (millimetres)
 _READ_ERRORS = (AnyReaderError, Rosbag1Error, Rosbag2Error, OSError)
+# MiB of decompressed ROS 1 chunks the opening pass keeps for playback (data.bag_cache_mb):
+# about 120 VGA frames (colour and float depth), whose bz2 is then paid once, not twice
+CHUNK_CACHE_MB = 256.0
 
 
 def _frame_name(frame_id: str) -> str:
@@ -70,13 +73,14 @@ def _open_bag(path: Path) -> Iterator[AnyReader]:
         reader.close()
 
 
-def _messages(reader: AnyReader, path: Path, connections) -> Iterator[tuple]:
+def _messages(reader: AnyReader, path: Path, connections, cache: ChunkCache | None = None,
+              fill: bool = False) -> Iterator[tuple]:
     """(connection, raw bytes, damage) in bag order. Compressed ROS 1 chunks are decompressed
-    ahead on other threads (ChunksAhead); the messages of one that does not decompress come
-    with no data and `damage` saying why (else it is ''). A bag that cannot be read on is a
-    DataError naming it."""
+    ahead on other threads (ChunksAhead), or taken from `cache` (with fill: kept there); the
+    messages of one that does not decompress come with no data and `damage` saying why (else
+    it is ''). A bag that cannot be read on is a DataError naming it."""
     try:
-        with ChunksAhead(connections) as ahead:
+        with ChunksAhead(connections, cache=cache, fill=fill) as ahead:
             for connection, time_ns, raw in reader.messages(connections=connections):
                 yield connection, raw, ahead.damage(connection, time_ns)
     except _READ_ERRORS as error:
@@ -117,8 +121,12 @@ class BagSequence(Sequence):
     def __init__(self, path: str | Path, rgb_topic: str | None = None,
                  depth_topic: str | None = None, info_topic: str | None = None,
                  max_diff: float = 0.02, depth_scale: float | None = None,
-                 intrinsics: Intrinsics | None = None, camera_info_distortion: bool = False):
+                 intrinsics: Intrinsics | None = None, camera_info_distortion: bool = False,
+                 chunk_cache_mb: float | None = None):
         super().__init__()
+        # the opening pass's decompressed ROS 1 chunks, for the first playback (chunks.py)
+        self._chunk_cache = ChunkCache(int(
+            (CHUNK_CACHE_MB if chunk_cache_mb is None else chunk_cache_mb) * 2**20))
         self.path = Path(path)
         if not self.path.exists():
             raise DataError(f'{self.path}: no such bag file or folder')
@@ -188,7 +196,8 @@ class BagSequence(Sequence):
                        or c.msgtype == CAMERA_INFO_TYPE or c.msgtype in TF_TYPES]
         images: dict[str, _ImageTopic] = {}
         infos, tf_edges, counts = {}, {}, {}
-        for connection, raw, damage in _messages(reader, self.path, connections):
+        for connection, raw, damage in _messages(reader, self.path, connections,
+                                                 self._chunk_cache, fill=True):
             topic, msgtype = connection.topic, connection.msgtype
             if msgtype == IMAGE_TYPE:
                 scan = images.setdefault(topic, _ImageTopic())
@@ -318,7 +327,8 @@ class BagSequence(Sequence):
             parts: dict[int, dict] = {}  # pair -> {'rgb' | 'depth': array or error text}
             ready: dict[int, RgbdFrame | None] = {}  # complete pairs waiting for earlier ones
             next_pair, wanted = 0, len(self)
-            for connection, raw, damage in _messages(reader, self.path, connections):
+            for connection, raw, damage in _messages(reader, self.path, connections,
+                                                     self._chunk_cache):
                 if next_pair >= wanted:  # the limit is reached: the rest of the bag is not read
                     break
                 pair = self._pair_of.get((connection.id, counts[connection.id]))

@@ -8,6 +8,10 @@ ChunksAhead computes that order from the bag's index (the order rosbags merges t
 connections' entries in) and puts a decompressor in front of rosbags' own for each chunk; a
 chunk asked for out of that order is decompressed as before.
 
+A ChunkCache carries decompressed chunks from one pass over a bag to the next: BagSequence's
+opening pass (header stamps, tf) keeps the first chunks, up to a byte budget, and playback
+takes them from there instead of decompressing them a second time.
+
 A chunk that does not decompress (damaged: bz2 checks a CRC; lz4 only its framing) would end
 rosbags' reading of the whole bag. ChunksAhead hands rosbags a stand-in instead: at each offset
 the bag's index gives for the chunk's messages, a message record with the same connection and
@@ -35,13 +39,67 @@ except (ImportError, AttributeError, KeyError):
     _UNCOMPRESSED = None
 
 
+class ChunkCache:
+    """Decompressed chunks of one bag file by chunk position, at most max_bytes of them.
+
+    Chunks are kept in the order they are offered while they fit, and given out once (take):
+    a pass that reads the bag from its start finds the first ones ready. The cache empties
+    itself when the file is not the one it was filled from (size, mtime, inode, device).
+    """
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes, self.bytes = max_bytes, 0
+        self._chunks: dict[int, bytes] = {}
+        self._file: tuple | None = None
+        self._lock = threading.Lock()
+
+    def bind(self, path) -> None:
+        """The cache is for `path` as it is now; what was kept of another file or an earlier
+        state of it is dropped."""
+        status = os.stat(path)
+        identity = (status.st_size, status.st_mtime_ns, status.st_ino, status.st_dev)
+        with self._lock:
+            if self._file != identity:
+                self._chunks.clear()
+                self.bytes = 0
+            self._file = identity
+
+    def offer(self, chunk: int, data: bytes) -> None:
+        with self._lock:
+            if chunk not in self._chunks and self.bytes + len(data) <= self.max_bytes:
+                self._chunks[chunk] = data
+                self.bytes += len(data)
+
+    def has(self, chunk: int) -> bool:
+        with self._lock:
+            return chunk in self._chunks
+
+    def take(self, chunk: int) -> bytes | None:
+        with self._lock:
+            data = self._chunks.pop(chunk, None)
+            if data is not None:
+                self.bytes -= len(data)
+            return data
+
+    def clear(self) -> None:
+        with self._lock:
+            self._chunks.clear()
+            self.bytes = 0
+
+
 class ChunksAhead:
     """Context manager: while active, `connections`' chunks are decompressed `ahead` chunks
     ahead of the reader on `workers` threads. Bags other than compressed ROS 1 ones are left
-    alone."""
+    alone.
 
-    def __init__(self, connections: Collection, workers: int = 2, ahead: int = 4):
+    cache (a ChunkCache): chunks it holds are taken from it and not decompressed, and what
+    the pass did not take is dropped at its end; with fill, the chunks decompressed are
+    offered to it instead (for the next pass)."""
+
+    def __init__(self, connections: Collection, workers: int = 2, ahead: int = 4,
+                 cache: ChunkCache | None = None, fill: bool = False):
         self.workers, self.ahead = workers, ahead
+        self.cache, self.fill = cache, fill
         self._plans: list[_Plan] = []
         owners: dict[int, tuple[Rosbag1Reader, list]] = {}
         for connection in connections:
@@ -51,6 +109,7 @@ class ChunksAhead:
         for reader, chosen in owners.values():
             plan = _Plan.of(reader, chosen)
             if plan is not None:
+                plan.cache, plan.fill = cache, fill
                 self._plans.append(plan)
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
 
@@ -60,6 +119,8 @@ class ChunksAhead:
                 self.workers, thread_name_prefix='kinect_slam-bag-chunks')
             for plan in list(self._plans):
                 try:
+                    if plan.cache is not None:
+                        plan.cache.bind(plan.reader.path)
                     plan.start(self._pool, self.ahead)
                 except OSError:  # the bag cannot be opened a second time: read as rosbags does
                     plan.stop()
@@ -74,6 +135,8 @@ class ChunksAhead:
         return ''
 
     def __exit__(self, *exc) -> None:
+        if self.cache is not None and not self.fill:
+            self.cache.clear()
         for plan in self._plans:
             plan.stop()
         if self._pool is not None:
@@ -96,6 +159,8 @@ class _Plan:
         self.lock = threading.Lock()
         self.pool = None
         self.fd: int | None = None
+        self.cache: ChunkCache | None = None
+        self.fill = False
 
     @classmethod
     def of(cls, reader: Rosbag1Reader, connections: list) -> '_Plan | None':
@@ -138,7 +203,8 @@ class _Plan:
         with self.lock:
             while self.submitted < min(end, len(self.order)):
                 chunk = self.order[self.submitted]
-                self.futures[chunk] = self.pool.submit(self._decompress, chunk)
+                if self.cache is None or self.fill or not self.cache.has(chunk):
+                    self.futures[chunk] = self.pool.submit(self._decompress, chunk)
                 self.submitted += 1
 
     def _decompress(self, chunk: int) -> bytes:
@@ -154,12 +220,19 @@ class _Plan:
         with self.lock:
             future = self.futures.pop(chunk, None)
         self._submit_until(self.position[chunk] + 1 + self.ahead)
+        kept = None if self.cache is None or self.fill else self.cache.take(chunk)
+        if kept is not None:
+            return kept
         try:
             if future is None or future.cancelled():
-                return decompress(raw)
-            return future.result()
+                data = decompress(raw)
+            else:
+                data = future.result()
         except Exception as error:  # noqa: BLE001 - bz2: OSError, lz4: RuntimeError, ...
             return self._stand_in(chunk, f'{type(error).__name__}: {error}')
+        if self.fill and self.cache is not None:
+            self.cache.offer(chunk, data)
+        return data
 
     def _stand_in(self, chunk: int, error: str) -> bytes:
         """Empty message records where the index has the chunk's messages."""
