@@ -54,7 +54,8 @@ class SequenceSource:
     """One sequence of a SPEC: a TUM folder or bag (an absolute path) or a synthetic kind.
 
     frames, seed and width x height (pixels) apply to synthetic kinds (frames None: the kind's
-    default length); intrinsics ('fx,fy,cx,cy') and the topics to paths, as in `kinect-slam run`.
+    default length); intrinsics ('fx,fy,cx,cy[,k1,k2,p1,p2[,k3]]') and the topics to paths, as
+    in `kinect-slam run`.
     """
 
     name: str

@@ -41,7 +41,8 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--features', choices=('orb', 'sift', 'surf'))
     parser.add_argument('--max-frames', type=int, help='read only the first N colour/depth pairs '
                         'of the source (unusable ones included)')
-    parser.add_argument('--intrinsics', help='fx,fy,cx,cy in pixels (overrides the source)')
+    parser.add_argument('--intrinsics', help='fx,fy,cx,cy in pixels, optionally followed by '
+                        'the lens distortion k1,k2,p1,p2[,k3] (overrides the source)')
     parser.add_argument('--depth-scale', type=float, help='depth units per metre (TUM: 5000)')
     parser.add_argument('--association', type=float, help='colour/depth association window, s')
     parser.add_argument('--rgb-topic')
@@ -131,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
                           help='registered depth image (16-bit PNG); once per image, in order')
     localize.add_argument('--depth-scale', type=POSITIVE, default=5000.0,
                           help='depth units per metre (default 5000, TUM)')
-    localize.add_argument('--intrinsics', help='fx,fy,cx,cy (default: the map camera)')
+    localize.add_argument('--intrinsics', help='fx,fy,cx,cy[,k1,k2,p1,p2[,k3]] (default: the '
+                          'map camera, its distortion included)')
     localize.add_argument('--json', action='store_true', help='print JSON')
 
     plan = commands.add_parser('plan', help='shortest obstacle-free path in a run\'s map')

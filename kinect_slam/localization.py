@@ -176,9 +176,12 @@ class Localizer:
         height, width = rgb.shape[:2]
         if intrinsics is None:
             intrinsics = self.map_camera(width, height, str(image_path),
-                                         'give --intrinsics fx,fy,cx,cy')
+                                         'give --intrinsics fx,fy,cx,cy[,k1,k2,p1,p2[,k3]]')
         else:
             intrinsics = intrinsics.with_size(width, height).validate('--intrinsics')
+            if self.slam.keyframes[0].intrinsics.distorted and not intrinsics.distorted:
+                log.info('%s: --intrinsics give no lens distortion (the map camera has one): '
+                         'the image is taken as undistorted', image_path)
         depth = None
         if depth_path is not None:
             depth = read_depth(depth_path, depth_scale, size=(width, height))

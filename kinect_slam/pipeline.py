@@ -276,11 +276,13 @@ def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], e
         try:
             trajectory = slam.trajectory()
             metrics.update(evaluate_trajectory(sequence.groundtruth, trajectory))
-            # gross steps between frames tracking vouched for: the errors it did not flag
-            trusted = {record['stamp'] for record in records if record['status'] in TRUSTED}
+            # gross steps between frames tracking vouched for: the errors it did not flag (the
+            # frames of a loaded map, not in this run's records, count as vouched for)
+            flagged = {record['stamp'] for record in records
+                       if record['status'] not in TRUSTED}
             metrics['gross_steps_tracked'] = gross_steps(
                 sequence.groundtruth, trajectory,
-                trusted=np.array([stamp in trusted for stamp in trajectory.stamps]))
+                trusted=np.array([stamp not in flagged for stamp in trajectory.stamps]))
             # the poses as they were published, before later corrections moved them
             metrics['online_ate_rmse_m'] = ate(sequence.groundtruth,
                                                slam.online_trajectory()).rmse

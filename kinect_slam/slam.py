@@ -304,11 +304,14 @@ class Slam:
         start = time.perf_counter()
         self.graph.add_keyframe(keyframe.id, keyframe.T_world_cam)
         for edge in self._edges(result, keyframe, previous, links):
+            if edge.kind != WINDOW:  # the tracking edge: without it the keyframe is not held
+                self.graph.add(edge)
+                continue
             try:
                 self.graph.add(edge)
-                self.counters.window_edges += edge.kind == WINDOW
+                self.counters.window_edges += 1
             except ValueError as error:
-                log.warning('%s edge %d-%d dropped: %s', edge.kind, edge.i, edge.j, error)
+                log.warning('window edge %d-%d dropped: %s', edge.i, edge.j, error)
         self.loop_closer.add_keyframe(keyframe)
         loops = self.loop_closer.detect(keyframe, self.graph.poses, self._path_length)
         loop_edges, kept = [], []

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,9 +41,26 @@ class Intrinsics:
     height: int = 480
     distortion: tuple[float, ...] = ()
 
+    def __post_init__(self):
+        # a tuple of floats, () for none: equal (and hashable) however it was given
+        coefficients = tuple(float(v) for v in self.distortion)
+        object.__setattr__(self, 'distortion', coefficients if any(coefficients) else ())
+
     @property
     def distorted(self) -> bool:
         return any(self.distortion)
+
+    def raw_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """Nx2 pixels of K's pinhole image -> where they lie in the raw (distorted) colour
+        image, to the nearest of its pinhole pixels (for colours and drawing; the same pixels
+        without distortion)."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if not self.distorted:
+            return uv
+        map_x, map_y = _raw_pixel_map(self)
+        u = np.clip(np.rint(uv[:, 0]).astype(int), 0, self.width - 1)
+        v = np.clip(np.rint(uv[:, 1]).astype(int), 0, self.height - 1)
+        return np.stack([map_x[v, u], map_y[v, u]], axis=-1).astype(np.float64)
 
     @property
     def K(self) -> np.ndarray:
@@ -112,6 +130,15 @@ class Intrinsics:
             return cls(fx, fy, cx, cy, distortion=distortion).validate('--intrinsics',
                                                                       image_size=False)
         return cls(fx, fy, cx, cy, width, height, distortion).validate('--intrinsics')
+
+
+@functools.lru_cache(maxsize=8)
+def _raw_pixel_map(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.remap's maps from K's pinhole image to the raw colour image (HxW float32 each)."""
+    import cv2  # only for a camera with distortion: types stays numpy-only otherwise
+    return cv2.initUndistortRectifyMap(intrinsics.K, np.array(intrinsics.distortion), None,
+                                       intrinsics.K, (intrinsics.width, intrinsics.height),
+                                       cv2.CV_32FC1)
 
 
 # Calibrations published with the TUM RGB-D benchmark (colour camera, ROS default for fr3).

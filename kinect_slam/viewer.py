@@ -108,7 +108,8 @@ class RerunViewer:
         features = slam.odometry.last_features
         if features is not None:
             recording.log('world/camera/image/features',
-                          rr.Points2D(features.uv, radii=2.0, colors=[0, 220, 0]))
+                          rr.Points2D(intrinsics.raw_pixels(features.uv), radii=2.0,
+                                      colors=[0, 220, 0]))
         self._positions.append(T_world_cam[:3, 3].copy())
         recording.log('world/trajectory', rr.LineStrips3D([np.array(self._positions)],
                                                           colors=[40, 120, 255]))

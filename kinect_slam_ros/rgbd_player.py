@@ -4,8 +4,10 @@ Publishes on rgb_topic (rgb8), depth_topic (32FC1 metres, or 16UC1 millimetres) 
 (CameraInfo), the defaults being those rgbd_odometry and rgbd_slam subscribe to, with frame_id
 camera_frame. Parameters:
   source       TUM folder, .bag / ROS 2 bag, or synthetic[:loop|:repeated]
-  intrinsics   fx,fy,cx,cy of a TUM folder or bag camera (the CLI's --intrinsics; empty: the
-               source's, for a TUM folder the freiburg1/2/3 calibration its name gives)
+  intrinsics   fx,fy,cx,cy[,k1,k2,p1,p2[,k3]] of a TUM folder or bag camera (the CLI's
+               --intrinsics; empty: the source's, for a TUM folder the freiburg1/2/3
+               calibration its name gives, fr1/fr2 with their lens distortion, which the
+               CameraInfo carries)
   rate         speed factor on the recorded stamps (1: real time, 0: as fast as possible)
   start, stop  seconds from the first frame (stop 0: to the end)
   delay        seconds to wait after the consumers are found, before the first frame (as
@@ -100,8 +102,8 @@ class RgbdPlayerNode(Node):
         self.config = declare_config(self, sections=['data'])
         p = self._declare
         source = p('source', 'synthetic', 'TUM folder, bag, or synthetic[:loop|:repeated]')
-        self.intrinsics = p('intrinsics', '', 'fx,fy,cx,cy of a TUM folder or bag camera '
-                            '(empty: the source\'s)')
+        self.intrinsics = p('intrinsics', '', 'fx,fy,cx,cy[,k1,k2,p1,p2[,k3]] of a TUM folder '
+                            'or bag camera (empty: the source\'s)')
         self.rate = positive('rate', p('rate', 1.0, 'speed factor (0: as fast as possible)'),
                              allow_zero=True)
         self.start = positive('start', p('start', 0.0, 'seconds from the first frame'),

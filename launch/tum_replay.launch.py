@@ -46,7 +46,10 @@ def generate_launch_description() -> LaunchDescription:
         OnProcessExit(target_action=player, on_exit=[EmitEvent(event=Shutdown(
             reason='rgbd_player played the sequence'))]),
         condition=IfCondition(LaunchConfiguration('exit_when_done')))
-    # between processes best-effort images can be lost, and lockstep would then wait for them
+    # between processes best-effort images can be lost, and lockstep would then wait for them;
+    # the player's images are the source's raw ones and its CameraInfo carries their lens
+    # distortion (TUM fr1/fr2), which the CLI applies too
     return LaunchDescription([
         *arguments, *node_arguments(use_sim_time='true'), *rviz_arguments(),
-        tracking_node('rgbd_slam', reliable=True), player, shutdown, rviz_node()])
+        tracking_node('rgbd_slam', reliable=True, **{'data.camera_info_distortion': True}),
+        player, shutdown, rviz_node()])

@@ -70,5 +70,5 @@ def test_a_map_of_the_old_format_is_refused_in_one_line(tmp_path):
     from kinect_slam.errors import DataError
     from kinect_slam.slam import Slam
     (tmp_path / 'map.json').write_text(json.dumps({'format': 'kinect_slam.map', 'version': 1}))
-    with pytest.raises(DataError, match='version 1 is not supported .*reads version 2'):
+    with pytest.raises(DataError, match='version 1 is not supported .*reads versions 2, 3'):
         Slam.load(tmp_path)

@@ -250,7 +250,7 @@ def test_map_documents(tmp_path, saved_map, data):
         path = data.draw(st.sampled_from(paths))
         document = _replace(document, path, data.draw(json_values))
     if isinstance(document, dict):
-        document.update(format='kinect_slam.map', version=2, token=token)
+        document.update(format='kinect_slam.map', version=3, token=token)
     folder = tmp_path / 'map'
     shutil.rmtree(folder, ignore_errors=True)
     shutil.copytree(saved_map, folder)

@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 
 from kinect_slam.config import Config
+from kinect_slam.datasets.base import Sequence
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.evaluation import ate, gross_steps, poses_at, step_errors
-from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle, translation_norm
 from kinect_slam.frontend.features import FeatureExtractor
+from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle, translation_norm
 from kinect_slam.pipeline import run
 from kinect_slam.slam import Slam
 from kinect_slam.types import Intrinsics, TrackingStatus, Trajectory
@@ -63,6 +64,37 @@ def test_a_swapped_colour_image_never_becomes_a_tracked_keyframe(sweep, frame, o
     error = invert(_truth(sequence, frame)) @ old[frame].T_world_cam
     assert old[frame].status == TrackingStatus.TRACKED and old[frame].is_keyframe
     assert translation_norm(error) > 0.03 or np.degrees(rotation_angle(error)) > 3
+
+
+class _Frames(Sequence):
+    """Frames in memory as a sequence with the ground truth of `of`."""
+
+    def __init__(self, frames, of):
+        super().__init__()
+        self.frames, self.groundtruth = frames, of.groundtruth
+        self.intrinsics, self.name = of.intrinsics, 'frames'
+
+    def __len__(self):
+        return self.limited(len(self.frames))
+
+    def __iter__(self):
+        return iter(self.frames[:len(self)])
+
+
+def test_gross_steps_in_metrics(sweep):
+    """metrics.json counts gross steps, and those between frames tracking vouched for. The
+    swapped frame: the old tracking accepts its wrong pose (a gross step into it and one out
+    of it, both tracked); the guard flags it weak and keeps GICP's pose, which is right.
+    (Leaving flagged frames out: test_step_errors_and_gross_steps_against_interpolated_truth.)
+    """
+    sequence, frames = sweep
+    swapped = list(frames[:30])
+    swapped[20] = dataclasses.replace(frames[20], rgb=frames[28].rgb.copy(), _gray=None)
+    old = run(_Frames(swapped, sequence), Config().apply_overrides(
+        ODOMETRY_ONLY + ['odometry.verify=false'])).metrics
+    assert (old['weak_frames'], old['gross_steps'], old['gross_steps_tracked']) == (0, 2, 2)
+    new = run(_Frames(swapped, sequence), Config().apply_overrides(ODOMETRY_ONLY)).metrics
+    assert (new['weak_frames'], new['gross_steps'], new['gross_steps_tracked']) == (1, 0, 0)
 
 
 def test_features_without_geometry_need_enough_inliers(sweep):
@@ -187,6 +219,13 @@ def test_a_saved_map_keeps_the_lens_distortion(tmp_path, sweep):
     folder = slam.save(tmp_path / 'map')
     assert Slam.load(folder).keyframes[0].intrinsics.distortion == FR1_DISTORTION
     document = json.loads((folder / 'map.json').read_text())
+    assert document['version'] == 3
+    # a map of version 2 (before distortion was saved) still loads, without distortion
+    old = dict(document, version=2, keyframes=[
+        {key: value for key, value in entry.items() if key != 'distortion'}
+        for entry in document['keyframes']])
+    (folder / 'map.json').write_text(json.dumps(old))
+    assert Slam.load(folder).keyframes[0].intrinsics.distortion == ()
     document['keyframes'][0]['distortion'] = [0.1, 'x', 0, 0]
     (folder / 'map.json').write_text(json.dumps(document))
     with pytest.raises(DataError, match=r'keyframes\[0\]\.distortion'):

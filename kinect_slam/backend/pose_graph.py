@@ -100,7 +100,8 @@ class PoseGraph:
         """Add a copy of `edge` (add_edge); returns the copy the graph holds."""
         if not (np.all(np.isfinite(edge.T_i_j)) and np.all(np.isfinite(edge.information))):
             raise ValueError(f'edge {edge.i}-{edge.j}: non-finite transform or information')
-        edge = Edge(edge.i, edge.j, edge.T_i_j.copy(), edge.information.copy(), edge.kind)
+        edge = Edge(edge.i, edge.j, edge.T_i_j.copy(), edge.information.copy(), edge.kind,
+                    edge.active)
         self.edges.append(edge)
         self._pending_graph.add(self._factor(edge))
         return edge

@@ -28,7 +28,10 @@ from kinect_slam.files import temporary_name
 
 log = logging.getLogger(__name__)
 
-FORMAT, VERSION = 'kinect_slam.map', 2
+# version 3: keyframes may carry `distortion` (their keypoints are undistorted); a build that
+# reads only 2 would ignore it. Version 2 maps are read as maps without distortion.
+FORMAT, VERSION = 'kinect_slam.map', 3
+READABLE_VERSIONS = (2, 3)
 TOKEN_KEY = 'save_token'  # in keyframes.npz, equal to map.json's `token`
 DOCUMENT, ARRAYS, VOCABULARY = 'map.json', 'keyframes.npz', 'vocabulary.npz'
 
@@ -123,9 +126,10 @@ def read_document(path: str | Path) -> tuple[Path, dict]:
                         ) from None
     if not isinstance(document, dict) or document.get('format') != FORMAT:
         raise DataError(f'{document_path}: not a kinect_slam map')
-    if document.get('version') != VERSION:
+    if document.get('version') not in READABLE_VERSIONS:
         raise DataError(f'{document_path}: map format version {document.get("version")} is not '
-                        f'supported (this build reads version {VERSION}; run again to save it)')
+                        f'supported (this build reads versions '
+                        f'{", ".join(map(str, READABLE_VERSIONS))}; run again to save it)')
     return folder, document
 
 

@@ -20,7 +20,7 @@ from kinect_slam.types import Intrinsics
 
 
 def _frame_parts(item):
-    """(rgb, depth_m, K, T_world_cam) of a keyframe item.
+    """(rgb, depth_m, intrinsics, T_world_cam) of a keyframe item.
 
     Items are (rgb, depth_m, intrinsics, T_world_cam) or (RgbdFrame, T_world_cam); intrinsics is
     an Intrinsics or a 3x3 K.
@@ -30,8 +30,11 @@ def _frame_parts(item):
         rgb, depth_m, intrinsics = frame.rgb, frame.depth_m, frame.intrinsics
     else:
         rgb, depth_m, intrinsics, T_world_cam = item
-    K = intrinsics.K if isinstance(intrinsics, Intrinsics) else np.asarray(intrinsics, float)
-    return rgb, depth_m, K, np.asarray(T_world_cam, dtype=float)
+    if not isinstance(intrinsics, Intrinsics):
+        K = np.asarray(intrinsics, float)
+        height, width = depth_m.shape
+        intrinsics = Intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
+    return rgb, depth_m, intrinsics, np.asarray(T_world_cam, dtype=float)
 
 
 def build_cloud(keyframes: Iterable, voxel: float = 0.01, max_depth: float = 4.0,
@@ -45,12 +48,16 @@ def build_cloud(keyframes: Iterable, voxel: float = 0.01, max_depth: float = 4.0
     """
     merged = o3d.geometry.PointCloud()
     for item in keyframes:
-        rgb, depth_m, K, T_world_cam = _frame_parts(item)
+        rgb, depth_m, intrinsics, T_world_cam = _frame_parts(item)
         depth = depth_m[::stride, ::stride]
         v, u = np.nonzero((depth > 0) & (depth < max_depth) & np.isfinite(depth))
-        points_cam = backproject(u * stride, v * stride, depth[v, u], K)
+        points_cam = backproject(u * stride, v * stride, depth[v, u], intrinsics.K)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_cam))
-        cloud.colors = o3d.utility.Vector3dVector(rgb[v * stride, u * stride] / 255.0)
+        # depth is in K's pinhole image, the colour image keeps the lens's distortion
+        raw = np.rint(intrinsics.raw_pixels(np.stack([u * stride, v * stride], axis=-1)))
+        column = np.clip(raw[:, 0].astype(int), 0, rgb.shape[1] - 1)
+        row = np.clip(raw[:, 1].astype(int), 0, rgb.shape[0] - 1)
+        cloud.colors = o3d.utility.Vector3dVector(rgb[row, column] / 255.0)
         cloud.transform(T_world_cam)
         # downsample each frame first so memory stays at the size of the map, not of all frames
         merged += cloud.voxel_down_sample(voxel) if voxel > 0 else cloud
