@@ -80,8 +80,8 @@ class DataConfig:
     depth_scale: float | None = setting(None, above(0))
     max_frames: int | None = setting(None, at_least(1))  # read only the source's first N frames
     # apply a bag's or camera topic's CameraInfo distortion (plumb_bob d) to the keypoints: for
-    # raw colour images. Off by default: a ROS camera_info describes the raw image also when
-    # the rectified one is what is subscribed to
+    # raw colour images with depth registered to K's pinhole image (Kinect v1). Off by default:
+    # a ROS camera_info describes the raw image also when the rectified one is subscribed to
     camera_info_distortion: bool = False
     # MiB of decompressed ROS 1 bag chunks the opening pass keeps for playback (bz2 paid once
     # for them instead of twice); 256: about 120 VGA frames
