@@ -254,10 +254,14 @@ def _exit_status(result) -> int:
 def print_summary(metrics: dict, out: Path | None = None, optional_mesh: bool = False) -> None:
     """The table after a run; optional_mesh: say that mesh.ply was left out on purpose."""
     rows = [('frames', metrics['frames']), ('lost frames', metrics['lost_frames']),
+            ('weak frames', metrics.get('weak_frames', 0)),
             ('skipped frames', metrics['skipped_frames']), ('keyframes', metrics['keyframes']),
             ('fps', f"{metrics['fps']:.1f}")]
     if 'ate_rmse_m' in metrics:
         rows.append(('ATE RMSE [m]', f"{metrics['ate_rmse_m']:.4f}"))
+    if 'gross_steps_tracked' in metrics:  # frame-to-frame motions > 3 cm or 3 degrees wrong
+        rows.append(('gross steps', f"{metrics['gross_steps']} "
+                                    f"({metrics['gross_steps_tracked']} between tracked frames)"))
     if metrics.get('rpe_trans_rmse_m_per_s') is not None:
         rows.append(('RPE trans RMSE [m/s]', f"{metrics['rpe_trans_rmse_m_per_s']:.4f}"))
         rows.append(('RPE rot RMSE [deg/s]', f"{metrics['rpe_rot_rmse_deg_per_s']:.3f}"))

@@ -62,6 +62,8 @@ SUMMARY = [('sequence', 'sequence', ''), ('frames', 'frames tracked', ''),
            ('ate_max_m', 'ATE max [m]', '.4f'),
            ('rpe_trans_rmse_m_per_s', 'RPE RMSE [m/s]', '.4f'),
            ('rpe_rot_rmse_deg_per_s', 'RPE RMSE [deg/s]', '.3f'),
+           ('gross_steps', 'gross steps (motion to the next frame > 3 cm or 3 deg wrong)', ''),
+           ('gross_steps_tracked', 'gross steps between tracked frames', ''),
            ('interrupted', 'interrupted', ''), ('error', 'error', '')]
 
 
