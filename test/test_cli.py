@@ -1,5 +1,6 @@
 """The `kinect-slam` command on small synthetic data: outputs, exit codes, one-line errors."""
 import json
+import re
 import subprocess
 import sys
 
@@ -30,7 +31,10 @@ def test_run_writes_every_output(tmp_path, small_synthetic_folder, capsys):
     trajectory = read_tum_trajectory(out / 'trajectory.tum')
     assert len(trajectory) == 20
     np.testing.assert_allclose(trajectory.poses[0], np.eye(4), atol=1e-9)
-    assert 'ATE RMSE' in capsys.readouterr().out
+    summary = capsys.readouterr().out
+    assert 'ATE RMSE' in summary
+    assert metrics['gross_steps'] == metrics['gross_steps_tracked'] == 0
+    assert re.search(r'^gross steps +0 \(0 between tracked frames\)$', summary, re.M)
     # frames.csv: one row per frame, in the trajectory's order, keyframes as keyframes.tum has them
     import csv
     with open(out / 'frames.csv') as handle:

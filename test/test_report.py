@@ -67,6 +67,7 @@ def test_every_run_folder_gets_a_self_contained_report(small_run):
         png = (small_run / 'report' / f'{name}.png').read_bytes()
         assert f'base64,{base64.b64encode(png).decode()}"' in page, name
     assert 'ATE RMSE [m]' in page and 'loop closures accepted' in page
+    assert 'gross steps between tracked frames' in page
     metrics = json.loads((small_run / 'metrics.json').read_text())
     assert f"{metrics['ate_rmse_m']:.4f}" in page
 
