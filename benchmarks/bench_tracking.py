@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Tracking benchmark: the gross-error guard, local map and keyframe window against the tracking
-before them, on every real sequence in ../shared/data and a synthetic loop with depth distortion.
+before them, on every real sequence in ../shared/data, a synthetic loop with depth distortion and
+a synthetic sweep through fr1's lens (colour distorted, depth registered to K, exact truth).
 
 For each sequence, odometry alone (what `rgbd_odometry` publishes) and full SLAM (loop closure),
 each with today's defaults ('new') and with the earlier tracking ('old': features kept whenever
@@ -28,6 +29,7 @@ from kinect_slam.datasets import open_sequence
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.pipeline import run
 from kinect_slam.progress import RunProgress
+from kinect_slam.types import TUM_INTRINSICS
 
 DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'
 
@@ -49,6 +51,9 @@ def sequences(names: list[str] | None, synthetic: bool) -> dict:
     if synthetic:
         found['synthetic loop, 0.5 % depth distortion'] = lambda: SyntheticSequence(
             num_frames=300, width=320, height=240, trajectory='loop', depth_distortion=0.005)
+        found['synthetic sweep, fr1 lens'] = lambda: SyntheticSequence(
+            num_frames=150, trajectory='sweep', seed=1,
+            lens_distortion=TUM_INTRINSICS['freiburg1'].distortion)
     if names:
         found = {name: opener for name, opener in found.items()
                  if any(wanted in name for wanted in names)}

@@ -150,23 +150,6 @@ def test_the_window_never_makes_a_synthetic_trajectory_worse(trajectory, distort
 FR1_DISTORTION = (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)  # TUM's freiburg1 colour camera
 
 
-def _with_lens_distortion(frames, distortion):
-    """The frames as a Kinect with this lens would give them: the colour image distorted, the
-    depth image registered in the pinhole geometry of K (as the Kinect registers it)."""
-    intrinsics = dataclasses.replace(frames[0].intrinsics, distortion=distortion)
-    K, (height, width) = intrinsics.K, frames[0].rgb.shape[:2]
-    v, u = np.mgrid[0:height, 0:width]
-    pixels = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64).reshape(-1, 1, 2)
-    # each pixel of the distorted image shows what the pinhole image shows at its undistorted
-    # position
-    source = cv2.undistortPoints(pixels, K, np.array(distortion), P=K)
-    source = source.reshape(height, width, 2).astype(np.float32)
-    return [dataclasses.replace(frame, intrinsics=intrinsics, _gray=None,
-                                rgb=cv2.remap(frame.rgb, source[..., 0], source[..., 1],
-                                              cv2.INTER_LINEAR))
-            for frame in frames]
-
-
 def test_keypoints_of_a_distorted_colour_image_are_undistorted(sweep):
     """fr1's lens moves image points by 3-5 px halfway to the corners, 15-20 px in them. With
     its coefficients the feature geometry is as good as the pinhole camera's; without them
@@ -174,7 +157,10 @@ def test_keypoints_of_a_distorted_colour_image_are_undistorted(sweep):
     Measured 2026-12-18: ATE 3.2 mm pinhole; distorted 3.4 mm (GICP) and 4.0 mm (features
     only) undistorted, 5.0 mm and 10.9 mm without."""
     sequence, frames = sweep
-    distorted = _with_lens_distortion(frames, FR1_DISTORTION)
+    distorted = list(SyntheticSequence(num_frames=60, width=320, height=240, trajectory='sweep',
+                                       lens_distortion=FR1_DISTORTION))
+    assert distorted[0].intrinsics.distortion == FR1_DISTORTION
+    assert np.array_equal(distorted[0].depth_m, frames[0].depth_m)  # depth stays pinhole
     features_only = ODOMETRY_ONLY + ['gicp.enabled=false']
 
     def error(frames, overrides):
@@ -208,14 +194,15 @@ def test_keypoints_move_to_the_pinhole_image():
         assert extractor_.undistort(pinhole_uv, camera) is pinhole_uv
 
 
-def test_a_saved_map_keeps_the_lens_distortion(tmp_path, sweep):
+def test_a_saved_map_keeps_the_lens_distortion(tmp_path):
     """Localizing in the map uses the map camera: its distortion is saved with it and checked
     on loading."""
     import json
 
     from kinect_slam.errors import DataError
-    _, frames = sweep
-    slam, _ = _track(_with_lens_distortion(frames[:3], FR1_DISTORTION), ODOMETRY_ONLY)
+    lens = SyntheticSequence(num_frames=3, width=320, height=240, trajectory='sweep',
+                             lens_distortion=FR1_DISTORTION)
+    slam, _ = _track(list(lens), ODOMETRY_ONLY)
     folder = slam.save(tmp_path / 'map')
     assert Slam.load(folder).keyframes[0].intrinsics.distortion == FR1_DISTORTION
     document = json.loads((folder / 'map.json').read_text())

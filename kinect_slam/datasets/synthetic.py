@@ -7,6 +7,7 @@ the seed: frame i's noise from (seed, i), so render(i) gives the same frame howe
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import logging
@@ -498,18 +499,24 @@ class SyntheticSequence(Sequence):
     al. 2012 measure about 1-2 % towards the corners): measured z = z (1 + k r^2), r the distance
     from the image centre over the half-diagonal. It biases every relative pose a little in the
     same way, which is what makes real odometry drift (random noise mostly averages out).
+    lens_distortion: OpenCV's (k1, k2, p1, p2[, k3]) of the colour camera, as a Kinect v1 gives
+    its images: the colour image distorted by the lens, the depth image registered to K's
+    pinhole image; the intrinsics carry the coefficients.
     """
 
     def __init__(self, num_frames: int = 120, seed: int = 0, trajectory: str = 'sweep',
                  scene: str = 'room', width: int = 640, height: int = 480, noise: bool = True,
-                 depth_distortion: float = 0.0):
+                 depth_distortion: float = 0.0, lens_distortion: tuple[float, ...] = ()):
         super().__init__()
         self.depth_distortion = depth_distortion
         if num_frames < 2:
             raise ConfigError(f'synthetic num_frames: need at least 2, got {num_frames}')
         self.seed, self.noise, self.trajectory_kind = seed, noise, trajectory
         self.name = f'synthetic-{scene}-{trajectory}-{seed}'
-        self.intrinsics = DEFAULT_INTRINSICS.scaled(width, height).validate('synthetic')
+        self.intrinsics = DEFAULT_INTRINSICS.scaled(width, height)
+        self.intrinsics = dataclasses.replace(self.intrinsics,
+                                              distortion=lens_distortion).validate('synthetic')
+        self._lens_map = None
         poses = camera_trajectory(trajectory, num_frames, seed)
         self.groundtruth = Trajectory(START_STAMP + np.arange(num_frames) / FRAME_RATE_HZ, poses)
         self.scene = make_scene(scene, seed)
@@ -523,6 +530,19 @@ class SyntheticSequence(Sequence):
         r2 = ((u - (w - 1) / 2) ** 2 + (v - (h - 1) / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
         return 1.0 + np.float32(self.depth_distortion) * r2
 
+    def _lens(self) -> tuple[np.ndarray, np.ndarray]:
+        """cv2.remap's maps from the pinhole render to the raw colour image: each raw pixel
+        shows what the pinhole image shows at its undistorted position."""
+        if self._lens_map is None:
+            camera = self.intrinsics
+            v, u = np.mgrid[0:camera.height, 0:camera.width]
+            pixels = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64).reshape(-1, 1, 2)
+            source = cv2.undistortPoints(pixels, camera.K, np.array(camera.distortion),
+                                         P=camera.K).reshape(camera.height, camera.width, 2)
+            self._lens_map = (np.ascontiguousarray(source[..., 0], dtype=np.float32),
+                              np.ascontiguousarray(source[..., 1], dtype=np.float32))
+        return self._lens_map
+
     def __iter__(self) -> Iterator[RgbdFrame]:
         for i in range(len(self)):
             yield self.render(i)
@@ -532,6 +552,8 @@ class SyntheticSequence(Sequence):
         if not 0 <= i < len(self.groundtruth):
             raise IndexError(f'{self.name}: frame {i} outside 0..{len(self.groundtruth) - 1}')
         rgb, depth = render_view(self.scene, self.groundtruth.poses[i], self.intrinsics)
+        if self.intrinsics.distorted:
+            rgb = cv2.remap(rgb, *self._lens(), cv2.INTER_LINEAR)
         rng = np.random.default_rng([self.seed, 2, i])
         if self.depth_distortion:
             depth = depth * self._distortion_gain()
