@@ -151,11 +151,12 @@ FR1_DISTORTION = (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)  # TUM's freiburg1 c
 
 
 def test_keypoints_of_a_distorted_colour_image_are_undistorted(sweep):
-    """fr1's lens moves image points by 3-5 px halfway to the corners, 15-20 px in them. With
-    its coefficients the feature geometry is as good as the pinhole camera's; without them
-    (features alone, so that GICP cannot mend it) the error is several times larger.
-    Measured 2026-12-18: ATE 3.2 mm pinhole; distorted 3.4 mm (GICP) and 4.0 mm (features
-    only) undistorted, 5.0 mm and 10.9 mm without."""
+    """fr1's lens moves image points by 3-5 px halfway to the corners and 15-20 px in them (at
+    640x480). With its coefficients the feature geometry is as good as the pinhole camera's;
+    without them (features alone, so that GICP cannot mend it) the error is several times
+    larger.
+    Measured 2026-12-18, features only: ATE 3.7 mm pinhole, 4.0 mm through the lens with its
+    coefficients, 9.7 mm without; with GICP 3.4 and 5.0 mm."""
     sequence, frames = sweep
     distorted = list(SyntheticSequence(num_frames=60, width=320, height=240, trajectory='sweep',
                                        lens_distortion=FR1_DISTORTION))
