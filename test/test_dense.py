@@ -47,28 +47,18 @@ def test_cloud_colours_of_a_camera_with_lens_distortion():
     point's colour is read where the lens put it (TUM fr1's coefficients: 3-5 px halfway to
     the corners, 15-20 px in them, at 640x480)."""
     import dataclasses
-
-    import cv2
-    sequence = SyntheticSequence(num_frames=2, noise=False)
+    sequence = SyntheticSequence(num_frames=2, noise=False,
+                                 lens_distortion=(0.2624, -0.9531, -0.0054, 0.0026, 1.1633))
     frame, T_world_cam = sequence.render(0), sequence.groundtruth.poses[0]
-    camera = dataclasses.replace(frame.intrinsics,
-                                 distortion=(0.2624, -0.9531, -0.0054, 0.0026, 1.1633))
-    # the raw image: each of its pixels shows what the pinhole image shows at its undistorted
-    # position
-    h, w = frame.rgb.shape[:2]
-    v, u = np.mgrid[0:h, 0:w]
-    grid = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64).reshape(-1, 1, 2)
-    source = cv2.undistortPoints(grid, camera.K, np.array(camera.distortion), P=camera.K)
-    source = source.reshape(h, w, 2).astype(np.float32)
-    raw = cv2.remap(frame.rgb, source[..., 0], source[..., 1], cv2.INTER_LINEAR)
 
     def error(intrinsics):
-        cloud = build_cloud([(raw, frame.depth_m, intrinsics, T_world_cam)], voxel=0)
+        cloud = build_cloud([(frame.rgb, frame.depth_m, intrinsics, T_world_cam)], voxel=0)
         points, colours = np.asarray(cloud.points), np.asarray(cloud.colors)
         return np.mean(np.abs(colours[::20] - sequence.scene.colour_at(points[::20]) / 255.0))
 
     # measured 2026-12-18: mean colour error 0.010 with the lens, 0.055 without
-    with_lens, without = error(camera), error(frame.intrinsics)
+    with_lens = error(frame.intrinsics)
+    without = error(dataclasses.replace(frame.intrinsics, distortion=()))
     assert with_lens < 0.3 * without
 
 
