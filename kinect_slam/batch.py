@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterator
 import yaml
 
 from kinect_slam.config import Config, load_config, read_yaml
-from kinect_slam.datasets import SYNTHETIC_KINDS, open_sequence, synthetic_sequence
+from kinect_slam.datasets import SYNTHETIC_KINDS, open_configured, synthetic_sequence
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import ConfigError, KinectSlamError, first_line
 from kinect_slam.files import write_text_atomic
@@ -76,12 +76,9 @@ class SequenceSource:
             return synthetic_sequence(self.synthetic, self.frames, self.seed, self.width,
                                       self.height)
         intrinsics = Intrinsics.parse(self.intrinsics) if self.intrinsics else None
-        return open_sequence(self.path, max_diff=config.data.association_max_diff,
-                             depth_scale=config.data.depth_scale, intrinsics=intrinsics,
-                             rgb_topic=self.rgb_topic, depth_topic=self.depth_topic,
-                             info_topic=self.info_topic,
-                             camera_info_distortion=config.data.camera_info_distortion,
-                             bag_cache_mb=config.data.bag_cache_mb)
+        return open_configured(self.path, config.data, intrinsics=intrinsics,
+                               rgb_topic=self.rgb_topic, depth_topic=self.depth_topic,
+                               info_topic=self.info_topic)
 
 
 @dataclass

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from kinect_slam import interrupts
 from kinect_slam.config import Config, load_config
-from kinect_slam.datasets import open_sequence
+from kinect_slam.datasets import open_configured
 from kinect_slam.errors import ConfigError, KinectSlamError
 from kinect_slam.evaluation import evaluate_files
 from kinect_slam.geometry import pose_to_tum
@@ -202,12 +202,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     config = resolve_config(args)
     intrinsics = Intrinsics.parse(args.intrinsics) if args.intrinsics else None
-    sequence = open_sequence(args.data, max_diff=config.data.association_max_diff,
-                             depth_scale=config.data.depth_scale, intrinsics=intrinsics,
-                             rgb_topic=args.rgb_topic, depth_topic=args.depth_topic,
-                             info_topic=args.info_topic,
-                             camera_info_distortion=config.data.camera_info_distortion,
-                             bag_cache_mb=config.data.bag_cache_mb)
+    sequence = open_configured(args.data, config.data, intrinsics=intrinsics,
+                               rgb_topic=args.rgb_topic, depth_topic=args.depth_topic,
+                               info_topic=args.info_topic)
     out = args.out or Path('results') / (sequence.name or 'run')
     return _exit_status(_run_with_progress(sequence, config, out, args))
 

@@ -41,7 +41,7 @@ from rclpy.task import Future
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
-from kinect_slam.datasets import names_synthetic, open_sequence
+from kinect_slam.datasets import names_synthetic, open_configured
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.errors import ConfigError, DataError
@@ -161,10 +161,7 @@ class RgbdPlayerNode(Node):
             except DataError as error:
                 raise ConfigError(f'parameter intrinsics: '
                                   f'{str(error).removeprefix("--intrinsics: ")}') from None
-        return open_sequence(source, max_diff=data.association_max_diff,
-                             depth_scale=data.depth_scale, intrinsics=intrinsics,
-                             camera_info_distortion=data.camera_info_distortion,
-                             bag_cache_mb=data.bag_cache_mb)
+        return open_configured(source, data, intrinsics=intrinsics)
 
     # ---- playing (own thread) ------------------------------------------------------------
 

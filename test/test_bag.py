@@ -13,7 +13,8 @@ from rosbags.rosbag1 import Reader as Reader1, Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from kinect_slam.datasets import chunks, open_sequence
+from kinect_slam.config import Config
+from kinect_slam.datasets import chunks, open_configured, open_sequence
 from kinect_slam.datasets.bag import BagSequence
 from kinect_slam.errors import DataError, FrameError
 from kinect_slam.geometry import (exp_so3, invert, make_pose, quat_to_rotation, rotation_angle,
@@ -225,6 +226,9 @@ def test_camera_info_distortion_of_a_raw_camera(tmp_path, kind):
     assert BagSequence(path).intrinsics == INTRINSICS
     assert BagSequence(path, camera_info_distortion=True).intrinsics == raw
     assert open_sequence(path, camera_info_distortion=True).intrinsics.distortion == lens
+    on = Config().apply_overrides(['data.camera_info_distortion=true', 'data.bag_cache_mb=0'])
+    opened = open_configured(path, on.data)  # as the CLI, batch runs and rgbd_player open it
+    assert opened.intrinsics.distortion == lens and opened._chunk_cache.max_bytes == 0
 
 
 def _chunk_threads() -> list:

@@ -70,3 +70,13 @@ def open_sequence(path: str | Path, *, max_diff: float = 0.02, depth_scale: floa
 
 
 __all__ = ['SYNTHETIC_KINDS', 'Sequence', 'names_synthetic', 'open_sequence', 'synthetic_sequence']
+
+
+def open_configured(path: str | Path, data, **kwargs) -> Sequence:
+    """open_sequence() with the reading options of a config's `data` section (DataConfig:
+    association window, depth scale, CameraInfo distortion, bag chunk cache); kwargs are the
+    other options (intrinsics, topics)."""
+    return open_sequence(path, max_diff=data.association_max_diff,
+                         depth_scale=data.depth_scale,
+                         camera_info_distortion=data.camera_info_distortion,
+                         bag_cache_mb=data.bag_cache_mb, **kwargs)
