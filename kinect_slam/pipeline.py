@@ -35,7 +35,7 @@ from kinect_slam.io import map_store
 from kinect_slam.io.trajectory import write_tum_trajectory
 from kinect_slam.native import display
 from kinect_slam.slam import Slam
-from kinect_slam.types import RgbdFrame, Trajectory
+from kinect_slam.types import RgbdFrame, TrackingStatus, Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -253,7 +253,8 @@ def _one_line(failure: Exception) -> str:
     return f'{type(failure).__name__}: {text}' if text else type(failure).__name__
 
 
-TRUSTED = ('first', 'tracked', 'recovered')  # statuses whose pose tracking vouched for
+# statuses whose pose tracking vouched for (frames.csv records hold their str values)
+TRUSTED = (TrackingStatus.FIRST, TrackingStatus.TRACKED, TrackingStatus.RECOVERED)
 
 
 def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], elapsed: float,
