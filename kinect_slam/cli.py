@@ -199,19 +199,34 @@ def resolve_config(args: argparse.Namespace) -> Config:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    with _report_process() as report:
+        config = resolve_config(args)
+        intrinsics = Intrinsics.parse(args.intrinsics) if args.intrinsics else None
+        sequence = open_configured(args.data, config.data, intrinsics=intrinsics,
+                                   rgb_topic=args.rgb_topic, depth_topic=args.depth_topic,
+                                   info_topic=args.info_topic)
+        out = args.out or Path('results') / (sequence.name or 'run')
+        return _exit_status(_run_with_progress(sequence, config, out, args, report))
 
-    config = resolve_config(args)
-    intrinsics = Intrinsics.parse(args.intrinsics) if args.intrinsics else None
-    sequence = open_configured(args.data, config.data, intrinsics=intrinsics,
-                               rgb_topic=args.rgb_topic, depth_topic=args.depth_topic,
-                               info_topic=args.info_topic)
-    out = args.out or Path('results') / (sequence.name or 'run')
-    return _exit_status(_run_with_progress(sequence, config, out, args))
+
+@contextlib.contextmanager
+def _report_process():
+    """A ReportProcess (or None when it cannot start), started first so that it imports
+    matplotlib while this process imports and opens the rest, and ended after the run."""
+    from kinect_slam.report_process import ReportProcess
+    report = ReportProcess.start()
+    try:
+        yield report
+    finally:
+        if report is not None:
+            report.close()
 
 
-def _run_with_progress(sequence, config: Config, out: Path, args: argparse.Namespace):
+def _run_with_progress(sequence, config: Config, out: Path, args: argparse.Namespace,
+                       report=None):
     """pipeline.run with progress (and the viewer of --viewer), then the summary table. A
-    signal during the run ends it with its results written (interrupts.saving_on_signal)."""
+    signal during the run ends it with its results written (interrupts.saving_on_signal).
+    report: the ReportProcess that draws the report (pipeline.run)."""
     from kinect_slam.pipeline import run
     from kinect_slam.progress import RunProgress
     total = len(sequence) if config.data.max_frames is None else min(len(sequence),
@@ -225,7 +240,7 @@ def _run_with_progress(sequence, config: Config, out: Path, args: argparse.Names
         observers.append(open_viewer(args.viewer, out))
     with interrupts.saving_on_signal():
         try:
-            result = run(sequence, config, out, observers=observers)
+            result = run(sequence, config, out, observers=observers, report=report)
         except BaseException:  # before the first frame (an unusable --out, a bad config)
             for observer in observers:  # the progress line ends, the viewer drops its file
                 with contextlib.suppress(Exception):
@@ -407,9 +422,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """Generate a synthetic TUM folder, run on it, evaluate against its exact ground truth."""
     from kinect_slam.pipeline import demo_sequence
 
-    sequence = demo_sequence(args.dir / 'synthetic_sequence', args.frames, args.seed)
-    print(f'wrote {len(sequence)} frames to {sequence.path}')
-    status = _exit_status(_run_with_progress(sequence, Config(), args.dir / 'run', args))
+    with _report_process() as report:
+        sequence = demo_sequence(args.dir / 'synthetic_sequence', args.frames, args.seed)
+        print(f'wrote {len(sequence)} frames to {sequence.path}')
+        status = _exit_status(_run_with_progress(sequence, Config(), args.dir / 'run', args,
+                                                 report))
     if status == 0:
         print()
         print_evaluation(evaluate_files(sequence.path / 'groundtruth.txt',

@@ -34,6 +34,7 @@ from kinect_slam.files import prepare_output_folder, write_text_atomic
 from kinect_slam.io import map_store
 from kinect_slam.io.trajectory import write_tum_trajectory
 from kinect_slam.native import display
+from kinect_slam.report_process import ReportProcess, ReportProcessError
 from kinect_slam.slam import Slam
 from kinect_slam.types import RgbdFrame, TrackingStatus, Trajectory
 
@@ -115,9 +116,13 @@ class RunResult:
 
 def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         on_frame: Callable[[TrackingResult | None], None] | None = None,
-        evaluate: bool = True, observers: Iterable[RunObserver] = ()) -> RunResult:
+        evaluate: bool = True, observers: Iterable[RunObserver] = (),
+        report: ReportProcess | None = None) -> RunResult:
     """Process the frames of `sequence` (its first config.data.max_frames, usable or not),
     then evaluate and write the results into out_dir.
+
+    report: a started ReportProcess to draw trajectory.png and report.html while the other
+    results are written (the command line's; without one they are drawn here, after them).
 
     out_dir is checked before the first frame (DataError when results cannot be written
     there). The run ends early on an error, on Ctrl-C (KeyboardInterrupt) and on a signal the
@@ -185,7 +190,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         metrics['error'] = error
     if out is not None:
         problems = write_results(out, slam, config, metrics, sequence, records,
-                                 stop=interrupts.abandon_requested)
+                                 stop=interrupts.abandon_requested, report=report)
         if problems and interrupts.abandon_requested():
             log.warning('interrupted again while writing: %d result(s) not written, listed in '
                         '%s', len(problems), display(out / INCOMPLETE))
@@ -311,9 +316,13 @@ def prepare_run_folder(out: str | Path) -> Path:
 
 def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
                   sequence: Sequence | None = None, records: list[dict] | None = None,
-                  stop: Callable[[], bool] = lambda: False) -> list[str]:
+                  stop: Callable[[], bool] = lambda: False,
+                  report: ReportProcess | None = None) -> list[str]:
     """Write the results into `out`, each file atomically, the most valuable first; returns the
     problems, one line each (empty when every result was written).
+
+    report: a ReportProcess, which then draws trajectory.png and report.html from the files
+    while this writes the map files; what it does not confirm is drawn here.
 
     A file that cannot be written (disk full, a library error) is reported and the others are
     still written. stop() is asked before each file: when it says so (a second signal) the
@@ -330,7 +339,6 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     except OSError as failure:  # a full disk: the results may still fit, or say why not
         problems.append(f'{INCOMPLETE}: {_reason(failure)}')
     trajectory = slam.trajectory()
-    title = display(metrics.get('sequence') or '')
     groundtruth = sequence.groundtruth if sequence is not None else None
     # (name, write, slow): the small text files take milliseconds and are always written;
     # stop() can leave out the slow ones
@@ -355,6 +363,16 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     elif slam.keyframes:
         steps.append((f'{MAP_FOLDER}/', lambda: slam.save(out / MAP_FOLDER), True))
     written: set[str] = set()
+    drawing = []  # the report process, once it was given the folder
+
+    def begin_report():  # it draws from the files above while the map files are written
+        try:
+            report.begin(out, trajectory_png=len(trajectory) >= 2)
+            drawing.append(report)
+        except ReportProcessError as failure:
+            log.info('%s; the report is drawn here', failure)
+    if report is not None and len(trajectory):
+        steps.append(('report process', begin_report, False))
     if slam.mapper is not None:
         from kinect_slam.mapping.export import write_map_outputs  # pyoctomap: only when mapping
 
@@ -365,9 +383,6 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
             if stop():  # it may have left some out
                 raise KinectSlamError(f'interrupted while writing; written: {", ".join(paths)}')
         steps.append(('map files', map_files, True))
-    if len(trajectory) >= 2:
-        steps.append(('trajectory.png', lambda: _plot(out / 'trajectory.png', trajectory,
-                                                      groundtruth, slam, title), True))
     for name, step, slow in steps:
         if slow and stop():
             problems.append(f'{name}: not written (interrupted while writing)')
@@ -381,7 +396,31 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
         except Exception as failure:  # a library below: the other results are still written
             problems.append(f'{name}: {_one_line(failure)}')
             log.exception('%s not written', name)
-    if stop():
+    written.discard('report process')
+    for process in drawing:
+        try:  # what the report process confirms is not drawn again below
+            written.update(process.finish(stop))
+        except ReportProcessError as failure:
+            if not stop():
+                log.info('%s; the rest of the report is drawn here', failure)
+            written.update(process.written)
+    if len(trajectory) >= 2 and 'trajectory.png' not in written:
+        if stop():
+            problems.append('trajectory.png: not written (interrupted while writing)')
+        else:
+            from kinect_slam.report import plot_run_trajectory
+            try:
+                plot_run_trajectory(out)
+                written.add('trajectory.png')
+            except (KinectSlamError, OSError) as failure:
+                problems.append(f'trajectory.png: {_reason(failure)}')
+                log.error('not written: %s', problems[-1])
+            except Exception as failure:  # a library below: the other results are written
+                problems.append(f'trajectory.png: {_one_line(failure)}')
+                log.exception('trajectory.png not written')
+    if REPORT in written:
+        pass  # by the report process
+    elif stop():
         problems.append(f'{REPORT}: not written (interrupted while writing)')
     elif len(trajectory):  # last: it reads the files above (and has nothing to show without)
         from kinect_slam.report import write_report
@@ -409,21 +448,6 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
             map_store.remove_map(out / MAP_FOLDER)
         (out / INCOMPLETE).unlink()
     return problems
-
-
-def _plot(path: Path, trajectory, groundtruth, slam: Slam, title: str) -> None:
-    """trajectory.png, against the ground truth when they overlap."""
-    from kinect_slam.plotting import plot_trajectory
-    try:
-        plot_trajectory(path, trajectory, groundtruth, keyframes=slam.keyframe_trajectory(),
-                        title=title)
-    except KinectSlamError as failure:  # e.g. no overlap with the ground truth
-        if groundtruth is None:
-            raise
-        log.warning('plot against ground truth failed (%s), plotting the estimate alone',
-                    failure)
-        plot_trajectory(path, trajectory, None, keyframes=slam.keyframe_trajectory(),
-                        title=title)
 
 
 def groundtruth_window(groundtruth: Trajectory, trajectory: Trajectory,

@@ -125,14 +125,47 @@ def _quiet_singular_limits() -> Iterator[None]:
         yield
 
 
-def save_png(figure: Figure, png: str | Path) -> Path:
-    """Write `figure` (laid out tightly) as a PNG at DPI; the folder is created."""
-    with _quiet_singular_limits():
-        figure.tight_layout()
+def save_png(figure: Figure, png: str | Path, tight: bool = False) -> Path:
+    """Write `figure` as a PNG at DPI; the folder is created. Its axes get fixed margins
+    (fixed_margins), or with `tight` matplotlib's tight layout, which measures every label
+    first: a third of the time of the report's figures."""
+    if tight:
+        with _quiet_singular_limits():
+            figure.tight_layout()
+    else:
+        fixed_margins(figure)
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
     _save(figure, png, dpi=DPI)
     return png
+
+
+# margins around the axes of a one-column figure, inches: tick labels of up to 6 characters and
+# an axis label on the left and the bottom, a title line (and its pad) per line at the top
+MARGINS_IN = {'left': 0.85, 'right': 0.25, 'bottom': 0.6, 'top': 0.2, 'title_line': 0.22,
+              'between': 0.25}
+
+
+def fixed_margins(figure: Figure) -> None:
+    """Place the axes of a figure of one column of panels (the report's, a plan) at fixed
+    margins in inches (MARGINS_IN): what tight_layout finds for these figures, without
+    measuring each label (tight_layout costs as much as drawing)."""
+    width, height = figure.get_size_inches()
+    panels = figure.axes
+    if not panels:
+        return
+    title = panels[0].get_title() or ''
+    lines = title.count('\n') + 1 if title else 0
+    top = MARGINS_IN['top'] + MARGINS_IN['title_line'] * lines
+    if getattr(panels[0], 'name', '') == '3d':  # its labels sit inside its box
+        figure.subplots_adjust(left=0.02, right=0.98, bottom=0.02, top=1 - top / height)
+        return
+    rows, gap = len(panels), MARGINS_IN['between']
+    panel_in = (height - top - MARGINS_IN['bottom'] - (rows - 1) * gap) / rows
+    figure.subplots_adjust(left=MARGINS_IN['left'] / width,
+                           right=1 - MARGINS_IN['right'] / width,
+                           bottom=MARGINS_IN['bottom'] / height, top=1 - top / height,
+                           hspace=gap / max(panel_in, 0.1))
 
 
 def _grid_figure(grid: OccupancyGrid2D, width_in: float = 7.0) -> tuple[Figure, object]:

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from kinect_slam.errors import DataError
+from kinect_slam.errors import DataError, KinectSlamError
 from kinect_slam.evaluation import AteResult, RpeResult, ate, rpe
 from kinect_slam.files import write_text_atomic
 from kinect_slam.io.map_server import read_map_server
@@ -98,13 +98,18 @@ class RunFolder:
                 setattr(run, attribute, read_tum_trajectory(path / name))
         if (path / 'map' / 'map.json').is_file():
             run.map_document = _read_json(path / 'map' / 'map.json')
-        if (path / 'map.yaml').is_file():
-            cells, resolution, origin = read_map_server(path / 'map.yaml')
-            run.grid = OccupancyGrid2D(cells, resolution, origin, run._robot_radius())
         if (path / 'config.yaml').is_file():
             run.config_text = (path / 'config.yaml').read_text(encoding='utf-8',
                                                                errors='replace')
+        run.read_grid()
         return run
+
+    def read_grid(self) -> None:
+        """The 2D grid of map.yaml + map.pgm, when there (None otherwise)."""
+        self.grid = None
+        if (self.path / 'map.yaml').is_file():
+            cells, resolution, origin = read_map_server(self.path / 'map.yaml')
+            self.grid = OccupancyGrid2D(cells, resolution, origin, self._robot_radius())
 
     @property
     def name(self) -> str:
@@ -248,9 +253,24 @@ class ReportFigure:
     figure: object  # matplotlib Figure
 
 
+# the figures in the order of the page; the last two read the map files (map.yaml, cloud.ply)
+FIGURE_ORDER = ('trajectory_top', 'trajectory_side', 'errors', 'stage_times', 'grid',
+                'loop_closures', 'map_3d')
+
+
 def build_figures(run: RunFolder) -> list[ReportFigure]:
     """The report's figures for what the folder holds (each one skipped when its data is not
-    there)."""
+    there), in FIGURE_ORDER."""
+    return _in_order(run_figures(run) + map_figures(run))
+
+
+def _in_order(figures: list[ReportFigure]) -> list[ReportFigure]:
+    return sorted(figures, key=lambda item: FIGURE_ORDER.index(item.name))
+
+
+def run_figures(run: RunFolder) -> list[ReportFigure]:
+    """The figures of the trajectory, errors, stage times and loop closures: what needs no
+    map file but map/map.json."""
     from kinect_slam import plotting
     figures = []
     positions = run.in_map(run.trajectory.positions)
@@ -271,6 +291,18 @@ def build_figures(run: RunFolder) -> list[ReportFigure]:
     figures.append(_errors_figure(run, absolute, relative))
     if run.frames:
         figures.append(_stage_figure(run))
+    loops = _loop_figure(run)
+    if loops is not None:
+        figures.append(loops)
+    return figures
+
+
+def map_figures(run: RunFolder) -> list[ReportFigure]:
+    """The figures of the map files: the 2D grid (map.yaml) and the 3D map (cloud.ply)."""
+    from kinect_slam import plotting
+    figures = []
+    positions = run.in_map(run.trajectory.positions)
+    keyframes = run.in_map(run.keyframes.positions) if run.keyframes is not None else None
     if run.grid is not None:
         keyframes_xy = keyframes[:, :2] if keyframes is not None else None
         figures.append(ReportFigure(
@@ -281,9 +313,6 @@ def build_figures(run: RunFolder) -> list[ReportFigure]:
             f'trajectory and keyframes on it.',
             plotting.plot_grid_run(run.grid, positions[:, :2], keyframes_xy,
                                    f'{run.name}: {run.grid.resolution:.2f} m cells')))
-    loops = _loop_figure(run)
-    if loops is not None:
-        figures.append(loops)
     cloud = _cloud_figure(run, positions)
     if cloud is not None:
         figures.append(cloud)
@@ -370,19 +399,17 @@ def _cloud_figure(run: RunFolder, positions: np.ndarray) -> ReportFigure | None:
     path = run.path / 'cloud.ply'
     if not path.is_file():
         return None
-    import open3d as o3d  # only here: the other figures do not need it
-    cloud = o3d.io.read_point_cloud(str(path))
-    points = np.asarray(cloud.points)
-    if not len(points):
+    points, colours = read_ply_points(path)
+    total = len(points)
+    if not total:
         return None
-    colours = np.asarray(cloud.colors) if cloud.has_colors() else None
     if len(points) > MAX_CLOUD_POINTS:
         keep = np.random.default_rng(0).choice(len(points), MAX_CLOUD_POINTS, replace=False)
         points = points[keep]
         colours = colours[keep] if colours is not None else None
     return ReportFigure(
         'map_3d', '3D map',
-        f'cloud.ply ({len(cloud.points)} points, {len(points)} drawn) in the map frame with the '
+        f'cloud.ply ({total} points, {len(points)} drawn) in the map frame with the '
         f'trajectory (red). Open cloud.ply, mesh.ply or map.bt in a 3D viewer to turn it.',
         plot_cloud(points, colours, positions, f'{run.name}: coloured map cloud'))
 
@@ -406,19 +433,121 @@ pre { background: #f6f6f6; padding: 0.6em; overflow-x: auto; font-size: 0.85em; 
 
 def write_report(folder: str | Path) -> Path:
     """Write report.html and report/*.png of a run folder from its files; returns the page."""
+    drawing = ReportDrawing(folder)
+    drawing.draw_run_figures()
+    return drawing.finish()
+
+
+class ReportDrawing:
+    """A report drawn in two steps, as a run writes the files they read (report_process):
+    draw_run_figures() once trajectory.tum, frames.csv, metrics.json and map/ are written,
+    finish() once the map files are (it reads map.yaml and cloud.ply then), writing the page."""
+
+    def __init__(self, folder: str | Path):
+        self.run = RunFolder.read(folder)
+        if not len(self.run.trajectory):
+            raise DataError(f'{display(self.run.path / "trajectory.tum")}: no pose (the run '
+                            f'tracked no frame): nothing to report')
+        self.figures: list[ReportFigure] = []
+        self.images: dict[str, str] = {}  # base64 PNG by figure name
+
+    def draw_run_figures(self) -> None:
+        self._save(run_figures(self.run))
+
+    def finish(self) -> Path:
+        self.run.read_grid()  # written since the run figures
+        self._save(map_figures(self.run))
+        page = self.run.path / REPORT
+        write_text_atomic(page, render_page(self.run, _in_order(self.figures), self.images))
+        return page
+
+    def _save(self, figures: list[ReportFigure]) -> None:
+        from kinect_slam.plotting import save_png
+        for item in figures:
+            png = save_png(item.figure, self.run.path / FIGURE_DIR / f'{item.name}.png')
+            self.images[item.name] = base64.b64encode(png.read_bytes()).decode('ascii')
+            item.figure = None  # drawn: its memory is not needed any more
+            self.figures.append(item)
+
+
+def plot_run_trajectory(folder: str | Path) -> Path:
+    """trajectory.png of a run folder: the estimate with its keyframes, against groundtruth.tum
+    when they overlap (alone, with a warning, when they do not)."""
+    from kinect_slam.plotting import plot_trajectory
     run = RunFolder.read(folder)
-    if not len(run.trajectory):
-        raise DataError(f'{display(run.path / "trajectory.tum")}: no pose (the run tracked no '
-                        f'frame): nothing to report')
-    figures = build_figures(run)
-    from kinect_slam.plotting import save_png
-    images = {}
-    for item in figures:
-        png = save_png(item.figure, run.path / FIGURE_DIR / f'{item.name}.png')
-        images[item.name] = base64.b64encode(png.read_bytes()).decode('ascii')
-    page = run.path / REPORT
-    write_text_atomic(page, render_page(run, figures, images))
-    return page
+    png = run.path / 'trajectory.png'
+    title = display(run.metrics.get('sequence') or '')
+    try:
+        plot_trajectory(png, run.trajectory, run.groundtruth, keyframes=run.keyframes,
+                        title=title)
+    except KinectSlamError as failure:  # e.g. no overlap with the ground truth
+        if run.groundtruth is None:
+            raise
+        log.warning('plot against ground truth failed (%s), plotting the estimate alone',
+                    failure)
+        plot_trajectory(png, run.trajectory, None, keyframes=run.keyframes, title=title)
+    return png
+
+
+def warm_up() -> None:
+    """Import matplotlib and load its fonts by drawing a small figure (what a report process
+    does while the run tracks its frames)."""
+    from kinect_slam.plotting import png_bytes
+    from matplotlib.figure import Figure
+    figure = Figure(figsize=(1, 1), dpi=20)
+    axes = figure.add_subplot()
+    axes.plot([0, 1], [0, 1], label='warm-up')
+    axes.set_title('warm-up')
+    axes.legend()
+    png_bytes(figure)
+
+
+PLY_TYPES = {'char': 'i1', 'uchar': 'u1', 'int8': 'i1', 'uint8': 'u1', 'short': 'i2',
+             'ushort': 'u2', 'int16': 'i2', 'uint16': 'u2', 'int': 'i4', 'uint': 'u4',
+             'int32': 'i4', 'uint32': 'u4', 'float': 'f4', 'float32': 'f4', 'double': 'f8',
+             'float64': 'f8'}
+
+
+def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Nx3 points and Nx3 colours in [0, 1] (None without red/green/blue) of a point-cloud PLY.
+
+    Binary little-endian files whose vertices come first (what dense.write_ply writes) are read
+    with numpy; any other PLY by open3d. DataError naming the file when it cannot be read."""
+    try:
+        with open(path, 'rb') as handle:
+            header = handle.read(4096)
+            end = header.find(b'end_header\n')
+            lines = header[:end].decode('ascii').split('\n') if end >= 0 else []
+            fields, count = [], None
+            simple = bool(lines) and lines[0].strip() == 'ply' and \
+                'format binary_little_endian 1.0' in (line.strip() for line in lines)
+            for line in lines[1:]:
+                words = line.split()
+                if words[:1] == ['element']:
+                    if count is not None:
+                        break  # a second element after the vertices: not needed
+                    simple = simple and words[1] == 'vertex'
+                    count = int(words[2])
+                elif words[:1] == ['property']:
+                    simple = simple and words[1] in PLY_TYPES
+                    if simple:
+                        fields.append((words[2], '<' + PLY_TYPES[words[1]]))
+            names = [name for name, _ in fields]
+            if simple and count is not None and {'x', 'y', 'z'} <= set(names):
+                handle.seek(end + len('end_header\n'))
+                data = np.fromfile(handle, dtype=np.dtype(fields), count=count)
+                if len(data) != count:
+                    raise DataError(f'{display(path)}: {len(data)} of {count} points (cut off)')
+                points = np.stack([data['x'], data['y'], data['z']], 1).astype(np.float64)
+                colours = None
+                if {'red', 'green', 'blue'} <= set(names):
+                    colours = np.stack([data['red'], data['green'], data['blue']], 1) / 255.0
+                return points, colours
+    except (OSError, UnicodeDecodeError, ValueError, IndexError) as failure:
+        raise DataError(f'{display(path)}: unreadable PLY ({failure})') from None
+    import open3d as o3d  # another writer's layout
+    cloud = o3d.io.read_point_cloud(str(path))
+    return np.asarray(cloud.points), np.asarray(cloud.colors) if cloud.has_colors() else None
 
 
 def render_page(run: RunFolder, figures: list[ReportFigure], images: dict[str, str]) -> str:
@@ -517,7 +646,7 @@ def compare_runs(folders: list[str | Path], png: str | Path) -> Comparison:
             row.update(rpe_trans_rmse_m_per_s=relative.trans_rmse,
                        rpe_rot_rmse_deg_per_s=relative.rot_rmse_deg)
         rows.append(row)
-    return Comparison(rows, save_png(plot_comparison(names, series, rows), png))
+    return Comparison(rows, save_png(plot_comparison(names, series, rows), png, tight=True))
 
 
 def format_comparison(rows: list[dict]) -> str:
@@ -541,5 +670,5 @@ def _short_names(paths: list[Path]) -> list[str]:
     return [str(path) for path in paths]
 
 
-__all__ = ['RunFolder', 'build_figures', 'compare_runs', 'format_comparison', 'read_frames_csv',
-           'write_report']
+__all__ = ['ReportDrawing', 'RunFolder', 'build_figures', 'compare_runs', 'format_comparison',
+           'plot_run_trajectory', 'read_frames_csv', 'read_ply_points', 'write_report']

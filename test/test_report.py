@@ -283,3 +283,124 @@ def test_loop_closures_are_drawn_where_the_pose_graph_has_them(tmp_path):
     errors = figures['errors'].figure.axes[0]
     purple = [line for line in errors.lines if line.get_color() == 'tab:purple']
     np.testing.assert_allclose(sorted(line.get_xdata()[0] for line in purple), expected)
+
+
+# --- the report process ---------------------------------------------------------------------
+
+def _without_report(run_folder, copy):
+    shutil.copytree(run_folder, copy)
+    shutil.rmtree(copy / 'report')
+    for name in ('report.html', 'trajectory.png'):
+        (copy / name).unlink(missing_ok=True)
+    return copy
+
+
+def test_the_report_process_draws_what_this_process_draws(small_run, tmp_path):
+    """The same figures, byte for byte, from the second process as from write_report here;
+    the process is not in this one's process group (a terminal's Ctrl-C is for the run)."""
+    import os
+
+    from kinect_slam.report import plot_run_trajectory
+    from kinect_slam.report_process import ReportProcess
+    there = _without_report(small_run, tmp_path / 'there')
+    here = _without_report(small_run, tmp_path / 'here')
+    with ReportProcess.start() as report:
+        assert os.getpgid(report._process.pid) != os.getpgid(0)
+        report.begin(there, trajectory_png=True)
+        assert sorted(report.finish()) == ['report.html', 'trajectory.png']
+    write_report(here)
+    plot_run_trajectory(here)
+    page = (there / 'report.html').read_text()
+    assert len(re.findall(r'<img [^>]*src="data:image/png;base64,', page)) == len(FIGURES)
+    for name in [f'report/{figure}.png' for figure in FIGURES] + ['trajectory.png']:
+        assert (there / name).read_bytes() == (here / name).read_bytes(), name
+
+
+def test_a_report_process_error_names_its_cause(tmp_path):
+    from kinect_slam.report_process import ReportProcess, ReportProcessError
+    with ReportProcess.start() as report:
+        report.begin(tmp_path, trajectory_png=False)
+        with pytest.raises(ReportProcessError, match='not a run folder'):
+            report.finish()
+
+
+def test_a_run_whose_report_process_died_draws_the_report_itself(sequence_folder, tmp_path):
+    from kinect_slam.config import Config
+    from kinect_slam.datasets import open_sequence
+    from kinect_slam.pipeline import run
+    from kinect_slam.report_process import ReportProcess
+    from kinect_slam.types import Intrinsics
+    report = ReportProcess.start()
+    report._process.kill()
+    report._process.wait()
+    config = Config()
+    config.set('data.max_frames', 12)
+    sequence = open_sequence(sequence_folder, intrinsics=Intrinsics.parse(SMALL_INTRINSICS))
+    result = run(sequence, config, tmp_path / 'out', report=report)
+    report.close()
+    assert result.error is None
+    assert not (tmp_path / 'out' / 'INCOMPLETE').exists()
+    page = (tmp_path / 'out' / 'report.html').read_text()
+    assert len(re.findall(r'<img ', page)) == len(FIGURES)
+    assert cv2.imread(str(tmp_path / 'out' / 'trajectory.png')) is not None
+
+
+def test_the_report_process_ends_with_the_process_that_started_it():
+    """A run killed while writing gets no report drawn after it (PR_SET_PDEATHSIG)."""
+    import os
+    import sys
+    import time
+    parent = subprocess.run(
+        [sys.executable, '-c', 'import os\nfrom kinect_slam.report_process import ReportProcess\n'
+         'print(ReportProcess.start()._process.pid, flush=True)\nos._exit(0)'],
+        capture_output=True, text=True, timeout=60)
+    child = int(parent.stdout.split()[0])
+    deadline = time.monotonic() + 10
+    while os.path.exists(f'/proc/{child}') and time.monotonic() < deadline:
+        with open(f'/proc/{child}/stat') as stat:
+            if stat.read().split(') ')[1].startswith('Z'):  # a zombie: ended, not reaped yet
+                break
+        time.sleep(0.05)
+    alive = os.path.exists(f'/proc/{child}')
+    if alive:
+        with open(f'/proc/{child}/stat') as stat:
+            alive = not stat.read().split(') ')[1].startswith('Z')
+    assert not alive
+
+
+def test_every_label_of_the_report_figures_is_inside_its_picture(small_run):
+    """The fixed margins (plotting.fixed_margins, instead of tight_layout) cut nothing off."""
+    from kinect_slam.plotting import fixed_margins
+    run = RunFolder.read(small_run)
+    for item in build_figures(run):
+        figure = item.figure
+        fixed_margins(figure)
+        figure.canvas.draw()
+        renderer = figure.canvas.get_renderer()
+        width, height = figure.bbox.width, figure.bbox.height
+        for axes in figure.axes:  # its drawn tick labels, axis labels, title and legend
+            box = axes.get_tightbbox(renderer)
+            assert box.x0 >= -1 and box.y0 >= -1, (item.name, box)
+            assert box.x1 <= width + 1 and box.y1 <= height + 1, (item.name, box)
+
+
+def test_clouds_are_read_as_open3d_reads_them(tmp_path):
+    import open3d as o3d
+
+    from kinect_slam.errors import DataError
+    from kinect_slam.mapping.dense import write_ply
+    from kinect_slam.report import read_ply_points
+    rng = np.random.default_rng(0)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.normal(size=(500, 3))))
+    cloud.colors = o3d.utility.Vector3dVector(rng.uniform(size=(500, 3)))
+    write_ply(tmp_path / 'binary.ply', cloud)
+    o3d.io.write_point_cloud(str(tmp_path / 'ascii.ply'), cloud, write_ascii=True)
+    for name in ('binary.ply', 'ascii.ply'):  # numpy, then open3d for another layout
+        points, colours = read_ply_points(tmp_path / name)
+        expected = o3d.io.read_point_cloud(str(tmp_path / name))
+        assert np.array_equal(points, np.asarray(expected.points)), name
+        assert np.allclose(colours, np.asarray(expected.colors), atol=1e-12), name
+    data = (tmp_path / 'binary.ply').read_bytes()
+    (tmp_path / 'cut.ply').write_bytes(data[:len(data) // 2])
+    with pytest.raises(DataError, match='cut.ply: 2.. of 500 points'):
+        read_ply_points(tmp_path / 'cut.ply')

@@ -1,0 +1,238 @@
+"""report.html and trajectory.png drawn by a second Python process while a run writes its other
+results.
+
+The figures cost about a second of matplotlib at the end of every run (its import, 0.3-0.5 s,
+and seven figures to draw, 0.5-0.9 s): as long as all the other results together. The command
+line starts this process when a run starts (`ReportProcess.start`). It imports matplotlib and
+the report's modules while the run imports its own and tracks the frames (the reader thread
+leaves part of the second core idle), then draws in two steps as the files they read appear:
+
+* `begin(folder)`, once the text files and map/ are written: trajectory.png and the figures of
+  the trajectory, the errors, the stage times and the loop closures, while the run writes the
+  octree, the grid and cloud.ply;
+* `finish()`, after those: the grid and 3D-map figures and the page; it waits for the answers.
+
+Whatever goes wrong on that side (the process cannot start, dies, a figure raises, no answer
+within `ANSWER_TIMEOUT_S`) is reported by `finish()` as a ReportProcessError, and the run draws
+in its own process what was not confirmed: a report is never lost to this.
+
+Protocol: one JSON object per line on the child's stdin, one JSON answer line each on its
+stdout: {"ok": true, "written": [...], "log": [[level, message], ...]} or {"error": "...",
+"log": ...}; the log records are the child's, logged again by the parent (its handlers, its
+throttle). Paths travel as os.fsdecode text (JSON escapes the surrogates of non-UTF-8 bytes).
+The child runs in a session of its own, so a terminal's Ctrl-C and hang-up, which reach the
+run's whole process group, are for the run alone: the run decides what is still written. The
+child ends when its stdin closes, and is killed when the process that started it ends (Linux;
+start it from a thread that lives as long as the run, as the command line does).
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import logging
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+from kinect_slam.errors import KinectSlamError
+
+log = logging.getLogger(__name__)
+
+ANSWER_TIMEOUT_S = 120.0  # a report of a long run draws in seconds; beyond this it is stuck
+TRAJECTORY_PNG = 'trajectory.png'
+
+
+class ReportProcessError(KinectSlamError):
+    """The report process did not confirm its work (the run then draws it itself)."""
+
+
+class ReportProcess:
+    """The parent's end: start(), begin(folder), finish(), close() (also as a context)."""
+
+    def __init__(self, process: subprocess.Popen):
+        self._process = process
+        self._pending = 0  # commands sent whose answer was not read yet
+        self._buffer = b''
+        self.written: list[str] = []  # files the child confirmed (names within the folder)
+
+    @classmethod
+    def start(cls) -> 'ReportProcess | None':
+        """The child started (it imports while the caller goes on); None when it cannot be."""
+        try:
+            process = subprocess.Popen(
+                [sys.executable, '-m', 'kinect_slam.report_process',
+                 str(logging.getLogger().getEffectiveLevel()), str(os.getpid())],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, close_fds=True,
+                start_new_session=True)  # a terminal's Ctrl-C or hang-up is for the run
+        except OSError as failure:
+            log.info('no report process (%s): the report is drawn at the end', failure)
+            return None
+        return cls(process)
+
+    def __enter__(self) -> 'ReportProcess':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def begin(self, folder: str | Path, trajectory_png: bool) -> None:
+        """Draw trajectory.png (when asked) and the figures that need no map files."""
+        self._send({'begin': os.fsdecode(folder), 'trajectory_png': trajectory_png})
+
+    def finish(self, stop: Callable[[], bool] = lambda: False) -> list[str]:
+        """Draw the rest and write report.html; returns the files written. ReportProcessError
+        when the child fails, dies or stalls, or when stop() says so while waiting (the child
+        is then ended)."""
+        self._send({'finish': True})
+        deadline = time.monotonic() + ANSWER_TIMEOUT_S
+        while self._pending:
+            answer = self._answer(deadline, stop)
+            self._pending -= 1
+            for level, message in answer.get('log', []):
+                log.log(int(level), '%s', message)
+            self.written += answer.get('written', [])
+            if 'error' in answer:
+                self._pending = 0
+                raise ReportProcessError(f'report process: {answer["error"]}')
+        return self.written
+
+    def close(self) -> None:
+        """End the child (it exits when its stdin closes; killed when it does not)."""
+        process = self._process
+        if process.poll() is None:
+            try:
+                process.stdin.close()
+            except OSError:
+                pass
+            try:
+                process.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        for stream in (process.stdin, process.stdout):
+            try:
+                stream.close()
+            except OSError:
+                pass
+
+    # ------------------------------------------------------------------------------ helpers
+    def _send(self, command: dict) -> None:
+        try:
+            self._process.stdin.write(json.dumps(command).encode('ascii') + b'\n')
+            self._process.stdin.flush()
+        except (OSError, ValueError) as failure:  # it died (or was closed)
+            raise ReportProcessError(f'report process gone ({failure})') from None
+        self._pending += 1
+
+    def _answer(self, deadline: float, stop: Callable[[], bool]) -> dict:
+        stream = self._process.stdout
+        while b'\n' not in self._buffer:
+            if stop():
+                self._process.kill()
+                raise ReportProcessError('report process stopped (interrupted)')
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self._process.kill()
+                raise ReportProcessError(f'report process: no answer in {ANSWER_TIMEOUT_S:.0f} s')
+            ready, _, _ = select.select([stream], [], [], min(remaining, 0.1))
+            if ready:
+                chunk = os.read(stream.fileno(), 65536)
+                if not chunk:
+                    code = self._process.wait()
+                    raise ReportProcessError(f'report process ended (exit status {code})')
+                self._buffer += chunk
+        line, self._buffer = self._buffer.split(b'\n', 1)
+        try:
+            answer = json.loads(line)
+        except ValueError:
+            raise ReportProcessError(f'report process: unreadable answer {line[:80]!r}') from None
+        if not isinstance(answer, dict):
+            raise ReportProcessError(f'report process: unreadable answer {line[:80]!r}')
+        return answer
+
+
+# ------------------------------------------------------------------------------- the child
+
+class _Collect(logging.Handler):
+    """Keeps the log records of one command, to be sent with its answer."""
+
+    def __init__(self):
+        super().__init__()
+        self.records: list[list] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append([record.levelno, record.getMessage()])
+
+
+def serve(commands, answers, level: int = logging.WARNING) -> None:
+    """The child's loop: commands (binary lines) in, answers out, until the input ends."""
+    collect = _Collect()
+    root = logging.getLogger()
+    root.handlers[:] = [collect]
+    root.setLevel(level)
+    from kinect_slam.report import ReportDrawing, plot_run_trajectory, warm_up
+    warm_up()
+    drawing = None
+    for line in commands:
+        collect.records = []
+        answer: dict = {'ok': True, 'written': []}
+        try:
+            command = json.loads(line)
+            if 'begin' in command:
+                folder = Path(command['begin'])
+                drawing = None
+                if command.get('trajectory_png'):
+                    plot_run_trajectory(folder)
+                    answer['written'].append(TRAJECTORY_PNG)
+                drawing = ReportDrawing(folder)
+                drawing.draw_run_figures()
+            elif 'finish' in command:
+                if drawing is None:
+                    raise KinectSlamError('finish before begin')
+                page = drawing.finish()
+                answer['written'].append(page.name)
+                drawing = None
+        except Exception as failure:  # said to the parent, which draws what is missing
+            answer = {'error': f'{type(failure).__name__}: {failure}'.splitlines()[0],
+                      'written': answer['written']}
+            drawing = None
+        answer['log'] = collect.records
+        answers.write(json.dumps(answer).encode('ascii') + b'\n')
+        answers.flush()
+
+
+def _end_with_parent(parent: int) -> None:
+    """Be killed when the run's process ends (Linux's PR_SET_PDEATHSIG), so that a run killed
+    while writing gets no report drawn into its folder afterwards."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the closed stdin ends it, after its work
+        return
+    if os.getppid() != parent:  # it ended before the request
+        os._exit(0)
+
+
+def main(argv: list[str]) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    level = int(argv[0]) if argv else logging.WARNING
+    if len(argv) > 1:
+        _end_with_parent(int(argv[1]))
+    answers = os.fdopen(os.dup(1), 'wb')
+    os.dup2(2, 1)  # what a library prints goes to stderr, not into the answers
+    try:
+        serve(sys.stdin.buffer, answers, level)
+    except (BrokenPipeError, KeyboardInterrupt):  # the parent is gone
+        pass
+    # every answer is flushed and every file written atomically: nothing is left to tear down
+    # (the interpreter's own teardown of matplotlib and scipy would keep the run waiting 0.2 s)
+    os._exit(0)
+
+
+if __name__ == '__main__':
+    main(sys.argv[1:])
