@@ -5,9 +5,10 @@
 #                    there is one: /opt/ros/jazzy, else the underlay built from ../shared/ros2)
 #   ./run.sh setup   set up only
 # Set-up is idempotent: Debian libraries only when missing, the virtual env (.venv) once, and
-# the Python packages again only when setup.py or the native octree helper's source changes
-# (the editable install builds the helper, kinect_slam/mapping/_octree_native*.so, in place), or when
-# the helper is missing or did not load after the last install.
+# the Python packages again only when setup.py or a native helper's source changes (the
+# editable install builds kinect_slam/mapping/_octree_native*.so and
+# kinect_slam/frontend/_gicp_native*.so in place), or when a helper is missing or did not load
+# after the last install.
 set -euo pipefail
 cd "$(dirname "$0")"
 ROOT=$PWD
@@ -40,21 +41,26 @@ python_packages() {
     echo "creating virtual environment $VENV"
     "$PYTHON" -m venv "$VENV"
   fi
-  local stamp="$VENV/.kinect_slam-installed" want helper
-  want=$(cat setup.py kinect_slam/mapping/_octree_native.cpp | sha256sum | cut -d' ' -f1)
-  helper=$(ls kinect_slam/mapping/_octree_native*.so 2>/dev/null || true)
-  if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ -z "$helper" ]; then
+  local stamp="$VENV/.kinect_slam-installed" want helpers
+  want=$(cat setup.py kinect_slam/mapping/_octree_native.cpp kinect_slam/frontend/_gicp_native.cpp \
+    | sha256sum | cut -d' ' -f1)
+  helpers=$(ls kinect_slam/mapping/_octree_native*.so kinect_slam/frontend/_gicp_native*.so \
+    2>/dev/null | wc -l)
+  if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ "$helpers" -lt 2 ]; then
     echo "installing Python packages into $VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
-    rm -f kinect_slam/mapping/_octree_native*.so  # a failed build must not leave an old one behind
+    # a failed build must not leave an old one behind
+    rm -f kinect_slam/mapping/_octree_native*.so kinect_slam/frontend/_gicp_native*.so
     "$VENV/bin/python" -m pip install -q -e ".[test,ros,batch,viewer]"
-    # pip reports nothing when the optional helper fails to build: check that it loads
-    if "$VENV/bin/python" -c 'from kinect_slam.mapping import octree_native as o; assert o.helper()' \
-        2>/dev/null; then
+    # pip reports nothing when an optional helper fails to build: check that both load
+    if "$VENV/bin/python" -c 'from kinect_slam.mapping import octree_native as o
+from kinect_slam.frontend import gicp_native as g
+assert o.helper() and g.helper()' 2>/dev/null; then
       echo "$want" > "$stamp"
     else
-      echo "warning: the native octree helper did not build (is g++ installed?); the octree" \
-           "falls back to pyoctomap's slower insertion, and ./run.sh tries again next time" >&2
+      echo "warning: the native helpers did not build (is g++ installed?); the octree falls" \
+           "back to pyoctomap's slower insertion, GICP to open3d's, and ./run.sh tries again" \
+           "next time" >&2
     fi
   fi
 }

@@ -108,10 +108,10 @@ def command_line(arguments: list[str]) -> tuple[float, float, dict | None]:
 
 
 RUN_IMPORTS = {  # what `kinect-slam run` imports before and after tracking
-    'open3d (GICP, clouds, mesh)': ['open3d'],
+    'open3d (only with --mesh or gicp.backend open3d)': ['open3d'],
     'the whole run': ['kinect_slam.cli', 'kinect_slam.pipeline', 'kinect_slam.backend.pose_graph',
-                      'kinect_slam.mapping.mapper', 'kinect_slam.mapping.export',
-                      'kinect_slam.plotting', 'kinect_slam.report'],
+                      'kinect_slam.mapping.mapper', 'kinect_slam.mapping.export'],
+    'the report process (while the run goes on)': ['kinect_slam.report', 'kinect_slam.plotting'],
 }
 
 

@@ -133,14 +133,17 @@ class RefinementConfig:
 
 @dataclass
 class GicpConfig:
-    """Generalized-ICP refinement on depth clouds (open3d), weighted by the Kinect noise model.
+    """Generalized-ICP refinement on depth clouds, weighted by the Kinect noise model.
 
     Points are taken on a grid of the depth image, one per sample_every x sample_every cells of
     grid_step_deg (an angle, so the density does not depend on the image resolution); see
-    kinect_slam/registration.py for the noise model and how the result is fused.
+    kinect_slam/frontend/registration.py for the noise model and how the result is fused.
     """
 
     enabled: bool = True
+    # what computes the registration: the native helper (open3d's GICP, without open3d; open3d
+    # is used when the helper is not built) or open3d itself
+    backend: str = setting('native', one_of('native', 'open3d'))
     # depth grid the local planes are fitted on (4 px at fx 535)
     grid_step_deg: float = setting(0.43, above(0))
     # one point per sample_every grid cells (both axes): 12 px at fx 535

@@ -41,7 +41,7 @@ def _deterministic_open3d() -> None:
     order that changes from run to run, so two runs of the same input differed by ~1e-16 m per
     frame and drifted apart; with one thread they are identical. Measured on fr3/teddy
     (odometry, 2 cores): 8.2 fps against 8.1 fps with open3d's default threads."""
-    import open3d as o3d  # already loaded by the frontend
+    import open3d as o3d  # gicp.backend open3d (the native helper runs on one thread)
     o3d.utility.set_max_threads(1)
 
 
@@ -76,9 +76,9 @@ class Slam:
     def __init__(self, config: Config | None = None, T_map_world: np.ndarray | None = None):
         """T_map_world: frame of the occupancy map (see Mapper); world = first camera."""
         self.config = (config or Config()).validate()  # also keys assigned as attributes
-        if self.config.gicp.enabled:
-            _deterministic_open3d()
         self.odometry = Odometry(self.config)
+        if self.odometry.gicp is not None and self.odometry.gicp.backend == 'open3d':
+            _deterministic_open3d()
         self.counters = SlamCounters()
         keep = self.config.odometry.keep_keyframes
         if keep and (self.config.loop_closure.enabled or self.config.mapping.enabled):

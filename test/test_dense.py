@@ -145,3 +145,25 @@ def test_evaluate_errors(tmp_path):
         evaluate_cloud(tmp_path / 'missing.ply', plane(0.1))
     with pytest.raises(DataError, match='empty reconstruction'):
         evaluate_cloud(np.zeros((0, 3)), plane(0.1))
+
+
+def test_the_map_cloud_is_open3d_s_voxel_average_and_reads_back(noisy_sequence, tmp_path):
+    """cloud_arrays (numpy) against open3d's voxel_down_sample of the same points, and
+    write_cloud_ply against open3d's reader."""
+    from kinect_slam.mapping.dense import (cloud_arrays, open3d_cloud, voxel_down_sample,
+                                           write_cloud_ply)
+    items = keyframes(noisy_sequence)[:3]
+    raw_points, raw_colours = cloud_arrays(items, voxel=0, max_depth=3.0)
+    for voxel in (0.01, 0.05):
+        reference = open3d_cloud(raw_points, raw_colours).voxel_down_sample(voxel)
+        points, colours = voxel_down_sample(raw_points, raw_colours, voxel)
+        expected = np.hstack([np.asarray(reference.points), np.asarray(reference.colors)])
+        got = np.hstack([points, colours])
+        assert got.shape == expected.shape
+        order = np.lexsort(got[:, :3].T), np.lexsort(expected[:, :3].T)
+        assert np.allclose(got[order[0]], expected[order[1]], rtol=0, atol=1e-9)
+    points, colours = cloud_arrays(items, voxel=0.01, max_depth=3.0)
+    path = write_cloud_ply(tmp_path / 'cloud.ply', points, colours)
+    loaded = read_geometry(path)
+    assert np.array_equal(np.asarray(loaded.points), points)
+    assert np.abs(np.asarray(loaded.colors) - colours).max() <= 0.5 / 255 + 1e-12

@@ -42,6 +42,41 @@ def test_gicp_recovers_known_transform(views):
     assert np.all(np.linalg.eigvalsh(result.information) > 0)
 
 
+def test_the_gicp_helper_is_built_and_passes_its_check():
+    from kinect_slam.frontend import gicp_native
+    assert gicp_native.library_path() is not None, 'run ./run.sh setup (needs g++)'
+    assert gicp_native.helper() is not None
+    assert Gicp(GicpConfig()).backend == 'native'
+
+
+@pytest.mark.parametrize('robust_k', [3.0, 0.0], ids=['tukey', 'least-squares'])
+def test_the_native_gicp_computes_open3d_s_registration(robust_k):
+    """Same transform, fitness, RMSE, correspondences and information as open3d's GICP on
+    noisy Kinect-model views, from good and poor initial guesses."""
+    sequence = SyntheticSequence(num_frames=40, width=320, height=240, noise=True, seed=2)
+    native = Gicp(GicpConfig(robust_k=robust_k))
+    reference = Gicp(GicpConfig(robust_k=robust_k, backend='open3d'))
+    assert (native.backend, reference.backend) == ('native', 'open3d')
+    frames = [sequence.render(i) for i in (0, 3, 8, 20)]
+    clouds = [native.make_cloud(f.depth_m, f.intrinsics.K) for f in frames]
+    poses = sequence.groundtruth.poses[[0, 3, 8, 20]]
+    compared = 0
+    for i, j in ((0, 1), (1, 2), (0, 2), (2, 3)):
+        T_true = invert(poses[i]) @ poses[j]
+        off = make_pose(exp_so3([0.02, -0.01, 0.01]), [0.03, 0.0, -0.02])
+        for init in (T_true, off @ T_true):
+            a = native.register(clouds[j], clouds[i], init)
+            b = reference.register(clouds[j], clouds[i], init)
+            assert np.abs(a.T_target_source - b.T_target_source).max() < 1e-9
+            assert a.fitness == pytest.approx(b.fitness, abs=1e-12)
+            assert a.inlier_rmse == pytest.approx(b.inlier_rmse, rel=1e-9)
+            assert np.allclose(a.information, b.information, rtol=1e-6, atol=1e-6 * np.abs(
+                b.information).max())
+            assert (a.accepted, a.reason) == (b.accepted, b.reason)
+            compared += a.fitness > 0.3
+    assert compared >= 4  # enough of the pairs overlap to say something
+
+
 def test_gicp_rejects_a_far_initial_guess(views):
     a, b, T_a_b = views
     gicp = Gicp(GicpConfig())

@@ -7,12 +7,11 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import open3d as o3d
 
 from kinect_slam.config import Config
 from kinect_slam.frontend.features import FeatureExtractor, Features, Matcher
 from kinect_slam.frontend.ransac import RigidRansac
-from kinect_slam.frontend.registration import TOO_FEW_POINTS, Gicp
+from kinect_slam.frontend.registration import TOO_FEW_POINTS, Gicp, GicpCloud
 from kinect_slam.frontend.reprojection import refine_pose
 from kinect_slam.geometry import (exp_so3, invert, log_so3, make_pose, orthonormalize,
                                   rotation_angle, transform_points, translation_norm, within)
@@ -36,7 +35,7 @@ class Keyframe:
     stamp: float
     T_world_cam: np.ndarray
     features: Features
-    cloud: object | None = None  # open3d PointCloud with covariances (optical frame)
+    cloud: GicpCloud | None = None  # the GICP cloud (optical frame)
     intrinsics: Intrinsics | None = None
 
     def to_dict(self) -> dict:
@@ -56,11 +55,8 @@ class Keyframe:
         arrays = {'uv': f.uv, 'descriptors': f.descriptors, 'points': f.points_cam,
                   'level_scale': f.level_scale}
         if self.cloud is not None:
-            arrays['cloud'] = np.asarray(self.cloud.points)
-            if self.cloud.has_covariances():
-                arrays['covariances'] = np.asarray(self.cloud.covariances)
-            if self.cloud.has_normals():
-                arrays['normals'] = np.asarray(self.cloud.normals)
+            arrays.update(cloud=self.cloud.points, covariances=self.cloud.covariances,
+                          normals=self.cloud.normals)
         return arrays
 
     @classmethod
@@ -70,12 +66,8 @@ class Keyframe:
         features = Features(arrays['uv'], arrays['descriptors'], arrays['points'], binary,
                             arrays['level_scale'])
         cloud = None
-        if with_cloud and 'cloud' in arrays:
-            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(arrays['cloud']))
-            if 'covariances' in arrays:
-                cloud.covariances = o3d.utility.Matrix3dVector(arrays['covariances'])
-            if 'normals' in arrays:
-                cloud.normals = o3d.utility.Vector3dVector(arrays['normals'])
+        if with_cloud and all(name in arrays for name in ('cloud', 'covariances', 'normals')):
+            cloud = GicpCloud(arrays['cloud'], arrays['normals'], arrays['covariances'])
         fx, fy, cx, cy, width, height = entry['intrinsics']
         return cls(entry['id'], entry['frame_index'], entry['stamp'],
                    np.asarray(entry['T_world_cam'], dtype=np.float64), features, cloud,

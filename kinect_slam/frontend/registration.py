@@ -1,4 +1,4 @@
-"""Dense refinement: Generalized-ICP between depth clouds (open3d), weighted by the sensor model.
+"""Dense refinement: Generalized-ICP between depth clouds, weighted by the sensor model.
 
 The feature estimate is GICP's initial guess, and GICP's answer is fused with it by information
 weighting (odometry.fuse), so GICP's information must be an inverse covariance in the units of
@@ -12,8 +12,8 @@ feature estimate away (ATE 0.11 m on TUM fr3/teddy against 0.024 m without GICP)
   point is kept only when its k x k grid window is complete, free of depth discontinuities, and
   its local plane is not seen at a grazing angle: holes, depth edges, shadows and grazing
   surfaces are where Kinect depth is worst.
-* Each point's covariance (m^2) is set before calling open3d, which uses given covariances as
-  they are: the Kinect axial noise along the point's ray, sigma_z(z) = 0.0012 + 0.0019 (z-0.4)^2
+* Each point's covariance (m^2) is part of the cloud (GicpCloud), and GICP uses them as they
+  are: the Kinect axial noise along the point's ray, sigma_z(z) = 0.0012 + 0.0019 (z-0.4)^2
   (ransac.kinect_depth_sigma), a pixel of lateral noise across it, the local plane fit's residual
   along the normal, and a sliding freedom of a few sample spacings within the plane (the nearest
   neighbour is another sample of the same surface, not the same point: with less freedom the
@@ -32,6 +32,11 @@ feature estimate away (ATE 0.11 m on TUM fr3/teddy against 0.024 m without GICP)
 * The answer is rejected when too few points correspond or when it corrects the feature estimate
   by more than a bounded amount: the two must describe the same motion.
 
+The registration itself is open3d's Generalized-ICP (registration_generalized_icp with these
+covariances and the Tukey kernel), computed by the native helper (gicp_native,
+_gicp_native.cpp) when it is built, so that tracking does not import open3d, or by open3d
+(gicp.backend open3d, or without the helper); test_registration compares the two.
+
 Limitation: GICP trusts the depth geometry. An uncalibrated radial depth distortion (synthetic
 0.5 % towards the corners) biases its rotation consistently, and the fusion then follows it in
 the features' weak direction (lateral translation against yaw); calibrate the depth, or set
@@ -43,15 +48,28 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from kinect_slam.config import GicpConfig
+from kinect_slam.frontend import gicp_native
 from kinect_slam.frontend.ransac import kinect_depth_sigma
 from kinect_slam.geometry import invert, rotation_angle
 
 log = logging.getLogger(__name__)
 
 TOO_FEW_POINTS = 'too few points'  # RegistrationResult.reason when a cloud is nearly empty
+
+
+@dataclass
+class GicpCloud:
+    """A depth cloud for GICP, optical frame: Nx3 points (m), Nx3 unit normals (towards the
+    camera) and Nx3x3 covariances (m^2)."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    covariances: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points)
 
 
 @dataclass
@@ -104,18 +122,21 @@ def _smallest_eigen(A: np.ndarray):
 class Gicp:
     """GICP on image-grid-sampled clouds whose covariances come from the Kinect noise model."""
 
+    RELATIVE_FITNESS = RELATIVE_RMSE = 1e-4  # convergence: changes of one iteration
+
     def __init__(self, config: GicpConfig):
         self.config = config
-        kernel = o3d.pipelines.registration.TukeyLoss(k=config.robust_k) if config.robust_k > 0 \
-            else o3d.pipelines.registration.L2Loss()
-        self._estimation = o3d.pipelines.registration.TransformationEstimationForGeneralizedICP(
-            kernel)
-        self._criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
-            relative_fitness=1e-4, relative_rmse=1e-4, max_iteration=config.max_iterations)
-        self._template: o3d.geometry.PointCloud | None = None
+        self._native = gicp_native.helper() if config.backend == 'native' else None
+        self._open3d = None  # (estimation, criteria), when open3d computes the registration
+        self._template = None  # open3d cloud whose slices take our arrays
+
+    @property
+    def backend(self) -> str:
+        """'native' or 'open3d': what computes the registrations."""
+        return 'native' if self._native is not None else 'open3d'
 
     # ------------------------------------------------------------------ clouds
-    def make_cloud(self, depth_m: np.ndarray, K: np.ndarray) -> o3d.geometry.PointCloud:
+    def make_cloud(self, depth_m: np.ndarray, K: np.ndarray) -> GicpCloud:
         """Cloud (optical frame) with per-point covariances in m^2 (sensor noise + local plane)."""
         cfg = self.config
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -168,11 +189,13 @@ class Gicp:
         nn = n[:, :, None] * n[:, None, :]
         C = (var_ray - var_lat)[:, None, None] * rr3 + (var_n - var_tan)[:, None, None] * nn
         C += (var_lat + var_tan)[:, None, None] * np.eye(3)
-        return self._cloud(p, n, C)
+        return GicpCloud(p, n, C)
 
-    def _cloud(self, points, normals, covariances) -> o3d.geometry.PointCloud:
-        """open3d cloud; the arrays are copied into a slice of a preallocated template, which is
-        much faster than open3d's element-wise Matrix3dVector conversion."""
+    def _open3d_cloud(self, cloud: GicpCloud):
+        """open3d cloud of a GicpCloud; the arrays are copied into a slice of a preallocated
+        template, which is much faster than open3d's element-wise Matrix3dVector conversion."""
+        import open3d as o3d  # gicp.backend open3d, or no native helper
+        points, normals, covariances = cloud.points, cloud.normals, cloud.covariances
         count = len(points)
         if self._template is None or len(self._template.points) < count:
             size = max(count, 4096 if self._template is None else 2 * len(self._template.points))
@@ -187,15 +210,19 @@ class Gicp:
         return cloud
 
     # ------------------------------------------------------------ registration
-    def register(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+    def register(self, source: GicpCloud, target: GicpCloud,
                  init_T_target_source: np.ndarray) -> RegistrationResult:
         cfg = self.config
         if len(source.points) < 50 or len(target.points) < 50:
             return RegistrationResult(init_T_target_source, 0.0, np.inf, np.zeros((6, 6)), False,
                                       TOO_FEW_POINTS)
-        result = o3d.pipelines.registration.registration_generalized_icp(
-            source, target, cfg.max_correspondence_m, init_T_target_source,
-            self._estimation, self._criteria)
+        if self._native is not None:
+            result = self._native.register(
+                source.points, source.covariances, target.points, target.covariances,
+                init_T_target_source, cfg.max_correspondence_m, cfg.robust_k,
+                cfg.max_iterations, self.RELATIVE_FITNESS, self.RELATIVE_RMSE)
+        else:
+            result = self._register_open3d(source, target, init_T_target_source)
         T = np.asarray(result.transformation).copy()
         corr = np.asarray(result.correspondence_set)
         information, sigma0_sq = self.information(source, target, corr, T)
@@ -214,6 +241,23 @@ class Gicp:
         return RegistrationResult(T, float(result.fitness), float(result.inlier_rmse),
                                   information, not reason, reason, sigma0_sq, correction_m,
                                   correction_deg)
+
+    def _register_open3d(self, source: GicpCloud, target: GicpCloud, init: np.ndarray):
+        import open3d as o3d  # gicp.backend open3d, or no native helper
+        cfg = self.config
+        if self._open3d is None:
+            registration = o3d.pipelines.registration
+            kernel = registration.TukeyLoss(k=cfg.robust_k) if cfg.robust_k > 0 \
+                else registration.L2Loss()
+            self._open3d = (
+                registration.TransformationEstimationForGeneralizedICP(kernel),
+                registration.ICPConvergenceCriteria(relative_fitness=self.RELATIVE_FITNESS,
+                                                    relative_rmse=self.RELATIVE_RMSE,
+                                                    max_iteration=cfg.max_iterations))
+        estimation, criteria = self._open3d
+        return o3d.pipelines.registration.registration_generalized_icp(
+            self._open3d_cloud(source), self._open3d_cloud(target), cfg.max_correspondence_m,
+            init, estimation, criteria)
 
     def information(self, source, target, corr, T):
         """Information of T (rot first, left perturbation) and the a-posteriori variance factor.

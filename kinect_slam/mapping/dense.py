@@ -2,21 +2,27 @@
 
 Frames and units: world frame, metres. Keyframes are given at their (optimized) poses
 T_world_cam, which map the camera's optical frame (z forward, x right, y down) into the world.
+
+The map cloud of a run (cloud_arrays, write_cloud_ply) is computed and written with numpy, so a
+run imports open3d only for what needs it: the optional mesh (build_mesh), reading other
+geometry (read_geometry), evaluate_cloud, and the open3d PointCloud of build_cloud.
 """
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterable
+from typing import TYPE_CHECKING, Iterable
 
 import numpy as np
-import open3d as o3d
 from scipy.spatial import cKDTree
 
 from kinect_slam.errors import DataError
-from kinect_slam.files import atomic_output
+from kinect_slam.files import atomic_output, write_bytes_atomic
 from kinect_slam.geometry import backproject
 from kinect_slam.native import captured_stderr, display, native_path, noise_text
 from kinect_slam.types import Intrinsics
+
+if TYPE_CHECKING:  # open3d is imported by the functions that use it
+    import open3d as o3d
 
 
 def _frame_parts(item):
@@ -37,33 +43,92 @@ def _frame_parts(item):
     return rgb, depth_m, intrinsics, np.asarray(T_world_cam, dtype=float)
 
 
-def build_cloud(keyframes: Iterable, voxel: float = 0.01, max_depth: float = 4.0,
-                stride: int = 1) -> o3d.geometry.PointCloud:
-    """Coloured world-frame point cloud of keyframes, voxel-downsampled.
+def cloud_arrays(keyframes: Iterable, voxel: float = 0.01, max_depth: float = 4.0,
+                 stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Coloured world-frame point cloud of keyframes, voxel-downsampled: Nx3 points (m) and
+    Nx3 colours in [0, 1].
 
     keyframes: items (rgb HxWx3 uint8 RGB, depth_m HxW float32 metres with 0 = invalid,
     intrinsics, T_world_cam 4x4), or (RgbdFrame, T_world_cam). Pixels deeper than max_depth
     (metres) are dropped. Each voxel (edge `voxel` m; <= 0: no downsampling) keeps the mean
-    position and colour of its points.
+    position and colour of its points (voxel_down_sample), each frame's first so that memory
+    stays at the size of the map, not of all frames.
     """
-    merged = o3d.geometry.PointCloud()
+    points, colours = [np.zeros((0, 3))], [np.zeros((0, 3))]
     for item in keyframes:
         rgb, depth_m, intrinsics, T_world_cam = _frame_parts(item)
         depth = depth_m[::stride, ::stride]
         v, u = np.nonzero((depth > 0) & (depth < max_depth) & np.isfinite(depth))
         points_cam = backproject(u * stride, v * stride, depth[v, u], intrinsics.K)
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_cam))
         # depth is in K's pinhole image, the colour image keeps the lens's distortion
         raw = np.rint(intrinsics.raw_pixels(np.stack([u * stride, v * stride], axis=-1)))
         column = np.clip(raw[:, 0].astype(int), 0, rgb.shape[1] - 1)
         row = np.clip(raw[:, 1].astype(int), 0, rgb.shape[0] - 1)
-        cloud.colors = o3d.utility.Vector3dVector(rgb[row, column] / 255.0)
-        cloud.transform(T_world_cam)
-        # downsample each frame first so memory stays at the size of the map, not of all frames
-        merged += cloud.voxel_down_sample(voxel) if voxel > 0 else cloud
-    if voxel > 0 and len(merged.points):
-        merged = merged.voxel_down_sample(voxel)
-    return merged
+        world = points_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+        colour = rgb[row, column] / 255.0
+        if voxel > 0:
+            world, colour = voxel_down_sample(world, colour, voxel)
+        points.append(world)
+        colours.append(colour)
+    points, colours = np.concatenate(points), np.concatenate(colours)
+    if voxel > 0 and len(points):
+        points, colours = voxel_down_sample(points, colours, voxel)
+    return points, colours
+
+
+def voxel_down_sample(points: np.ndarray, colours: np.ndarray | None, voxel: float):
+    """(points, colours) averaged per voxel of edge `voxel` m, as open3d's
+    PointCloud.voxel_down_sample computes them (the grid starts half a voxel below the points'
+    minimum); the voxels come in the order of their (x, y, z) index, open3d's in a hash order.
+    colours may be None (and is then returned as None)."""
+    if not len(points):
+        return points, colours
+    origin = points.min(axis=0) - voxel * 0.5
+    index = np.floor((points - origin) / voxel).astype(np.int64)
+    size = index.max(axis=0) + 1
+    key = (index[:, 0] * size[1] + index[:, 1]) * size[2] + index[:, 2]
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+
+    def mean(values):
+        return np.stack([np.bincount(inverse, values[:, k], len(counts))
+                         for k in range(values.shape[1])], axis=1) / counts[:, None]
+    return mean(points), (mean(colours) if colours is not None else None)
+
+
+def open3d_cloud(points: np.ndarray, colours: np.ndarray | None = None):
+    """An open3d PointCloud of Nx3 points (and colours in [0, 1])."""
+    import open3d as o3d  # only where an open3d geometry is asked for
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+    if colours is not None:
+        cloud.colors = o3d.utility.Vector3dVector(np.asarray(colours, float))
+    return cloud
+
+
+def build_cloud(keyframes: Iterable, voxel: float = 0.01, max_depth: float = 4.0,
+                stride: int = 1) -> o3d.geometry.PointCloud:
+    """cloud_arrays() as an open3d PointCloud."""
+    return open3d_cloud(*cloud_arrays(keyframes, voxel, max_depth, stride))
+
+
+PLY_CLOUD = [('x', '<f8'), ('y', '<f8'), ('z', '<f8'), ('red', 'u1'), ('green', 'u1'),
+             ('blue', 'u1')]
+
+
+def write_cloud_ply(path: str | Path, points: np.ndarray, colours: np.ndarray) -> Path:
+    """Nx3 points and colours in [0, 1] as a binary little-endian PLY (double x, y, z and uchar
+    red, green, blue per vertex, the layout open3d writes), atomically."""
+    data = np.empty(len(points), dtype=PLY_CLOUD)
+    for k, name in enumerate('xyz'):
+        data[name] = points[:, k]
+    for k, name in enumerate(('red', 'green', 'blue')):
+        data[name] = np.clip(np.rint(colours[:, k] * 255.0), 0, 255)
+    header = ('ply\nformat binary_little_endian 1.0\ncomment written by kinect_slam\n'
+              f'element vertex {len(data)}\n'
+              + ''.join(f'property {"double" if kind == "<f8" else "uchar"} {name}\n'
+                        for name, kind in PLY_CLOUD) + 'end_header\n')
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return write_bytes_atomic(path, header.encode('ascii') + data.tobytes())
 
 
 def orient_normals_to_cameras(cloud: o3d.geometry.PointCloud,
@@ -73,6 +138,7 @@ def orient_normals_to_cameras(cloud: o3d.geometry.PointCloud,
     For one camera this is open3d's orient_normals_towards_camera_location; with many, the
     nearest camera is the one most likely to have seen the point.
     """
+    import open3d as o3d
     points = np.asarray(cloud.points)
     normals = np.asarray(cloud.normals)
     cameras = np.asarray(camera_positions, dtype=float).reshape(-1, 3)
@@ -93,6 +159,7 @@ def build_mesh(cloud: o3d.geometry.PointCloud, camera_positions: np.ndarray, dep
     `density_quantile` quantile (the surface Poisson invents far from any point) are removed, and
     the mesh is cropped to the cloud's bounding box. The cloud's normals are set in place.
     """
+    import open3d as o3d
     if len(cloud.points) < 10:
         raise DataError(f'mesh: need a cloud of at least 10 points, got {len(cloud.points)}')
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius,
@@ -114,6 +181,7 @@ def build_mesh(cloud: o3d.geometry.PointCloud, camera_positions: np.ndarray, dep
 
 def write_ply(path: str | Path, geometry) -> Path:
     """Write an open3d PointCloud or TriangleMesh as a binary PLY."""
+    import open3d as o3d
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_output(path, native=True) as temporary:
@@ -136,6 +204,7 @@ def write_ply(path: str | Path, geometry) -> Path:
 
 def _counts(geometry) -> tuple[int, int]:
     """(points or vertices, triangles) of an open3d geometry."""
+    import open3d as o3d
     if isinstance(geometry, o3d.geometry.TriangleMesh):
         return len(geometry.vertices), len(geometry.triangles)
     return len(geometry.points), 0
@@ -143,6 +212,7 @@ def _counts(geometry) -> tuple[int, int]:
 
 def read_geometry(path: str | Path):
     """A TriangleMesh if the file has faces, else a PointCloud (PLY, PCD, OBJ, ... via open3d)."""
+    import open3d as o3d
     path = Path(path)
     if not path.is_file():
         raise DataError(f'{display(path)}: no such file')
@@ -164,6 +234,7 @@ def read_geometry(path: str | Path):
 
 def _as_points(geometry, spacing: float, max_points: int) -> np.ndarray:
     """Nx3 points of a cloud, or of a mesh sampled uniformly about every `spacing` metres."""
+    import open3d as o3d
     if isinstance(geometry, (str, Path)):
         geometry = read_geometry(geometry)
     if isinstance(geometry, np.ndarray):
@@ -189,6 +260,7 @@ def evaluate_cloud(reconstruction, reference, align: bool = False, icp_max_dista
     'T_reference_reconstruction' (4x4 nested list; identity without align), 'icp_fitness',
     'icp_rmse'} (distances in metres).
     """
+    import open3d as o3d
     source = _as_points(reconstruction, mesh_spacing, max_mesh_points)
     target = _as_points(reference, mesh_spacing, max_mesh_points)
     if not len(source) or not len(target):

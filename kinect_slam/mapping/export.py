@@ -24,12 +24,13 @@ def write_map_outputs(out: Path, mapper: Mapper, keyframes,
     items = mapper.dense_items(keyframes) if not stop() else []
     if items:
         cfg = mapper.config.mapping
-        cloud = dense.build_cloud(items, voxel=cfg.cloud_voxel_m, max_depth=cfg.cloud_max_depth_m)
-        written['cloud'] = dense.write_ply(out / 'cloud.ply', cloud)
-        if cfg.mesh and len(cloud.points) > 100 and not stop():
+        points, colours = dense.cloud_arrays(items, voxel=cfg.cloud_voxel_m,
+                                             max_depth=cfg.cloud_max_depth_m)
+        written['cloud'] = dense.write_cloud_ply(out / 'cloud.ply', points, colours)
+        if cfg.mesh and len(points) > 100 and not stop():
             cameras = np.array([item[3][:3, 3] for item in items])
-            mesh = dense.build_mesh(cloud.voxel_down_sample(cfg.mesh_voxel_m), cameras,
-                                    depth=cfg.poisson_depth,
-                                    density_quantile=cfg.density_quantile)
+            mesh = dense.build_mesh(
+                dense.open3d_cloud(*dense.voxel_down_sample(points, colours, cfg.mesh_voxel_m)),
+                cameras, depth=cfg.poisson_depth, density_quantile=cfg.density_quantile)
             written['mesh'] = dense.write_ply(out / 'mesh.ply', mesh)
     return written

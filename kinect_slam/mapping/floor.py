@@ -7,7 +7,6 @@ direction (see MappingConfig).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from kinect_slam.geometry import make_pose
 
@@ -50,6 +49,7 @@ def estimate_floor(points: np.ndarray, up: np.ndarray, cameras: np.ndarray | Non
             return None
         neighbours = min(48, len(candidates))
         seeds = rng.integers(0, len(candidates), hypotheses)
+        from scipy.spatial import cKDTree  # 0.3 s: not for level_map_frame's users (reports)
         _, near = cKDTree(candidates).query(candidates[seeds], k=neighbours)
         pick = np.argsort(rng.random((hypotheses, neighbours - 1)), axis=1)[:, :2] + 1
         rows = np.arange(hypotheses)[:, None]

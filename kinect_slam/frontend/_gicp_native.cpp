@@ -1,0 +1,339 @@
+// Native Generalized-ICP for kinect_slam/frontend/registration.py: a plain shared library that
+// gicp_native.py loads with ctypes (it is not a Python module). One entry point, ks_gicp.
+//
+// It computes what open3d's registration_generalized_icp computes with given covariances and a
+// Tukey kernel, so that the frontend need not import open3d (0.6 s of every start) and a
+// registration of the frontend's ~900-point clouds costs a fraction of open3d's time:
+//   * correspondences: each source point's nearest target point (a k-d tree over the target),
+//     kept when closer than max_distance; fitness = share of source points kept, inlier_rmse =
+//     RMS distance of the kept pairs;
+//   * one Gauss-Newton step per iteration on the residuals r = W (R p_s + t - p_t), W the
+//     symmetric square root of (C_t + R C_s R^T)^-1, each of the three rows of r weighted by
+//     Tukey's w(r) = (1 - (r/k)^2)^2 (0 beyond k), the Jacobian taken for a small motion
+//     applied on the left, (rx, ry, rz, tx, ty, tz); the step's rotation is composed as
+//     Rz(rz) Ry(ry) Rx(rx), as open3d does;
+//   * the loop: correspondences at the initial guess, then up to max_iterations steps, each
+//     followed by new correspondences; it stops when neither fitness nor inlier_rmse changed by
+//     their relative thresholds. The correspondences returned are those of the final transform.
+// A step whose normal equations are singular (|det| < 1e-6) is no step (open3d's rule).
+// Unlike open3d it transforms the source from the original points at every iteration (the same
+// motion up to rounding) and runs on one thread (the GIL is released while it runs).
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <new>
+#include <vector>
+
+namespace {
+
+struct KdTree {
+  // A static 3-d tree: nodes split at the median of their widest axis, leaves of up to 8 points.
+  struct Node {
+    int32_t begin, end;  // range of `order` below this node
+    int32_t left, right;  // children (-1: leaf)
+    int32_t axis;
+    double split;
+  };
+  const double* points;
+  std::vector<int32_t> order;
+  std::vector<Node> nodes;
+
+  KdTree(const double* points_, int64_t count) : points(points_), order(count) {
+    for (int64_t i = 0; i < count; ++i) order[i] = static_cast<int32_t>(i);
+    nodes.reserve(2 * (count / 4 + 1));
+    if (count) Build(0, static_cast<int32_t>(count));
+  }
+
+  int32_t Build(int32_t begin, int32_t end) {
+    int32_t index = static_cast<int32_t>(nodes.size());
+    nodes.push_back({begin, end, -1, -1, 0, 0.0});
+    if (end - begin <= 8) return index;
+    double low[3] = {1e300, 1e300, 1e300}, high[3] = {-1e300, -1e300, -1e300};
+    for (int32_t i = begin; i < end; ++i) {
+      const double* p = points + 3 * order[i];
+      for (int a = 0; a < 3; ++a) {
+        low[a] = std::min(low[a], p[a]);
+        high[a] = std::max(high[a], p[a]);
+      }
+    }
+    int axis = 0;
+    for (int a = 1; a < 3; ++a)
+      if (high[a] - low[a] > high[axis] - low[axis]) axis = a;
+    int32_t middle = begin + (end - begin) / 2;
+    const double* pts = points;
+    std::nth_element(order.begin() + begin, order.begin() + middle, order.begin() + end,
+                     [pts, axis](int32_t a, int32_t b) {
+                       return pts[3 * a + axis] < pts[3 * b + axis];
+                     });
+    double split = points[3 * order[middle] + axis];
+    int32_t left = Build(begin, middle);
+    int32_t right = Build(middle, end);
+    nodes[index].left = left;
+    nodes[index].right = right;
+    nodes[index].axis = axis;
+    nodes[index].split = split;
+    return index;
+  }
+
+  // The nearest point closer than sqrt(best_d2) (best_d2 in: the squared radius); -1 if none.
+  void Nearest(int32_t node, const double* q, int32_t& best, double& best_d2) const {
+    const Node& n = nodes[node];
+    if (n.left < 0) {
+      for (int32_t i = n.begin; i < n.end; ++i) {
+        const double* p = points + 3 * order[i];
+        double dx = q[0] - p[0], dy = q[1] - p[1], dz = q[2] - p[2];
+        double d2 = dx * dx + dy * dy + dz * dz;
+        if (d2 < best_d2 || (d2 == best_d2 && best >= 0 && order[i] < best)) {
+          best_d2 = d2;
+          best = order[i];
+        }
+      }
+      return;
+    }
+    double diff = q[n.axis] - n.split;
+    int32_t near = diff < 0 ? n.left : n.right, far = diff < 0 ? n.right : n.left;
+    Nearest(near, q, best, best_d2);
+    if (diff * diff <= best_d2) Nearest(far, q, best, best_d2);
+  }
+};
+
+// Eigen-decomposition of a symmetric 3x3 matrix by cyclic Jacobi rotations: A = V diag(w) V^T.
+void SymmetricEigen(const double A_in[9], double w[3], double V[9]) {
+  double A[9];
+  std::copy(A_in, A_in + 9, A);
+  for (int i = 0; i < 9; ++i) V[i] = (i % 4 == 0) ? 1.0 : 0.0;
+  for (int sweep = 0; sweep < 20; ++sweep) {
+    double off = A[1] * A[1] + A[2] * A[2] + A[5] * A[5];
+    double scale = A[0] * A[0] + A[4] * A[4] + A[8] * A[8];
+    if (off <= 1e-30 * scale) break;
+    for (int p = 0; p < 2; ++p) {
+      for (int q = p + 1; q < 3; ++q) {
+        double apq = A[3 * p + q];
+        if (apq == 0.0) continue;
+        double app = A[3 * p + p], aqq = A[3 * q + q];
+        double theta = (aqq - app) / (2.0 * apq);
+        double t = (theta >= 0 ? 1.0 : -1.0) / (std::fabs(theta) + std::sqrt(theta * theta + 1.0));
+        double c = 1.0 / std::sqrt(t * t + 1.0), s = t * c;
+        for (int k = 0; k < 3; ++k) {  // A <- J^T A J, columns then rows
+          double akp = A[3 * k + p], akq = A[3 * k + q];
+          A[3 * k + p] = c * akp - s * akq;
+          A[3 * k + q] = s * akp + c * akq;
+        }
+        for (int k = 0; k < 3; ++k) {
+          double apk = A[3 * p + k], aqk = A[3 * q + k];
+          A[3 * p + k] = c * apk - s * aqk;
+          A[3 * q + k] = s * apk + c * aqk;
+        }
+        for (int k = 0; k < 3; ++k) {  // V <- V J
+          double vkp = V[3 * k + p], vkq = V[3 * k + q];
+          V[3 * k + p] = c * vkp - s * vkq;
+          V[3 * k + q] = s * vkp + c * vkq;
+        }
+      }
+    }
+  }
+  w[0] = A[0];
+  w[1] = A[4];
+  w[2] = A[8];
+}
+
+// Solve the 6x6 symmetric system H x = b by Gaussian elimination with partial pivoting; false
+// when |det H| < 1e-6 (open3d's test for a step it does not take).
+bool Solve6(const double H_in[36], const double b_in[6], double x[6]) {
+  double H[36], b[6];
+  std::copy(H_in, H_in + 36, H);
+  std::copy(b_in, b_in + 6, b);
+  double det = 1.0;
+  for (int c = 0; c < 6; ++c) {
+    int pivot = c;
+    for (int r = c + 1; r < 6; ++r)
+      if (std::fabs(H[6 * r + c]) > std::fabs(H[6 * pivot + c])) pivot = r;
+    if (H[6 * pivot + c] == 0.0) return false;
+    if (pivot != c) {
+      for (int k = 0; k < 6; ++k) std::swap(H[6 * c + k], H[6 * pivot + k]);
+      std::swap(b[c], b[pivot]);
+      det = -det;
+    }
+    det *= H[6 * c + c];
+    for (int r = c + 1; r < 6; ++r) {
+      double f = H[6 * r + c] / H[6 * c + c];
+      for (int k = c; k < 6; ++k) H[6 * r + k] -= f * H[6 * c + k];
+      b[r] -= f * b[c];
+    }
+  }
+  if (!(std::fabs(det) >= 1e-6) || std::isinf(det)) return false;
+  for (int r = 5; r >= 0; --r) {
+    double sum = b[r];
+    for (int k = r + 1; k < 6; ++k) sum -= H[6 * r + k] * x[k];
+    x[r] = sum / H[6 * r + r];
+  }
+  return true;
+}
+
+// out = a * b for row-major 4x4 matrices.
+void Multiply4(const double a[16], const double b[16], double out[16]) {
+  double r[16];
+  for (int i = 0; i < 4; ++i)
+    for (int j = 0; j < 4; ++j) {
+      double s = 0.0;
+      for (int k = 0; k < 4; ++k) s += a[4 * i + k] * b[4 * k + j];
+      r[4 * i + j] = s;
+    }
+  std::copy(r, r + 16, out);
+}
+
+}  // namespace
+
+extern "C" {
+
+struct KsGicpRequest {
+  const double* source_points;       // Ns x 3
+  const double* source_covariances;  // Ns x 3 x 3
+  int64_t source_count;
+  const double* target_points;       // Nt x 3
+  const double* target_covariances;  // Nt x 3 x 3
+  int64_t target_count;
+  double max_distance;
+  double tukey_k;  // <= 0: no kernel (least squares)
+  int32_t max_iterations;
+  double relative_fitness;
+  double relative_rmse;
+  double transform[16];  // in: the initial T_target_source, out: the result (row-major)
+  int64_t* correspondences;  // out: up to Ns (source index, target index) pairs
+  int64_t correspondence_count;  // out
+  double fitness;  // out
+  double inlier_rmse;  // out
+  int32_t iterations;  // out: steps taken
+};
+
+int ks_gicp_abi() { return 1; }
+
+// 0: done; 1: out of memory.
+int ks_gicp(KsGicpRequest* rq) {
+  try {
+    const int64_t ns = rq->source_count;
+    KdTree tree(rq->target_points, rq->target_count);
+    std::vector<double> moved(3 * ns), moved_cov(9 * ns);
+    std::vector<int32_t> match(ns);
+    double T[16];
+    std::copy(rq->transform, rq->transform + 16, T);
+    const double r2max = rq->max_distance * rq->max_distance;
+
+    // correspondences at T: fills moved, moved_cov, match; returns (fitness, rmse, count)
+    auto associate = [&](double& fitness, double& rmse) -> int64_t {
+      int64_t count = 0;
+      double error2 = 0.0;
+      for (int64_t i = 0; i < ns; ++i) {
+        const double* p = rq->source_points + 3 * i;
+        double* q = &moved[3 * i];
+        for (int r = 0; r < 3; ++r)
+          q[r] = T[4 * r] * p[0] + T[4 * r + 1] * p[1] + T[4 * r + 2] * p[2] + T[4 * r + 3];
+        const double* C = rq->source_covariances + 9 * i;
+        double RC[9];
+        for (int r = 0; r < 3; ++r)
+          for (int c = 0; c < 3; ++c)
+            RC[3 * r + c] = T[4 * r] * C[c] + T[4 * r + 1] * C[3 + c] + T[4 * r + 2] * C[6 + c];
+        for (int r = 0; r < 3; ++r)
+          for (int c = 0; c < 3; ++c)
+            moved_cov[9 * i + 3 * r + c] =
+                RC[3 * r] * T[4 * c] + RC[3 * r + 1] * T[4 * c + 1] + RC[3 * r + 2] * T[4 * c + 2];
+        int32_t best = -1;
+        double best_d2 = r2max;
+        if (rq->target_count) tree.Nearest(0, q, best, best_d2);
+        match[i] = best;
+        if (best >= 0) {
+          ++count;
+          error2 += best_d2;
+        }
+      }
+      fitness = ns ? static_cast<double>(count) / static_cast<double>(ns) : 0.0;
+      rmse = count ? std::sqrt(error2 / static_cast<double>(count)) : 0.0;
+      return count;
+    };
+
+    double fitness = 0.0, rmse = 0.0;
+    int64_t count = associate(fitness, rmse);
+    int32_t iterations = 0;
+    const double k = rq->tukey_k;
+    for (int32_t iteration = 0; iteration < rq->max_iterations; ++iteration) {
+      double H[36] = {0}, g[6] = {0};
+      for (int64_t i = 0; i < ns; ++i) {
+        int32_t j = match[i];
+        if (j < 0) continue;
+        const double* vs = &moved[3 * i];
+        const double* vt = rq->target_points + 3 * j;
+        const double* Cs = &moved_cov[9 * i];
+        const double* Ct = rq->target_covariances + 9 * j;
+        double M[9], w[3], V[9];
+        for (int e = 0; e < 9; ++e) M[e] = Cs[e] + Ct[e];
+        SymmetricEigen(M, w, V);
+        double W[9];  // V diag(w^-1/2) V^T
+        double inv_sqrt[3];
+        for (int e = 0; e < 3; ++e) inv_sqrt[e] = 1.0 / std::sqrt(std::max(w[e], 1e-300));
+        for (int r = 0; r < 3; ++r)
+          for (int c = 0; c < 3; ++c)
+            W[3 * r + c] = V[3 * r] * inv_sqrt[0] * V[3 * c] +
+                           V[3 * r + 1] * inv_sqrt[1] * V[3 * c + 1] +
+                           V[3 * r + 2] * inv_sqrt[2] * V[3 * c + 2];
+        double d[3] = {vs[0] - vt[0], vs[1] - vt[1], vs[2] - vt[2]};
+        for (int r = 0; r < 3; ++r) {
+          const double* Wr = W + 3 * r;
+          double res = Wr[0] * d[0] + Wr[1] * d[1] + Wr[2] * d[2];
+          double weight = 1.0;
+          if (k > 0) {
+            double e = std::fabs(res);
+            if (e > k) continue;
+            double t = 1.0 - (e / k) * (e / k);
+            weight = t * t;
+          }
+          // row r of W [-[vs]x | I]: -[vs]x = [[0, vz, -vy], [-vz, 0, vx], [vy, -vx, 0]]
+          double J[6] = {-Wr[1] * vs[2] + Wr[2] * vs[1], Wr[0] * vs[2] - Wr[2] * vs[0],
+                         -Wr[0] * vs[1] + Wr[1] * vs[0], Wr[0], Wr[1], Wr[2]};
+          for (int a = 0; a < 6; ++a) {
+            g[a] += J[a] * weight * res;
+            for (int b = 0; b < 6; ++b) H[6 * a + b] += J[a] * weight * J[b];
+          }
+        }
+      }
+      double x[6] = {0}, minus_g[6];
+      for (int a = 0; a < 6; ++a) minus_g[a] = -g[a];
+      double update[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+      if (count > 0 && Solve6(H, minus_g, x)) {
+        double cx = std::cos(x[0]), sx = std::sin(x[0]), cy = std::cos(x[1]),
+               sy = std::sin(x[1]), cz = std::cos(x[2]), sz = std::sin(x[2]);
+        // Rz Ry Rx
+        double R[9] = {cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx,
+                       sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx,
+                       -sy,     cy * sx,                cy * cx};
+        for (int r = 0; r < 3; ++r) {
+          for (int c = 0; c < 3; ++c) update[4 * r + c] = R[3 * r + c];
+          update[4 * r + 3] = x[3 + r];
+        }
+      }
+      Multiply4(update, T, T);
+      ++iterations;
+      double previous_fitness = fitness, previous_rmse = rmse;
+      count = associate(fitness, rmse);
+      if (std::fabs(previous_fitness - fitness) < rq->relative_fitness &&
+          std::fabs(previous_rmse - rmse) < rq->relative_rmse)
+        break;
+    }
+    int64_t n = 0;
+    for (int64_t i = 0; i < ns; ++i)
+      if (match[i] >= 0) {
+        rq->correspondences[2 * n] = i;
+        rq->correspondences[2 * n + 1] = match[i];
+        ++n;
+      }
+    std::copy(T, T + 16, rq->transform);
+    rq->correspondence_count = n;
+    rq->fitness = fitness;
+    rq->inlier_rmse = rmse;
+    rq->iterations = iterations;
+    return 0;
+  } catch (const std::bad_alloc&) {
+    return 1;
+  }
+}
+
+}  // extern "C"

@@ -1,0 +1,151 @@
+"""The native GICP `_gicp_native.cpp`, through ctypes: open3d's Generalized-ICP with given
+covariances and a Tukey kernel (see the C++ file for what it computes), without open3d.
+
+setup.py builds it as an optional extension next to this module (a C++ compiler at install
+time). `helper()` loads it on first use and checks it on a cloud with a known motion; when it
+is not built or fails the check it says why once and returns None, and registration.Gicp uses
+open3d's GICP, which computes the same registration.
+"""
+from __future__ import annotations
+
+import ctypes
+import importlib.machinery
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+LIBRARY = '_gicp_native'
+ABI = 1  # ks_gicp_abi() of a build whose interface matches this module
+
+
+class _Request(ctypes.Structure):
+    _fields_ = [('source_points', ctypes.c_void_p), ('source_covariances', ctypes.c_void_p),
+                ('source_count', ctypes.c_int64),
+                ('target_points', ctypes.c_void_p), ('target_covariances', ctypes.c_void_p),
+                ('target_count', ctypes.c_int64),
+                ('max_distance', ctypes.c_double), ('tukey_k', ctypes.c_double),
+                ('max_iterations', ctypes.c_int32), ('relative_fitness', ctypes.c_double),
+                ('relative_rmse', ctypes.c_double), ('transform', ctypes.c_double * 16),
+                ('correspondences', ctypes.c_void_p), ('correspondence_count', ctypes.c_int64),
+                ('fitness', ctypes.c_double), ('inlier_rmse', ctypes.c_double),
+                ('iterations', ctypes.c_int32)]
+
+
+@dataclass
+class NativeResult:
+    """What open3d's RegistrationResult holds: the transform, fitness, inlier RMSE and the
+    Kx2 (source, target) correspondences at it; and the Gauss-Newton steps taken."""
+
+    transformation: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    correspondence_set: np.ndarray
+    iterations: int
+
+
+class NativeGicp:
+    def __init__(self, library: ctypes.CDLL):
+        self._gicp = library.ks_gicp
+        self._gicp.restype = ctypes.c_int
+        self._gicp.argtypes = [ctypes.POINTER(_Request)]
+
+    def register(self, source_points, source_covariances, target_points, target_covariances,
+                 init_T_target_source: np.ndarray, max_distance: float, tukey_k: float,
+                 max_iterations: int, relative_fitness: float = 1e-4,
+                 relative_rmse: float = 1e-4) -> NativeResult:
+        arrays = [np.ascontiguousarray(a, dtype=np.float64) for a in
+                  (source_points, source_covariances, target_points, target_covariances)]
+        ps, cs, pt, ct = arrays
+        if ps.shape != (len(ps), 3) or cs.shape != (len(ps), 3, 3) or \
+                pt.shape != (len(pt), 3) or ct.shape != (len(pt), 3, 3):
+            raise ValueError('GICP: points must be Nx3 and covariances Nx3x3')
+        correspondences = np.empty((len(ps), 2), dtype=np.int64)
+        request = _Request(
+            source_points=ps.ctypes.data, source_covariances=cs.ctypes.data,
+            source_count=len(ps), target_points=pt.ctypes.data,
+            target_covariances=ct.ctypes.data, target_count=len(pt),
+            max_distance=max_distance, tukey_k=tukey_k, max_iterations=max_iterations,
+            relative_fitness=relative_fitness, relative_rmse=relative_rmse,
+            transform=(ctypes.c_double * 16)(*np.asarray(init_T_target_source,
+                                                         dtype=np.float64).ravel()),
+            correspondences=correspondences.ctypes.data)
+        if self._gicp(ctypes.byref(request)) != 0:
+            raise MemoryError('GICP: out of memory')
+        return NativeResult(np.array(request.transform, dtype=np.float64).reshape(4, 4),
+                            float(request.fitness), float(request.inlier_rmse),
+                            correspondences[:request.correspondence_count].copy(),
+                            int(request.iterations))
+
+
+_lock = threading.Lock()
+_loaded: list = []  # [NativeGicp or None], once loaded
+
+
+def helper() -> NativeGicp | None:
+    """The native GICP, loaded and checked on first call; None (the reason logged once) when it
+    is not built or fails its check."""
+    with _lock:
+        if not _loaded:
+            try:
+                _loaded.append(_load())
+            except _Unavailable as why:
+                log.warning("GICP: native helper unavailable (%s); using open3d's GICP", why)
+                _loaded.append(None)
+        return _loaded[0]
+
+
+class _Unavailable(Exception):
+    pass
+
+
+def library_path() -> Path | None:
+    """The built helper next to this module, or None."""
+    here = Path(__file__).parent
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        if (here / (LIBRARY + suffix)).is_file():
+            return here / (LIBRARY + suffix)
+    return None
+
+
+def _load() -> NativeGicp:
+    path = library_path()
+    if path is None:
+        raise _Unavailable(f'{LIBRARY} is not built (setup.py builds it with a C++ compiler)')
+    try:
+        library = ctypes.CDLL(str(path))
+        abi = library.ks_gicp_abi
+    except (OSError, AttributeError) as failure:
+        raise _Unavailable(f'{path.name}: {failure}') from None
+    abi.restype = ctypes.c_int
+    if abi() != ABI:
+        raise _Unavailable(f'{path.name} is an older build (interface {abi()}, need {ABI}); '
+                           f'reinstall')
+    native = NativeGicp(library)
+    _check(native)
+    return native
+
+
+def _check(native: NativeGicp) -> None:
+    """A plane-rich cloud moved by a known small motion must be found again."""
+    rng = np.random.default_rng(7)
+    faces = []
+    for axis in range(3):  # three orthogonal walls: every direction constrained
+        p = rng.uniform(-1, 1, (300, 3))
+        p[:, axis] = 0.0
+        faces.append(p + [0.0, 0.0, 3.0])
+    target = np.concatenate(faces)
+    cov = np.tile(np.eye(3) * 1e-4, (len(target), 1, 1))
+    angle = np.radians(1.0)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                 [0, 0, 1]]
+    T[:3, 3] = [0.01, -0.005, 0.008]
+    source = (target - T[:3, 3]) @ T[:3, :3]  # T maps source to target
+    result = native.register(source, cov, target, cov, np.eye(4), 0.1, 0.0, 30, 1e-9, 1e-9)
+    if not np.allclose(result.transformation, T, atol=1e-6) or result.fitness < 0.99:
+        raise _Unavailable('it did not find a known motion (check failed)')
