@@ -44,8 +44,8 @@ python_packages() {
   local stamp="$VENV/.kinect_slam-installed" want helpers
   want=$(cat setup.py kinect_slam/mapping/_octree_native.cpp kinect_slam/frontend/_gicp_native.cpp \
     | sha256sum | cut -d' ' -f1)
-  helpers=$(ls kinect_slam/mapping/_octree_native*.so kinect_slam/frontend/_gicp_native*.so \
-    2>/dev/null | wc -l)
+  helpers=$( (ls kinect_slam/mapping/_octree_native*.so kinect_slam/frontend/_gicp_native*.so \
+    2>/dev/null || true) | wc -l)
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ "$helpers" -lt 2 ]; then
     echo "installing Python packages into $VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
