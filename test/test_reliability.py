@@ -265,6 +265,14 @@ def _wait_for(condition, process: subprocess.Popen, timeout: float = 300.0) -> N
         time.sleep(0.01)
 
 
+def _has_mapped(process: subprocess.Popen, library: str) -> bool:
+    """Whether the process has a shared library whose path holds `library` loaded (Linux)."""
+    try:
+        return library in Path(f'/proc/{process.pid}/maps').read_text()
+    except OSError:
+        return False
+
+
 def _frames_started(out: Path):
     """The run is past its start-up: the output folder is checked just before the first frame."""
     return lambda: out.is_dir()
@@ -298,7 +306,10 @@ def test_a_signal_during_start_up_exits_quietly(tmp_path, signal_folder, signum)
     """Fails before issue 14: Ctrl-C during the imports printed a 22-line ImportError."""
     out = tmp_path / 'out'
     process = _start(signal_folder, out)
-    time.sleep(0.6)  # importing: past Python's own start-up, before the first frame
+    # importing: numpy is mapped (the command line's imports began, after the handlers), and
+    # the run is a few tenths of a second away (a fixed sleep was past its start on a quiet
+    # machine once a run stopped importing open3d)
+    _wait_for(lambda: _has_mapped(process, '_multiarray_umath'), process, timeout=60)
     process.send_signal(signum)
     stdout, stderr = process.communicate(timeout=60)
     assert process.returncode == 128 + signum
