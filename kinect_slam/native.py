@@ -3,6 +3,10 @@
 Paths: their Python bindings encode a path as UTF-8 and fail (or crash) on one that is not
 valid UTF-8, although the OS accepts it. `native_path` gives them an alias they can take.
 
+Helpers: the project's own C++ libraries (the octree's and GICP's), built by setup.py as
+optional extensions and loaded with ctypes: `load_helper` finds, loads and checks one,
+`loaded_once` makes its module's `helper()` (None, said once, when it cannot be used).
+
 Noise: they print warnings and errors straight to file descriptor 2 (`[ WARN:0@1.2] global
 loadsave.cpp ...`, `libpng error: ...`, OctoMap's `ERROR: ...`, `RPly: ...`), around the one
 line the command prints. `captured_stderr` collects what they print during a call; the caller
@@ -12,6 +16,9 @@ thread's log lines) is passed on to the real stderr afterwards.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import importlib.machinery
+import logging
 import os
 import re
 import shutil
@@ -19,7 +26,7 @@ import sys
 import tempfile
 import threading
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator, TypeVar
 
 # Lines native libraries print on their own; other captured lines are passed on.
 NOISE = re.compile(r'^\s*(\[ ?(WARN|ERROR|INFO|DEBUG)|\[Open3D|libpng|ERROR:|WARNING:|Warning:|'
@@ -132,3 +139,59 @@ def noise_text(lines: list[str]) -> str:
     the library's prefixes kept so the reader knows who spoke."""
     text = '; '.join(dict.fromkeys(line for line in lines if line))
     return f' ({text[:300]})' if text else ''
+
+
+# ------------------------------------------------------------------------ native helpers
+
+class HelperUnavailable(Exception):
+    """Why a native helper cannot be used (its message says so to the user)."""
+
+
+def helper_path(folder: Path, name: str) -> Path | None:
+    """The built helper `name` (an extension's file name) in `folder`, or None."""
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        if (folder / (name + suffix)).is_file():
+            return folder / (name + suffix)
+    return None
+
+
+def load_helper(folder: Path, name: str, abi_function: str, abi: int) -> ctypes.CDLL:
+    """The helper library, when it is built and its `abi_function()` returns `abi` (built from
+    the source this code expects); HelperUnavailable saying why otherwise."""
+    path = helper_path(folder, name)
+    if path is None:
+        raise HelperUnavailable(f'{name} is not built (setup.py builds it with a C++ compiler)')
+    try:
+        library = ctypes.CDLL(str(path))
+        function = getattr(library, abi_function)
+    except (OSError, AttributeError) as failure:
+        raise HelperUnavailable(f'{path.name}: {failure}') from None
+    function.restype = ctypes.c_int
+    found = function()
+    if found != abi:
+        raise HelperUnavailable(f'{path.name} was built from another version of its source '
+                                f'(interface {found}, expected {abi}); rebuild it: '
+                                f'./run.sh setup')
+    return library
+
+
+T = TypeVar('T')
+
+
+def loaded_once(load: Callable[[], T], warning: str) -> Callable[[], T | None]:
+    """A function that calls load() once (thread-safe) and returns its result ever after, or
+    None when it raised HelperUnavailable, whose reason is then logged once with `warning`
+    ('... (%s) ...')."""
+    lock, loaded = threading.Lock(), []
+
+    def helper() -> T | None:
+        with lock:
+            if not loaded:
+                try:
+                    loaded.append(load())
+                except HelperUnavailable as why:
+                    logging.getLogger(load.__module__).warning(warning, why)
+                    loaded.append(None)
+            return loaded[0]
+    helper.__doc__ = f'The helper, loaded and checked on first call (see {load.__module__}).'
+    return helper

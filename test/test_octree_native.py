@@ -219,7 +219,9 @@ def test_without_the_helper_the_map_uses_octomap(monkeypatch, caplog, synthetic_
     """A helper that does not fit this pyoctomap (a symbol it cannot find) or this Python side
     (a build of another interface version) is refused with one warning, and OctreeMap inserts
     with OctoMap."""
-    monkeypatch.setattr(octree_native, '_loaded', [])
+    from kinect_slam.native import loaded_once
+    monkeypatch.setattr(octree_native, 'helper', loaded_once(  # not loaded yet
+        octree_native._load, 'octree: native helper unavailable (%s)'))
     if mismatch == 'symbol':
         monkeypatch.setitem(octree_native.SYMBOLS, 'expand_node', '_ZN7octomap_no_such_function')
         expected = 'no_such_function'

@@ -49,6 +49,30 @@ def test_the_gicp_helper_is_built_and_passes_its_check():
     assert Gicp(GicpConfig()).backend == 'native'
 
 
+def test_without_the_helper_gicp_is_open3d_s(monkeypatch, caplog, views):
+    """A helper built from another interface version is refused with one warning, and GICP
+    registers with open3d, to the same result."""
+    import logging
+
+    from kinect_slam.frontend import gicp_native
+    from kinect_slam.native import loaded_once
+    a, b, T_a_b = views
+    native = Gicp(GicpConfig())
+    target, source = (native.make_cloud(a.depth_m, a.intrinsics.K),
+                      native.make_cloud(b.depth_m, b.intrinsics.K))
+    expected = native.register(source, target, T_a_b)
+    monkeypatch.setattr(gicp_native, 'helper', loaded_once(
+        gicp_native._load, 'GICP: native helper unavailable (%s)'))
+    monkeypatch.setattr(gicp_native, 'ABI', gicp_native.ABI + 1)
+    with caplog.at_level(logging.WARNING, logger='kinect_slam.frontend.gicp_native'):
+        fallback, again = Gicp(GicpConfig()), Gicp(GicpConfig())
+    warnings = [r.getMessage() for r in caplog.records if 'native helper' in r.getMessage()]
+    assert len(warnings) == 1 and 'another version of its source' in warnings[0]
+    assert fallback.backend == again.backend == 'open3d'
+    result = fallback.register(source, target, T_a_b)
+    assert np.abs(result.T_target_source - expected.T_target_source).max() < 1e-9
+
+
 @pytest.mark.parametrize('robust_k', [3.0, 0.0], ids=['tukey', 'least-squares'])
 def test_the_native_gicp_computes_open3d_s_registration(robust_k):
     """Same transform, fitness, RMSE, correspondences and information as open3d's GICP on

@@ -9,15 +9,12 @@ open3d's GICP, which computes the same registration.
 from __future__ import annotations
 
 import ctypes
-import importlib.machinery
-import logging
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-log = logging.getLogger(__name__)
+from kinect_slam.native import HelperUnavailable, helper_path, load_helper, loaded_once
 
 LIBRARY = '_gicp_native'
 ABI = 1  # ks_gicp_abi() of a build whose interface matches this module
@@ -82,52 +79,18 @@ class NativeGicp:
                             int(request.iterations))
 
 
-_lock = threading.Lock()
-_loaded: list = []  # [NativeGicp or None], once loaded
-
-
-def helper() -> NativeGicp | None:
-    """The native GICP, loaded and checked on first call; None (the reason logged once) when it
-    is not built or fails its check."""
-    with _lock:
-        if not _loaded:
-            try:
-                _loaded.append(_load())
-            except _Unavailable as why:
-                log.warning("GICP: native helper unavailable (%s); using open3d's GICP", why)
-                _loaded.append(None)
-        return _loaded[0]
-
-
-class _Unavailable(Exception):
-    pass
-
-
 def library_path() -> Path | None:
     """The built helper next to this module, or None."""
-    here = Path(__file__).parent
-    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-        if (here / (LIBRARY + suffix)).is_file():
-            return here / (LIBRARY + suffix)
-    return None
+    return helper_path(Path(__file__).parent, LIBRARY)
 
 
 def _load() -> NativeGicp:
-    path = library_path()
-    if path is None:
-        raise _Unavailable(f'{LIBRARY} is not built (setup.py builds it with a C++ compiler)')
-    try:
-        library = ctypes.CDLL(str(path))
-        abi = library.ks_gicp_abi
-    except (OSError, AttributeError) as failure:
-        raise _Unavailable(f'{path.name}: {failure}') from None
-    abi.restype = ctypes.c_int
-    if abi() != ABI:
-        raise _Unavailable(f'{path.name} is an older build (interface {abi()}, need {ABI}); '
-                           f'reinstall')
-    native = NativeGicp(library)
+    native = NativeGicp(load_helper(Path(__file__).parent, LIBRARY, 'ks_gicp_abi', ABI))
     _check(native)
     return native
+
+
+helper = loaded_once(_load, "GICP: native helper unavailable (%s); using open3d's GICP")
 
 
 def _check(native: NativeGicp) -> None:
@@ -148,4 +111,4 @@ def _check(native: NativeGicp) -> None:
     source = (target - T[:3, 3]) @ T[:3, :3]  # T maps source to target
     result = native.register(source, cov, target, cov, np.eye(4), 0.1, 0.0, 30, 1e-9, 1e-9)
     if not np.allclose(result.transformation, T, atol=1e-6) or result.fitness < 0.99:
-        raise _Unavailable('it did not find a known motion (check failed)')
+        raise HelperUnavailable('it did not find a known motion (check failed)')

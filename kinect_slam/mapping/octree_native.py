@@ -22,18 +22,15 @@ own insertPointCloud and leaf iterator.
 from __future__ import annotations
 
 import ctypes
-import importlib.machinery
-import logging
 import os
 import sys
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyoctomap
 
-log = logging.getLogger(__name__)
+from kinect_slam.native import HelperUnavailable, helper_path, load_helper, loaded_once
 
 LIBRARY = '_octree_native'
 # OctoMap 1.9-1.10, Itanium C++ ABI
@@ -162,59 +159,27 @@ class NativeHelper:
                            int(stats.updated), dict(zip(PHASES, stats.seconds)))
 
 
-_lock = threading.Lock()
-_loaded: list = []  # [NativeHelper or None], once loaded
-
-
-def helper() -> NativeHelper | None:
-    """The helper, loaded and checked on first call; None (the reason logged once) when it is not
-    built or does not fit this pyoctomap."""
-    with _lock:
-        if not _loaded:
-            try:
-                _loaded.append(_load())
-            except _Unavailable as why:
-                log.warning("octree: native helper unavailable (%s); using pyoctomap's "
-                            'insertPointCloud and leaf iterator', why)
-                _loaded.append(None)
-        return _loaded[0]
-
-
-class _Unavailable(Exception):
-    pass
-
-
 def library_path() -> Path | None:
     """The built helper next to this module, or None."""
-    here = Path(__file__).parent
-    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-        if (here / (LIBRARY + suffix)).is_file():
-            return here / (LIBRARY + suffix)
-    return None
+    return helper_path(Path(__file__).parent, LIBRARY)
 
 
 def _load() -> NativeHelper:
-    path = library_path()
-    if path is None:
-        raise _Unavailable(f'{LIBRARY} is not built (setup.py builds it with a C++ compiler)')
-    library = ctypes.CDLL(str(path))
-    try:
-        abi = library.ks_octree_abi()
-    except AttributeError:
-        abi = None
-    if abi != ABI:
-        raise _Unavailable(f'{path.name} was built from another version of its source '
-                           f'(interface {abi}, expected {ABI}); rebuild it: ./run.sh setup')
+    library = load_helper(Path(__file__).parent, LIBRARY, 'ks_octree_abi', ABI)
     module = sys.modules[type(pyoctomap.OcTree(0.1)).__module__]
     try:
         octomap = ctypes.CDLL(module.__file__, mode=os.RTLD_NOLOAD)
         functions = {name: ctypes.cast(getattr(octomap, symbol), ctypes.c_void_p).value
                      for name, symbol in SYMBOLS.items()}
     except (OSError, AttributeError) as error:
-        raise _Unavailable(f'OctoMap functions not found in {module.__file__}: {error}')
+        raise HelperUnavailable(f'OctoMap functions not found in {module.__file__}: {error}')
     native = NativeHelper(library, functions)
     _check(native, pyoctomap)
     return native
+
+
+helper = loaded_once(_load, "octree: native helper unavailable (%s); using pyoctomap's "
+                     'insertPointCloud and leaf iterator')
 
 
 def _check(native: NativeHelper, pyoctomap) -> None:
@@ -229,11 +194,11 @@ def _check(native: NativeHelper, pyoctomap) -> None:
     for points, origin in scans[1:]:
         reference.insertPointCloud(points, origin, max_range=max_range)
         if native.insert(sorted_tree, points, origin, max_range) is None:
-            raise _Unavailable('the helper declined a test scan')
+            raise HelperUnavailable('the helper declined a test scan')
     if reference.write() != sorted_tree.write():
-        raise _Unavailable('its tree differs from insertPointCloud on a test scan')
+        raise HelperUnavailable('its tree differs from insertPointCloud on a test scan')
     if not same_leaves(native.leaves(reference), iterated_leaves(reference)):
-        raise _Unavailable("its leaves differ from pyoctomap's leaf iterator on a test scan")
+        raise HelperUnavailable("its leaves differ from pyoctomap's leaf iterator on a test scan")
 
 
 def iterated_leaves(tree) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -268,13 +233,13 @@ def _check_layout(tree) -> None:
         log_odds = ctypes.c_float.from_address(address + 8).value
         if log_odds != np.float32(node.getLogOdds()) or bool(children) != tree.nodeHasChildren(
                 node):
-            raise _Unavailable('OctoMap node layout is not the one the helper reads')
+            raise HelperUnavailable('OctoMap node layout is not the one the helper reads')
         if children:
             for i in range(8):
                 child = tree.getNodeChild(node, i)
                 if ctypes.c_void_p.from_address(children + 8 * i).value != (
                         child._get_ptr_addr() or None):
-                    raise _Unavailable('OctoMap node layout is not the one the helper reads')
+                    raise HelperUnavailable('OctoMap node layout is not the one the helper reads')
                 if child._get_ptr_addr():
                     pending.append(child)
 
