@@ -9,6 +9,7 @@ same one-line ConfigError naming the key, the value and what is allowed.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import typing
 from dataclasses import dataclass, field
@@ -506,10 +507,17 @@ def coerce_value(name: str, value: Any, hint: Any) -> Any:
     raise ConfigError(f'{name}: unsupported type {hint}')
 
 
+@functools.lru_cache(maxsize=None)
+def _type_hints(section: type) -> dict[str, Any]:
+    """The section's resolved field types (typing.get_type_hints evaluates every annotation
+    each call: a validation of all keys took 50 ms that way)."""
+    return typing.get_type_hints(section)
+
+
 def checked_value(name: str, value: Any, key_field: dataclasses.Field, section: type) -> Any:
     """value coerced to the key's type (coerce_value), finite if a number, within the key's
     rule. ConfigError names `name`, the value and what is allowed."""
-    value = coerce_value(name, value, typing.get_type_hints(section)[key_field.name])
+    value = coerce_value(name, value, _type_hints(section)[key_field.name])
     rule = key_field.metadata.get('rule')
     if isinstance(value, float) and not math.isfinite(value):
         wanted = 'a finite number' + (f' {rule.describe()}' if rule is not None else '')
