@@ -335,7 +335,7 @@ def plot_cloud(points: np.ndarray, colours: np.ndarray | None, trajectory: np.nd
     figure = Figure(figsize=(7.0, 6.0), dpi=DPI)
     FigureCanvasAgg(figure)
     axes = figure.add_subplot(projection='3d')
-    axes.scatter(points[:, 0], points[:, 1], points[:, 2], s=0.6, depthshade=False,
+    axes.scatter(points[:, 0], points[:, 1], points[:, 2], s=1.2, depthshade=False,
                  c=colours if colours is not None else points[:, 2], linewidths=0)
     if len(trajectory):
         axes.plot(trajectory[:, 0], trajectory[:, 1], trajectory[:, 2], color='tab:red', lw=2,

@@ -48,7 +48,7 @@ log = logging.getLogger(__name__)
 REPORT = 'report.html'
 FIGURE_DIR = 'report'
 GROUNDTRUTH = 'groundtruth.tum'
-MAX_CLOUD_POINTS = 40000  # the 3D picture samples the cloud down to this
+MAX_CLOUD_POINTS = 20000  # the 3D picture samples the cloud down to this (drawn 1.2 pt^2 each)
 # metrics.json keys in the summary table: label and format (interrupted only when true)
 SUMMARY = [('sequence', 'sequence', ''), ('frames', 'frames tracked', ''),
            ('skipped_frames', 'frames skipped', ''), ('lost_frames', 'lost', ''),
