@@ -366,6 +366,8 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     drawing = []  # the report process, once it was given the folder
 
     def begin_report():  # it draws from the files above while the map files are written
+        if stop() or 'trajectory.tum' not in written:  # no new work; nor any on stale files
+            return
         try:
             report.begin(out, trajectory_png=len(trajectory) >= 2)
             drawing.append(report)
@@ -407,6 +409,8 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     if len(trajectory) >= 2 and 'trajectory.png' not in written:
         if stop():
             problems.append('trajectory.png: not written (interrupted while writing)')
+        elif 'trajectory.tum' not in written:  # it is drawn from the files of this run only
+            problems.append('trajectory.png: not drawn (trajectory.tum was not written)')
         else:
             from kinect_slam.report import plot_run_trajectory
             try:
@@ -422,6 +426,8 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
         pass  # by the report process
     elif stop():
         problems.append(f'{REPORT}: not written (interrupted while writing)')
+    elif len(trajectory) and 'trajectory.tum' not in written:
+        problems.append(f'{REPORT}: not drawn (trajectory.tum was not written)')
     elif len(trajectory):  # last: it reads the files above (and has nothing to show without)
         from kinect_slam.report import write_report
         try:

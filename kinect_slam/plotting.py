@@ -162,6 +162,11 @@ def fixed_margins(figure: Figure) -> None:
         return
     rows, gap = len(panels), MARGINS_IN['between']
     panel_in = (height - top - MARGINS_IN['bottom'] - (rows - 1) * gap) / rows
+    width_in = width - MARGINS_IN['left'] - MARGINS_IN['right']
+    if min(panel_in, width_in) < 0.5:  # too small for fixed margins (a long, narrow grid)
+        with _quiet_singular_limits():
+            figure.tight_layout()
+        return
     figure.subplots_adjust(left=MARGINS_IN['left'] / width,
                            right=1 - MARGINS_IN['right'] / width,
                            bottom=MARGINS_IN['bottom'] / height, top=1 - top / height,
@@ -175,7 +180,9 @@ def _grid_figure(grid: OccupancyGrid2D, width_in: float = 7.0) -> tuple[Figure, 
     rgb[grid.cells == FREE] = 1.0
     rgb[grid.inflated() & (grid.cells != OCCUPIED)] = (1.0, 0.75, 0.8)
     rgb[grid.cells == OCCUPIED] = 0.0
-    figure = Figure(figsize=(width_in, width_in * grid.shape[0] / max(grid.shape[1], 1) + 0.5))
+    # at least 2 inches high: a long, narrow grid still leaves room for its labels
+    figure = Figure(figsize=(width_in, max(2.0, width_in * grid.shape[0]
+                                          / max(grid.shape[1], 1) + 0.5)))
     FigureCanvasAgg(figure)
     axes = figure.add_subplot()
     axes.imshow(rgb, origin='lower', extent=grid.extent(), interpolation='nearest')

@@ -26,6 +26,7 @@ import datetime
 import html
 import json
 import logging
+import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -534,8 +535,13 @@ def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
                         fields.append((words[2], '<' + PLY_TYPES[words[1]]))
             names = [name for name, _ in fields]
             if simple and count is not None and {'x', 'y', 'z'} <= set(names):
-                handle.seek(end + len('end_header\n'))
-                data = np.fromfile(handle, dtype=np.dtype(fields), count=count)
+                start = end + len('end_header\n')
+                dtype = np.dtype(fields)
+                available = (os.fstat(handle.fileno()).st_size - start) // dtype.itemsize
+                if count > available:  # before reading: a damaged count could be any size
+                    raise DataError(f'{display(path)}: {available} of {count} points (cut off)')
+                handle.seek(start)
+                data = np.fromfile(handle, dtype=dtype, count=count)
                 if len(data) != count:
                     raise DataError(f'{display(path)}: {len(data)} of {count} points (cut off)')
                 points = np.stack([data['x'], data['y'], data['z']], 1).astype(np.float64)

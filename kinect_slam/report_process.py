@@ -43,6 +43,10 @@ from kinect_slam.errors import KinectSlamError
 
 log = logging.getLogger(__name__)
 
+# the child's program: this module's main(), imported as the run imported it (`-m` would put
+# the working directory first on sys.path, where another checkout could shadow the package)
+CHILD = ('import sys; del sys.path[0]; from kinect_slam.report_process import main; '
+         'main(sys.argv[1:])')
 ANSWER_TIMEOUT_S = 120.0  # a report of a long run draws in seconds; beyond this it is stuck
 TRAJECTORY_PNG = 'trajectory.png'
 
@@ -65,8 +69,8 @@ class ReportProcess:
         """The child started (it imports while the caller goes on); None when it cannot be."""
         try:
             process = subprocess.Popen(
-                [sys.executable, '-m', 'kinect_slam.report_process',
-                 str(logging.getLogger().getEffectiveLevel()), str(os.getpid())],
+                [sys.executable, '-c', CHILD, str(logging.getLogger().getEffectiveLevel()),
+                 str(os.getpid())],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, close_fds=True,
                 start_new_session=True)  # a terminal's Ctrl-C or hang-up is for the run
         except OSError as failure:
@@ -82,13 +86,15 @@ class ReportProcess:
 
     def begin(self, folder: str | Path, trajectory_png: bool) -> None:
         """Draw trajectory.png (when asked) and the figures that need no map files."""
-        self._send({'begin': os.fsdecode(folder), 'trajectory_png': trajectory_png})
+        self._send({'begin': os.fsdecode(os.path.abspath(folder)),
+                    'trajectory_png': trajectory_png})
 
     def finish(self, stop: Callable[[], bool] = lambda: False) -> list[str]:
         """Draw the rest and write report.html; returns the files written. ReportProcessError
         when the child fails, dies or stalls, or when stop() says so while waiting (the child
-        is then ended)."""
-        self._send({'finish': True})
+        is then ended; what it confirmed before counts)."""
+        if not stop():
+            self._send({'finish': True})
         deadline = time.monotonic() + ANSWER_TIMEOUT_S
         while self._pending:
             answer = self._answer(deadline, stop)
@@ -102,18 +108,21 @@ class ReportProcess:
         return self.written
 
     def close(self) -> None:
-        """End the child (it exits when its stdin closes; killed when it does not)."""
+        """End the child: at once when it owes nothing (idle or still importing), else after
+        the work it was given, and in any case within a few seconds."""
         process = self._process
         if process.poll() is None:
-            try:
-                process.stdin.close()
-            except OSError:
-                pass
-            try:
-                process.wait(timeout=2.0)
-            except subprocess.TimeoutExpired:
+            if not self._pending:
                 process.kill()
-                process.wait()
+            else:
+                try:
+                    process.stdin.close()  # it ends after the command it is on
+                except OSError:
+                    pass
+            try:
+                process.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                self._end()
         for stream in (process.stdin, process.stdout):
             try:
                 stream.close()
@@ -121,6 +130,19 @@ class ReportProcess:
                 pass
 
     # ------------------------------------------------------------------------------ helpers
+    def _end(self) -> None:
+        """Stop the child mid-work: SIGTERM first, on which it removes the file it is writing
+        (atomic_output), then SIGKILL."""
+        process = self._process
+        if process.poll() is None:
+            process.terminate()
+            try:
+                process.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        self._pending = 0
+
     def _send(self, command: dict) -> None:
         try:
             self._process.stdin.write(json.dumps(command).encode('ascii') + b'\n')
@@ -132,14 +154,17 @@ class ReportProcess:
     def _answer(self, deadline: float, stop: Callable[[], bool]) -> dict:
         stream = self._process.stdout
         while b'\n' not in self._buffer:
-            if stop():
-                self._process.kill()
-                raise ReportProcessError('report process stopped (interrupted)')
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                self._process.kill()
+            # what is there already is read before stop() or the deadline can end the child
+            ready, _, _ = select.select([stream], [], [], 0.0)
+            if not ready and stop():
+                self._end()
+                raise ReportProcessError('report process stopped (interrupted)')
+            if not ready and remaining <= 0:
+                self._end()
                 raise ReportProcessError(f'report process: no answer in {ANSWER_TIMEOUT_S:.0f} s')
-            ready, _, _ = select.select([stream], [], [], min(remaining, 0.1))
+            if not ready:
+                ready, _, _ = select.select([stream], [], [], min(max(remaining, 0.0), 0.1))
             if ready:
                 chunk = os.read(stream.fileno(), 65536)
                 if not chunk:
@@ -218,8 +243,13 @@ def _end_with_parent(parent: int) -> None:
         os._exit(0)
 
 
+def _terminated(number: int, frame) -> None:
+    raise SystemExit(1)  # unwinds: the file being written is removed, not left half-written
+
+
 def main(argv: list[str]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _terminated)
     level = int(argv[0]) if argv else logging.WARNING
     if len(argv) > 1:
         _end_with_parent(int(argv[1]))
@@ -229,6 +259,8 @@ def main(argv: list[str]) -> None:
         serve(sys.stdin.buffer, answers, level)
     except (BrokenPipeError, KeyboardInterrupt):  # the parent is gone
         pass
+    except SystemExit:  # SIGTERM: the run ended it
+        os._exit(1)
     # every answer is flushed and every file written atomically: nothing is left to tear down
     # (the interpreter's own teardown of matplotlib and scipy would keep the run waiting 0.2 s)
     os._exit(0)

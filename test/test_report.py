@@ -404,3 +404,42 @@ def test_clouds_are_read_as_open3d_reads_them(tmp_path):
     (tmp_path / 'cut.ply').write_bytes(data[:len(data) // 2])
     with pytest.raises(DataError, match='cut.ply: 2.. of 500 points'):
         read_ply_points(tmp_path / 'cut.ply')
+    # a damaged count is refused before anything is allocated for it
+    (tmp_path / 'count.ply').write_bytes(data.replace(b'vertex 500', b'vertex 100000000000'))
+    with pytest.raises(DataError, match='500 of 100000000000 points'):
+        read_ply_points(tmp_path / 'count.ply')
+
+
+def test_a_long_narrow_grid_is_drawn_without_cutting_its_labels(tmp_path):
+    """Too flat for the fixed margins (a corridor of 20 x 1000 cells): laid out tightly."""
+    from kinect_slam.mapping.grid import OccupancyGrid2D
+    from kinect_slam.plotting import plot_grid_run, plot_path, save_png
+    cells = np.zeros((20, 1000), np.int8)
+    cells[[0, -1]] = 100
+    grid = OccupancyGrid2D(cells, 0.05, np.zeros(2), 0.1)
+    figure = plot_grid_run(grid, np.array([[1.0, 0.5], [40.0, 0.5]]), None, 'corridor')
+    png = save_png(figure, tmp_path / 'grid.png')
+    renderer = figure.canvas.get_renderer()
+    box = figure.axes[0].get_tightbbox(renderer)
+    assert box.x0 >= -1 and box.y0 >= -1 and box.y1 <= figure.bbox.height + 1
+    assert cv2.imread(str(png)) is not None
+    assert cv2.imread(str(plot_path(tmp_path / 'plan.png', grid,
+                                    [[1.0, 0.5], [40.0, 0.5]]))) is not None
+
+
+def test_answers_the_process_gave_count_after_a_stop(small_run, tmp_path):
+    """A second signal while waiting ends the process, but what it confirmed before is kept
+    (not listed as missing)."""
+    import time
+
+    from kinect_slam.report_process import ReportProcess
+    folder = _without_report(small_run, tmp_path / 'run')
+    with ReportProcess.start() as report:
+        report.begin(folder, trajectory_png=True)
+        deadline = time.monotonic() + 60
+        while not (folder / 'report' / 'loop_closures.png').exists():  # begin's last figure
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        time.sleep(0.5)  # its answer is on the way
+        assert report.finish(stop=lambda: True) == ['trajectory.png']
+    assert not (folder / 'report.html').exists()

@@ -15,7 +15,8 @@
 //   * the loop: correspondences at the initial guess, then up to max_iterations steps, each
 //     followed by new correspondences; it stops when neither fitness nor inlier_rmse changed by
 //     their relative thresholds. The correspondences returned are those of the final transform.
-// A step whose normal equations are singular (|det| < 1e-6) is no step (open3d's rule).
+// A step whose normal equations cannot be solved (a zero pivot, a non-finite solution) is no
+// step (the identity), as in open3d.
 // Unlike open3d it transforms the source from the original points at every iteration (the same
 // motion up to rounding) and runs on one thread (the GIL is released while it runs).
 #include <algorithm>
@@ -138,12 +139,11 @@ void SymmetricEigen(const double A_in[9], double w[3], double V[9]) {
 }
 
 // Solve the 6x6 symmetric system H x = b by Gaussian elimination with partial pivoting; false
-// when |det H| < 1e-6 (open3d's test for a step it does not take).
+// on a zero pivot or a solution that is not finite.
 bool Solve6(const double H_in[36], const double b_in[6], double x[6]) {
   double H[36], b[6];
   std::copy(H_in, H_in + 36, H);
   std::copy(b_in, b_in + 6, b);
-  double det = 1.0;
   for (int c = 0; c < 6; ++c) {
     int pivot = c;
     for (int r = c + 1; r < 6; ++r)
@@ -152,20 +152,18 @@ bool Solve6(const double H_in[36], const double b_in[6], double x[6]) {
     if (pivot != c) {
       for (int k = 0; k < 6; ++k) std::swap(H[6 * c + k], H[6 * pivot + k]);
       std::swap(b[c], b[pivot]);
-      det = -det;
     }
-    det *= H[6 * c + c];
     for (int r = c + 1; r < 6; ++r) {
       double f = H[6 * r + c] / H[6 * c + c];
       for (int k = c; k < 6; ++k) H[6 * r + k] -= f * H[6 * c + k];
       b[r] -= f * b[c];
     }
   }
-  if (!(std::fabs(det) >= 1e-6) || std::isinf(det)) return false;
   for (int r = 5; r >= 0; --r) {
     double sum = b[r];
     for (int k = r + 1; k < 6; ++k) sum -= H[6 * r + k] * x[k];
     x[r] = sum / H[6 * r + r];
+    if (!std::isfinite(x[r])) return false;
   }
   return true;
 }

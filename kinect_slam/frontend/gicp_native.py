@@ -18,6 +18,7 @@ from kinect_slam.native import HelperUnavailable, helper_path, load_helper, load
 
 LIBRARY = '_gicp_native'
 ABI = 1  # ks_gicp_abi() of a build whose interface matches this module
+MAX_POINTS = 2 ** 31 // 9 - 1  # the helper indexes covariances with int32 arithmetic
 
 
 class _Request(ctypes.Structure):
@@ -61,6 +62,8 @@ class NativeGicp:
         if ps.shape != (len(ps), 3) or cs.shape != (len(ps), 3, 3) or \
                 pt.shape != (len(pt), 3) or ct.shape != (len(pt), 3, 3):
             raise ValueError('GICP: points must be Nx3 and covariances Nx3x3')
+        if max(len(ps), len(pt)) > MAX_POINTS:
+            raise ValueError(f'GICP: at most {MAX_POINTS} points a cloud')
         correspondences = np.empty((len(ps), 2), dtype=np.int64)
         request = _Request(
             source_points=ps.ctypes.data, source_covariances=cs.ctypes.data,

@@ -87,8 +87,12 @@ def voxel_down_sample(points: np.ndarray, colours: np.ndarray | None, voxel: flo
     origin = np.array([points[:, k].min() for k in range(3)]) - voxel * 0.5
     index = np.floor((points - origin) / voxel).astype(np.int64)
     size = np.array([index[:, k].max() for k in range(3)]) + 1
-    key = (index[:, 0] * size[1] + index[:, 1]) * size[2] + index[:, 2]
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    if np.prod(size.astype(float)) < 2.0 ** 62:  # one int64 key per voxel, sorted fast
+        key = (index[:, 0] * size[1] + index[:, 1]) * size[2] + index[:, 2]
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    else:  # a span of millions of voxels per axis: the keys would overflow
+        _, inverse, counts = np.unique(index, axis=0, return_inverse=True, return_counts=True)
+        inverse = inverse.reshape(-1)
 
     def mean(values):
         return np.stack([np.bincount(inverse, values[:, k], len(counts))
@@ -122,7 +126,7 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, colours: np.ndarray) -
     for k, name in enumerate('xyz'):
         data[name] = points[:, k]
     for k, name in enumerate(('red', 'green', 'blue')):
-        data[name] = np.clip(np.rint(colours[:, k] * 255.0), 0, 255)
+        data[name] = np.clip(np.floor(colours[:, k] * 255.0 + 0.5), 0, 255)  # open3d rounds
     header = ('ply\nformat binary_little_endian 1.0\ncomment written by kinect_slam\n'
               f'element vertex {len(data)}\n'
               + ''.join(f'property {"double" if kind == "<f8" else "uchar"} {name}\n'
