@@ -2,13 +2,18 @@
 from this process into the node running in another one; prints drops, latency and rates.
 
     .venv/bin/python benchmarks/bench_node_latency.py [--frames N] [--rate HZ] [--reliable]
+        [--warm-up S]
 
 The frames are decoded beforehand and published with sensor-data QoS (best effort, as camera
 drivers do), stamped with the wall clock when they are sent, so the latency is the time from an
 image's stamp to the arrival of its odometry here (both on this machine's clock: DDS delivery
 both ways plus the node's queueing and tracking). The node's processing time per frame is the
 sum of the stage times its /diagnostics report. Drops: pairs the node's bounded queue dropped
-(its own count), and frames sent that never got odometry (queue drops plus DDS losses).
+(its own count), and frames sent that never got odometry (queue drops plus DDS losses). The
+tracking status of each processed frame (tracked, weak, lost...) comes from /diagnostics too: a
+lost frame is answered with the motion prior's pose and costs less than a tracked one. With
+--warm-up S the stream pauses S seconds after its first frame, so that the node's first frame
+(its set-up, about a second) is not what the queue drops frames for.
 """
 from __future__ import annotations
 
@@ -21,6 +26,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +47,8 @@ def main() -> int:
     parser.add_argument('--frames', type=int, default=147)
     parser.add_argument('--rate', type=float, default=30.0, help='frames per second sent')
     parser.add_argument('--reliable', action='store_true', help='reliable image QoS')
+    parser.add_argument('--warm-up', type=float, default=0.0, metavar='S',
+                        help='pause S seconds after the first frame (its set-up in the node)')
     parser.add_argument('--camera-transport', choices=('kinect_slam', 'default'),
                         default='kinect_slam',
                         help='DDS transport of this process, the camera: the nodes\' own '
@@ -93,12 +101,15 @@ def main() -> int:
     def on_odometry(msg):
         arrivals[stamp_to_sec(msg.header.stamp)] = time.time()
 
+    statuses: Counter = Counter()  # tracking status of each frame the node processed
+
     def on_diagnostics(msg):
         for status in msg.status:
             if status.name.endswith('rgbd_odometry: tracking'):
                 stages = [float(v.value) for v in status.values if v.key.endswith('_ms')]
                 if stages:
                     processing_ms.append(sum(stages))
+                statuses.update(v.value for v in status.values if v.key == 'status')
 
     source.create_subscription(Odometry, 'odom', on_odometry, 100)
     source.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 100)
@@ -120,6 +131,9 @@ def main() -> int:
     sent: list[float] = []
     start = time.monotonic()
     for k, frame in enumerate(frames):
+        if k == 1 and args.warm_up > 0:  # the node's first frame (its set-up) out of the timing
+            time.sleep(args.warm_up)
+            start = time.monotonic() - 1 / args.rate
         delay = start + k / args.rate - time.monotonic()
         if delay > 0:
             time.sleep(delay)
@@ -150,8 +164,11 @@ def main() -> int:
     print('busiest processes before: ' + '; '.join(busy_before))
     print(f'sent {len(sent)} frames at {len(sent) / send_s:.1f} Hz '
           f'({"reliable" if args.reliable else "sensor-data"} QoS)')
-    print(f'node: {tracked} tracked, {dropped} dropped by its queue; '
+    print(f'node: {tracked} processed, {dropped} dropped by its queue; '
           f'{len(sent) - len(answered)} frames without odometry')
+    # processed is not tracked: a lost frame is answered with the motion prior's pose
+    print('tracking status of the processed frames: '
+          + (', '.join(f'{name} {count}' for name, count in statuses.most_common()) or 'none'))
     if len(latencies):
         print(f'latency stamp -> odometry: median {np.median(latencies):.1f} ms, 95th '
               f'percentile {np.percentile(latencies, 95):.1f} ms, max {latencies.max():.1f} ms')

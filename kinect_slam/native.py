@@ -155,20 +155,15 @@ def helper_path(folder: Path, name: str) -> Path | None:
     return None
 
 
-def load_helper(folder: Path, name: str, abi_function: str, abi: int,
-                release_gil: bool = True) -> ctypes.CDLL:
+def load_helper(folder: Path, name: str, abi_function: str, abi: int) -> ctypes.CDLL:
     """The helper library, when it is built and its `abi_function()` returns `abi` (built from
-    the source this code expects); HelperUnavailable saying why otherwise.
-
-    release_gil: its calls let other Python threads run (ctypes.CDLL) - right for long calls on
-    a worker thread; False (ctypes.PyDLL) for calls of a few milliseconds on a thread that must
-    not wait for the GIL again after each (a busy thread beside it can keep it a switch
-    interval, 5 ms)."""
+    the source this code expects); HelperUnavailable saying why otherwise. Its calls release
+    the GIL (ctypes.CDLL)."""
     path = helper_path(folder, name)
     if path is None:
         raise HelperUnavailable(f'{name} is not built (setup.py builds it with a C++ compiler)')
     try:
-        library = (ctypes.CDLL if release_gil else ctypes.PyDLL)(str(path))
+        library = ctypes.CDLL(str(path))
         function = getattr(library, abi_function)
     except (OSError, AttributeError) as failure:
         raise HelperUnavailable(f'{path.name}: {failure}') from None

@@ -51,6 +51,8 @@ UNDECODABLE = 'cannot decode'
 STAMP_ORDER = 'stamp not increasing'
 REJECTED = 'rejected by the tracker'
 INTERNAL_ERROR = 'internal error'
+STALE = 'stale first frame'
+STALE_AFTER_S = 0.1  # a first pair that waited longer for TF is stale when newer ones wait
 
 # Stamps this far before the previous frame's, on TIME_JUMP_FRAMES pairs in a row, are a clock
 # jump (a bag played again, a simulator reset): tracking starts over instead of skipping every
@@ -317,7 +319,17 @@ class RgbdTrackerNode(Node):
     def _process(self, pair: tuple[Any, Any]) -> None:
         rgb_msg, depth_msg = pair
         if self._mount_pending:
+            asked = time.monotonic()
             self._resolve_mount(rgb_msg.header)
+            waited = time.monotonic() - asked
+            if waited > STALE_AFTER_S and self.queue is not None and len(self.queue):
+                # a live camera moved on while this pair waited for TF: as the first frame it
+                # would be a keyframe a second behind the next pair, too far to track from
+                # (every later frame was lost); the newest pair waiting starts tracking
+                self.skip(STALE, f'the first image pair waited {waited:.1f} s for the camera '
+                                 f'mounting in TF; tracking starts with a newer one',
+                          rgb_msg.header)
+                return
         try:
             frame = self.to_frame(rgb_msg, depth_msg)
             with self._slam_lock:

@@ -692,3 +692,35 @@ def test_tracking_diagnostics_one_status_per_frame(executor, good_frames):
     skipped = statuses[-1]
     assert skipped.level == DiagnosticStatus.WARN
     assert skipped.message == f'skipped: {tracker.NO_VALID_DEPTH}'
+
+
+def test_a_first_pair_that_waited_for_tf_does_not_start_a_live_stream(executor):
+    """A camera streams on while the first pair waits for the mounting in TF (mount_wait): that
+    pair, a second behind the pairs queued meanwhile, is skipped as stale and a newer one is the
+    first frame. Before, it was the first keyframe and a live node lost every later frame
+    (bench_node_latency: 114 of 115 lost)."""
+    from kinect_slam.datasets.synthetic import SyntheticSequence
+    frames = list(SyntheticSequence(num_frames=45, width=320, height=240))
+    topics = dict(rgb_topic='stale/rgb', depth_topic='stale/depth', info_topic='stale/info')
+    odometry = make(RgbdOdometryNode, executor, parameter_overrides=params(
+        mount_wait=1.0, **topics))
+    ears, received = listener(executor, Odometry, 'odom', 100)
+    source = rclpy.create_node('stale_source', context=executor.ros_context)
+    pubs = {name: source.create_publisher(Image if name != 'info_topic' else CameraInfo,
+                                          topic, 10) for name, topic in topics.items()}
+    with running(executor, odometry, ears, source):
+        wait_for_match(executor, pubs.values())
+        odometry._mount_deadline = time.monotonic() + 1.0  # the wait starts with the stream
+        start = time.monotonic()
+        for k, frame in enumerate(frames):  # 30 Hz in real time
+            spin_until(executor, lambda: time.monotonic() >= start + k / 30, 1.0)
+            header = Header(stamp=messages.sec_to_stamp(700.0 + k / 30), frame_id='cam')
+            pubs['info_topic'].publish(messages.camera_info_msg(header, frame.intrinsics))
+            pubs['depth_topic'].publish(messages.depth_image_msg(header, frame.depth_m))
+            pubs['rgb_topic'].publish(messages.rgb_image_msg(header, frame.rgb))
+        assert spin_until(executor, lambda: odometry.queue.idle() and len(received) > 3, 20)
+        stats = odometry.stats()
+    assert stats['skipped'] == {tracker.STALE: 1}, stats
+    from kinect_slam.io.messages import stamp_to_sec
+    first = stamp_to_sec(received[0].header.stamp)
+    assert first >= 700.0 + 0.9, first  # a pair sent after the wait, not the one that waited

@@ -18,7 +18,7 @@
 // A step whose normal equations cannot be solved (a zero pivot, a non-finite solution) is no
 // step (the identity), as in open3d.
 // Unlike open3d it transforms the source from the original points at every iteration (the same
-// motion up to rounding) and runs on one thread (gicp_native.py calls it holding the GIL).
+// motion up to rounding) and runs on one thread (the GIL is released while it runs).
 #include <algorithm>
 #include <cmath>
 #include <cstdint>

@@ -88,11 +88,7 @@ def library_path() -> Path | None:
 
 
 def _load() -> NativeGicp:
-    # the call keeps the GIL, as open3d's does: given up, the tracking thread waited for it
-    # again after each registration while the ROS node's callbacks held it (rgbd_odometry at 30
-    # Hz: 29 against 13 ms a frame, a sixth of the frames dropped)
-    native = NativeGicp(load_helper(Path(__file__).parent, LIBRARY, 'ks_gicp_abi', ABI,
-                                    release_gil=False))
+    native = NativeGicp(load_helper(Path(__file__).parent, LIBRARY, 'ks_gicp_abi', ABI))
     _check(native)
     return native
 
