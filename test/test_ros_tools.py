@@ -135,16 +135,18 @@ def test_installed_files_and_kinect_slam_on_path(workspace):
         assert wanted <= declared, (launch_file, declared)
 
 
-def _listed(env, command, wanted, timeout: float = 30.0) -> str:
+def _listed(env, command, wanted, timeout: float = 60.0) -> str:
     """The output of `ros2 COMMAND --no-daemon` once it holds every line of `wanted` (discovery
-    takes its time on a busy machine)."""
-    output = ''
+    takes its time on a busy machine: in one CI run `topic info -v /path` printed nothing for
+    30 s after `topic list` had shown the topic)."""
+    output = error = ''
 
     def complete() -> bool:
-        nonlocal output
-        output = ros2(*command, '--no-daemon', '--spin-time', '2', env=env, check=False).stdout
+        nonlocal output, error
+        done = ros2(*command, '--no-daemon', '--spin-time', '2', env=env, check=False)
+        output, error = done.stdout, done.stderr[-2000:]
         return all(line in output.splitlines() for line in wanted)
-    assert ros_env.wait_until(complete, timeout), (command, wanted, output)
+    assert ros_env.wait_until(complete, timeout), (command, wanted, output, error)
     return output
 
 
