@@ -84,8 +84,9 @@ class RunFolder:
     _evaluation: tuple | None = field(default=None, repr=False)
 
     @classmethod
-    def read(cls, path: str | Path) -> 'RunFolder':
-        """DataError naming the folder when it holds no trajectory.tum."""
+    def read(cls, path: str | Path, grid: bool = True) -> 'RunFolder':
+        """DataError naming the folder when it holds no trajectory.tum. grid: read map.yaml +
+        map.pgm too (else read_grid() reads them later, once they are written)."""
         path = Path(path)
         if not (path / 'trajectory.tum').is_file():
             raise DataError(f'{path}: not a run folder (no trajectory.tum)')
@@ -102,7 +103,8 @@ class RunFolder:
         if (path / 'config.yaml').is_file():
             run.config_text = (path / 'config.yaml').read_text(encoding='utf-8',
                                                                errors='replace')
-        run.read_grid()
+        if grid:
+            run.read_grid()
         return run
 
     def read_grid(self) -> None:
@@ -445,7 +447,7 @@ class ReportDrawing:
     finish() once the map files are (it reads map.yaml and cloud.ply then), writing the page."""
 
     def __init__(self, folder: str | Path):
-        self.run = RunFolder.read(folder)
+        self.run = RunFolder.read(folder, grid=False)  # finish() reads the grid
         if not len(self.run.trajectory):
             raise DataError(f'{display(self.run.path / "trajectory.tum")}: no pose (the run '
                             f'tracked no frame): nothing to report')
@@ -456,7 +458,7 @@ class ReportDrawing:
         self._save(run_figures(self.run))
 
     def finish(self) -> Path:
-        self.run.read_grid()  # written since the run figures
+        self.run.read_grid()  # written since the run figures were drawn
         self._save(map_figures(self.run))
         page = self.run.path / REPORT
         write_text_atomic(page, render_page(self.run, _in_order(self.figures), self.images))
@@ -471,11 +473,12 @@ class ReportDrawing:
             self.figures.append(item)
 
 
-def plot_run_trajectory(folder: str | Path) -> Path:
-    """trajectory.png of a run folder: the estimate with its keyframes, against groundtruth.tum
-    when they overlap (alone, with a warning, when they do not)."""
+def plot_run_trajectory(folder: str | Path | RunFolder) -> Path:
+    """trajectory.png of a run folder (or of a RunFolder already read): the estimate with its
+    keyframes, against groundtruth.tum when they overlap (alone, with a warning, when they do
+    not)."""
     from kinect_slam.plotting import plot_trajectory
-    run = RunFolder.read(folder)
+    run = folder if isinstance(folder, RunFolder) else RunFolder.read(folder, grid=False)
     png = run.path / 'trajectory.png'
     title = display(run.metrics.get('sequence') or '')
     try:

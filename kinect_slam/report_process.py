@@ -48,7 +48,6 @@ log = logging.getLogger(__name__)
 CHILD = ('import sys; del sys.path[0]; from kinect_slam.report_process import main; '
          'main(sys.argv[1:])')
 ANSWER_TIMEOUT_S = 120.0  # a report of a long run draws in seconds; beyond this it is stuck
-TRAJECTORY_PNG = 'trajectory.png'
 
 
 class ReportProcessError(KinectSlamError):
@@ -209,12 +208,9 @@ def serve(commands, answers, level: int = logging.WARNING) -> None:
         try:
             command = json.loads(line)
             if 'begin' in command:
-                folder = Path(command['begin'])
-                drawing = None
+                drawing = ReportDrawing(Path(command['begin']))  # the folder, read once
                 if command.get('trajectory_png'):
-                    plot_run_trajectory(folder)
-                    answer['written'].append(TRAJECTORY_PNG)
-                drawing = ReportDrawing(folder)
+                    answer['written'].append(plot_run_trajectory(drawing.run).name)
                 drawing.draw_run_figures()
             elif 'finish' in command:
                 if drawing is None:

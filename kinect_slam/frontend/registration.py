@@ -68,9 +68,6 @@ class GicpCloud:
     normals: np.ndarray
     covariances: np.ndarray
 
-    def __len__(self) -> int:
-        return len(self.points)
-
 
 @dataclass
 class RegistrationResult:
