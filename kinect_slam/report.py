@@ -26,7 +26,6 @@ import datetime
 import html
 import json
 import logging
-import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +38,7 @@ from kinect_slam.evaluation import AteResult, RpeResult, ate, rpe
 from kinect_slam.files import write_text_atomic
 from kinect_slam.io.map_server import read_map_server
 from kinect_slam.io.trajectory import read_tum_trajectory
+from kinect_slam.mapping.dense import read_cloud_ply
 from kinect_slam.mapping.floor import level_map_frame
 from kinect_slam.mapping.grid import OccupancyGrid2D
 from kinect_slam.native import display
@@ -402,7 +402,7 @@ def _cloud_figure(run: RunFolder, positions: np.ndarray) -> ReportFigure | None:
     path = run.path / 'cloud.ply'
     if not path.is_file():
         return None
-    points, colours = read_ply_points(path)
+    points, colours = read_cloud_ply(path)
     total = len(points)
     if not total:
         return None
@@ -504,59 +504,6 @@ def warm_up() -> None:
     axes.set_title('warm-up')
     axes.legend()
     png_bytes(figure)
-
-
-PLY_TYPES = {'char': 'i1', 'uchar': 'u1', 'int8': 'i1', 'uint8': 'u1', 'short': 'i2',
-             'ushort': 'u2', 'int16': 'i2', 'uint16': 'u2', 'int': 'i4', 'uint': 'u4',
-             'int32': 'i4', 'uint32': 'u4', 'float': 'f4', 'float32': 'f4', 'double': 'f8',
-             'float64': 'f8'}
-
-
-def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Nx3 points and Nx3 colours in [0, 1] (None without red/green/blue) of a point-cloud PLY.
-
-    Binary little-endian files whose vertices come first (what dense.write_ply writes) are read
-    with numpy; any other PLY by open3d. DataError naming the file when it cannot be read."""
-    try:
-        with open(path, 'rb') as handle:
-            header = handle.read(4096)
-            end = header.find(b'end_header\n')
-            lines = header[:end].decode('ascii').split('\n') if end >= 0 else []
-            fields, count = [], None
-            simple = bool(lines) and lines[0].strip() == 'ply' and \
-                'format binary_little_endian 1.0' in (line.strip() for line in lines)
-            for line in lines[1:]:
-                words = line.split()
-                if words[:1] == ['element']:
-                    if count is not None:
-                        break  # a second element after the vertices: not needed
-                    simple = simple and words[1] == 'vertex'
-                    count = int(words[2])
-                elif words[:1] == ['property']:
-                    simple = simple and words[1] in PLY_TYPES
-                    if simple:
-                        fields.append((words[2], '<' + PLY_TYPES[words[1]]))
-            names = [name for name, _ in fields]
-            if simple and count is not None and {'x', 'y', 'z'} <= set(names):
-                start = end + len('end_header\n')
-                dtype = np.dtype(fields)
-                available = (os.fstat(handle.fileno()).st_size - start) // dtype.itemsize
-                if count > available:  # before reading: a damaged count could be any size
-                    raise DataError(f'{display(path)}: {available} of {count} points (cut off)')
-                handle.seek(start)
-                data = np.fromfile(handle, dtype=dtype, count=count)
-                if len(data) != count:
-                    raise DataError(f'{display(path)}: {len(data)} of {count} points (cut off)')
-                points = np.stack([data['x'], data['y'], data['z']], 1).astype(np.float64)
-                colours = None
-                if {'red', 'green', 'blue'} <= set(names):
-                    colours = np.stack([data['red'], data['green'], data['blue']], 1) / 255.0
-                return points, colours
-    except (OSError, UnicodeDecodeError, ValueError, IndexError) as failure:
-        raise DataError(f'{display(path)}: unreadable PLY ({failure})') from None
-    import open3d as o3d  # another writer's layout
-    cloud = o3d.io.read_point_cloud(str(path))
-    return np.asarray(cloud.points), np.asarray(cloud.colors) if cloud.has_colors() else None
 
 
 def render_page(run: RunFolder, figures: list[ReportFigure], images: dict[str, str]) -> str:
@@ -680,4 +627,4 @@ def _short_names(paths: list[Path]) -> list[str]:
 
 
 __all__ = ['ReportDrawing', 'RunFolder', 'build_figures', 'compare_runs', 'format_comparison',
-           'plot_run_trajectory', 'read_frames_csv', 'read_ply_points', 'write_report']
+           'plot_run_trajectory', 'read_frames_csv', 'write_report']

@@ -167,3 +167,25 @@ def test_the_map_cloud_is_open3d_s_voxel_average_and_reads_back(noisy_sequence, 
     loaded = read_geometry(path)
     assert np.array_equal(np.asarray(loaded.points), points)
     assert np.abs(np.asarray(loaded.colors) - colours).max() <= 0.5 / 255 + 1e-12
+
+
+def test_clouds_are_read_as_open3d_reads_them(tmp_path):
+    from kinect_slam.mapping.dense import read_cloud_ply
+    rng = np.random.default_rng(0)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.normal(size=(500, 3))))
+    cloud.colors = o3d.utility.Vector3dVector(rng.uniform(size=(500, 3)))
+    write_ply(tmp_path / 'binary.ply', cloud)
+    o3d.io.write_point_cloud(str(tmp_path / 'ascii.ply'), cloud, write_ascii=True)
+    for name in ('binary.ply', 'ascii.ply'):  # numpy, then open3d for another layout
+        points, colours = read_cloud_ply(tmp_path / name)
+        expected = o3d.io.read_point_cloud(str(tmp_path / name))
+        assert np.array_equal(points, np.asarray(expected.points)), name
+        assert np.allclose(colours, np.asarray(expected.colors), atol=1e-12), name
+    data = (tmp_path / 'binary.ply').read_bytes()
+    (tmp_path / 'cut.ply').write_bytes(data[:len(data) // 2])
+    with pytest.raises(DataError, match='cut.ply: 2.. of 500 points'):
+        read_cloud_ply(tmp_path / 'cut.ply')
+    # a damaged count is refused before anything is allocated for it
+    (tmp_path / 'count.ply').write_bytes(data.replace(b'vertex 500', b'vertex 100000000000'))
+    with pytest.raises(DataError, match='500 of 100000000000 points'):
+        read_cloud_ply(tmp_path / 'count.ply')

@@ -384,32 +384,6 @@ def test_every_label_of_the_report_figures_is_inside_its_picture(small_run):
             assert box.x1 <= width + 1 and box.y1 <= height + 1, (item.name, box)
 
 
-def test_clouds_are_read_as_open3d_reads_them(tmp_path):
-    import open3d as o3d
-
-    from kinect_slam.errors import DataError
-    from kinect_slam.mapping.dense import write_ply
-    from kinect_slam.report import read_ply_points
-    rng = np.random.default_rng(0)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.normal(size=(500, 3))))
-    cloud.colors = o3d.utility.Vector3dVector(rng.uniform(size=(500, 3)))
-    write_ply(tmp_path / 'binary.ply', cloud)
-    o3d.io.write_point_cloud(str(tmp_path / 'ascii.ply'), cloud, write_ascii=True)
-    for name in ('binary.ply', 'ascii.ply'):  # numpy, then open3d for another layout
-        points, colours = read_ply_points(tmp_path / name)
-        expected = o3d.io.read_point_cloud(str(tmp_path / name))
-        assert np.array_equal(points, np.asarray(expected.points)), name
-        assert np.allclose(colours, np.asarray(expected.colors), atol=1e-12), name
-    data = (tmp_path / 'binary.ply').read_bytes()
-    (tmp_path / 'cut.ply').write_bytes(data[:len(data) // 2])
-    with pytest.raises(DataError, match='cut.ply: 2.. of 500 points'):
-        read_ply_points(tmp_path / 'cut.ply')
-    # a damaged count is refused before anything is allocated for it
-    (tmp_path / 'count.ply').write_bytes(data.replace(b'vertex 500', b'vertex 100000000000'))
-    with pytest.raises(DataError, match='500 of 100000000000 points'):
-        read_ply_points(tmp_path / 'count.ply')
-
-
 def test_a_long_narrow_grid_is_drawn_without_cutting_its_labels(tmp_path):
     """Too flat for the fixed margins (a corridor of 20 x 1000 cells): laid out tightly."""
     from kinect_slam.mapping.grid import OccupancyGrid2D

@@ -9,11 +9,11 @@ geometry (read_geometry), evaluate_cloud, and the open3d PointCloud of build_clo
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterable
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from kinect_slam.errors import DataError
 from kinect_slam.files import atomic_output, write_bytes_atomic
@@ -136,6 +136,60 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, colours: np.ndarray) -
     return write_bytes_atomic(path, header.encode('ascii') + data.tobytes())
 
 
+PLY_TYPES = {'char': 'i1', 'uchar': 'u1', 'int8': 'i1', 'uint8': 'u1', 'short': 'i2',
+             'ushort': 'u2', 'int16': 'i2', 'uint16': 'u2', 'int': 'i4', 'uint': 'u4',
+             'int32': 'i4', 'uint32': 'u4', 'float': 'f4', 'float32': 'f4', 'double': 'f8',
+             'float64': 'f8'}
+
+
+def read_cloud_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Nx3 points and Nx3 colours in [0, 1] (None without red/green/blue) of a point-cloud PLY.
+
+    Binary little-endian files whose vertices come first (what write_cloud_ply and open3d write)
+    are read with numpy; any other PLY by open3d. DataError naming the file when it cannot be
+    read."""
+    try:
+        with open(path, 'rb') as handle:
+            header = handle.read(4096)
+            end = header.find(b'end_header\n')
+            lines = header[:end].decode('ascii').split('\n') if end >= 0 else []
+            fields, count = [], None
+            simple = bool(lines) and lines[0].strip() == 'ply' and \
+                'format binary_little_endian 1.0' in (line.strip() for line in lines)
+            for line in lines[1:]:
+                words = line.split()
+                if words[:1] == ['element']:
+                    if count is not None:
+                        break  # a second element after the vertices: not needed
+                    simple = simple and words[1] == 'vertex'
+                    count = int(words[2])
+                elif words[:1] == ['property']:
+                    simple = simple and words[1] in PLY_TYPES
+                    if simple:
+                        fields.append((words[2], '<' + PLY_TYPES[words[1]]))
+            names = [name for name, _ in fields]
+            if simple and count is not None and {'x', 'y', 'z'} <= set(names):
+                start = end + len('end_header\n')
+                dtype = np.dtype(fields)
+                available = (os.fstat(handle.fileno()).st_size - start) // dtype.itemsize
+                if count > available:  # before reading: a damaged count could be any size
+                    raise DataError(f'{display(path)}: {available} of {count} points (cut off)')
+                handle.seek(start)
+                data = np.fromfile(handle, dtype=dtype, count=count)
+                if len(data) != count:
+                    raise DataError(f'{display(path)}: {len(data)} of {count} points (cut off)')
+                points = np.stack([data['x'], data['y'], data['z']], 1).astype(np.float64)
+                colours = None
+                if {'red', 'green', 'blue'} <= set(names):
+                    colours = np.stack([data['red'], data['green'], data['blue']], 1) / 255.0
+                return points, colours
+    except (OSError, UnicodeDecodeError, ValueError, IndexError) as failure:
+        raise DataError(f'{display(path)}: unreadable PLY ({failure})') from None
+    import open3d as o3d  # another writer's layout
+    cloud = o3d.io.read_point_cloud(str(path))
+    return np.asarray(cloud.points), np.asarray(cloud.colors) if cloud.has_colors() else None
+
+
 def orient_normals_to_cameras(cloud: o3d.geometry.PointCloud,
                               camera_positions: np.ndarray) -> None:
     """Flip each normal of `cloud` (in place) to face the nearest of Nx3 world camera positions.
@@ -147,6 +201,7 @@ def orient_normals_to_cameras(cloud: o3d.geometry.PointCloud,
     points = np.asarray(cloud.points)
     normals = np.asarray(cloud.normals)
     cameras = np.asarray(camera_positions, dtype=float).reshape(-1, 3)
+    from scipy.spatial import cKDTree  # here only: the report process reads clouds with dense
     _, nearest = cKDTree(cameras).query(points)
     flip = np.einsum('ij,ij->i', normals, cameras[nearest] - points) < 0
     normals[flip] *= -1
