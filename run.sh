@@ -6,9 +6,8 @@
 #   ./run.sh setup   set up only
 # Set-up is idempotent: Debian libraries only when missing, the virtual env (.venv) once, and
 # the Python packages again only when setup.py or a native helper's source changes (the
-# editable install builds kinect_slam/mapping/_octree_native*.so and
-# kinect_slam/frontend/_gicp_native*.so in place), or when a helper is missing or did not load
-# after the last install.
+# editable install builds each kinect_slam/*/_*_native.cpp into a _*_native*.so beside it), or
+# when a helper is missing or did not load after the last install.
 set -euo pipefail
 cd "$(dirname "$0")"
 ROOT=$PWD
@@ -41,26 +40,25 @@ python_packages() {
     echo "creating virtual environment $VENV"
     "$PYTHON" -m venv "$VENV"
   fi
-  local stamp="$VENV/.kinect_slam-installed" want helpers
-  want=$(cat setup.py kinect_slam/mapping/_octree_native.cpp kinect_slam/frontend/_gicp_native.cpp \
-    | sha256sum | cut -d' ' -f1)
-  helpers=$( (ls kinect_slam/mapping/_octree_native*.so kinect_slam/frontend/_gicp_native*.so \
-    2>/dev/null || true) | wc -l)
-  if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ "$helpers" -lt 2 ]; then
+  local stamp="$VENV/.kinect_slam-installed" want helpers sources
+  sources=$(ls kinect_slam/*/_*_native.cpp | wc -l)
+  want=$(cat setup.py kinect_slam/*/_*_native.cpp | sha256sum | cut -d' ' -f1)
+  helpers=$( (ls kinect_slam/*/_*_native*.so 2>/dev/null || true) | wc -l)
+  if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ "$helpers" -lt "$sources" ]; then
     echo "installing Python packages into $VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
     # a failed build must not leave an old one behind
-    rm -f kinect_slam/mapping/_octree_native*.so kinect_slam/frontend/_gicp_native*.so
+    rm -f kinect_slam/*/_*_native*.so
     "$VENV/bin/python" -m pip install -q -e ".[test,ros,batch,viewer]"
-    # pip reports nothing when an optional helper fails to build: check that both load
+    # pip reports nothing when an optional helper fails to build: check that each loads
     if "$VENV/bin/python" -c 'from kinect_slam.mapping import octree_native as o
-from kinect_slam.frontend import gicp_native as g
-assert o.helper() and g.helper()' 2>/dev/null; then
+from kinect_slam.frontend import gicp_native as g, refine_native as r
+assert o.helper() and g.helper() and r.helper()' 2>/dev/null; then
       echo "$want" > "$stamp"
     else
       echo "warning: the native helpers did not build (is g++ installed?); the octree falls" \
-           "back to pyoctomap's slower insertion, GICP to open3d's, and ./run.sh tries again" \
-           "next time" >&2
+           "back to pyoctomap's slower insertion, GICP to open3d's, the refinement to numpy, and" \
+           "./run.sh tries again next time" >&2
     fi
   fi
 }

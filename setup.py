@@ -4,9 +4,10 @@ Installs the ament index marker and package.xml under share/ so `ros2 run kinect
 finds the console scripts that setup.cfg puts in lib/kinect_slam; the launch files, parameters
 and RViz configuration under share/kinect_slam; for colcon also bin/kinect-slam, which a sourced
 workspace has on PATH (pip makes its own console scripts). Builds the native helpers
-(kinect_slam/mapping/_octree_native.cpp and kinect_slam/frontend/_gicp_native.cpp, loaded with
-ctypes) when a C++ compiler is there; without them the package still installs, the octree uses
-pyoctomap's own insertion and GICP open3d's.
+(kinect_slam/mapping/_octree_native.cpp, kinect_slam/frontend/_gicp_native.cpp and
+_refine_native.cpp, loaded with ctypes) when a C++ compiler is there; without them the package
+still installs, the octree uses pyoctomap's own insertion, GICP open3d's and the reprojection
+refinement numpy.
 """
 import sys
 from glob import glob
@@ -36,6 +37,10 @@ setup(
                            extra_compile_args=['-O2', '-std=c++14', '-ffp-contract=off']),
                  Extension('kinect_slam.frontend._gicp_native',
                            ['kinect_slam/frontend/_gicp_native.cpp'],
+                           language='c++', optional=True,
+                           extra_compile_args=['-O3', '-std=c++14']),
+                 Extension('kinect_slam.frontend._refine_native',
+                           ['kinect_slam/frontend/_refine_native.cpp'],
                            language='c++', optional=True,
                            extra_compile_args=['-O3', '-std=c++14'])],
     python_requires='>=3.10',

@@ -2,7 +2,7 @@
 from this process into the node running in another one; prints drops, latency and rates.
 
     .venv/bin/python benchmarks/bench_node_latency.py [--frames N] [--rate HZ] [--reliable]
-        [--warm-up S]
+        [--warm-up S] [--param NAME:=VALUE ...]
 
 The frames are decoded beforehand and published with sensor-data QoS (best effort, as camera
 drivers do), stamped with the wall clock when they are sent, so the latency is the time from an
@@ -54,6 +54,8 @@ def main() -> int:
                         help='DDS transport of this process, the camera: the nodes\' own '
                              '(kinect_slam_ros.transport) or Fast DDS\'s defaults, as a '
                              'camera driver that is not configured for large data has it')
+    parser.add_argument('--param', action='append', default=[], metavar='NAME:=VALUE',
+                        help='a parameter of the node (repeatable), e.g. window.enabled:=false')
     args = parser.parse_args()
     os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
@@ -84,6 +86,10 @@ def main() -> int:
           f'FASTRTPS_DEFAULT_PROFILES_FILE={os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")}')
     log = Path(tempfile.mkdtemp()) / 'rgbd_odometry.log'
     node_args = ['-p', f'reliable:={"true" if args.reliable else "false"}']
+    for param in args.param:
+        node_args += ['-p', param]
+    if args.param:
+        print(f'node parameters: {" ".join(args.param)}')
     with open(log, 'w') as out:
         node = subprocess.Popen([sys.executable, '-m', 'kinect_slam_ros.rgbd_odometry',
                                  '--ros-args', *node_args], stdout=out, stderr=subprocess.STDOUT,

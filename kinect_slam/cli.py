@@ -100,6 +100,9 @@ def _number(kind: type, low: float, strict: bool):
 
 POSITIVE, COUNT, SEED = _number(float, 0, True), _number(int, 1, False), _number(int, 0, False)
 SECONDS = _number(float, 0, False)
+# stages that run on some frames only: their median is over those
+PARTIAL_STAGES = {'arbiter': ' where run', 'backend': ' of keyframes',
+                  'relocalize': ' where lost'}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -277,8 +280,12 @@ def print_summary(metrics: dict, out: Path | None = None, optional_mesh: bool = 
     if metrics.get('rpe_trans_rmse_m_per_s') is not None:
         rows.append(('RPE trans RMSE [m/s]', f"{metrics['rpe_trans_rmse_m_per_s']:.4f}"))
         rows.append(('RPE rot RMSE [deg/s]', f"{metrics['rpe_rot_rmse_deg_per_s']:.3f}"))
-    for stage, ms in metrics['stage_ms'].items():
-        rows.append((f'{stage} [ms, median]', f'{ms:.1f}'))
+    for stage, ms in sorted(metrics['stage_ms'].items(),
+                            key=lambda item: item[0] in PARTIAL_STAGES):  # those last
+        rows.append((f'{stage} [ms, median{PARTIAL_STAGES.get(stage, "")}]', f'{ms:.1f}'))
+    if 'tracking_ms' in metrics:
+        rows.append(('per frame [ms, median, 95th]',
+                     f"{metrics['tracking_ms']:.1f}, {metrics.get('tracking_ms_p95', 0.0):.1f}"))
     if out is not None:
         rows.append(('results', display(out)))
         if optional_mesh:

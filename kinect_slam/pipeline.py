@@ -135,6 +135,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     if out is not None:
         prepare_run_folder(out)
     stage_ms: dict[str, list[float]] = {}
+    frame_ms: list[float] = []  # each processed frame's stages together (decoding apart)
     records: list[dict] = []
     interrupted, error = False, None
     max_frames = config.data.max_frames
@@ -153,6 +154,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
             if result is not None:
                 for stage, ms in result.stage_ms.items():
                     stage_ms.setdefault(stage, []).append(ms)
+                frame_ms.append(sum(result.stage_ms.values()))
             if on_frame is not None:
                 on_frame(result)
             for observer in observers:
@@ -182,7 +184,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         error = error or f'final optimization failed: {_one_line(failure)}'
         log.exception('final optimization failed; writing the results as they are')
     elapsed = time.perf_counter() - start
-    metrics = _metrics(sequence, slam, stage_ms, elapsed, evaluate, records)
+    metrics = _metrics(sequence, slam, stage_ms, frame_ms, elapsed, evaluate, records)
     metrics['interrupted'] = interrupted
     if error is None and not interrupted and slam.counters.frames == 0:
         error = no_usable_frame(sequence, slam)
@@ -262,8 +264,13 @@ def _one_line(failure: Exception) -> str:
 TRUSTED = (TrackingStatus.FIRST, TrackingStatus.TRACKED, TrackingStatus.RECOVERED)
 
 
-def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], elapsed: float,
-             evaluate: bool, records: list[dict]) -> dict:
+def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]],
+             frame_ms: list[float], elapsed: float, evaluate: bool, records: list[dict]
+             ) -> dict:
+    """metrics.json. stage_ms: each stage's median over the frames it ran on (the arbiter, the
+    keyframes' back-end and relocalization run on some only); tracking_ms and
+    tracking_ms_p95: the median and 95th percentile of each frame's stages together (what a
+    live camera's frame period must hold, keyframes with their back-end included)."""
     counters = slam.counters
     skipped = len(sequence.skipped) + counters.skipped
     metrics = {
@@ -276,8 +283,8 @@ def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]], e
         'elapsed_s': elapsed,
         'stage_ms': {stage: float(np.median(values)) for stage, values in stage_ms.items()},
     }
-    tracking = [k for k in metrics['stage_ms'] if k != 'decode']
-    metrics['tracking_ms'] = float(sum(metrics['stage_ms'][k] for k in tracking))
+    metrics['tracking_ms'] = float(np.median(frame_ms)) if frame_ms else 0.0
+    metrics['tracking_ms_p95'] = float(np.percentile(frame_ms, 95)) if frame_ms else 0.0
     if evaluate and sequence.groundtruth is not None and counters.frames >= 2:
         try:
             trajectory = slam.trajectory()

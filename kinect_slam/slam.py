@@ -145,7 +145,9 @@ class Slam:
         if result.status == TrackingStatus.LOST:
             self._lost_streak += 1
             if self._lost_streak >= self.config.relocalization.after_lost_frames:
+                start = time.perf_counter()
                 self._relocalize(frame, result)
+                result.stage_ms['relocalize'] = (time.perf_counter() - start) * 1e3
         else:
             self._lost_streak = 0
         self.counters.frames += 1
@@ -157,8 +159,11 @@ class Slam:
             self.counters.weak_causes[result.cause] += 1
         self.counters.recovered += result.status == TrackingStatus.RECOVERED
         if result.is_keyframe:
+            # the keyframe's back-end work (window, loop closure, map) is this frame's too
+            start = time.perf_counter()
             self._add_keyframe(result, frame)
             self._release_old_keyframes()
+            result.stage_ms['backend'] = (time.perf_counter() - start) * 1e3
             self._anchors.append((self.odometry.keyframe.id, np.eye(4)))
         else:
             recovered = result.status == TrackingStatus.RECOVERED

@@ -136,3 +136,80 @@ def test_refinement_beats_3d_ransac_on_kinect_noise():
     assert ransac_errors[:, 0].max() < 0.015 and ransac_errors[:, 1].max() < 0.5
     assert refined_errors[:, 0].max() < 0.005 and refined_errors[:, 1].max() < 0.2
     assert refined_errors[:, 0].mean() < 0.6 * ransac_errors[:, 0].mean()
+
+
+@pytest.fixture(scope='module')
+def matched(views):
+    """Real ORB matches of two synthetic views: (T_a_b from RANSAC, the refinement's inputs)."""
+    a, b, _ = views
+    config = FeaturesConfig()
+    extractor = FeatureExtractor(config)
+    fa, fb = extractor.extract(a), extractor.extract(b)
+    matches = Matcher(config, True).match(fb.descriptors, fa.descriptors)
+    ransac = RigidRansac(RansacConfig()).estimate(fb.points_cam[matches[:, 0]],
+                                                  fa.points_cam[matches[:, 1]])
+    s, t = matches[ransac.inliers, 0], matches[ransac.inliers, 1]
+    return ransac.T_target_source, (fb.points_cam[s], fb.uv[s], fa.points_cam[t], fa.uv[t],
+                                    a.intrinsics.K), fb.level_scale[s], fa.level_scale[t]
+
+
+def test_the_refinement_helper_is_built_and_equals_numpy(matched):
+    """The native Gauss-Newton computes numpy's: one-sided and symmetric, with views (a local
+    map's points), pyramid scales, outliers under the Huber weights, the variance factor, and
+    the points behind a camera left out."""
+    from kinect_slam.frontend import refine_native
+    assert refine_native.library_path() is not None, 'run ./run.sh setup (needs g++)'
+    assert refine_native.helper() is not None
+    T0, arrays, scale_source, scale_target = matched
+    points_source, uv_source, points_target, uv_target, K = arrays
+    n = len(uv_source)
+    views = np.tile(np.eye(4), (n, 1, 1))
+    views[::2] = make_pose(exp_so3([0.0, 0.02, 0.01]), [0.03, -0.01, 0.02])
+    # seen from their own view: those pixels, 10 of them wrong by 20 px
+    seen = np.einsum('nij,nj->ni', views[:, :3, :3], points_target) + views[:, :3, 3]
+    uv_view = np.column_stack([K[0, 0] * seen[:, 0] / seen[:, 2] + K[0, 2],
+                               K[1, 1] * seen[:, 1] / seen[:, 2] + K[1, 2]])
+    uv_view[:10] += 20.0
+    behind = points_source.copy()
+    behind[:5, 2] = -1.0  # five source points behind the camera
+    start = make_pose(exp_so3([0.01, -0.01, 0.0]), [0.01, 0.0, -0.01]) @ T0
+    cases = [dict(), dict(symmetric=False), dict(variance_factor=True),
+             dict(T_view_target=views, uv_target=uv_view),
+             dict(points_source=behind, iterations=3)]
+    for case in cases:
+        case = dict(case)
+        inputs = dict(points_source=case.pop('points_source', points_source),
+                      uv_source=uv_source, points_target=points_target,
+                      uv_target=case.pop('uv_target', uv_target), K=K,
+                      scale_source=scale_source, scale_target=scale_target, **case)
+        T_native, H_native = refine_pose(start, **inputs)
+        T_numpy, H_numpy = refine_pose(start, **inputs, native=False)
+        assert np.abs(T_native - T_numpy).max() < 1e-9, case.keys()
+        assert np.abs(H_native - H_numpy).max() < 1e-7 * np.abs(H_numpy).max(), case.keys()
+        assert np.all(np.linalg.eigvalsh(H_native) > 0)
+    # fewer than 6 residuals: no step, no information
+    T, H = refine_pose(start, points_source[:2], uv_source[:2], points_target[:2],
+                       uv_target[:2], K)
+    assert np.array_equal(T, start) and not H.any()
+
+
+def test_without_the_refinement_helper_numpy_refines(monkeypatch, caplog, matched):
+    """A helper built from another interface version is refused with one warning; numpy
+    refines, to the same result."""
+    import logging
+
+    from kinect_slam.frontend import refine_native
+    from kinect_slam.native import loaded_once
+    T0, arrays, scale_source, scale_target = matched
+    expected = refine_pose(T0, *arrays, scale_source=scale_source, scale_target=scale_target)
+    monkeypatch.setattr(refine_native, 'helper', loaded_once(
+        refine_native._load, 'refinement: native helper unavailable (%s)'))
+    monkeypatch.setattr(refine_native, 'ABI', refine_native.ABI + 1)
+    with caplog.at_level(logging.WARNING, logger='kinect_slam.frontend.refine_native'):
+        results = [refine_pose(T0, *arrays, scale_source=scale_source,
+                               scale_target=scale_target) for _ in range(2)]
+    warnings = [r.getMessage() for r in caplog.records if 'native helper' in r.getMessage()]
+    assert len(warnings) == 1 and 'another version of its source' in warnings[0]
+    for T, H in results:
+        assert np.abs(T - expected[0]).max() < 1e-9
+        assert np.abs(H - expected[1]).max() < 1e-7 * np.abs(expected[1]).max()

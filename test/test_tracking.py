@@ -247,6 +247,15 @@ def test_frames_csv_holds_the_diagnostics_of_every_frame(tmp_path, sweep):
         'fused', 'gicp', 'features', 'features+arbiter'}
     assert result.metrics['weak_frames'] == 1
     assert result.metrics['weak_causes'] == {'features and GICP disagree': 1}
+    # a keyframe's back-end work (window, map) is its frame's time: only keyframes have it
+    assert all(float(row['backend_ms']) > 0 for row in rows if row['keyframe'] == 'True')
+    assert all(row['backend_ms'] == '' for row in rows if row['keyframe'] == 'False')
+    # the per-frame time: every stage but decoding (the reader thread's), keyframes included
+    totals = [sum(float(value) for key, value in row.items()
+                  if key.endswith('_ms') and key != 'decode_ms' and value) for row in rows]
+    assert result.metrics['tracking_ms'] == pytest.approx(np.median(totals), rel=1e-4)
+    assert result.metrics['tracking_ms_p95'] == pytest.approx(np.percentile(totals, 95),
+                                                              rel=1e-4)
 
 
 def test_step_errors_and_gross_steps_against_interpolated_truth():

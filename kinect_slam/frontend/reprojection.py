@@ -7,11 +7,16 @@ a pixel), so after RANSAC the pose is refined on pixel residuals in both images 
 with Huber weights, by Gauss-Newton under the left perturbation T <- [exp(phi) | rho] T. A is
 the identity when a target point is seen in the target camera; a local map's points are
 expressed in its reference keyframe but observed in their own keyframes, A = T_view_target.
+
+The Gauss-Newton loop is computed by the native helper (refine_native, _refine_native.cpp) when
+it is built, else by numpy (_gauss_newton); the two agree to rounding (a test holds them
+together).
 """
 from __future__ import annotations
 
 import numpy as np
 
+from kinect_slam.frontend import refine_native
 from kinect_slam.geometry import exp_so3, make_pose
 
 # Median of chi^2 with 2 degrees of freedom: a pixel residual's whitened squared norm.
@@ -52,7 +57,8 @@ def refine_pose(T_target_source: np.ndarray, points_source: np.ndarray, uv_sourc
                 symmetric: bool = True, scale_source: np.ndarray | None = None,
                 scale_target: np.ndarray | None = None,
                 T_view_target: np.ndarray | None = None,
-                variance_factor: bool = False, min_variance_factor: float = 1.0):
+                variance_factor: bool = False, min_variance_factor: float = 1.0,
+                native: bool = True):
     """Refined T_target_source and its 6x6 information (rx, ry, rz, tx, ty, tz; left perturbation).
 
     points_*: Nx3 metres in each camera's optical frame; uv_*: Nx2 pixels of the same features.
@@ -63,10 +69,32 @@ def refine_pose(T_target_source: np.ndarray, points_source: np.ndarray, uv_sourc
     variance_factor: divide the information by the a-posteriori variance of unit weight (the
     median whitened residual against the model's; at least min_variance_factor), so that it
     follows the noise the images actually have (blur, rolling shutter) instead of the model's.
+    native: the native helper computes it when it is built (False: numpy).
     """
     ones = np.ones(len(uv_source))
     scale_source = ones if scale_source is None else scale_source
     scale_target = ones if scale_target is None else scale_target
+    helper = refine_native.helper() if native else None
+    if helper is not None:
+        T, H, sigma0_sq = helper.refine(T_target_source, points_source, uv_source, points_target,
+                                        uv_target, K, pixel_sigma, iterations, huber_px,
+                                        symmetric, scale_source, scale_target, T_view_target,
+                                        CONVERGED_STEP)
+    else:
+        T, H, sigma0_sq = _gauss_newton(T_target_source, points_source, uv_source, points_target,
+                                        uv_target, K, pixel_sigma, iterations, huber_px,
+                                        symmetric, scale_source, scale_target, T_view_target)
+    if variance_factor:
+        H = H / max(sigma0_sq, min_variance_factor)
+    # reorder (rho, phi) -> (phi, rho): rotation first, as open3d's information matrices
+    order = [3, 4, 5, 0, 1, 2]
+    return T, H[np.ix_(order, order)]
+
+
+def _gauss_newton(T_target_source, points_source, uv_source, points_target, uv_target, K,
+                  pixel_sigma, iterations, huber_px, symmetric, scale_source, scale_target,
+                  T_view_target):
+    """refine_pose's loop in numpy: (T, H in (rho, phi) order, variance of unit weight)."""
     if T_view_target is not None:
         R_view, t_view = T_view_target[:, :3, :3], T_view_target[:, :3, 3]
     T = T_target_source.copy()
@@ -118,11 +146,7 @@ def refine_pose(T_target_source: np.ndarray, points_source: np.ndarray, uv_sourc
         T = make_pose(exp_so3(delta[3:]), delta[:3]) @ T
         if np.linalg.norm(delta) < CONVERGED_STEP:
             break
-    if variance_factor:
-        H = H / max(sigma0_sq, min_variance_factor)
-    # reorder (rho, phi) -> (phi, rho): rotation first, as open3d's information matrices
-    order = [3, 4, 5, 0, 1, 2]
-    return T, H[np.ix_(order, order)]
+    return T, H, sigma0_sq
 
 
 def refine_matches(T_target_source: np.ndarray, source, target, matches: np.ndarray,

@@ -1,0 +1,265 @@
+// Native motion-only refinement for kinect_slam/frontend/reprojection.py: a plain shared library
+// that refine_native.py loads with ctypes (it is not a Python module). One entry point,
+// ks_refine_pose.
+//
+// It computes what reprojection.refine_pose computes with numpy (that function is the
+// reference and the fallback; a test holds the two together), one frame's few hundred matches
+// in a few microseconds a Gauss-Newton step instead of the ~40 numpy calls of a step:
+//   * residuals r_target = pi(A (R p_s + t)) - uv_target (A = the point's view, identity when
+//     none is given) and, when symmetric, r_source = pi(R^T (p_t - t)) - uv_source, each kept
+//     only where the point lies more than 5 cm in front of the camera that sees it;
+//   * the Jacobian of each residual for the left perturbation T <- [exp(phi) | rho] T, in the
+//     order (rho, phi);
+//   * Huber weights on the residual's norm in units of its keypoint's pyramid scale, the
+//     weight 1 / (pixel_sigma * scale)^2;
+//   * the step -H^-1 g by Gaussian elimination with partial pivoting (an exactly zero pivot
+//     ends the loop, as numpy's LinAlgError does); the rotation of the step by Rodrigues'
+//     formula; the loop ends after `iterations` steps, when a step is shorter than
+//     converged_step, or when fewer than 6 residuals remain (H is then the previous step's).
+// It returns the final transform, H (6x6, (rho, phi)) and the variance of unit weight
+// (the median whitened squared residual over chi^2(2)'s median); the caller reorders H and
+// applies the variance factor. It runs on one thread (ctypes releases the GIL).
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <new>
+#include <vector>
+
+namespace {
+
+const double kChi2Median2 = 1.3863;  // reprojection.CHI2_2_MEDIAN
+const double kMinDepth = 0.05;
+
+struct Request {
+  const double* points_source;  // N x 3
+  const double* uv_source;      // N x 2
+  const double* points_target;  // N x 3
+  const double* uv_target;      // N x 2
+  const double* scale_source;   // N
+  const double* scale_target;   // N
+  const double* view_target;    // N x 4 x 4 (row-major), or null
+  int64_t count;
+  double fx, fy, cx, cy;
+  double pixel_sigma, huber_px, converged_step;
+  int32_t iterations, symmetric;
+  double transform[16];   // in: the initial T_target_source; out: the refined one
+  double information[36];  // out: H, (rho, phi)
+  double sigma0_sq;        // out
+  int32_t steps;           // out: Gauss-Newton steps taken
+};
+
+void cross(const double* a, const double* b, double* out) {
+  out[0] = a[1] * b[2] - a[2] * b[1];
+  out[1] = a[2] * b[0] - a[0] * b[2];
+  out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+// One residual (two rows) into H and g with weight w; J rows are (rho, phi).
+void accumulate(const double* ju, const double* jv, const double* r, double w, double* H,
+                double* g) {
+  for (int a = 0; a < 6; ++a) {
+    const double wu = w * ju[a], wv = w * jv[a];
+    for (int b = 0; b < 6; ++b) H[6 * a + b] += wu * ju[b] + wv * jv[b];
+    g[a] += wu * r[0] + wv * r[1];
+  }
+}
+
+// Solves A x = b (6x6) by Gaussian elimination with partial pivoting; false on a zero pivot.
+bool solve6(const double* A_in, const double* b_in, double* x) {
+  double A[36], b[6];
+  std::copy(A_in, A_in + 36, A);
+  std::copy(b_in, b_in + 6, b);
+  for (int col = 0; col < 6; ++col) {
+    int pivot = col;
+    for (int row = col + 1; row < 6; ++row)
+      if (std::fabs(A[6 * row + col]) > std::fabs(A[6 * pivot + col])) pivot = row;
+    if (A[6 * pivot + col] == 0.0) return false;
+    if (pivot != col) {
+      for (int k = 0; k < 6; ++k) std::swap(A[6 * pivot + k], A[6 * col + k]);
+      std::swap(b[pivot], b[col]);
+    }
+    for (int row = col + 1; row < 6; ++row) {
+      const double f = A[6 * row + col] / A[6 * col + col];
+      for (int k = col; k < 6; ++k) A[6 * row + k] -= f * A[6 * col + k];
+      b[row] -= f * b[col];
+    }
+  }
+  for (int row = 5; row >= 0; --row) {
+    double s = b[row];
+    for (int k = row + 1; k < 6; ++k) s -= A[6 * row + k] * x[k];
+    x[row] = s / A[6 * row + row];
+  }
+  return true;
+}
+
+// geometry.exp_so3: I + sin(theta) K + (1 - cos(theta)) K^2, K = [omega / theta]x; I + [omega]x
+// below 1e-12 rad.
+void exp_so3(const double* w, double* R) {
+  const double theta = std::sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]);
+  double K[9];
+  double a = 1.0, c = 0.0;
+  if (theta < 1e-12) {
+    K[0] = 0; K[1] = -w[2]; K[2] = w[1];
+    K[3] = w[2]; K[4] = 0; K[5] = -w[0];
+    K[6] = -w[1]; K[7] = w[0]; K[8] = 0;
+  } else {
+    const double x = w[0] / theta, y = w[1] / theta, z = w[2] / theta;
+    K[0] = 0; K[1] = -z; K[2] = y;
+    K[3] = z; K[4] = 0; K[5] = -x;
+    K[6] = -y; K[7] = x; K[8] = 0;
+    a = std::sin(theta);
+    c = 1.0 - std::cos(theta);
+  }
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      double kk = 0.0;
+      for (int k = 0; k < 3; ++k) kk += K[3 * i + k] * K[3 * k + j];
+      R[3 * i + j] = (i == j ? 1.0 : 0.0) + a * K[3 * i + j] + (theta < 1e-12 ? 0.0 : c * kk);
+    }
+}
+
+double median(std::vector<double>& values) {
+  const size_t n = values.size(), mid = n / 2;
+  std::nth_element(values.begin(), values.begin() + mid, values.end());
+  const double upper = values[mid];
+  if (n % 2) return upper;
+  const double lower = *std::max_element(values.begin(), values.begin() + mid);
+  return (lower + upper) / 2.0;
+}
+
+// The residual of q (a camera point) against uv and its two Jacobian rows of q's pinhole
+// projection by the camera point's rows m_u, m_v (d pi / d q times d q / d x).
+struct Projection {
+  double iz, a, b, cu, cv;
+  Projection(const double* q, double fx, double fy) {
+    iz = 1.0 / q[2];
+    a = fx * iz;
+    b = fy * iz;
+    cu = -a * q[0] * iz;
+    cv = -b * q[1] * iz;
+  }
+};
+
+}  // namespace
+
+extern "C" {
+
+int ks_refine_abi() { return 1; }
+
+int ks_refine_pose(Request* req) {
+  try {
+    const int64_t n = req->count;
+    double T[16];
+    std::copy(req->transform, req->transform + 16, T);
+    double H[36] = {0.0};
+    double sigma0_sq = 1.0;
+    const double weight_scale = 1.0 / (req->pixel_sigma * req->pixel_sigma);
+    std::vector<double> norms;
+    norms.reserve(2 * n);
+    std::vector<double> rows;  // per residual: ju[6], jv[6], r[2], level
+    rows.reserve(2 * n * 15);
+    int steps = 0;
+    for (int iteration = 0; iteration < req->iterations; ++iteration) {
+      const double R[9] = {T[0], T[1], T[2], T[4], T[5], T[6], T[8], T[9], T[10]};
+      const double t[3] = {T[3], T[7], T[11]};
+      rows.clear();
+      for (int64_t i = 0; i < n; ++i) {  // target-image residuals
+        const double* s = req->points_source + 3 * i;
+        double p[3], q[3];
+        for (int k = 0; k < 3; ++k) p[k] = R[3 * k] * s[0] + R[3 * k + 1] * s[1] + R[3 * k + 2] * s[2] + t[k];
+        const double* V = req->view_target ? req->view_target + 16 * i : nullptr;
+        if (V) {
+          for (int k = 0; k < 3; ++k)
+            q[k] = V[4 * k] * p[0] + V[4 * k + 1] * p[1] + V[4 * k + 2] * p[2] + V[4 * k + 3];
+        } else {
+          std::copy(p, p + 3, q);
+        }
+        if (!(q[2] > kMinDepth)) continue;
+        const Projection pr(q, req->fx, req->fy);
+        double mu[3], mv[3];
+        if (V) {
+          for (int k = 0; k < 3; ++k) {
+            mu[k] = pr.a * V[k] + pr.cu * V[8 + k];
+            mv[k] = pr.b * V[4 + k] + pr.cv * V[8 + k];
+          }
+        } else {
+          mu[0] = pr.a; mu[1] = 0.0; mu[2] = pr.cu;
+          mv[0] = 0.0; mv[1] = pr.b; mv[2] = pr.cv;
+        }
+        double row[15];
+        std::copy(mu, mu + 3, row);
+        cross(p, mu, row + 3);
+        std::copy(mv, mv + 3, row + 6);
+        cross(p, mv, row + 9);
+        row[12] = req->fx * q[0] * pr.iz + req->cx - req->uv_target[2 * i];
+        row[13] = req->fy * q[1] * pr.iz + req->cy - req->uv_target[2 * i + 1];
+        row[14] = req->scale_target[i];
+        rows.insert(rows.end(), row, row + 15);
+      }
+      if (req->symmetric) {  // source-image residuals: q2 = R^T (p_t - t)
+        for (int64_t i = 0; i < n; ++i) {
+          const double* pt = req->points_target + 3 * i;
+          const double d[3] = {pt[0] - t[0], pt[1] - t[1], pt[2] - t[2]};
+          double q[3];
+          for (int k = 0; k < 3; ++k) q[k] = R[k] * d[0] + R[3 + k] * d[1] + R[6 + k] * d[2];
+          if (!(q[2] > kMinDepth)) continue;
+          const Projection pr(q, req->fx, req->fy);
+          double mu[3], mv[3];  // d pi / d q times R^T: rows of R^T are R's columns
+          for (int k = 0; k < 3; ++k) {
+            mu[k] = pr.a * R[3 * k] + pr.cu * R[3 * k + 2];
+            mv[k] = pr.b * R[3 * k + 1] + pr.cv * R[3 * k + 2];
+          }
+          double row[15];
+          for (int k = 0; k < 3; ++k) { row[k] = -mu[k]; row[6 + k] = -mv[k]; }
+          cross(mu, pt, row + 3);
+          cross(mv, pt, row + 9);
+          row[12] = req->fx * q[0] * pr.iz + req->cx - req->uv_source[2 * i];
+          row[13] = req->fy * q[1] * pr.iz + req->cy - req->uv_source[2 * i + 1];
+          row[14] = req->scale_source[i];
+          rows.insert(rows.end(), row, row + 15);
+        }
+      }
+      const size_t residuals = rows.size() / 15;
+      if (residuals < 6) break;
+      double g[6] = {0.0};
+      std::fill(H, H + 36, 0.0);
+      norms.clear();
+      for (size_t k = 0; k < residuals; ++k) {
+        const double* row = rows.data() + 15 * k;
+        const double level = row[14];
+        const double norm = std::sqrt(row[12] * row[12] + row[13] * row[13]) / level;
+        const double huber = norm <= req->huber_px ? 1.0
+                                                   : req->huber_px / std::max(norm, 1e-12);
+        accumulate(row, row + 6, row + 12, weight_scale / (level * level) * huber, H, g);
+        const double whitened = norm / req->pixel_sigma;
+        norms.push_back(whitened * whitened);
+      }
+      sigma0_sq = median(norms) / kChi2Median2;
+      double delta[6], minus_g[6];
+      for (int k = 0; k < 6; ++k) minus_g[k] = -g[k];
+      if (!solve6(H, minus_g, delta)) break;
+      double dR[9], next[16];
+      exp_so3(delta + 3, dR);
+      for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 4; ++j) {
+          next[4 * i + j] = dR[3 * i] * T[j] + dR[3 * i + 1] * T[4 + j] + dR[3 * i + 2] * T[8 + j]
+                            + (j == 3 ? delta[i] : 0.0);
+        }
+      }
+      std::copy(next, next + 12, T);
+      ++steps;
+      double step = 0.0;
+      for (int k = 0; k < 6; ++k) step += delta[k] * delta[k];
+      if (std::sqrt(step) < req->converged_step) break;
+    }
+    std::copy(T, T + 16, req->transform);
+    std::copy(H, H + 36, req->information);
+    req->sigma0_sq = sigma0_sq;
+    req->steps = steps;
+    return 0;
+  } catch (const std::bad_alloc&) {
+    return 1;
+  }
+}
+
+}  // extern "C"

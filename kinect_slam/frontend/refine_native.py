@@ -1,0 +1,124 @@
+"""The native reprojection refinement `_refine_native.cpp`, through ctypes: what
+reprojection.refine_pose computes with numpy, in a fraction of its time (see the C++ file).
+
+setup.py builds it as an optional extension next to this module (a C++ compiler at install
+time). `helper()` loads it on first use and checks it against the numpy refinement on a
+synthetic problem; when it is not built or fails the check it says why once and returns None,
+and refine_pose computes with numpy.
+"""
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import numpy as np
+
+from kinect_slam.native import HelperUnavailable, helper_path, load_helper, loaded_once
+
+LIBRARY = '_refine_native'
+ABI = 1  # ks_refine_abi() of a build whose interface matches this module
+
+
+class _Request(ctypes.Structure):
+    _fields_ = [('points_source', ctypes.c_void_p), ('uv_source', ctypes.c_void_p),
+                ('points_target', ctypes.c_void_p), ('uv_target', ctypes.c_void_p),
+                ('scale_source', ctypes.c_void_p), ('scale_target', ctypes.c_void_p),
+                ('view_target', ctypes.c_void_p), ('count', ctypes.c_int64),
+                ('fx', ctypes.c_double), ('fy', ctypes.c_double), ('cx', ctypes.c_double),
+                ('cy', ctypes.c_double), ('pixel_sigma', ctypes.c_double),
+                ('huber_px', ctypes.c_double), ('converged_step', ctypes.c_double),
+                ('iterations', ctypes.c_int32), ('symmetric', ctypes.c_int32),
+                ('transform', ctypes.c_double * 16), ('information', ctypes.c_double * 36),
+                ('sigma0_sq', ctypes.c_double), ('steps', ctypes.c_int32)]
+
+
+class NativeRefinement:
+    def __init__(self, library: ctypes.CDLL):
+        self._refine = library.ks_refine_pose
+        self._refine.restype = ctypes.c_int
+        self._refine.argtypes = [ctypes.POINTER(_Request)]
+
+    def refine(self, T_target_source, points_source, uv_source, points_target, uv_target, K,
+               pixel_sigma, iterations, huber_px, symmetric, scale_source, scale_target,
+               T_view_target, converged_step) -> tuple[np.ndarray, np.ndarray, float]:
+        """(T, H in (rho, phi) order, variance of unit weight): see the C++ file."""
+        n = len(uv_source)
+        arrays = [np.ascontiguousarray(a, dtype=np.float64) for a in
+                  (points_source, uv_source, points_target, uv_target, scale_source,
+                   scale_target)]
+        shapes = [(n, 3), (n, 2), (n, 3), (n, 2), (n,), (n,)]
+        views = None
+        if T_view_target is not None:
+            views = np.ascontiguousarray(T_view_target, dtype=np.float64)
+            arrays.append(views)
+            shapes.append((n, 4, 4))
+        if any(a.shape != shape for a, shape in zip(arrays, shapes)):
+            raise ValueError('refinement: the matched arrays must have one row per match')
+        request = _Request(
+            *(a.ctypes.data for a in arrays[:6]),
+            view_target=views.ctypes.data if views is not None else None, count=n,
+            fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]),
+            pixel_sigma=float(pixel_sigma), huber_px=float(huber_px),
+            converged_step=float(converged_step), iterations=int(iterations),
+            symmetric=int(bool(symmetric)),
+            transform=(ctypes.c_double * 16)(*np.asarray(T_target_source,
+                                                         dtype=np.float64).ravel()))
+        if self._refine(ctypes.byref(request)) != 0:
+            raise MemoryError('refinement: out of memory')
+        return (np.array(request.transform, dtype=np.float64).reshape(4, 4),
+                np.array(request.information, dtype=np.float64).reshape(6, 6),
+                float(request.sigma0_sq))
+
+
+def library_path() -> Path | None:
+    """The built helper next to this module, or None."""
+    return helper_path(Path(__file__).parent, LIBRARY)
+
+
+def _load() -> NativeRefinement:
+    native = NativeRefinement(load_helper(Path(__file__).parent, LIBRARY, 'ks_refine_abi', ABI))
+    _check(native)
+    return native
+
+
+helper = loaded_once(_load, 'refinement: native helper unavailable (%s); using numpy')
+
+
+def _check(native: NativeRefinement) -> None:
+    """Matches of a known small motion, with noise, views and pyramid scales, must refine as
+    the numpy refinement refines them."""
+    from kinect_slam.frontend.reprojection import CONVERGED_STEP, _gauss_newton
+    rng = np.random.default_rng(3)
+    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    n = 120
+    target = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-0.8, 0.8, n),
+                              rng.uniform(1.0, 4.0, n)])
+    T = np.eye(4)
+    angle = np.radians(2.0)
+    T[:3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0],
+                 [-np.sin(angle), 0, np.cos(angle)]]
+    T[:3, 3] = [0.02, -0.01, 0.03]
+    source = (target - T[:3, 3]) @ T[:3, :3]
+
+    def pixels(q):
+        return np.column_stack([K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2],
+                                K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]])
+    views = np.tile(np.eye(4), (n, 1, 1))
+    views[n // 2:, :3, 3] = [0.05, 0.0, -0.02]  # half the target seen from another keyframe
+    uv_target = pixels(np.einsum('nij,nj->ni', views[:, :3, :3], target) + views[:, :3, 3])
+    uv_target += rng.normal(0, 0.7, (n, 2))
+    uv_source = pixels(source) + rng.normal(0, 0.7, (n, 2))
+    uv_source[:5] += 25.0  # outliers: the Huber weights act
+    scale = 1.2 ** rng.integers(0, 4, n)
+    start = T.copy()
+    start[:3, 3] += [0.01, 0.005, -0.01]
+    args = (start, source, uv_source, target, uv_target, K)
+    T_native, H_native, sigma_native = native.refine(*args, 1.0, 10, 2.0, True, scale, scale,
+                                                     views, CONVERGED_STEP)
+    T_numpy, H_numpy, sigma_numpy = _gauss_newton(*args, 1.0, 10, 2.0, True, scale, scale, views)
+    if (not np.allclose(T_native, T_numpy, atol=1e-9)
+            or not np.allclose(H_native, H_numpy, rtol=1e-7, atol=1e-6)
+            or not np.isclose(sigma_native, sigma_numpy, rtol=1e-7)
+            or not np.allclose(T_native[:3, 3], T[:3, 3], atol=0.01)):
+        raise HelperUnavailable('it refined a known problem differently from numpy '
+                                '(check failed)')
