@@ -22,10 +22,11 @@ def _centred(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None)
     if weights is None:
         weights = np.ones(source.shape[:-1])
     w = weights / weights.sum(axis=-1, keepdims=True)
-    mu_s = np.einsum('...n,...ni->...i', w, source)
-    mu_t = np.einsum('...n,...ni->...i', w, target)
-    H = np.einsum('...n,...ni,...nj->...ij', w, target - mu_t[..., None, :],
-                  source - mu_s[..., None, :])
+    # matrix products, not einsum: a three-operand einsum took half of RANSAC's time
+    mu_s = (w[..., None, :] @ source)[..., 0, :]
+    mu_t = (w[..., None, :] @ target)[..., 0, :]
+    H = (np.swapaxes((target - mu_t[..., None, :]) * w[..., None], -1, -2)
+         @ (source - mu_s[..., None, :]))
     return mu_s, mu_t, H
 
 
@@ -42,7 +43,7 @@ def fit_umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | No
     D[..., 1, 1] = 1.0
     D[..., 2, 2] = d
     R = U @ D @ Vt
-    t = mu_t - np.einsum('...ij,...j->...i', R, mu_s)
+    t = mu_t - (R @ mu_s[..., None])[..., 0]
     return R, t
 
 
@@ -70,7 +71,7 @@ def fit_horn(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None 
         np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
         np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
     ], -2)
-    t = mu_t - np.einsum('...ij,...j->...i', R, mu_s)
+    t = mu_t - (R @ mu_s[..., None])[..., 0]
     return R, t
 
 
@@ -118,7 +119,7 @@ class RigidRansac:
         while done < min(needed, self.config.max_iterations):
             samples = self._samples(n, self.batch)
             R, t = self.fit(source[samples], target[samples])
-            moved = np.einsum('kij,nj->kni', R, source) + t[:, None, :]
+            moved = source @ np.swapaxes(R, -1, -2) + t[:, None, :]  # every hypothesis
             inliers = ((moved - target) ** 2).sum(-1) < threshold_sq
             counts = inliers.sum(1)
             k = int(np.argmax(counts))
