@@ -213,3 +213,26 @@ def test_without_the_refinement_helper_numpy_refines(monkeypatch, caplog, matche
     for T, H in results:
         assert np.abs(T - expected[0]).max() < 1e-9
         assert np.abs(H - expected[1]).max() < 1e-7 * np.abs(expected[1]).max()
+
+
+def test_the_native_gicp_cloud_equals_numpy_s():
+    """The helper's cloud is make_cloud's numpy one: the same points kept (depth range, holes,
+    depth edges, oblique surfaces), normals and covariances to rounding."""
+    sequence = SyntheticSequence(num_frames=10, width=640, height=480, noise=True, seed=2)
+    gicp = Gicp(GicpConfig())
+    assert gicp.backend == 'native'
+    frame = sequence.render(3)
+    depth = frame.depth_m.copy()
+    depth[100:140, 200:260] = 0.0  # a hole
+    depth[300:, :80] = 6.0  # beyond max_depth_m
+    depth[200:260, 400:] += 0.5  # a step: depth edges around it
+    K = frame.intrinsics.K
+    native, numpy = gicp.make_cloud(depth, K), gicp.make_cloud(depth, K, native=False)
+    assert 200 < len(native.points) == len(numpy.points)
+    np.testing.assert_array_equal(native.points, numpy.points)
+    np.testing.assert_allclose(native.normals, numpy.normals, atol=1e-9)
+    np.testing.assert_allclose(native.covariances, numpy.covariances,
+                               atol=1e-9 * np.abs(numpy.covariances).max())
+    # a float64 image is numpy's (the helper reads float32, as frames hold depth)
+    wide = gicp.make_cloud(depth.astype(np.float64), K)
+    assert len(wide.points) == len(numpy.points)

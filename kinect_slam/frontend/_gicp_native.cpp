@@ -1,5 +1,7 @@
 // Native Generalized-ICP for kinect_slam/frontend/registration.py: a plain shared library that
-// gicp_native.py loads with ctypes (it is not a Python module). One entry point, ks_gicp.
+// gicp_native.py loads with ctypes (it is not a Python module). Two entry points: ks_gicp (the
+// registration, below) and ks_gicp_cloud (the cloud of a depth image it registers, described
+// at the function).
 //
 // It computes what open3d's registration_generalized_icp computes with given covariances and a
 // Tukey kernel, so that the frontend need not import open3d (0.6 s of every start) and a
@@ -204,7 +206,145 @@ struct KsGicpRequest {
   int32_t iterations;  // out: steps taken
 };
 
-int ks_gicp_abi() { return 1; }
+int ks_gicp_abi() { return 2; }
+
+// The GICP cloud of a depth image: what registration.Gicp.make_cloud computes with numpy (that
+// function is the reference; a test holds the two together). Grid cells every `step` pixels
+// (the first at step / 2); a window of `window` x `window` cells around every `sample`-th cell
+// away from the border; a window is kept when its centre depth is within (min_depth,
+// max_depth) (compared in float, as numpy compares the float32 image), none of its depths is
+// 0 and its depth span is at most its lateral extent times tan_max plus 4 sigma of Kinect
+// noise; its point is the centre's, its normal the smallest eigenvector of its points'
+// covariance (the closed-form trigonometric solution), turned towards the camera and kept when
+// it faces the ray by more than cos_max; the covariance: ray noise, lateral pixel noise,
+// sliding freedom within the plane and the plane fit's residual along the normal.
+struct KsCloudRequest {
+  const float* depth;  // height x width, metres, row-major
+  int64_t height, width;
+  double fx, fy, cx, cy;
+  int32_t step, sample, window;
+  double min_depth, max_depth, tan_max, cos_max;
+  double lateral_sigma_px, tangent_scale, roughness_scale;
+  double* points;       // out: up to capacity x 3
+  double* normals;      // out: up to capacity x 3
+  double* covariances;  // out: up to capacity x 3 x 3
+  int64_t capacity;     // rows the outputs hold (the caller's count of windows)
+  int64_t count;        // out: points written
+};
+
+static double kinect_sigma(double z) { return 0.0012 + 0.0019 * ((z - 0.4) * (z - 0.4)); }
+
+int ks_gicp_cloud(KsCloudRequest* req) {
+  const int step = req->step, sample = req->sample, k = req->window, half = k / 2;
+  const int64_t h = (req->height - step / 2 + step - 1) / step;
+  const int64_t w = (req->width - step / 2 + step - 1) / step;
+  const int kk = k * k;
+  const float min_depth = static_cast<float>(req->min_depth);
+  const float max_depth = static_cast<float>(req->max_depth);
+  const double two_pi_3 = 2.0 * 3.141592653589793 / 3.0;  // numpy's 2 * pi / 3
+  std::vector<double> win(kk), X(kk), Y(kk);
+  int64_t out = 0;
+  auto cell = [&](int64_t r, int64_t c) {
+    return req->depth[(step / 2 + r * step) * req->width + (step / 2 + c * step)];
+  };
+  for (int64_t r = half; r < h - half; r += sample) {
+    for (int64_t c = half; c < w - half; c += sample) {
+      const float centre_f = cell(r, c);
+      if (!(centre_f > min_depth && centre_f < max_depth)) continue;
+      const double centre = centre_f;
+      double zmin = INFINITY, zmax = -INFINITY;
+      for (int a = 0; a < k; ++a)
+        for (int b = 0; b < k; ++b) {
+          const double z = cell(r + a - half, c + b - half);
+          win[a * k + b] = z;
+          zmin = std::min(zmin, z);
+          zmax = std::max(zmax, z);
+        }
+      const double span = centre * (k - 1) * step / req->fx;
+      if (!(zmin > 0 && zmax - zmin <= span * req->tan_max + 4 * kinect_sigma(centre))) continue;
+      double mean[3] = {0, 0, 0};
+      for (int a = 0; a < k; ++a)
+        for (int b = 0; b < k; ++b) {
+          const int i = a * k + b;
+          const double u = static_cast<double>((c + b - half) * step + step / 2);
+          const double v = static_cast<double>((r + a - half) * step + step / 2);
+          X[i] = (u - req->cx) / req->fx * win[i];
+          Y[i] = (v - req->cy) / req->fy * win[i];
+          mean[0] += X[i];
+          mean[1] += Y[i];
+          mean[2] += win[i];
+        }
+      for (double& m : mean) m /= kk;
+      double A[3][3] = {{0}};
+      for (int i = 0; i < kk; ++i) {
+        const double d[3] = {X[i] - mean[0], Y[i] - mean[1], win[i] - mean[2]};
+        for (int u = 0; u < 3; ++u)
+          for (int v = 0; v < 3; ++v) A[u][v] += d[u] * d[v];
+      }
+      for (auto& row : A)
+        for (double& v : row) v /= kk;
+      // registration._smallest_eigen
+      const double a00 = A[0][0], a11 = A[1][1], a22 = A[2][2];
+      const double a01 = A[0][1], a02 = A[0][2], a12 = A[1][2];
+      const double qm = (a00 + a11 + a22) / 3;
+      const double p1 = a01 * a01 + a02 * a02 + a12 * a12;
+      const double p2 = (a00 - qm) * (a00 - qm) + (a11 - qm) * (a11 - qm) + (a22 - qm) * (a22 - qm)
+                        + 2 * p1;
+      const double pm = std::sqrt(std::max(p2 / 6, 1e-30));
+      const double b00 = (a00 - qm) / pm, b11 = (a11 - qm) / pm, b22 = (a22 - qm) / pm;
+      const double b01 = a01 / pm, b02 = a02 / pm, b12 = a12 / pm;
+      const double det = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+                         + b02 * (b01 * b12 - b11 * b02);
+      const double phi = std::acos(std::min(std::max(det / 2, -1.0), 1.0)) / 3;
+      const double lam = qm + 2 * pm * std::cos(phi + two_pi_3);
+      const double rows3[3][3] = {{a00 - lam, a01, a02}, {a01, a11 - lam, a12},
+                                  {a02, a12, a22 - lam}};
+      const int pairs[3][2] = {{0, 1}, {0, 2}, {1, 2}};
+      double best[3] = {0, 0, 0}, best_norm = -1.0;
+      for (const auto& pair : pairs) {
+        const double* x = rows3[pair[0]];
+        const double* y = rows3[pair[1]];
+        const double cr[3] = {x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2],
+                              x[0] * y[1] - x[1] * y[0]};
+        const double norm = std::sqrt(cr[0] * cr[0] + cr[1] * cr[1] + cr[2] * cr[2]);
+        if (norm > best_norm) {
+          best_norm = norm;
+          std::copy(cr, cr + 3, best);
+        }
+      }
+      double n[3];
+      for (int u = 0; u < 3; ++u) n[u] = best[u] / std::max(best_norm, 1e-30);
+      const double lambda = std::max(lam, 0.0);
+      const int centre_index = kk / 2;
+      const double p[3] = {X[centre_index], Y[centre_index], win[centre_index]};
+      const double range = std::sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]);
+      const double ray[3] = {p[0] / range, p[1] / range, p[2] / range};
+      const double cos_inc = n[0] * ray[0] + n[1] * ray[1] + n[2] * ray[2];
+      const double sign = cos_inc > 0 ? 1.0 : (cos_inc < 0 ? -1.0 : 0.0);
+      for (double& v : n) v *= -sign;
+      if (!(std::fabs(cos_inc) > req->cos_max)) continue;
+      if (out >= req->capacity) return 2;
+      const double zz = p[2];
+      const double sr = kinect_sigma(zz) * range / zz;
+      const double var_ray = sr * sr;
+      const double sl = req->lateral_sigma_px * zz / req->fx;
+      const double var_lat = sl * sl;
+      const double st = zz * step * sample / req->fx * req->tangent_scale;
+      const double var_tan = st * st;
+      const double var_n = req->roughness_scale * lambda;
+      double* C = req->covariances + 9 * out;
+      for (int u = 0; u < 3; ++u)
+        for (int v = 0; v < 3; ++v)
+          C[3 * u + v] = (var_ray - var_lat) * (ray[u] * ray[v]) + (var_n - var_tan) * (n[u] * n[v])
+                         + (u == v ? var_lat + var_tan : 0.0);
+      std::copy(p, p + 3, req->points + 3 * out);
+      std::copy(n, n + 3, req->normals + 3 * out);
+      ++out;
+    }
+  }
+  req->count = out;
+  return 0;
+}
 
 // 0: done; 1: out of memory.
 int ks_gicp(KsGicpRequest* rq) {

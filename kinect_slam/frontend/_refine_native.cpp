@@ -166,7 +166,8 @@ int ks_refine_pose(Request* req) {
       for (int64_t i = 0; i < n; ++i) {  // target-image residuals
         const double* s = req->points_source + 3 * i;
         double p[3], q[3];
-        for (int k = 0; k < 3; ++k) p[k] = R[3 * k] * s[0] + R[3 * k + 1] * s[1] + R[3 * k + 2] * s[2] + t[k];
+        for (int k = 0; k < 3; ++k)
+          p[k] = R[3 * k] * s[0] + R[3 * k + 1] * s[1] + R[3 * k + 2] * s[2] + t[k];
         const double* V = req->view_target ? req->view_target + 16 * i : nullptr;
         if (V) {
           for (int k = 0; k < 3; ++k)

@@ -1,5 +1,6 @@
 """The native GICP `_gicp_native.cpp`, through ctypes: open3d's Generalized-ICP with given
-covariances and a Tukey kernel (see the C++ file for what it computes), without open3d.
+covariances and a Tukey kernel (see the C++ file for what it computes), without open3d, and the
+GICP cloud of a depth image (what registration.Gicp.make_cloud computes with numpy).
 
 setup.py builds it as an optional extension next to this module (a C++ compiler at install
 time). `helper()` loads it on first use and checks it on a cloud with a known motion; when it
@@ -17,7 +18,7 @@ import numpy as np
 from kinect_slam.native import HelperUnavailable, helper_path, load_helper, loaded_once
 
 LIBRARY = '_gicp_native'
-ABI = 1  # ks_gicp_abi() of a build whose interface matches this module
+ABI = 2  # ks_gicp_abi() of a build whose interface matches this module
 MAX_POINTS = 2 ** 31 // 9 - 1  # the helper indexes covariances with int32 arithmetic
 
 
@@ -32,6 +33,19 @@ class _Request(ctypes.Structure):
                 ('correspondences', ctypes.c_void_p), ('correspondence_count', ctypes.c_int64),
                 ('fitness', ctypes.c_double), ('inlier_rmse', ctypes.c_double),
                 ('iterations', ctypes.c_int32)]
+
+
+class _CloudRequest(ctypes.Structure):
+    _fields_ = [('depth', ctypes.c_void_p), ('height', ctypes.c_int64), ('width', ctypes.c_int64),
+                ('fx', ctypes.c_double), ('fy', ctypes.c_double), ('cx', ctypes.c_double),
+                ('cy', ctypes.c_double), ('step', ctypes.c_int32), ('sample', ctypes.c_int32),
+                ('window', ctypes.c_int32), ('min_depth', ctypes.c_double),
+                ('max_depth', ctypes.c_double), ('tan_max', ctypes.c_double),
+                ('cos_max', ctypes.c_double), ('lateral_sigma_px', ctypes.c_double),
+                ('tangent_scale', ctypes.c_double), ('roughness_scale', ctypes.c_double),
+                ('points', ctypes.c_void_p), ('normals', ctypes.c_void_p),
+                ('covariances', ctypes.c_void_p), ('capacity', ctypes.c_int64),
+                ('count', ctypes.c_int64)]
 
 
 @dataclass
@@ -51,6 +65,34 @@ class NativeGicp:
         self._gicp = library.ks_gicp
         self._gicp.restype = ctypes.c_int
         self._gicp.argtypes = [ctypes.POINTER(_Request)]
+        self._cloud = library.ks_gicp_cloud
+        self._cloud.restype = ctypes.c_int
+        self._cloud.argtypes = [ctypes.POINTER(_CloudRequest)]
+
+    def cloud(self, depth_m: np.ndarray, K: np.ndarray, step: int, sample: int, window: int,
+              min_depth: float, max_depth: float, tan_max: float, cos_max: float,
+              lateral_sigma_px: float, tangent_scale: float, roughness_scale: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(points Nx3, normals Nx3, covariances Nx3x3) of registration.Gicp.make_cloud."""
+        depth = np.ascontiguousarray(depth_m, dtype=np.float32)
+        height, width = depth.shape
+        half = window // 2
+        grid_h, grid_w = len(range(step // 2, height, step)), len(range(step // 2, width, step))
+        capacity = (len(range(half, grid_h - half, sample))
+                    * len(range(half, grid_w - half, sample)))
+        points, normals = np.empty((capacity, 3)), np.empty((capacity, 3))
+        covariances = np.empty((capacity, 3, 3))
+        request = _CloudRequest(
+            depth=depth.ctypes.data, height=height, width=width, fx=float(K[0, 0]),
+            fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]), step=step, sample=sample,
+            window=window, min_depth=min_depth, max_depth=max_depth, tan_max=tan_max,
+            cos_max=cos_max, lateral_sigma_px=lateral_sigma_px, tangent_scale=tangent_scale,
+            roughness_scale=roughness_scale, points=points.ctypes.data,
+            normals=normals.ctypes.data, covariances=covariances.ctypes.data, capacity=capacity)
+        if self._cloud(ctypes.byref(request)) != 0:
+            raise RuntimeError('GICP cloud: more points than windows (a helper defect)')
+        count = request.count
+        return points[:count], normals[:count], covariances[:count]
 
     def register(self, source_points, source_covariances, target_points, target_covariances,
                  init_T_target_source: np.ndarray, max_distance: float, tukey_k: float,

@@ -133,12 +133,20 @@ class Gicp:
         return 'native' if self._native is not None else 'open3d'
 
     # ------------------------------------------------------------------ clouds
-    def make_cloud(self, depth_m: np.ndarray, K: np.ndarray) -> GicpCloud:
-        """Cloud (optical frame) with per-point covariances in m^2 (sensor noise + local plane)."""
+    def make_cloud(self, depth_m: np.ndarray, K: np.ndarray, native: bool = True) -> GicpCloud:
+        """Cloud (optical frame) with per-point covariances in m^2 (sensor noise + local plane);
+        computed by the native helper when GICP uses it (native=False: numpy), the same to
+        rounding."""
         cfg = self.config
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         s = max(1, int(round(np.tan(np.radians(cfg.grid_step_deg)) * fx)))  # grid step, pixels
         q, k = cfg.sample_every, cfg.normal_window
+        tan_max = np.tan(np.radians(cfg.max_incidence_deg))
+        cos_max = np.cos(np.radians(cfg.max_incidence_deg))
+        if native and self._native is not None and depth_m.dtype == np.float32:
+            return GicpCloud(*self._native.cloud(
+                depth_m, K, s, q, k, cfg.min_depth_m, cfg.max_depth_m, tan_max, cos_max,
+                cfg.lateral_sigma_px, cfg.tangent_scale, cfg.roughness_scale))
         d = depth_m[s // 2::s, s // 2::s]
         h, w = d.shape
         half = k // 2
@@ -156,7 +164,6 @@ class Gicp:
         win = d[rr, cc].astype(np.float64)  # (N, k*k) depths of each window
         zmin, zmax = win.min(1), win.max(1)
         span_m = centre * (k - 1) * s / fx  # lateral extent of the window
-        tan_max = np.tan(np.radians(cfg.max_incidence_deg))
         # depth edges (foreground/background mixing, shadows) and holes
         keep = (zmin > 0) & (zmax - zmin <= span_m * tan_max + 4 * kinect_depth_sigma(centre))
         win, rr, cc = win[keep], rr[keep], cc[keep]
@@ -172,7 +179,7 @@ class Gicp:
         ray = p / rng[:, None]
         cos_inc = np.einsum('ni,ni->n', n, ray)
         n *= -np.sign(cos_inc)[:, None]  # towards the camera
-        ok = np.abs(cos_inc) > np.cos(np.radians(cfg.max_incidence_deg))
+        ok = np.abs(cos_inc) > cos_max
         p, n, ray, rng, lam = p[ok], n[ok], ray[ok], rng[ok], lam[ok]
         zz = p[:, 2]
         # sensor noise: a depth error moves the point along its ray, a pixel error across it
