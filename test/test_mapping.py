@@ -64,6 +64,13 @@ def test_map_cloud_accuracy(mapped, tmp_path):
     print(f'cloud RMSE {np.sqrt(np.mean(distance ** 2)):.4f} m')
     assert np.sqrt(np.mean(distance ** 2)) <= 0.015
     assert OctreeMap.load(written['octree']).num_leaves() > 0
+    # the parts the mapper computed as the keyframes arrived make the cloud of their images
+    mapper, cfg = slam.mapper, slam.config.mapping
+    assert sorted(mapper.clouds_cam) == sorted(k.id for k in slam.keyframes)
+    items = [(*mapper.images[k.id], mapper.T_map_world @ k.T_world_cam) for k in slam.keyframes]
+    expected, _ = dense.cloud_arrays(items, voxel=cfg.cloud_voxel_m,
+                                     max_depth=cfg.cloud_max_depth_m)
+    assert np.array_equal(dense.read_cloud_ply(written['cloud'])[0], expected)
 
 
 def true_obstacle_distance(scene, xy, low, high):

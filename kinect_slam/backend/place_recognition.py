@@ -8,10 +8,13 @@ one sparse matrix product against all of them, so retrieval stays cheap as the m
 from __future__ import annotations
 
 import logging
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-from scipy import sparse
+
+if TYPE_CHECKING:  # scipy.sparse (0.2 s) is imported where the first vocabulary or index needs it
+    from scipy import sparse
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +44,7 @@ class Vocabulary:
         size = min(size, len(descriptors))
         words = descriptors[rng.choice(len(descriptors), size, replace=False)].copy()
         data = np.unpackbits(descriptors, axis=1).astype(np.float32) if binary else descriptors
+        from scipy import sparse
         for _ in range(iterations):
             labels = cls(words, binary).assign(descriptors)
             counts = np.bincount(labels, minlength=size)
@@ -89,6 +93,7 @@ class PlaceIndex:
     def histogram(self, descriptors: np.ndarray) -> sparse.csr_matrix:
         words = self.vocabulary.assign(descriptors)
         counts = np.bincount(words, minlength=len(self.vocabulary)).astype(np.float64)
+        from scipy import sparse
         return sparse.csr_matrix(counts)
 
     def add(self, key: int, descriptors: np.ndarray) -> None:
@@ -102,6 +107,7 @@ class PlaceIndex:
 
     def _stacked(self) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
         if self._pending:
+            from scipy import sparse
             rows = sparse.vstack(self._pending, format='csr')
             squared = rows.multiply(rows).tocsr()
             if self._counts is None:

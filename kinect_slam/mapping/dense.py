@@ -51,25 +51,47 @@ def cloud_arrays(keyframes: Iterable, voxel: float = 0.01, max_depth: float = 4.
     keyframes: items (rgb HxWx3 uint8 RGB, depth_m HxW float32 metres with 0 = invalid,
     intrinsics, T_world_cam 4x4), or (RgbdFrame, T_world_cam). Pixels deeper than max_depth
     (metres) are dropped. Each voxel (edge `voxel` m; <= 0: no downsampling) keeps the mean
-    position and colour of its points (voxel_down_sample), each frame's first so that memory
-    stays at the size of the map, not of all frames.
+    position and colour of its points (voxel_down_sample): each keyframe's in its own camera
+    frame first (camera_cloud), so that memory stays at the size of the map, not of all frames,
+    then the union in the world frame (cloud_from_parts).
     """
-    points, colours = [np.zeros((0, 3))], [np.zeros((0, 3))]
+    parts = []
     for item in keyframes:
         rgb, depth_m, intrinsics, T_world_cam = _frame_parts(item)
-        depth = depth_m[::stride, ::stride]
-        v, u = np.nonzero((depth > 0) & (depth < max_depth) & np.isfinite(depth))
-        points_cam = backproject(u * stride, v * stride, depth[v, u], intrinsics.K)
-        # depth is in K's pinhole image, the colour image keeps the lens's distortion
-        raw = np.rint(intrinsics.raw_pixels(np.stack([u * stride, v * stride], axis=-1)))
-        column = np.clip(raw[:, 0].astype(int), 0, rgb.shape[1] - 1)
-        row = np.clip(raw[:, 1].astype(int), 0, rgb.shape[0] - 1)
-        world = points_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
-        colour = rgb[row, column] / 255.0
-        if voxel > 0:
-            world, colour = voxel_down_sample(world, colour, voxel)
-        points.append(world)
-        colours.append(colour)
+        parts.append((*camera_cloud(rgb, depth_m, intrinsics, voxel, max_depth, stride),
+                      T_world_cam))
+    return cloud_from_parts(parts, voxel)
+
+
+def camera_cloud(rgb: np.ndarray, depth_m: np.ndarray, intrinsics, voxel: float = 0.01,
+                 max_depth: float = 4.0, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """One keyframe's coloured cloud in its optical frame, voxel-downsampled there (voxel <= 0:
+    not): Nx3 float32 points (m) and Nx3 float32 colours in [0, 1]. What the mapper computes for
+    each keyframe as it arrives, so that a run's end only places them (cloud_from_parts)."""
+    rgb, depth_m, intrinsics, _ = _frame_parts((rgb, depth_m, intrinsics, np.eye(4)))
+    depth = depth_m[::stride, ::stride]
+    v, u = np.nonzero((depth > 0) & (depth < max_depth) & np.isfinite(depth))
+    points = backproject(u * stride, v * stride, depth[v, u], intrinsics.K)
+    # depth is in K's pinhole image, the colour image keeps the lens's distortion
+    raw = np.rint(intrinsics.raw_pixels(np.stack([u * stride, v * stride], axis=-1)))
+    column = np.clip(raw[:, 0].astype(int), 0, rgb.shape[1] - 1)
+    row = np.clip(raw[:, 1].astype(int), 0, rgb.shape[0] - 1)
+    colours = rgb[row, column] / 255.0
+    if voxel > 0:
+        points, colours = voxel_down_sample(points, colours, voxel)
+    return points.astype(np.float32), colours.astype(np.float32)
+
+
+def cloud_from_parts(parts: Iterable, voxel: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """The world cloud of (points_cam, colours, T_world_cam) parts (camera_cloud's, each with
+    its keyframe's pose): each moved to its pose, the union voxel-downsampled (voxel <= 0:
+    not). Nx3 float64 points and colours."""
+    points, colours = [np.zeros((0, 3))], [np.zeros((0, 3))]
+    for points_cam, colour, T_world_cam in parts:
+        T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
+        points.append(np.asarray(points_cam, np.float64) @ T_world_cam[:3, :3].T
+                      + T_world_cam[:3, 3])
+        colours.append(np.asarray(colour, np.float64))
     points, colours = np.concatenate(points), np.concatenate(colours)
     if voxel > 0 and len(points):
         points, colours = voxel_down_sample(points, colours, voxel)

@@ -21,14 +21,13 @@ def write_map_outputs(out: Path, mapper: Mapper, keyframes,
     written = {'octree': octree.save(out / 'map.bt')}
     if octree.bounds() is not None and not stop():
         written.update(mapper.grid().save_map_server(out, 'map'))
-    items = mapper.dense_items(keyframes) if not stop() else []
-    if items:
+    parts = mapper.cloud_parts(keyframes) if not stop() else []
+    if parts:
         cfg = mapper.config.mapping
-        points, colours = dense.cloud_arrays(items, voxel=cfg.cloud_voxel_m,
-                                             max_depth=cfg.cloud_max_depth_m)
+        points, colours = dense.cloud_from_parts(parts, voxel=cfg.cloud_voxel_m)
         written['cloud'] = dense.write_cloud_ply(out / 'cloud.ply', points, colours)
         if cfg.mesh and len(points) > 100 and not stop():
-            cameras = np.array([item[3][:3, 3] for item in items])
+            cameras = np.array([part[2][:3, 3] for part in parts])
             mesh = dense.build_mesh(
                 dense.open3d_cloud(*dense.voxel_down_sample(points, colours, cfg.mesh_voxel_m)),
                 cameras, depth=cfg.poisson_depth, density_quantile=cfg.density_quantile)

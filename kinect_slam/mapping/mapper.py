@@ -19,6 +19,7 @@ import numpy as np
 from kinect_slam.config import Config
 from kinect_slam.errors import KinectSlamError
 from kinect_slam.geometry import depth_to_points, transform_points
+from kinect_slam.mapping.dense import camera_cloud
 from kinect_slam.mapping.floor import estimate_floor, floor_map_frame, level_map_frame
 from kinect_slam.mapping.grid import OccupancyGrid2D
 from kinect_slam.mapping.octree import OctreeMap
@@ -45,6 +46,9 @@ class Mapper:
         self._octree = OctreeMap(config.octree)
         self.points_cam: dict[int, np.ndarray] = {}  # keyframe id -> Nx3 float32, optical frame
         self.images: dict[int, tuple[np.ndarray, np.ndarray, object]] = {}
+        # keyframe id -> its map-cloud part (dense.camera_cloud), computed by the worker after
+        # the keyframe's insertion, so that a run's end only places the parts
+        self.clouds_cam: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.insert_ms: list[float] = []
         self.rebuild_ms: list[float] = []
         self.insert_errors = 0
@@ -96,7 +100,8 @@ class Mapper:
         self._worker.start()
 
     def _insert_queued(self) -> None:
-        """Worker: insert queued keyframes in arrival order until the queue is empty."""
+        """Worker: insert queued keyframes in arrival order until the queue is empty, and
+        compute the map-cloud part of each (clouds_cam)."""
         while True:
             with self._lock:
                 with self._queue_lock:
@@ -108,13 +113,31 @@ class Mapper:
                 # in the frame of the octree it enters (T_map_world changes with the swap of
                 # a rebuild in a new frame, under this lock)
                 T_map_cam = self.T_map_world @ keyframe.T_world_cam
-                if not self._insert_counted(self._octree, keyframe.id,
-                                            self.points_cam[keyframe.id], T_map_cam):
-                    continue
-                self.version += 1
-                if self._rebuilding is not None and keyframe.id not in self._rebuild_ids:
-                    self._arrived.append(keyframe)  # the map being rebuilt must get it too
-            self.insert_ms.append((time.perf_counter() - start) * 1e3)
+                inserted = self._insert_counted(self._octree, keyframe.id,
+                                                self.points_cam[keyframe.id], T_map_cam)
+                if inserted:
+                    self.version += 1
+                    if self._rebuilding is not None and keyframe.id not in self._rebuild_ids:
+                        self._arrived.append(keyframe)  # the map being rebuilt must get it too
+            if inserted:
+                self.insert_ms.append((time.perf_counter() - start) * 1e3)
+            self._cloud_part(keyframe.id)
+
+    def _cloud_part(self, key: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The keyframe's map-cloud part (computed once), or None when its images are not kept
+        or it cannot be computed (the map then has no points of it; said once a keyframe)."""
+        part = self.clouds_cam.get(key)
+        if part is None and key in self.images:
+            cfg = self.config.mapping
+            rgb, depth, intrinsics = self.images[key]
+            try:
+                part = self.clouds_cam[key] = camera_cloud(rgb, depth, intrinsics,
+                                                           cfg.cloud_voxel_m,
+                                                           cfg.cloud_max_depth_m)
+            except (ValueError, MemoryError) as failure:
+                log.warning('keyframe %d left out of the map cloud: %s', key, failure)
+                self.images.pop(key, None)
+        return part
 
     def rebuild(self, keyframes=(), wait: bool = False, frame: np.ndarray | None = None,
                 floor: dict | None = None) -> None:
@@ -316,9 +339,13 @@ class Mapper:
             metrics['floor'] = self.floor
         return metrics
 
-    def dense_items(self, keyframes) -> list[tuple[np.ndarray, np.ndarray, object, np.ndarray]]:
-        """(rgb, depth_m, intrinsics, T_map_cam) of the keyframes whose images are kept, at
-        their current poses (for the dense cloud and mesh)."""
-        return [(rgb, depth, intrinsics, self.T_map_world @ k.T_world_cam)
-                for k in keyframes if k.id in self.images
-                for rgb, depth, intrinsics in [self.images[k.id]]]
+    def cloud_parts(self, keyframes) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """(points_cam, colours, T_map_cam) of the keyframes whose images are kept, at their
+        current poses: the parts of the map cloud (dense.cloud_from_parts) and of the mesh.
+        Call it after the pending work (the `octree` property waits for it)."""
+        parts = []
+        for keyframe in keyframes:
+            part = self._cloud_part(keyframe.id)
+            if part is not None:
+                parts.append((*part, self.T_map_world @ keyframe.T_world_cam))
+        return parts
