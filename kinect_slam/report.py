@@ -272,10 +272,13 @@ def _in_order(figures: list[ReportFigure]) -> list[ReportFigure]:
     return sorted(figures, key=lambda item: FIGURE_ORDER.index(item.name))
 
 
-def run_figures(run: RunFolder) -> list[ReportFigure]:
+def run_figures(run: RunFolder, names=None) -> list[ReportFigure]:
     """The figures of the trajectory, errors, stage times and loop closures: what needs no
-    map file but map/map.json."""
+    map file but map/map.json. names: only those of these figures (None: every one)."""
     from kinect_slam import plotting
+
+    def wanted(name: str) -> bool:
+        return names is None or name in names
     figures = []
     positions = run.in_map(run.trajectory.positions)
     keyframes = run.in_map(run.keyframes.positions) if run.keyframes is not None else None
@@ -287,27 +290,31 @@ def run_figures(run: RunFolder) -> list[ReportFigure]:
     truth = ' and ground truth (aligned onto it, SE(3))' if groundtruth is not None else ''
     for name, pair, view in (('trajectory_top', (0, 1), 'from above'),
                              ('trajectory_side', (horizontal, 2), 'from the side')):
+        if not wanted(name):
+            continue
         figures.append(ReportFigure(
             name, f'Trajectory {view}',
             f'Estimate{truth} {view}, in the map frame (z up, on the floor); {accuracy}.',
             plotting.plot_view(positions, groundtruth, keyframes, pair,
                                f'{run.name}, {view}\n{accuracy}')))
-    figures.append(_errors_figure(run, absolute, relative))
-    if run.frames:
+    if wanted('errors'):
+        figures.append(_errors_figure(run, absolute, relative))
+    if run.frames and wanted('stage_times'):
         figures.append(_stage_figure(run))
-    loops = _loop_figure(run)
+    loops = _loop_figure(run) if wanted('loop_closures') else None
     if loops is not None:
         figures.append(loops)
     return figures
 
 
-def map_figures(run: RunFolder) -> list[ReportFigure]:
-    """The figures of the map files: the 2D grid (map.yaml) and the 3D map (cloud.ply)."""
+def map_figures(run: RunFolder, names=None) -> list[ReportFigure]:
+    """The figures of the map files: the 2D grid (map.yaml) and the 3D map (cloud.ply).
+    names: only those of these figures (None: both)."""
     from kinect_slam import plotting
     figures = []
     positions = run.in_map(run.trajectory.positions)
     keyframes = run.in_map(run.keyframes.positions) if run.keyframes is not None else None
-    if run.grid is not None:
+    if run.grid is not None and (names is None or 'grid' in names):
         keyframes_xy = keyframes[:, :2] if keyframes is not None else None
         figures.append(ReportFigure(
             'grid', '2D occupancy grid',
@@ -317,7 +324,7 @@ def map_figures(run: RunFolder) -> list[ReportFigure]:
             f'trajectory and keyframes on it.',
             plotting.plot_grid_run(run.grid, positions[:, :2], keyframes_xy,
                                    f'{run.name}: {run.grid.resolution:.2f} m cells')))
-    cloud = _cloud_figure(run, positions)
+    cloud = _cloud_figure(run, positions) if names is None or 'map_3d' in names else None
     if cloud is not None:
         figures.append(cloud)
     return figures
@@ -445,24 +452,51 @@ def write_report(folder: str | Path) -> Path:
 class ReportDrawing:
     """A report drawn in two steps, as a run writes the files they read (report_process):
     draw_run_figures() once trajectory.tum, frames.csv, metrics.json and map/ are written,
-    finish() once the map files are (it reads map.yaml and cloud.ply then), writing the page."""
+    finish() once the map files are (it reads map.yaml and cloud.ply then), writing the page.
 
-    def __init__(self, folder: str | Path):
+    names: the figures this drawing draws (None: all). Two report processes share the figures
+    that way; one writes the page (write_page) with the other's figures (`entries()`: name,
+    title and caption), whose pictures it reads from report/."""
+
+    def __init__(self, folder: str | Path, names=None):
         self.run = RunFolder.read(folder, grid=False)  # finish() reads the grid
         if not len(self.run.trajectory):
             raise DataError(f'{display(self.run.path / "trajectory.tum")}: no pose (the run '
                             f'tracked no frame): nothing to report')
+        self.names = None if names is None else frozenset(names)
         self.figures: list[ReportFigure] = []
         self.images: dict[str, str] = {}  # base64 PNG by figure name
 
     def draw_run_figures(self) -> None:
-        self._save(run_figures(self.run))
+        self._save(run_figures(self.run, self.names))
+
+    def draw_map_figures(self) -> None:
+        if self.names is None or 'grid' in self.names:
+            self.run.read_grid()  # written since the run figures were drawn
+        self._save(map_figures(self.run, self.names))
 
     def finish(self) -> Path:
-        self.run.read_grid()  # written since the run figures were drawn
-        self._save(map_figures(self.run))
+        self.draw_map_figures()
+        return self.write_page()
+
+    def entries(self) -> list[dict]:
+        """The figures drawn here: name, title, caption (their PNGs are in report/)."""
+        return [{'name': item.name, 'title': item.title, 'caption': item.caption}
+                for item in self.figures]
+
+    def write_page(self, others: list[dict] = ()) -> Path:
+        """report.html with the figures drawn here and `others` (entries() of another drawing
+        of this folder)."""
+        figures, images = list(self.figures), dict(self.images)
+        for entry in others:
+            name = str(entry['name'])
+            if name not in FIGURE_ORDER:
+                raise DataError(f'report: unknown figure {name!r}')
+            png = self.run.path / FIGURE_DIR / f'{name}.png'
+            images[name] = base64.b64encode(png.read_bytes()).decode('ascii')
+            figures.append(ReportFigure(name, str(entry['title']), str(entry['caption']), None))
         page = self.run.path / REPORT
-        write_text_atomic(page, render_page(self.run, _in_order(self.figures), self.images))
+        write_text_atomic(page, render_page(self.run, _in_order(figures), images))
         return page
 
     def _save(self, figures: list[ReportFigure]) -> None:

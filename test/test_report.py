@@ -295,25 +295,37 @@ def _without_report(run_folder, copy):
     return copy
 
 
-def test_the_report_process_draws_what_this_process_draws(small_run, tmp_path):
-    """The same figures, byte for byte, from the second process as from write_report here;
-    the process is not in this one's process group (a terminal's Ctrl-C is for the run)."""
+@pytest.mark.parametrize('processes', [2, 1])
+def test_the_report_process_draws_what_this_process_draws(small_run, tmp_path, processes):
+    """The same figures, byte for byte, and the same page (but for its time) from the report
+    processes, sharing the figures or one alone, as from write_report here; the processes are
+    not in this one's process group (a terminal's Ctrl-C is for the run)."""
     import os
 
     from kinect_slam.report import plot_run_trajectory
-    from kinect_slam.report_process import ReportProcess
+    from kinect_slam.report_process import SHARES, ReportProcess
+    assert sorted(sum(SHARES, ())) == sorted(FIGURES)
     there = _without_report(small_run, tmp_path / 'there')
     here = _without_report(small_run, tmp_path / 'here')
-    with ReportProcess.start() as report:
-        assert os.getpgid(report._process.pid) != os.getpgid(0)
+    with ReportProcess.start(processes) as report:
+        assert len(report.pids) == processes
+        assert all(os.getpgid(pid) != os.getpgid(0) for pid in report.pids)
         report.begin(there, trajectory_png=True)
         assert sorted(report.finish()) == ['report.html', 'trajectory.png']
+    plot_run_trajectory(here)  # first, as a run draws them: the page lists the files there
     write_report(here)
-    plot_run_trajectory(here)
     page = (there / 'report.html').read_text()
     assert len(re.findall(r'<img [^>]*src="data:image/png;base64,', page)) == len(FIGURES)
     for name in [f'report/{figure}.png' for figure in FIGURES] + ['trajectory.png']:
         assert (there / name).read_bytes() == (here / name).read_bytes(), name
+    def without_folder_and_time(text: str, folder) -> str:
+        return re.sub(r'report written [0-9T:-]+', '', text.replace(str(folder), 'FOLDER'))
+    import difflib
+    diff = list(difflib.unified_diff(
+        without_folder_and_time(page, there).splitlines(),
+        without_folder_and_time((here / 'report.html').read_text(), here).splitlines(),
+        lineterm='', n=0))
+    assert not diff, '\n'.join(line[:200] for line in diff[:12])
 
 
 def test_a_report_process_error_names_its_cause(tmp_path):
@@ -331,8 +343,9 @@ def test_a_run_whose_report_process_died_draws_the_report_itself(sequence_folder
     from kinect_slam.report_process import ReportProcess
     from kinect_slam.types import Intrinsics
     report = ReportProcess.start()
-    report._process.kill()
-    report._process.wait()
+    for child in report._children:
+        child.process.kill()
+        child.process.wait()
     config = Config()
     config.set('data.max_frames', 12)
     sequence = open_sequence(sequence_folder, intrinsics=Intrinsics.parse(SMALL_INTRINSICS))
@@ -352,20 +365,21 @@ def test_the_report_process_ends_with_the_process_that_started_it():
     import time
     parent = subprocess.run(
         [sys.executable, '-c', 'import os\nfrom kinect_slam.report_process import ReportProcess\n'
-         'print(ReportProcess.start()._process.pid, flush=True)\nos._exit(0)'],
+         'print(*ReportProcess.start().pids, flush=True)\nos._exit(0)'],
         capture_output=True, text=True, timeout=60)
-    child = int(parent.stdout.split()[0])
+    children = [int(pid) for pid in parent.stdout.split()]
+    assert len(children) == 2
+
+    def alive(child: int) -> bool:
+        try:
+            with open(f'/proc/{child}/stat') as stat:
+                return not stat.read().split(') ')[1].startswith('Z')  # a zombie has ended
+        except FileNotFoundError:
+            return False
     deadline = time.monotonic() + 10
-    while os.path.exists(f'/proc/{child}') and time.monotonic() < deadline:
-        with open(f'/proc/{child}/stat') as stat:
-            if stat.read().split(') ')[1].startswith('Z'):  # a zombie: ended, not reaped yet
-                break
+    while any(alive(child) for child in children) and time.monotonic() < deadline:
         time.sleep(0.05)
-    alive = os.path.exists(f'/proc/{child}')
-    if alive:
-        with open(f'/proc/{child}/stat') as stat:
-            alive = not stat.read().split(') ')[1].startswith('Z')
-    assert not alive
+    assert not any(alive(child) for child in children)
 
 
 def test_every_label_of_the_report_figures_is_inside_its_picture(small_run):
@@ -411,9 +425,10 @@ def test_answers_the_process_gave_count_after_a_stop(small_run, tmp_path):
     with ReportProcess.start() as report:
         report.begin(folder, trajectory_png=True)
         deadline = time.monotonic() + 60
-        while not (folder / 'report' / 'loop_closures.png').exists():  # begin's last figure
+        while not all((folder / 'report' / f'{name}.png').exists()  # begin's last figures
+                      for name in ('trajectory_side', 'loop_closures')):
             assert time.monotonic() < deadline
             time.sleep(0.05)
-        time.sleep(0.5)  # its answer is on the way
+        time.sleep(0.5)  # their answers are on the way
         assert report.finish(stop=lambda: True) == ['trajectory.png']
     assert not (folder / 'report.html').exists()
