@@ -360,7 +360,6 @@ def test_a_run_whose_report_process_died_draws_the_report_itself(sequence_folder
 
 def test_the_report_process_ends_with_the_process_that_started_it():
     """A run killed while writing gets no report drawn after it (PR_SET_PDEATHSIG)."""
-    import os
     import sys
     import time
     parent = subprocess.run(
