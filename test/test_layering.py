@@ -183,14 +183,16 @@ def test_the_scan_finds_a_cycle_through_a_function_local_import():
 def test_a_run_imports_neither_open3d_nor_matplotlib(tmp_path):
     """What the code runs, not only what it names: `kinect-slam run` with loop closure, the map
     and every output but the optional mesh leaves open3d (0.6 s of imports, its GICP computed by
-    the native helper, the cloud written with numpy) and matplotlib (the report process draws)
-    out of the run's process."""
+    the native helper, the cloud written with numpy), matplotlib (the report processes draw)
+    and scipy.spatial (0.3-0.5 s; the floor's neighbours found with numpy) out of the run's
+    process."""
     import subprocess
     import sys
     script = ('import sys\nfrom kinect_slam.cli import main\n'
               f'code = main(["run", "synthetic", "--max-frames", "4", "--out", {str(tmp_path)!r},'
               ' "-q"])\n'
-              'print(code, *sorted(m for m in ("open3d", "matplotlib") if m in sys.modules))\n')
+              'print(code, *sorted(m for m in ("open3d", "matplotlib", "scipy.spatial")\n'
+              '                    if m in sys.modules))\n')
     done = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
                           timeout=300, cwd=ROOT)
     assert done.stdout.split()[-1:] == ['0'], done.stdout + done.stderr

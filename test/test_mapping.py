@@ -363,6 +363,18 @@ def _plane_points(rng, n, centre, u, v, extent):
     return np.asarray(centre) + a[:, None] * np.asarray(u) + b[:, None] * np.asarray(v)
 
 
+def test_the_floor_search_finds_the_nearest_points_a_k_d_tree_finds():
+    """floor._nearest (numpy, no scipy.spatial import in a run) against cKDTree: the same
+    neighbours in the same order, on a thin floor-like slab and with k beyond the points."""
+    from kinect_slam.mapping.floor import _nearest
+    rng = np.random.default_rng(4)
+    for count, k in ((10000, 48), (2000, 48), (30, 48)):
+        points = rng.normal(size=(count, 3)) * [2.0, 0.01, 3.0]
+        queries = points[rng.integers(0, count, 300)]
+        expected = cKDTree(points).query(queries, k=min(k, count))[1]
+        assert np.array_equal(_nearest(points, queries, k), expected), count
+
+
 def test_floor_is_the_lowest_level_plane_not_the_largest():
     """A table top holding four times the floor's points, and walls, around a floor at z = 0;
     the up guess is 15 degrees off (a camera looking down)."""

@@ -49,8 +49,7 @@ def estimate_floor(points: np.ndarray, up: np.ndarray, cameras: np.ndarray | Non
             return None
         neighbours = min(48, len(candidates))
         seeds = rng.integers(0, len(candidates), hypotheses)
-        from scipy.spatial import cKDTree  # 0.3 s: not for level_map_frame's users (reports)
-        _, near = cKDTree(candidates).query(candidates[seeds], k=neighbours)
+        near = _nearest(candidates, candidates[seeds], neighbours)
         pick = np.argsort(rng.random((hypotheses, neighbours - 1)), axis=1)[:, :2] + 1
         rows = np.arange(hypotheses)[:, None]
         sample = candidates[np.concatenate([seeds[:, None], near[rows, pick]], axis=1)]
@@ -83,6 +82,25 @@ def estimate_floor(points: np.ndarray, up: np.ndarray, cameras: np.ndarray | Non
             return normal, offset, fraction
         remaining &= np.abs(distance) >= inlier_m       # not the floor: look further
     return None
+
+
+def _nearest(points: np.ndarray, queries: np.ndarray, k: int, chunk: int = 100) -> np.ndarray:
+    """Indices of the k points nearest each query, nearest first (what a k-d tree's query
+    returns, ties aside; brute force in numpy: the floor search asks 300 queries among 10 000
+    points, 20-30 ms, where importing scipy.spatial took 0.3-0.5 s of the tracking thread).
+    Candidates by the expanded |q - p|^2 (one matrix product), ordered by the exact one."""
+    k = min(k, len(points))
+    norms = (points ** 2).sum(1)
+    found = np.empty((len(queries), k), dtype=np.int64)
+    for start in range(0, len(queries), chunk):
+        block = queries[start:start + chunk]
+        approximate = norms[None, :] - 2.0 * (block @ points.T)  # + |q|^2, the same per row
+        near = (np.argpartition(approximate, k - 1, axis=1)[:, :k] if k < len(points)
+                else np.broadcast_to(np.arange(len(points)), approximate.shape))
+        exact = ((points[near] - block[:, None, :]) ** 2).sum(-1)
+        order = np.argsort(exact, axis=1, kind='stable')
+        found[start:start + chunk] = np.take_along_axis(near, order, axis=1)
+    return found
 
 
 def floor_map_frame(normal: np.ndarray, offset: float) -> np.ndarray:
