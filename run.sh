@@ -6,8 +6,8 @@
 #   ./run.sh setup   set up only
 # Set-up is idempotent: Debian libraries only when missing, the virtual env (.venv) once, and
 # the Python packages again only when setup.py or a native helper's source changes (the
-# editable install builds each kinect_slam/*/_*_native.cpp into a _*_native*.so beside it), or
-# when a helper is missing or did not load after the last install.
+# editable install builds each kinect_slam/*/_*_native.cpp, with its headers _*.h, into a
+# _*_native*.so beside it), or when a helper is missing or did not load after the last install.
 set -euo pipefail
 cd "$(dirname "$0")"
 ROOT=$PWD
@@ -42,7 +42,7 @@ python_packages() {
   fi
   local stamp="$VENV/.kinect_slam-installed" want helpers sources
   sources=$(ls kinect_slam/*/_*_native.cpp | wc -l)
-  want=$(cat setup.py kinect_slam/*/_*_native.cpp | sha256sum | cut -d' ' -f1)
+  want=$(cat setup.py kinect_slam/*/_*_native.cpp kinect_slam/*/_*.h | sha256sum | cut -d' ' -f1)
   helpers=$( (ls kinect_slam/*/_*_native*.so 2>/dev/null || true) | wc -l)
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ "$helpers" -lt "$sources" ]; then
     echo "installing Python packages into $VENV"

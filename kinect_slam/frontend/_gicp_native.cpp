@@ -27,6 +27,8 @@
 #include <new>
 #include <vector>
 
+#include "_solve6.h"
+
 namespace {
 
 struct KdTree {
@@ -138,36 +140,6 @@ void SymmetricEigen(const double A_in[9], double w[3], double V[9]) {
   w[0] = A[0];
   w[1] = A[4];
   w[2] = A[8];
-}
-
-// Solve the 6x6 symmetric system H x = b by Gaussian elimination with partial pivoting; false
-// on a zero pivot or a solution that is not finite.
-bool Solve6(const double H_in[36], const double b_in[6], double x[6]) {
-  double H[36], b[6];
-  std::copy(H_in, H_in + 36, H);
-  std::copy(b_in, b_in + 6, b);
-  for (int c = 0; c < 6; ++c) {
-    int pivot = c;
-    for (int r = c + 1; r < 6; ++r)
-      if (std::fabs(H[6 * r + c]) > std::fabs(H[6 * pivot + c])) pivot = r;
-    if (H[6 * pivot + c] == 0.0) return false;
-    if (pivot != c) {
-      for (int k = 0; k < 6; ++k) std::swap(H[6 * c + k], H[6 * pivot + k]);
-      std::swap(b[c], b[pivot]);
-    }
-    for (int r = c + 1; r < 6; ++r) {
-      double f = H[6 * r + c] / H[6 * c + c];
-      for (int k = c; k < 6; ++k) H[6 * r + k] -= f * H[6 * c + k];
-      b[r] -= f * b[c];
-    }
-  }
-  for (int r = 5; r >= 0; --r) {
-    double sum = b[r];
-    for (int k = r + 1; k < 6; ++k) sum -= H[6 * r + k] * x[k];
-    x[r] = sum / H[6 * r + r];
-    if (!std::isfinite(x[r])) return false;
-  }
-  return true;
 }
 
 // out = a * b for row-major 4x4 matrices.
@@ -436,7 +408,7 @@ int ks_gicp(KsGicpRequest* rq) {
       double x[6] = {0}, minus_g[6];
       for (int a = 0; a < 6; ++a) minus_g[a] = -g[a];
       double update[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
-      if (count > 0 && Solve6(H, minus_g, x)) {
+      if (count > 0 && kinect_slam::Solve6(H, minus_g, x, true)) {
         double cx = std::cos(x[0]), sx = std::sin(x[0]), cy = std::cos(x[1]),
                sy = std::sin(x[1]), cz = std::cos(x[2]), sz = std::sin(x[2]);
         // Rz Ry Rx

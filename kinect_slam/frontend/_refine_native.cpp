@@ -25,6 +25,8 @@
 #include <new>
 #include <vector>
 
+#include "_solve6.h"
+
 namespace {
 
 const double kChi2Median2 = 1.3863;  // reprojection.CHI2_2_MEDIAN
@@ -62,34 +64,6 @@ void accumulate(const double* ju, const double* jv, const double* r, double w, d
     for (int b = 0; b < 6; ++b) H[6 * a + b] += wu * ju[b] + wv * jv[b];
     g[a] += wu * r[0] + wv * r[1];
   }
-}
-
-// Solves A x = b (6x6) by Gaussian elimination with partial pivoting; false on a zero pivot.
-bool solve6(const double* A_in, const double* b_in, double* x) {
-  double A[36], b[6];
-  std::copy(A_in, A_in + 36, A);
-  std::copy(b_in, b_in + 6, b);
-  for (int col = 0; col < 6; ++col) {
-    int pivot = col;
-    for (int row = col + 1; row < 6; ++row)
-      if (std::fabs(A[6 * row + col]) > std::fabs(A[6 * pivot + col])) pivot = row;
-    if (A[6 * pivot + col] == 0.0) return false;
-    if (pivot != col) {
-      for (int k = 0; k < 6; ++k) std::swap(A[6 * pivot + k], A[6 * col + k]);
-      std::swap(b[pivot], b[col]);
-    }
-    for (int row = col + 1; row < 6; ++row) {
-      const double f = A[6 * row + col] / A[6 * col + col];
-      for (int k = col; k < 6; ++k) A[6 * row + k] -= f * A[6 * col + k];
-      b[row] -= f * b[col];
-    }
-  }
-  for (int row = 5; row >= 0; --row) {
-    double s = b[row];
-    for (int k = row + 1; k < 6; ++k) s -= A[6 * row + k] * x[k];
-    x[row] = s / A[6 * row + row];
-  }
-  return true;
 }
 
 // geometry.exp_so3: I + sin(theta) K + (1 - cos(theta)) K^2, K = [omega / theta]x; I + [omega]x
@@ -238,7 +212,7 @@ int ks_refine_pose(Request* req) {
       sigma0_sq = median(norms) / kChi2Median2;
       double delta[6], minus_g[6];
       for (int k = 0; k < 6; ++k) minus_g[k] = -g[k];
-      if (!solve6(H, minus_g, delta)) break;
+      if (!kinect_slam::Solve6(H, minus_g, delta, false)) break;
       double dR[9], next[16];
       exp_so3(delta + 3, dR);
       for (int i = 0; i < 3; ++i) {
