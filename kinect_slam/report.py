@@ -370,7 +370,8 @@ def _stage_figure(run: RunFolder) -> ReportFigure:
         'stage_times', 'Time per stage',
         f'Milliseconds of each tracking stage per frame (stacked; median total '
         f'{median:.1f} ms), image decoding on the reader thread as a line, the 30 Hz budget '
-        f'dotted. Loop closure, optimization and mapping run at keyframes and on other threads '
+        f'dotted. A keyframe\'s back-end (the window, loop closure, the map\'s share) is its '
+        f'frame\'s "backend" band; the octree insertion and rebuilds run on other threads '
         f'(metrics.json).',
         plot_stage_times(run.frame_times(), stages, decode, run.marks()))
 

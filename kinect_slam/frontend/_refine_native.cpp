@@ -101,8 +101,8 @@ double median(std::vector<double>& values) {
   return (lower + upper) / 2.0;
 }
 
-// The residual of q (a camera point) against uv and its two Jacobian rows of q's pinhole
-// projection by the camera point's rows m_u, m_v (d pi / d q times d q / d x).
+// The pinhole projection's derivative at a camera point q: d pi / d q = [[a, 0, cu], [0, b, cv]]
+// (a = fx / z, cu = -fx x / z^2, ...), and 1 / z for the projection itself.
 struct Projection {
   double iz, a, b, cu, cv;
   Projection(const double* q, double fx, double fy) {
