@@ -162,9 +162,12 @@ def main() -> int:
 
     summary = re.search(r'stopped: (\d+) frames tracked, (\d+) dropped', log.read_text())
     tracked, dropped = (int(summary.group(1)), int(summary.group(2))) if summary else (-1, -1)
-    latencies = np.array([(arrivals[s] - s) * 1e3 for s in sent if s in arrivals])
+    # with --warm-up the first frame (the node's set-up, then the pause) is reported apart
+    timed = sent[1:] if args.warm_up > 0 else sent
+    latencies = np.array([(arrivals[s] - s) * 1e3 for s in timed if s in arrivals])
     answered = sorted(arrivals)
-    span = (max(arrivals.values()) - min(arrivals.values())) if len(arrivals) > 1 else 0.0
+    times = [arrivals[s] for s in timed if s in arrivals]
+    span = max(times) - min(times) if len(times) > 1 else 0.0
     print(f'machine: {os.cpu_count()} cores, {time.strftime("%Y-%m-%d %H:%M")}, load average '
           f'{load_before[0]:.2f} before, {load_after[0]:.2f} after')
     print('busiest processes before: ' + '; '.join(busy_before))
@@ -175,11 +178,14 @@ def main() -> int:
     # processed is not tracked: a lost frame is answered with the motion prior's pose
     print('tracking status of the processed frames: '
           + (', '.join(f'{name} {count}' for name, count in statuses.most_common()) or 'none'))
+    if args.warm_up > 0 and sent and sent[0] in arrivals:
+        print(f'first frame (the node\'s set-up): {(arrivals[sent[0]] - sent[0]) * 1e3:.0f} ms')
     if len(latencies):
-        print(f'latency stamp -> odometry: median {np.median(latencies):.1f} ms, 95th '
-              f'percentile {np.percentile(latencies, 95):.1f} ms, max {latencies.max():.1f} ms')
+        print(f'latency stamp -> odometry{" after the first frame" if args.warm_up > 0 else ""}: '
+              f'median {np.median(latencies):.1f} ms, 95th percentile '
+              f'{np.percentile(latencies, 95):.1f} ms, max {latencies.max():.1f} ms')
     if span:
-        print(f'odometry output rate: {(len(answered) - 1) / span:.1f} Hz')
+        print(f'odometry output rate: {(len(times) - 1) / span:.1f} Hz')
     if processing_ms:
         median = float(np.median(processing_ms))
         print(f'processing per frame (sum of stages): median {median:.1f} ms, 95th percentile '

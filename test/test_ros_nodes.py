@@ -679,11 +679,14 @@ def test_tracking_diagnostics_one_status_per_frame(executor, good_frames):
     assert all(len(array.status) == 1 for array in arrays)
     assert [a.header.stamp for a in arrays[:len(received)]] == [m.header.stamp for m in received]
     offline = Slam(odometry_config())
-    keys = list(offline.process(good_frames[0]).diagnostics())
-    for status in statuses[:len(good_frames)]:
+    # the same frames offline: the same keys per frame (stage keys such as backend_ms, a
+    # keyframe's back-end, only where the stage ran)
+    expected = [list(offline.process(frame).diagnostics()) for frame in good_frames]
+    for status, keys in zip(statuses[:len(good_frames)], expected):
         values = {v.key: v.value for v in status.values}
-        assert list(values) == keys or set(keys) <= set(values), values
+        assert list(values) == keys, values
         assert status.name == '/rgbd_odometry: tracking' and status.hardware_id == 'cam'
+    assert 'backend_ms' in expected[0] and 'matching_ms' in expected[1]
     first, second = ({v.key: v.value for v in s.values} for s in statuses[:2])
     assert first['status'] == 'first' and statuses[0].level == DiagnosticStatus.OK
     assert second['status'] == 'tracked' and int(second['inliers']) > 15

@@ -2,9 +2,9 @@
 reprojection.refine_pose computes with numpy, in a fraction of its time (see the C++ file).
 
 setup.py builds it as an optional extension next to this module (a C++ compiler at install
-time). `helper()` loads it on first use and checks it against the numpy refinement on a
-synthetic problem; when it is not built or fails the check it says why once and returns None,
-and refine_pose computes with numpy.
+time). `helper()` loads it on first use and checks it on a synthetic problem with a known
+motion (test_registration holds it to the numpy loop); when it is not built or fails the check
+it says why once and returns None, and refine_pose computes with numpy.
 """
 from __future__ import annotations
 
@@ -85,9 +85,9 @@ helper = loaded_once(_load, 'refinement: native helper unavailable (%s); using n
 
 
 def _check(native: NativeRefinement) -> None:
-    """Matches of a known small motion, with noise, views and pyramid scales, must refine as
-    the numpy refinement refines them."""
-    from kinect_slam.frontend.reprojection import CONVERGED_STEP, _gauss_newton
+    """Matches of a known motion (half the target points seen from another view, varied
+    pyramid scales), exact pixels but for five outliers: the refinement from a perturbed start
+    must find the motion, with a positive definite information."""
     rng = np.random.default_rng(3)
     K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
     n = 120
@@ -98,27 +98,21 @@ def _check(native: NativeRefinement) -> None:
     T[:3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0],
                  [-np.sin(angle), 0, np.cos(angle)]]
     T[:3, 3] = [0.02, -0.01, 0.03]
-    source = (target - T[:3, 3]) @ T[:3, :3]
+    source = (target - T[:3, 3]) @ T[:3, :3]  # T maps source points onto target points
 
     def pixels(q):
         return np.column_stack([K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2],
                                 K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]])
     views = np.tile(np.eye(4), (n, 1, 1))
-    views[n // 2:, :3, 3] = [0.05, 0.0, -0.02]  # half the target seen from another keyframe
+    views[n // 2:, :3, 3] = [0.05, 0.0, -0.02]
     uv_target = pixels(np.einsum('nij,nj->ni', views[:, :3, :3], target) + views[:, :3, 3])
-    uv_target += rng.normal(0, 0.7, (n, 2))
-    uv_source = pixels(source) + rng.normal(0, 0.7, (n, 2))
+    uv_source = pixels(source)
     uv_source[:5] += 25.0  # outliers: the Huber weights act
     scale = 1.2 ** rng.integers(0, 4, n)
     start = T.copy()
     start[:3, 3] += [0.01, 0.005, -0.01]
-    args = (start, source, uv_source, target, uv_target, K)
-    T_native, H_native, sigma_native = native.refine(*args, 1.0, 10, 2.0, True, scale, scale,
-                                                     views, CONVERGED_STEP)
-    T_numpy, H_numpy, sigma_numpy = _gauss_newton(*args, 1.0, 10, 2.0, True, scale, scale, views)
-    if (not np.allclose(T_native, T_numpy, atol=1e-9)
-            or not np.allclose(H_native, H_numpy, rtol=1e-7, atol=1e-6)
-            or not np.isclose(sigma_native, sigma_numpy, rtol=1e-7)
-            or not np.allclose(T_native[:3, 3], T[:3, 3], atol=0.01)):
-        raise HelperUnavailable('it refined a known problem differently from numpy '
-                                '(check failed)')
+    found, H, _ = native.refine(start, source, uv_source, target, uv_target, K, 1.0, 20, 2.0,
+                                True, scale, scale, views, 1e-12)
+    if (not np.allclose(found, T, atol=1e-3) or not np.allclose(H, H.T, rtol=1e-9)
+            or np.linalg.eigvalsh(H).min() <= 0):
+        raise HelperUnavailable('it did not find a known motion (check failed)')
