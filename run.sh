@@ -42,7 +42,8 @@ python_packages() {
   fi
   local stamp="$VENV/.kinect_slam-installed" want helpers sources
   sources=$(ls kinect_slam/*/_*_native.cpp | wc -l)
-  want=$(cat setup.py kinect_slam/*/_*_native.cpp kinect_slam/*/_*.h | sha256sum | cut -d' ' -f1)
+  want=$(cat setup.py $( (ls kinect_slam/*/_*_native.cpp kinect_slam/*/_*.h 2>/dev/null || true) \
+    | sort) | sha256sum | cut -d' ' -f1)
   helpers=$( (ls kinect_slam/*/_*_native*.so 2>/dev/null || true) | wc -l)
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ "$helpers" -lt "$sources" ]; then
     echo "installing Python packages into $VENV"
