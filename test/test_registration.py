@@ -236,3 +236,63 @@ def test_the_native_gicp_cloud_equals_numpy_s():
     # a float64 image is numpy's (the helper reads float32, as frames hold depth)
     wide = gicp.make_cloud(depth.astype(np.float64), K)
     assert len(wide.points) == len(numpy.points)
+
+
+def test_the_native_matcher_finds_opencv_s_matches(teddy_folder):
+    """On real frames (consecutive and five apart, ratio and mutual tests on and off) the
+    helper's matches and distances are OpenCV's brute force ones, to the index; and numpy's
+    full distance matrix agrees with both."""
+    from kinect_slam.datasets import open_sequence
+    from kinect_slam.frontend import match_native
+    assert match_native.library_path() is not None, 'run ./run.sh setup (needs g++)'
+    assert match_native.helper() is not None
+    config = FeaturesConfig()
+    extractor = FeatureExtractor(config)
+    features = [extractor.extract(frame) for _, frame in zip(range(12), open_sequence(
+        teddy_folder))]
+    compared = 0
+    for ratio, mutual in ((0.8, True), (0.8, False), (0.95, True)):
+        config.ratio, config.mutual = ratio, mutual
+        native, opencv = Matcher(config, True), Matcher(config, True, native=False)
+        for i in range(0, 11, 2):
+            for j in (i + 1, min(i + 5, 11)):
+                query, train = features[j].descriptors, features[i].descriptors
+                found = native.match(query, train, with_distance=True)
+                expected = opencv.match(query, train, with_distance=True)
+                assert len(expected[0]) > 50
+                np.testing.assert_array_equal(found[0], expected[0])
+                np.testing.assert_array_equal(found[1], expected[1])
+                compared += 1
+        reference = match_native.reference_match(query[:200], train[:300], ratio, mutual)
+        found = native.match(query[:200], train[:300], with_distance=True)
+        np.testing.assert_array_equal(found[0], reference[0])
+        np.testing.assert_array_equal(found[1], reference[1])
+    assert compared == 36
+
+
+def test_without_the_matching_helper_opencv_matches(monkeypatch, caplog, views):
+    """A helper built from another interface version is refused with one warning; OpenCV
+    matches, to the same result. Float descriptors (SIFT, SURF) never reach the helper."""
+    import logging
+
+    from kinect_slam.frontend import match_native
+    from kinect_slam.native import loaded_once
+    a, b, _ = views
+    config = FeaturesConfig()
+    extractor = FeatureExtractor(config)
+    fa, fb = extractor.extract(a), extractor.extract(b)
+    expected = Matcher(config, True).match(fb.descriptors, fa.descriptors)
+    assert len(expected) > 50
+    monkeypatch.setattr(match_native, 'helper', loaded_once(
+        match_native._load, 'matching: native helper unavailable (%s)'))
+    monkeypatch.setattr(match_native, 'ABI', match_native.ABI + 1)
+    with caplog.at_level(logging.WARNING, logger='kinect_slam.frontend.match_native'):
+        results = [Matcher(config, True).match(fb.descriptors, fa.descriptors)
+                   for _ in range(2)]
+    warnings = [r.getMessage() for r in caplog.records if 'native helper' in r.getMessage()]
+    assert len(warnings) == 1 and 'another version of its source' in warnings[0]
+    for found in results:
+        np.testing.assert_array_equal(found, expected)
+    floats = np.random.default_rng(0).normal(size=(40, 64)).astype(np.float32)
+    monkeypatch.setattr(match_native, 'helper', lambda: pytest.fail('float descriptors'))
+    assert len(Matcher(config, False).match(floats, floats)) == 40

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from kinect_slam.config import FeaturesConfig
+from kinect_slam.frontend import match_native
 from kinect_slam.frontend.surf import Surf, create_surf
 from kinect_slam.geometry import backproject
 from kinect_slam.types import Intrinsics, RgbdFrame
@@ -180,19 +181,30 @@ def sample_depth(depth_m: np.ndarray, uv: np.ndarray, max_step: float = 0.03) ->
 
 
 class Matcher:
-    """k-NN descriptor matching with Lowe's ratio test and an optional mutual check."""
+    """k-NN descriptor matching with Lowe's ratio test and an optional mutual check.
 
-    def __init__(self, config: FeaturesConfig, binary: bool):
+    Binary descriptors are matched by the native helper (match_native) when it is built: the
+    same matches as OpenCV's brute force below, several times faster. native=False, or no
+    helper, gives OpenCV's."""
+
+    def __init__(self, config: FeaturesConfig, binary: bool, native: bool = True):
         self.ratio = config.ratio
         self.mutual = config.mutual
+        self.binary = binary
+        self.native = native
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING if binary else cv2.NORM_L2)
 
     def match(self, query: np.ndarray, train: np.ndarray, with_distance: bool = False):
-        """Mx2 index pairs (query index, train index); with_distance: and their M descriptor
-        distances."""
+        """Mx2 index pairs (query index, train index) in query order; with_distance: and
+        their M descriptor distances."""
         if len(query) < 2 or len(train) < 2:
             empty = np.zeros((0, 2), dtype=int)
             return (empty, np.zeros(0)) if with_distance else empty
+        native = (match_native.helper() if self.native and self.binary
+                  and query.dtype == np.uint8 and query.shape[1] % 8 == 0 else None)
+        if native is not None:
+            matches, distance = native.match(query, train, self.ratio, self.mutual)
+            return (matches, distance) if with_distance else matches
         knn = self._matcher.knnMatch(query, train, k=2)
         pairs = np.array([(m[0].queryIdx, m[0].trainIdx, m[0].distance, m[1].distance)
                           for m in knn if len(m) == 2], dtype=np.float64).reshape(-1, 4)
