@@ -52,14 +52,14 @@ python_packages() {
     rm -f kinect_slam/*/_*_native*.so
     "$VENV/bin/python" -m pip install -q -e ".[test,ros,batch,viewer]"
     # pip reports nothing when an optional helper fails to build: check that each loads
-    if "$VENV/bin/python" -c 'from kinect_slam.mapping import octree_native as o
+    if "$VENV/bin/python" -c 'from kinect_slam.mapping import octree_native as o, cloud_native as c
 from kinect_slam.frontend import gicp_native as g, refine_native as r, match_native as m
-assert o.helper() and g.helper() and r.helper() and m.helper()' 2>/dev/null; then
+assert o.helper() and c.helper() and g.helper() and r.helper() and m.helper()' 2>/dev/null; then
       echo "$want" > "$stamp"
     else
       echo "warning: the native helpers did not build (is g++ installed?); the octree falls" \
-           "back to pyoctomap's slower insertion, GICP to open3d's, the refinement to numpy, the" \
-           "matching to OpenCV's, and" \
+           "back to pyoctomap's slower insertion, the map cloud to numpy, GICP to open3d's, the" \
+           "refinement to numpy, the matching to OpenCV's, and" \
            "./run.sh tries again next time" >&2
     fi
   fi

@@ -4,10 +4,11 @@ Installs the ament index marker and package.xml under share/ so `ros2 run kinect
 finds the console scripts that setup.cfg puts in lib/kinect_slam; the launch files, parameters
 and RViz configuration under share/kinect_slam; for colcon also bin/kinect-slam, which a sourced
 workspace has on PATH (pip makes its own console scripts). Builds the native helpers
-(kinect_slam/mapping/_octree_native.cpp, kinect_slam/frontend/_gicp_native.cpp,
-_refine_native.cpp and _match_native.cpp, loaded with ctypes) when a C++ compiler is there;
-without them the package still installs, the octree uses pyoctomap's own insertion, GICP
-open3d's, the reprojection refinement numpy and the matching OpenCV's brute force.
+(kinect_slam/mapping/_octree_native.cpp and _cloud_native.cpp,
+kinect_slam/frontend/_gicp_native.cpp, _refine_native.cpp and _match_native.cpp, loaded with
+ctypes) when a C++ compiler is there; without them the package still installs, the octree uses
+pyoctomap's own insertion, the map cloud numpy, GICP open3d's, the reprojection refinement
+numpy and the matching OpenCV's brute force.
 """
 import sys
 from glob import glob
@@ -33,6 +34,10 @@ setup(
     ] + ([] if WHEEL else [('bin', ['scripts/kinect-slam'])]),
     ext_modules=[Extension('kinect_slam.mapping._octree_native',
                            ['kinect_slam/mapping/_octree_native.cpp'],
+                           language='c++', optional=True,
+                           extra_compile_args=['-O2', '-std=c++14', '-ffp-contract=off']),
+                 Extension('kinect_slam.mapping._cloud_native',
+                           ['kinect_slam/mapping/_cloud_native.cpp'],
                            language='c++', optional=True,
                            extra_compile_args=['-O2', '-std=c++14', '-ffp-contract=off']),
                  Extension('kinect_slam.frontend._gicp_native',

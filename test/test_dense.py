@@ -189,3 +189,78 @@ def test_clouds_are_read_as_open3d_reads_them(tmp_path):
     (tmp_path / 'count.ply').write_bytes(data.replace(b'vertex 500', b'vertex 100000000000'))
     with pytest.raises(DataError, match='500 of 100000000000 points'):
         read_cloud_ply(tmp_path / 'count.ply')
+
+
+def test_the_cloud_helper_computes_numpy_s_clouds_to_the_bit(teddy_folder):
+    """The native camera cloud and voxel means equal numpy's bit for bit: real teddy frames
+    and a synthetic camera with lens distortion (colours looked up through the raw image),
+    strides, voxel sizes, a depth limit that is not a float32 number, holes, NaN and
+    infinite depth; and the union of several keyframes' parts."""
+    import dataclasses
+
+    from kinect_slam.datasets import open_sequence
+    from kinect_slam.mapping import cloud_native
+    from kinect_slam.mapping.dense import camera_cloud, voxel_down_sample
+    assert cloud_native.library_path() is not None, 'run ./run.sh setup (needs g++)'
+    assert cloud_native.helper() is not None
+    frames = [frame for _, frame in zip(range(3), open_sequence(teddy_folder))]
+    distorted = SyntheticSequence(num_frames=2, noise=True, width=320, height=240,
+                                  lens_distortion=(0.2624, -0.9531, -0.0054, 0.0026, 1.1633))
+    frames.append(distorted.render(1))
+    odd = dataclasses.replace(frames[0])
+    depth = frames[0].depth_m.copy()
+    depth[:40, :50] = np.nan
+    depth[40:60, :50] = np.inf
+    odd.depth_m = depth
+    frames.append(odd)
+    parts = []
+    for frame in frames:
+        for voxel, max_depth, stride in ((0.01, 3.0, 1), (0.02, 4.1, 2), (0.0, 3.0, 1),
+                                         (0.005, 2.3, 3)):
+            args = (frame.rgb, frame.depth_m, frame.intrinsics, voxel, max_depth, stride)
+            native, numpy = camera_cloud(*args), camera_cloud(*args, native=False)
+            assert len(native[0]) > 1000
+            for a, b in zip(native, numpy):
+                assert a.dtype == b.dtype == np.float32
+                np.testing.assert_array_equal(a, b)
+        parts.append(native)
+    points = np.concatenate([p for p, _ in parts]).astype(np.float64) + [0.1, -0.2, 0.3]
+    colours = np.concatenate([c for _, c in parts]).astype(np.float64)
+    for voxel, with_colours in ((0.01, True), (0.03, False)):
+        given = colours if with_colours else None
+        native = voxel_down_sample(points, given, voxel)
+        numpy = voxel_down_sample(points, given, voxel, native=False)
+        np.testing.assert_array_equal(native[0], numpy[0])
+        if with_colours:
+            np.testing.assert_array_equal(native[1], numpy[1])
+        else:
+            assert native[1] is None and numpy[1] is None
+    # a span beyond one int64 key (numpy then sorts index rows, the helper index triples)
+    wide = np.concatenate([points[::50], [[1e7, -1e7, 1e7], [-1e7, 1e7, 3e6]]])
+    native, numpy = voxel_down_sample(wide, None, 1e-3), voxel_down_sample(wide, None, 1e-3,
+                                                                           native=False)
+    assert len(native[0]) > 1000
+    np.testing.assert_array_equal(native[0], numpy[0])
+
+
+def test_without_the_cloud_helper_numpy_computes_the_cloud(monkeypatch, caplog):
+    """A helper built from another interface version is refused with one warning; numpy
+    computes the same cloud."""
+    import logging
+
+    from kinect_slam.mapping import cloud_native
+    from kinect_slam.mapping.dense import camera_cloud
+    from kinect_slam.native import loaded_once
+    frame = SyntheticSequence(num_frames=2, noise=True, width=160, height=120).render(0)
+    args = (frame.rgb, frame.depth_m, frame.intrinsics, 0.01, 3.0)
+    expected = camera_cloud(*args)
+    monkeypatch.setattr(cloud_native, 'helper', loaded_once(
+        cloud_native._load, 'map cloud: native helper unavailable (%s)'))
+    monkeypatch.setattr(cloud_native, 'ABI', cloud_native.ABI + 1)
+    with caplog.at_level(logging.WARNING, logger='kinect_slam.mapping.cloud_native'):
+        results = [camera_cloud(*args) for _ in range(2)]
+    warnings = [r.getMessage() for r in caplog.records if 'native helper' in r.getMessage()]
+    assert len(warnings) == 1 and 'another version of its source' in warnings[0]
+    for found in results:
+        for a, b in zip(found, expected):
+            np.testing.assert_array_equal(a, b)

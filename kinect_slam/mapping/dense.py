@@ -18,6 +18,7 @@ import numpy as np
 from kinect_slam.errors import DataError
 from kinect_slam.files import atomic_output, write_bytes_atomic
 from kinect_slam.geometry import backproject
+from kinect_slam.mapping import cloud_native
 from kinect_slam.native import captured_stderr, display, native_path, noise_text
 from kinect_slam.types import Intrinsics
 
@@ -64,11 +65,19 @@ def cloud_arrays(keyframes: Iterable, voxel: float = 0.01, max_depth: float = 4.
 
 
 def camera_cloud(rgb: np.ndarray, depth_m: np.ndarray, intrinsics, voxel: float = 0.01,
-                 max_depth: float = 4.0, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                 max_depth: float = 4.0, stride: int = 1, native: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """One keyframe's coloured cloud in its optical frame, voxel-downsampled there (voxel <= 0:
     not): Nx3 float32 points (m) and Nx3 float32 colours in [0, 1]. What the mapper computes for
-    each keyframe as it arrives, so that a run's end only places them (cloud_from_parts)."""
+    each keyframe as it arrives, so that a run's end only places them (cloud_from_parts).
+    Computed by the native helper (cloud_native) when it is built, to the bit numpy's below
+    (native=False)."""
     rgb, depth_m, intrinsics, _ = _frame_parts((rgb, depth_m, intrinsics, np.eye(4)))
+    helper = cloud_native.helper() if native else None
+    if helper is not None:
+        found = helper.camera_cloud(rgb, depth_m, intrinsics, voxel, max_depth, stride)
+        if found is not None:
+            return found
     depth = depth_m[::stride, ::stride]
     v, u = np.nonzero((depth > 0) & (depth < max_depth) & np.isfinite(depth))
     points = backproject(u * stride, v * stride, depth[v, u], intrinsics.K)
@@ -78,7 +87,7 @@ def camera_cloud(rgb: np.ndarray, depth_m: np.ndarray, intrinsics, voxel: float 
     row = np.clip(raw[:, 1].astype(int), 0, rgb.shape[0] - 1)
     colours = rgb[row, column] / 255.0
     if voxel > 0:
-        points, colours = voxel_down_sample(points, colours, voxel)
+        points, colours = voxel_down_sample(points, colours, voxel, native=False)
     return points.astype(np.float32), colours.astype(np.float32)
 
 
@@ -98,13 +107,20 @@ def cloud_from_parts(parts: Iterable, voxel: float = 0.01) -> tuple[np.ndarray, 
     return points, colours
 
 
-def voxel_down_sample(points: np.ndarray, colours: np.ndarray | None, voxel: float):
+def voxel_down_sample(points: np.ndarray, colours: np.ndarray | None, voxel: float,
+                      native: bool = True):
     """(points, colours) averaged per voxel of edge `voxel` m, as open3d's
     PointCloud.voxel_down_sample computes them (the grid starts half a voxel below the points'
     minimum); the voxels come in the order of their (x, y, z) index, open3d's in a hash order.
-    colours may be None (and is then returned as None)."""
+    colours may be None (and is then returned as None). Computed by the native helper when it
+    is built (native=False: numpy, below), to the bit the same."""
     if not len(points):
         return points, colours
+    helper = cloud_native.helper() if native else None
+    if helper is not None:
+        found = helper.voxel_mean(points, colours, voxel)
+        if found is not None:
+            return found
     # per column: numpy's min(axis=0) of an Nx3 array is 20 times slower
     origin = np.array([points[:, k].min() for k in range(3)]) - voxel * 0.5
     index = np.floor((points - origin) / voxel).astype(np.int64)

@@ -1,0 +1,281 @@
+// Native map-cloud helper for kinect_slam/mapping/dense.py: a plain shared library that
+// cloud_native.py loads with ctypes (it is not a Python module). Two entry points:
+// ks_camera_cloud, one keyframe's coloured voxel cloud in its camera frame (dense.camera_cloud),
+// and ks_voxel_mean, the voxel means of a given cloud (dense.voxel_down_sample).
+//
+// Both compute what the numpy functions compute, to the bit (test_dense compares them on real
+// and synthetic images):
+//   * points: every `stride`-th depth pixel with 0 < z < max_depth (finite), row-major, at
+//     x = (u - cx) * z / fx, y = (v - cy) * z / fy in double; colour rgb[pixel] / 255, where
+//     the pixel is the depth pixel's own (clipped to the colour image) or, for a colour image
+//     with lens distortion, the one the caller's index map gives;
+//   * voxels: origin = each axis's minimum - voxel / 2, index = floor((p - origin) / voxel);
+//     voxels in the order of their index triples (numpy's sorted unique keys
+//     (i0 * n1 + i1) * n2 + i2, or rows), each the mean of its points summed in their input
+//     order (numpy's bincount).
+// The sums grow in a hash table of index triples as the points come; only the voxels, far
+// fewer than the points, are sorted. A cloud with a point that is not finite, or an index
+// beyond 2^62, is left to numpy (-2).
+// Built with -ffp-contract=off: no fused multiply-adds, numpy's rounding. One thread (ctypes
+// releases the GIL).
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <new>
+#include <vector>
+
+namespace {
+
+const double kMaxIndex = 4611686018427387904.0;  // 2^62: larger voxel indices go to numpy
+
+// Voxel sums of points in input order, in a hash table keyed by the voxel's index triple.
+class Voxels {
+ public:
+  explicit Voxels(int64_t expected) {
+    int64_t slots = 1024;
+    while (slots < 2 * expected && slots < (int64_t(1) << 30)) slots *= 2;
+    table_.assign(slots, -1);
+    cells_.reserve(3 * expected);
+    sums_.reserve(6 * expected);
+    count_.reserve(expected);
+  }
+
+  // Adds a point (and its colour) to its voxel; the voxel's sums grow in the order of calls.
+  void Add(const int64_t cell[3], const double point[3], const double colour[3]) {
+    int32_t id = last_;
+    const int64_t* c = id >= 0 ? &cells_[3 * static_cast<int64_t>(id)] : nullptr;
+    if (c == nullptr || c[0] != cell[0] || c[1] != cell[1] || c[2] != cell[2]) {
+      id = Find(cell);  // not the voxel of the point before (neighbouring pixels often are)
+      last_ = id;
+    }
+    double* sum = &sums_[6 * static_cast<int64_t>(id)];
+    for (int k = 0; k < 3; ++k) sum[k] += point[k];
+    if (colour != nullptr) {
+      for (int k = 0; k < 3; ++k) sum[3 + k] += colour[k];
+    }
+    ++count_[id];
+  }
+
+  // The voxel ids in the order of their index triples (numpy's sorted unique keys): one key
+  // (i0 * n1 + i1) * n2 + i2 a voxel where the triples' span allows, else the triples.
+  std::vector<int32_t> Order() const {
+    const int64_t m = static_cast<int64_t>(count_.size());
+    std::vector<int32_t> order(m);
+    int64_t size[3] = {1, 1, 1};
+    for (int64_t i = 0; i < m; ++i) {
+      order[i] = static_cast<int32_t>(i);
+      for (int k = 0; k < 3; ++k) size[k] = std::max(size[k], cells_[3 * i + k] + 1);
+    }
+    const int64_t* cells = cells_.data();
+    if (static_cast<double>(size[0]) * static_cast<double>(size[1]) *
+            static_cast<double>(size[2]) < kMaxIndex) {
+      std::vector<std::pair<int64_t, int32_t>> keyed(m);
+      for (int64_t i = 0; i < m; ++i) {
+        const int64_t* c = cells + 3 * i;
+        keyed[i] = {(c[0] * size[1] + c[1]) * size[2] + c[2], static_cast<int32_t>(i)};
+      }
+      std::sort(keyed.begin(), keyed.end());
+      for (int64_t i = 0; i < m; ++i) order[i] = keyed[i].second;
+      return order;
+    }
+    std::sort(order.begin(), order.end(), [cells](int32_t a, int32_t b) {
+      const int64_t* x = cells + 3 * static_cast<int64_t>(a);
+      const int64_t* y = cells + 3 * static_cast<int64_t>(b);
+      if (x[0] != y[0]) return x[0] < y[0];
+      if (x[1] != y[1]) return x[1] < y[1];
+      return x[2] < y[2];
+    });
+    return order;
+  }
+
+  // Mean k (0-2 point, 3-5 colour) of voxel id, as numpy divides the sums by the counts.
+  double Mean(int32_t id, int k) const {
+    return sums_[6 * static_cast<int64_t>(id) + k] / static_cast<double>(count_[id]);
+  }
+
+ private:
+  static uint64_t Hash(const int64_t cell[3]) {
+    const uint64_t h = static_cast<uint64_t>(cell[0]) * 0x9E3779B97F4A7C15ull ^
+                       static_cast<uint64_t>(cell[1]) * 0xC2B2AE3D27D4EB4Full ^
+                       static_cast<uint64_t>(cell[2]) * 0x165667B19E3779F9ull;
+    return h ^ (h >> 29);
+  }
+
+  // The id of the voxel `cell`, a new one (sums zero) when it has none yet.
+  int32_t Find(const int64_t cell[3]) {
+    uint64_t mask = table_.size() - 1;
+    uint64_t slot = Hash(cell) & mask;
+    while (true) {
+      int32_t id = table_[slot];
+      if (id < 0) {
+        id = static_cast<int32_t>(count_.size());
+        table_[slot] = id;
+        cells_.insert(cells_.end(), cell, cell + 3);
+        sums_.insert(sums_.end(), 6, 0.0);
+        count_.push_back(0);
+        if (2 * count_.size() > table_.size()) Grow();
+        return id;
+      }
+      const int64_t* c = &cells_[3 * static_cast<int64_t>(id)];
+      if (c[0] == cell[0] && c[1] == cell[1] && c[2] == cell[2]) return id;
+      slot = (slot + 1) & mask;
+    }
+  }
+
+  void Grow() {
+    std::vector<int32_t> table(2 * table_.size(), -1);
+    const uint64_t mask = table.size() - 1;
+    for (size_t id = 0; id < count_.size(); ++id) {
+      uint64_t slot = Hash(&cells_[3 * id]) & mask;
+      while (table[slot] >= 0) slot = (slot + 1) & mask;
+      table[slot] = static_cast<int32_t>(id);
+    }
+    table_.swap(table);
+  }
+
+  std::vector<int32_t> table_;
+  std::vector<int64_t> cells_;
+  std::vector<double> sums_;
+  std::vector<int64_t> count_;
+  int32_t last_ = -1;  // the voxel of the last point added
+};
+
+// The voxel grid's origin (each axis's minimum - voxel / 2) of n points, false when a point is
+// not finite (numpy's answer is then not a voxel grid: left to it).
+bool Origin(const double* points, int64_t n, double voxel, double origin[3]) {
+  double low[3] = {points[0], points[1], points[2]};
+  for (int64_t i = 0; i < n; ++i) {
+    for (int k = 0; k < 3; ++k) {
+      const double value = points[3 * i + k];
+      if (!std::isfinite(value)) return false;
+      low[k] = std::min(low[k], value);
+    }
+  }
+  for (int k = 0; k < 3; ++k) origin[k] = low[k] - voxel * 0.5;
+  return true;
+}
+
+// The voxel index of a point: floor((p - origin) / voxel), a truncation since the quotient is
+// not negative; false beyond kMaxIndex.
+bool Cell(const double* point, const double origin[3], double voxel, int64_t cell[3]) {
+  for (int k = 0; k < 3; ++k) {
+    const double q = (point[k] - origin[k]) / voxel;
+    if (!(q < kMaxIndex)) return false;
+    cell[k] = static_cast<int64_t>(q);
+  }
+  return true;
+}
+
+}  // namespace
+
+extern "C" {
+
+int ks_cloud_abi() { return 1; }
+
+struct CameraCloudRequest {
+  const float* depth;  // height x width, metres
+  int64_t height, width, stride;
+  double fx, fy, cx, cy, max_depth;
+  const uint8_t* rgb;  // rgb_height x rgb_width x 3
+  int64_t rgb_height, rgb_width;
+  const int64_t* colour_index;  // height x width: the rgb pixel (row * rgb_width + column) of
+                                // each depth pixel, or null for the depth pixel's own
+  double voxel;                 // <= 0: every point
+  float* points;                // out: capacity x 3
+  float* colours;               // out: capacity x 3
+  int64_t capacity;             // at least ceil(height / stride) * ceil(width / stride)
+  int64_t count;                // out
+};
+
+// 0, or -1 out of memory, -2 a cloud for numpy, -3 a capacity too small.
+int ks_camera_cloud(CameraCloudRequest* request) {
+  CameraCloudRequest& r = *request;
+  const int64_t rows = (r.height + r.stride - 1) / r.stride;
+  const int64_t columns = (r.width + r.stride - 1) / r.stride;
+  if (r.capacity < rows * columns) return -3;
+  try {
+    std::vector<double> points;  // n x 3
+    std::vector<int64_t> pixels;  // n: the colour pixel of each point
+    points.reserve(3 * rows * columns);
+    pixels.reserve(rows * columns);
+    // numpy compares float32 depth with a Python float in float32
+    const float max_depth = static_cast<float>(r.max_depth);
+    for (int64_t v = 0; v < r.height; v += r.stride) {
+      const float* row = r.depth + v * r.width;
+      for (int64_t u = 0; u < r.width; u += r.stride) {
+        const float d = row[u];
+        if (!(d > 0.0f) || !(d < max_depth) || !std::isfinite(d)) continue;
+        const double z = d;
+        points.push_back((static_cast<double>(u) - r.cx) * z / r.fx);
+        points.push_back((static_cast<double>(v) - r.cy) * z / r.fy);
+        points.push_back(z);
+        pixels.push_back(r.colour_index != nullptr
+                             ? r.colour_index[v * r.width + u]
+                             : std::min(v, r.rgb_height - 1) * r.rgb_width +
+                                   std::min(u, r.rgb_width - 1));
+      }
+    }
+    const int64_t n = static_cast<int64_t>(pixels.size());
+    if (r.voxel <= 0 || n == 0) {
+      for (int64_t i = 0; i < n; ++i) {
+        for (int k = 0; k < 3; ++k) {
+          r.points[3 * i + k] = static_cast<float>(points[3 * i + k]);
+          r.colours[3 * i + k] = static_cast<float>(r.rgb[3 * pixels[i] + k] / 255.0);
+        }
+      }
+      r.count = n;
+      return 0;
+    }
+    double origin[3];
+    if (!Origin(points.data(), n, r.voxel, origin)) return -2;
+    Voxels voxels(n / 4);
+    for (int64_t i = 0; i < n; ++i) {
+      int64_t cell[3];
+      if (!Cell(&points[3 * i], origin, r.voxel, cell)) return -2;
+      const uint8_t* c = r.rgb + 3 * pixels[i];
+      const double colour[3] = {c[0] / 255.0, c[1] / 255.0, c[2] / 255.0};
+      voxels.Add(cell, &points[3 * i], colour);
+    }
+    const std::vector<int32_t> order = voxels.Order();
+    for (size_t j = 0; j < order.size(); ++j) {
+      for (int k = 0; k < 3; ++k) {
+        r.points[3 * j + k] = static_cast<float>(voxels.Mean(order[j], k));
+        r.colours[3 * j + k] = static_cast<float>(voxels.Mean(order[j], 3 + k));
+      }
+    }
+    r.count = static_cast<int64_t>(order.size());
+    return 0;
+  } catch (const std::bad_alloc&) {
+    return -1;
+  }
+}
+
+// The voxel means of n points and (optionally, else null) colours, into n-row outputs; the
+// voxel count, -1 out of memory, -2 a cloud for numpy (a point not finite, an index beyond
+// 2^62).
+int64_t ks_voxel_mean(const double* points, const double* colours, int64_t n, double voxel,
+                      double* out_points, double* out_colours) {
+  if (n == 0) return 0;
+  try {
+    double origin[3];
+    if (!Origin(points, n, voxel, origin)) return -2;
+    Voxels voxels(n / 4);
+    for (int64_t i = 0; i < n; ++i) {
+      int64_t cell[3];
+      if (!Cell(points + 3 * i, origin, voxel, cell)) return -2;
+      voxels.Add(cell, points + 3 * i, colours != nullptr ? colours + 3 * i : nullptr);
+    }
+    const std::vector<int32_t> order = voxels.Order();
+    for (size_t j = 0; j < order.size(); ++j) {
+      for (int k = 0; k < 3; ++k) {
+        out_points[3 * j + k] = voxels.Mean(order[j], k);
+        if (colours != nullptr) out_colours[3 * j + k] = voxels.Mean(order[j], 3 + k);
+      }
+    }
+    return static_cast<int64_t>(order.size());
+  } catch (const std::bad_alloc&) {
+    return -1;
+  }
+}
+
+}  // extern "C"
