@@ -37,6 +37,8 @@ def read_image(path: str | Path, flags: int, error: type[DataError] = DataError)
 
 def read_color(path: str | Path, error: type[DataError] = DataError) -> np.ndarray:
     """HxWx3 uint8 RGB of a colour image file (PNG, JPEG, ...)."""
+    if hasattr(cv2, 'IMREAD_COLOR_RGB'):  # OpenCV >= 4.10 decodes into RGB order
+        return read_image(path, cv2.IMREAD_COLOR_RGB, error)
     return cv2.cvtColor(read_image(path, cv2.IMREAD_COLOR, error), cv2.COLOR_BGR2RGB)
 
 

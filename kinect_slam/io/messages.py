@@ -98,7 +98,8 @@ def depth_to_metres(raw: np.ndarray, units_per_metre: float) -> np.ndarray:
     depth = raw.astype(np.float32)  # a native-endian copy we may write into
     if raw.dtype.kind in 'ui':
         depth /= np.float32(units_per_metre)  # correctly rounded, as TUM's 32FC1 bags hold it
-    depth[~((depth > 0) & (depth < np.inf))] = 0.0
+    if raw.dtype.kind != 'u':  # unsigned units are finite and not negative already
+        depth[~((depth > 0) & (depth < np.inf))] = 0.0
     return depth
 
 
