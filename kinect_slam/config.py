@@ -353,6 +353,9 @@ class MappingConfig:
     # floor normals sought within this of the first camera's up
     floor_max_tilt_deg: float = setting(35.0, Rule(0, 90, True, True))
     rebuild_on_loop: bool = True  # re-insert keyframes at their optimized poses after a loop
+    # ... unless no keyframe's points moved more than this many voxels (octree.resolution)
+    # since they were inserted (also at the end of a run); 0: whenever a pose changed at all
+    rebuild_tolerance: float = setting(0.25, at_least(0))
     keep_images: bool = True  # keyframe images for cloud.ply / mesh.ply
     cloud_voxel_m: float = setting(0.01, above(0))
     # Kinect depth noise grows with z^2: the cloud uses near depth

@@ -227,7 +227,7 @@ class Slam:
                 links = []  # they refined the tracking edge (_update_window) instead
             loops = self._close_loops(result, keyframe, previous, links)
             if loops and self.mapper is not None and self.config.mapping.rebuild_on_loop:
-                self.mapper.rebuild(self.keyframes)  # the map follows the corrected keyframes
+                self.mapper.follow(self.keyframes)  # the map follows the corrected keyframes
         if self.mapper is not None:
             self.mapper.add_keyframe(keyframe, frame)
             # `levelling` first: a swap sets `floor` before it ends `levelling`
@@ -385,7 +385,7 @@ class Slam:
             if self.mapper.level_to_floor(self.keyframes, wait=True, lower_by_m=lower_by_m):
                 return  # that rebuilt the map at the final poses
         if moved and self.mapper is not None:
-            self.mapper.rebuild(self.keyframes, wait=True)
+            self.mapper.follow(self.keyframes, wait=True)
 
     # --- relocalization ----------------------------------------------------------------
     def _relocalize(self, frame: RgbdFrame, result: TrackingResult) -> None:

@@ -151,6 +151,45 @@ def test_rebuild_in_background_equals_a_fresh_map():
     assert len(mapper.rebuild_ms) == 1
 
 
+def test_the_map_follows_keyframes_that_moved_beyond_its_tolerance():
+    """follow() rebuilds when a keyframe's points moved more than mapping.rebuild_tolerance
+    voxels since insertion (the map then equals a fresh one at the new poses) and not when
+    they moved less (the map keeps the poses it was built with, so that small changes do not
+    add up unseen): a keyframe's points move by up to |t| + angle x their farthest depth."""
+    from types import SimpleNamespace
+
+    from kinect_slam.geometry import exp_so3, make_pose
+    from kinect_slam.mapping.mapper import Mapper
+    sequence = SyntheticSequence(num_frames=40, width=160, height=120)
+    frames = [sequence.render(i) for i in range(0, 40, 10)]
+    keyframes = [SimpleNamespace(id=i, T_world_cam=sequence.groundtruth.poses[f.index].copy())
+                 for i, f in enumerate(frames)]
+    mapper = Mapper(Config())  # 5 cm voxels, tolerance 0.25 of a voxel: 12.5 mm
+    for keyframe, frame in zip(keyframes, frames):
+        mapper.add_keyframe(keyframe, frame)
+    mapper.wait()
+    before = mapper.octree.occupied_centers()
+    assert mapper.moved_m(keyframes) == 0.0 and not mapper.follow(keyframes, wait=True)
+    reach = np.linalg.norm(mapper.points_cam[2], axis=1).max()
+    angle = 0.004 / reach  # 4 mm at the farthest point
+    keyframes[2].T_world_cam = keyframes[2].T_world_cam @ make_pose(exp_so3([0, angle, 0]),
+                                                                    [0.004, 0, 0])
+    assert 0.007 < mapper.moved_m(keyframes) < 0.009
+    assert not mapper.follow(keyframes, wait=True)
+    np.testing.assert_array_equal(mapper.octree.occupied_centers(), before)
+    # a further 1 cm: about 15 mm from the pose in the map (10 mm from the last check)
+    keyframes[2].T_world_cam = keyframes[2].T_world_cam @ make_pose(np.eye(3), [0, 0.01, 0])
+    assert mapper.moved_m(keyframes) > 0.0125
+    assert mapper.follow(keyframes, wait=True)
+    assert mapper.moved_m(keyframes) == 0.0 and mapper.metrics()['octree_rebuilds_skipped'] == 2
+    fresh = Mapper(Config())
+    for keyframe, frame in zip(keyframes, frames):
+        fresh.add_keyframe(keyframe, frame)
+    key = lambda centres: set(map(tuple, np.round(centres / 0.05).astype(int)))  # noqa: E731
+    assert key(mapper.octree.occupied_centers()) == key(fresh.octree.occupied_centers())
+    assert key(mapper.octree.occupied_centers()) != key(before)
+
+
 @pytest.mark.parametrize('attempt, held', [(0, True), (1, False), (2, False)])
 def test_queued_inserts_and_a_rebuild_give_each_keyframe_once(attempt, held):
     """Keyframes still queued for the insertion worker when a rebuild starts, and one arriving

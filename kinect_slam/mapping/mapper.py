@@ -18,7 +18,8 @@ import numpy as np
 
 from kinect_slam.config import Config
 from kinect_slam.errors import KinectSlamError
-from kinect_slam.geometry import depth_to_points, transform_points
+from kinect_slam.geometry import (depth_to_points, invert, rotation_angle, transform_points,
+                                  translation_norm)
 from kinect_slam.mapping.dense import camera_cloud
 from kinect_slam.mapping.floor import estimate_floor, floor_map_frame, level_map_frame
 from kinect_slam.mapping.grid import OccupancyGrid2D
@@ -66,6 +67,11 @@ class Mapper:
         self._rebuild_requested = False
         self._floor_pending: dict | None = None  # the floor of a rebuild in a new frame
         self._keyframes: dict = {}  # id -> keyframe, for rebuilds at their current poses
+        # id -> the T_world_cam the keyframe has in the octree now, and the distance of its
+        # farthest point that the octree keeps (to bound how far a pose change moves it)
+        self._map_poses: dict[int, np.ndarray] = {}
+        self._reach: dict[int, float] = {}
+        self.rebuilds_skipped = 0
         self.version = 0  # bumped whenever the octree changes (insert or swapped-in rebuild)
 
     @property
@@ -112,10 +118,12 @@ class Mapper:
                 start = time.perf_counter()
                 # in the frame of the octree it enters (T_map_world changes with the swap of
                 # a rebuild in a new frame, under this lock)
-                T_map_cam = self.T_map_world @ keyframe.T_world_cam
+                T_world_cam = keyframe.T_world_cam.copy()
+                T_map_cam = self.T_map_world @ T_world_cam
                 inserted = self._insert_counted(self._octree, keyframe.id,
                                                 self.points_cam[keyframe.id], T_map_cam)
                 if inserted:
+                    self._map_poses[keyframe.id] = T_world_cam
                     self.version += 1
                     if self._rebuilding is not None and keyframe.id not in self._rebuild_ids:
                         self._arrived.append(keyframe)  # the map being rebuilt must get it too
@@ -168,7 +176,7 @@ class Mapper:
         current T_map_world) (caller holds _lock)."""
         T_map_world = self.T_map_world if frame is None else np.asarray(frame, dtype=np.float64)
         self._floor_pending = floor
-        snapshot = [(key, self.points_cam[key], T_map_world @ keyframe.T_world_cam)
+        snapshot = [(key, self.points_cam[key], keyframe.T_world_cam.copy())
                     for key, keyframe in list(self._keyframes.items()) if key in self.points_cam]
         self._generation += 1
         self._arrived = []
@@ -193,12 +201,14 @@ class Mapper:
 
     def _rebuild(self, snapshot, T_map_world: np.ndarray, generation: int) -> None:
         start = time.perf_counter()
+        poses = {}
         try:
             octree = OctreeMap(self.config.octree)
-            for key, points_cam, T_map_cam in snapshot:
+            for key, points_cam, T_world_cam in snapshot:
                 if generation != self._generation:
                     return  # superseded by a newer rebuild
-                self._insert_counted(octree, key, points_cam, T_map_cam)
+                if self._insert_counted(octree, key, points_cam, T_map_world @ T_world_cam):
+                    poses[key] = T_world_cam
         except Exception:  # a worker thread: report, keep the current map
             log.exception('octree rebuild failed; the map keeps its previous poses')
             with self._lock:
@@ -211,20 +221,67 @@ class Mapper:
             if generation != self._generation:
                 return
             for keyframe in self._arrived:
-                self._insert_counted(octree, keyframe.id, self.points_cam[keyframe.id],
-                                     T_map_world @ keyframe.T_world_cam)
+                T_world_cam = keyframe.T_world_cam.copy()
+                if self._insert_counted(octree, keyframe.id, self.points_cam[keyframe.id],
+                                        T_map_world @ T_world_cam):
+                    poses[keyframe.id] = T_world_cam
             # Queued keyframes that the snapshot already holds must not enter the new map twice.
             with self._queue_lock:
                 self._queue = deque(keyframe for keyframe in self._queue
                                     if keyframe.id not in self._rebuild_ids)
             self.rebuild_ms.append((time.perf_counter() - start) * 1e3)
             self._octree, self.T_map_world = octree, T_map_world
+            self._map_poses = poses
             if self._floor_pending is not None:
                 self.floor = self._floor_pending
             self.version += 1
             self._finish_rebuild()
         log.info('octree rebuilt from %d keyframes in %.0f ms', len(snapshot),
                  self.rebuild_ms[-1])
+
+    def moved_m(self, keyframes) -> float:
+        """How far the points of `keyframes` in the octree moved with their poses since they
+        were inserted: the largest |t| + angle x reach of a keyframe's pose change, where reach
+        is the distance of its farthest point the octree keeps (octree.max_range). Keyframes
+        still queued are left out (they enter at their pose of then); infinite while a rebuild
+        runs (its snapshot's poses will replace the octree's)."""
+        with self._lock:
+            if self._rebuilding is not None:
+                return np.inf
+            largest = 0.0
+            for keyframe in keyframes:
+                inserted = self._map_poses.get(keyframe.id)
+                if inserted is None:
+                    continue
+                delta = invert(inserted) @ keyframe.T_world_cam
+                if not np.array_equal(inserted, keyframe.T_world_cam):
+                    largest = max(largest, translation_norm(delta)
+                                  + rotation_angle(delta) * self._reach_of(keyframe.id))
+            return largest
+
+    def _reach_of(self, key: int) -> float:
+        reach = self._reach.get(key)
+        if reach is None:
+            points = self.points_cam[key]
+            reach = float(np.sqrt((points.astype(np.float64) ** 2).sum(axis=1).max())
+                          if len(points) else 0.0)
+            max_range = self.config.octree.max_range
+            reach = self._reach[key] = min(reach, max_range) if max_range > 0 else reach
+        return reach
+
+    def follow(self, keyframes, wait: bool = False) -> bool:
+        """Rebuild the octree at the keyframes' current poses unless none of their points moved
+        more than mapping.rebuild_tolerance voxels since insertion (moved_m): a rebuild
+        re-inserts every keyframe, its cost grows with the map, while a shift well inside a
+        voxel changes no voxel's meaning. Returns whether it rebuilt."""
+        tolerance = self.config.mapping.rebuild_tolerance * self.config.octree.resolution
+        if wait:
+            self.wait()
+        if self.moved_m(keyframes) <= tolerance:
+            self.rebuilds_skipped += 1
+            return False
+        self.rebuild(keyframes, wait=wait)
+        return True
 
     def _finish_rebuild(self) -> None:
         """The running rebuild is over: start the one asked for meanwhile (caller holds _lock)."""
@@ -330,6 +387,7 @@ class Mapper:
         metrics = {'octree_insert_ms_median': float(np.median(self.insert_ms))
                    if self.insert_ms else None,
                    'octree_rebuilds': len(self.rebuild_ms),
+                   'octree_rebuilds_skipped': self.rebuilds_skipped,
                    'octree_rebuild_ms_max': max(self.rebuild_ms) if self.rebuild_ms else None,
                    'octree_memory_bytes': self._octree.memory_bytes(),
                    'octree_nodes': self._octree.num_nodes()}
