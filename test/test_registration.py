@@ -241,7 +241,7 @@ def test_the_native_gicp_cloud_equals_numpy_s():
 def test_the_native_matcher_finds_opencv_s_matches(teddy_folder):
     """On real frames (consecutive and five apart, ratio and mutual tests on and off) the
     helper's matches and distances are OpenCV's brute force ones, to the index; and numpy's
-    full distance matrix agrees with both."""
+    full distance matrix agrees with both. Its nearest rows are OpenCV's brute-force match."""
     from kinect_slam.datasets import open_sequence
     from kinect_slam.frontend import match_native
     assert match_native.library_path() is not None, 'run ./run.sh setup (needs g++)'
@@ -268,6 +268,13 @@ def test_the_native_matcher_finds_opencv_s_matches(teddy_folder):
         np.testing.assert_array_equal(found[0], reference[0])
         np.testing.assert_array_equal(found[1], reference[1])
     assert compared == 36
+    # nearest rows (the place vocabulary's words): OpenCV's brute-force match, ties included
+    import cv2
+    helper = match_native.helper()
+    everything = np.concatenate([f.descriptors for f in features])
+    words = np.concatenate([everything[::37], everything[:20]])  # 20 words twice: ties
+    expected = [m.trainIdx for m in cv2.BFMatcher(cv2.NORM_HAMMING).match(everything, words)]
+    np.testing.assert_array_equal(helper.nearest(everything, words), expected)
 
 
 def test_without_the_matching_helper_opencv_matches(monkeypatch, caplog, views):

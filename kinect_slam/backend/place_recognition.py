@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from kinect_slam.frontend import match_native
+
 if TYPE_CHECKING:  # scipy.sparse (0.2 s) is imported where the first vocabulary or index needs it
     from scipy import sparse
 
@@ -35,8 +37,9 @@ class Vocabulary:
               iterations: int = 10, max_samples: int = 20000) -> 'Vocabulary':
         """k-means (k-majority for binary descriptors) with the matcher doing the assignment.
 
-        Assignment by OpenCV's brute-force matcher (SIMD Hamming / L2) keeps training well under
-        a second for tens of thousands of descriptors, so the map can train its own words.
+        Assignment by the native Hamming matcher (binary) or OpenCV's brute-force matcher keeps
+        training well under a second for tens of thousands of descriptors, so the map can
+        train its own words (20000 ORB descriptors, 500 words: 0.44 -> 0.23 s natively).
         """
         rng = np.random.default_rng(seed)
         if len(descriptors) > max_samples:
@@ -64,9 +67,13 @@ class Vocabulary:
         return cls(words, binary)
 
     def assign(self, descriptors: np.ndarray) -> np.ndarray:
-        """Word index of every descriptor."""
+        """Word index of every descriptor: the nearest word (the first of equal distances),
+        by the native matcher for binary words when it is built, else by OpenCV's."""
         if len(descriptors) == 0:
             return np.zeros(0, dtype=int)
+        native = match_native.helper() if self.binary and self.words.shape[1] % 8 == 0 else None
+        if native is not None and descriptors.dtype == np.uint8:
+            return native.nearest(descriptors, self.words)
         return np.array([m.trainIdx for m in self._matcher.match(descriptors, self.words)])
 
 

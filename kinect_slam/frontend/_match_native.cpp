@@ -1,6 +1,7 @@
 // Native binary-descriptor matching for kinect_slam/frontend/features.py: a plain shared library
-// that match_native.py loads with ctypes (it is not a Python module). One entry point,
-// ks_match_hamming.
+// that match_native.py loads with ctypes (it is not a Python module). Two entry points:
+// ks_match_hamming (below) and ks_match_nearest, each query row's nearest train row (the lowest
+// index among equal distances, as OpenCV's brute-force match), for the place vocabulary.
 //
 // It computes what features.Matcher computes with OpenCV's brute-force Hamming matcher (that is
 // the reference and the fallback; a test holds the two together on real frames), in one pass
@@ -32,7 +33,7 @@ namespace {
 
 // The distances of query rows [first, last) to every train row, with the nearest-query column
 // minima updated; popcnt is an instruction of every x86-64 CPU since 2008, the caller checks it.
-template <int kWords>
+template <int kWords, bool kColumns>
 KS_POPCNT void scan(const uint64_t* query, const uint64_t* train, int64_t m, int64_t words,
                     int64_t i, int32_t* best, int32_t* second, int32_t* best_index,
                     int32_t* column_best, int32_t* column_index) {
@@ -52,7 +53,7 @@ KS_POPCNT void scan(const uint64_t* query, const uint64_t* train, int64_t m, int
         d2 = d;
       }
     }
-    if (d < column_best[j]) {
+    if (kColumns && d < column_best[j]) {
       column_best[j] = d;
       column_index[j] = static_cast<int32_t>(i);
     }
@@ -95,11 +96,11 @@ int64_t ks_match_hamming(const uint8_t* query_bytes, int64_t n, const uint8_t* t
     std::vector<int32_t> column_best(m, std::numeric_limits<int32_t>::max()), column_index(m, -1);
     for (int64_t i = 0; i < n; ++i) {
       if (words == 4) {
-        scan<4>(query.data(), train.data(), m, words, i, best.data(), second.data(),
-                best_index.data(), column_best.data(), column_index.data());
+        scan<4, true>(query.data(), train.data(), m, words, i, best.data(), second.data(),
+                      best_index.data(), column_best.data(), column_index.data());
       } else {
-        scan<0>(query.data(), train.data(), m, words, i, best.data(), second.data(),
-                best_index.data(), column_best.data(), column_index.data());
+        scan<0, true>(query.data(), train.data(), m, words, i, best.data(), second.data(),
+                      best_index.data(), column_best.data(), column_index.data());
       }
     }
     int64_t count = 0;
@@ -113,6 +114,34 @@ int64_t ks_match_hamming(const uint8_t* query_bytes, int64_t n, const uint8_t* t
       ++count;
     }
     return count;
+  } catch (const std::bad_alloc&) {
+    return -1;
+  }
+}
+
+// Each of the n query rows' nearest train row into out_index (n); 0, -1 when out of memory, -2
+// for a row length that is not a multiple of 8, -3 for no train row.
+int ks_match_nearest(const uint8_t* query_bytes, int64_t n, const uint8_t* train_bytes,
+                     int64_t m, int64_t bytes, int64_t* out_index) {
+  if (bytes <= 0 || bytes % 8 != 0) return -2;
+  if (m < 1) return -3;
+  const int64_t words = bytes / 8;
+  try {
+    std::vector<uint64_t> query(n * words), train(m * words);
+    std::memcpy(query.data(), query_bytes, n * bytes);
+    std::memcpy(train.data(), train_bytes, m * bytes);
+    std::vector<int32_t> best(n), second(n), best_index(n);
+    for (int64_t i = 0; i < n; ++i) {
+      if (words == 4) {
+        scan<4, false>(query.data(), train.data(), m, words, i, best.data(), second.data(),
+                       best_index.data(), nullptr, nullptr);
+      } else {
+        scan<0, false>(query.data(), train.data(), m, words, i, best.data(), second.data(),
+                       best_index.data(), nullptr, nullptr);
+      }
+      out_index[i] = best_index[i];
+    }
+    return 0;
   } catch (const std::bad_alloc&) {
     return -1;
   }

@@ -28,15 +28,29 @@ class NativeMatcher:
         self._match.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
                                 ctypes.c_int64, ctypes.c_double, ctypes.c_int32,
                                 ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        self._nearest = library.ks_match_nearest
+        self._nearest.restype = ctypes.c_int
+        self._nearest.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p,
+                                  ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p]
+
+    def nearest(self, query: np.ndarray, train: np.ndarray) -> np.ndarray:
+        """Each query row's nearest train row (the first of equal distances, as OpenCV's
+        brute-force match), for uint8 rows a multiple of 8 bytes long."""
+        query, train = _rows(query, train)
+        index = np.empty(len(query), dtype=np.int64)
+        status = self._nearest(query.ctypes.data, len(query), train.ctypes.data, len(train),
+                               query.shape[1], index.ctypes.data)
+        if status == -1:
+            raise MemoryError('matching: out of memory')
+        if status != 0:
+            raise ValueError(f'matching: no train rows or {query.shape[1]}-byte descriptors')
+        return index.astype(int)
 
     def match(self, query: np.ndarray, train: np.ndarray, ratio: float, mutual: bool
               ) -> tuple[np.ndarray, np.ndarray]:
         """(Mx2 (query row, train row), M distances) of two uint8 descriptor arrays whose rows
         are a multiple of 8 bytes long."""
-        query = np.ascontiguousarray(query, dtype=np.uint8)
-        train = np.ascontiguousarray(train, dtype=np.uint8)
-        if query.ndim != 2 or train.ndim != 2 or query.shape[1] != train.shape[1]:
-            raise ValueError('matching: descriptor arrays of different row lengths')
+        query, train = _rows(query, train)
         n = len(query)
         rows = np.empty((2, n), dtype=np.int64)
         distance = np.empty(n, dtype=np.float64)
@@ -49,6 +63,14 @@ class NativeMatcher:
             raise ValueError(f'matching: {query.shape[1]}-byte descriptors (a multiple of 8 '
                              f'is needed)')
         return rows[:, :count].T.astype(int), distance[:count]
+
+
+def _rows(query: np.ndarray, train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    query = np.ascontiguousarray(query, dtype=np.uint8)
+    train = np.ascontiguousarray(train, dtype=np.uint8)
+    if query.ndim != 2 or train.ndim != 2 or query.shape[1] != train.shape[1]:
+        raise ValueError('matching: descriptor arrays of different row lengths')
+    return query, train
 
 
 def library_path() -> Path | None:
@@ -101,3 +123,6 @@ def _check(native: NativeMatcher) -> None:
         if (found[0].shape != expected[0].shape or not np.array_equal(found[0], expected[0])
                 or not np.array_equal(found[1], expected[1]) or not len(expected[0])):
             raise HelperUnavailable('its matches differ from numpy\'s (check failed)')
+    distance = np.unpackbits(query[:, None, :] ^ train[None, :, :], axis=2).sum(axis=2)
+    if not np.array_equal(native.nearest(query, train), np.argmin(distance, axis=1)):
+        raise HelperUnavailable('its nearest rows differ from numpy\'s (check failed)')
