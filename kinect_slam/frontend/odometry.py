@@ -386,16 +386,20 @@ class Odometry:
         window.max_angle_deg of T_world_cam, nearest first (distance, plus the angle scaled by
         max_distance_m / max_angle_deg)."""
         cfg = self.config.window
-        near = []
-        for other in self.keyframes[-cfg.size - 1:] if count > 0 else ():
-            if other.id in exclude or other.features is None:
-                continue
-            delta = invert(other.T_world_cam) @ T_world_cam
-            distance, angle = translation_norm(delta), np.degrees(rotation_angle(delta))
-            if distance <= cfg.max_distance_m and angle <= cfg.max_angle_deg:
-                near.append((distance + cfg.max_distance_m * angle / cfg.max_angle_deg,
-                             other.id, other))
-        return [other for _, _, other in sorted(near)[:count]]
+        others = [other for other in (self.keyframes[-cfg.size - 1:] if count > 0 else ())
+                  if other.id not in exclude and other.features is not None]
+        if not others:
+            return []
+        # all at once (every frame asks): T_other^-1 T_world_cam has the rotation R_o^T R, of
+        # trace sum(R_o * R), and the translation R_o^T (t - t_o), of norm |t - t_o|
+        poses = np.array([other.T_world_cam for other in others])
+        distance = np.linalg.norm(T_world_cam[:3, 3] - poses[:, :3, 3], axis=1)
+        cos = (np.einsum('nij,ij->n', poses[:, :3, :3], T_world_cam[:3, :3]) - 1.0) / 2.0
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        score = distance + cfg.max_distance_m * angle / cfg.max_angle_deg
+        near = np.flatnonzero((distance <= cfg.max_distance_m) & (angle <= cfg.max_angle_deg))
+        return [others[i] for _, _, i in sorted((score[i], others[i].id, i)
+                                                 for i in near)[:count]]
 
     def local_map(self, reference: Keyframe, T_world_guess: np.ndarray) -> LocalMap:
         """The reference keyframe and up to odometry.local_keyframes - 1 others near the
