@@ -63,6 +63,44 @@ KS_POPCNT void scan(const uint64_t* query, const uint64_t* train, int64_t m, int
   best_index[i] = j1;
 }
 
+// The n x m scan of whole descriptor arrays: copied into 64-bit words (rows need not be
+// aligned), then each query row's nearest and second distances and, with kColumns, each train
+// row's nearest query.
+template <bool kColumns>
+void ScanAll(const uint8_t* query_bytes, int64_t n, const uint8_t* train_bytes, int64_t m,
+             int64_t bytes, std::vector<int32_t>* best, std::vector<int32_t>* second,
+             std::vector<int32_t>* best_index, std::vector<int32_t>* column_best,
+             std::vector<int32_t>* column_index) {
+  const int64_t words = bytes / 8;
+  std::vector<uint64_t> query(n * words), train(m * words);
+  std::memcpy(query.data(), query_bytes, n * bytes);
+  std::memcpy(train.data(), train_bytes, m * bytes);
+  best->assign(n, 0);
+  second->assign(n, 0);
+  best_index->assign(n, -1);
+  if (kColumns) {
+    column_best->assign(m, std::numeric_limits<int32_t>::max());
+    column_index->assign(m, -1);
+  }
+  int32_t* columns_best = kColumns ? column_best->data() : nullptr;
+  int32_t* columns_index = kColumns ? column_index->data() : nullptr;
+  for (int64_t i = 0; i < n; ++i) {
+    if (words == 4) {
+      scan<4, kColumns>(query.data(), train.data(), m, words, i, best->data(), second->data(),
+                        best_index->data(), columns_best, columns_index);
+    } else {
+      scan<0, kColumns>(query.data(), train.data(), m, words, i, best->data(), second->data(),
+                        best_index->data(), columns_best, columns_index);
+    }
+  }
+}
+
+// Row counts the int32 indices hold, and whole 64-bit words per row.
+bool Valid(int64_t n, int64_t m, int64_t bytes) {
+  return bytes > 0 && bytes % 8 == 0 && n >= 0 && m >= 0 &&
+         n <= std::numeric_limits<int32_t>::max() && m <= std::numeric_limits<int32_t>::max();
+}
+
 }  // namespace
 
 extern "C" {
@@ -81,28 +119,17 @@ int ks_match_supported() {
 
 // query: n x bytes, train: m x bytes (row-major, bytes % 8 == 0, 8-byte aligned rows are not
 // required). Writes up to n matches (query index, train index, distance) and returns their
-// count; -1 when out of memory, -2 for a row length that is not a multiple of 8.
+// count; -1 when out of memory, -2 for a row length that is not a multiple of 8 (or more rows
+// than int32 indices hold).
 int64_t ks_match_hamming(const uint8_t* query_bytes, int64_t n, const uint8_t* train_bytes,
                          int64_t m, int64_t bytes, double ratio, int32_t mutual,
                          int64_t* out_query, int64_t* out_train, double* out_distance) {
-  if (bytes <= 0 || bytes % 8 != 0) return -2;
+  if (!Valid(n, m, bytes)) return -2;
   if (n < 1 || m < 2) return 0;
-  const int64_t words = bytes / 8;
   try {
-    std::vector<uint64_t> query(n * words), train(m * words);
-    std::memcpy(query.data(), query_bytes, n * bytes);
-    std::memcpy(train.data(), train_bytes, m * bytes);
-    std::vector<int32_t> best(n), second(n), best_index(n);
-    std::vector<int32_t> column_best(m, std::numeric_limits<int32_t>::max()), column_index(m, -1);
-    for (int64_t i = 0; i < n; ++i) {
-      if (words == 4) {
-        scan<4, true>(query.data(), train.data(), m, words, i, best.data(), second.data(),
-                      best_index.data(), column_best.data(), column_index.data());
-      } else {
-        scan<0, true>(query.data(), train.data(), m, words, i, best.data(), second.data(),
-                      best_index.data(), column_best.data(), column_index.data());
-      }
-    }
+    std::vector<int32_t> best, second, best_index, column_best, column_index;
+    ScanAll<true>(query_bytes, n, train_bytes, m, bytes, &best, &second, &best_index,
+                  &column_best, &column_index);
     int64_t count = 0;
     for (int64_t i = 0; i < n; ++i) {
       if (!(static_cast<double>(best[i]) < ratio * static_cast<double>(second[i]))) continue;
@@ -120,27 +147,16 @@ int64_t ks_match_hamming(const uint8_t* query_bytes, int64_t n, const uint8_t* t
 }
 
 // Each of the n query rows' nearest train row into out_index (n); 0, -1 when out of memory, -2
-// for a row length that is not a multiple of 8, -3 for no train row.
+// for a row length that is not a multiple of 8 (or too many rows), -3 for no train row.
 int ks_match_nearest(const uint8_t* query_bytes, int64_t n, const uint8_t* train_bytes,
                      int64_t m, int64_t bytes, int64_t* out_index) {
-  if (bytes <= 0 || bytes % 8 != 0) return -2;
+  if (!Valid(n, m, bytes)) return -2;
   if (m < 1) return -3;
-  const int64_t words = bytes / 8;
   try {
-    std::vector<uint64_t> query(n * words), train(m * words);
-    std::memcpy(query.data(), query_bytes, n * bytes);
-    std::memcpy(train.data(), train_bytes, m * bytes);
-    std::vector<int32_t> best(n), second(n), best_index(n);
-    for (int64_t i = 0; i < n; ++i) {
-      if (words == 4) {
-        scan<4, false>(query.data(), train.data(), m, words, i, best.data(), second.data(),
-                       best_index.data(), nullptr, nullptr);
-      } else {
-        scan<0, false>(query.data(), train.data(), m, words, i, best.data(), second.data(),
-                       best_index.data(), nullptr, nullptr);
-      }
-      out_index[i] = best_index[i];
-    }
+    std::vector<int32_t> best, second, best_index;
+    ScanAll<false>(query_bytes, n, train_bytes, m, bytes, &best, &second, &best_index, nullptr,
+                   nullptr);
+    for (int64_t i = 0; i < n; ++i) out_index[i] = best_index[i];
     return 0;
   } catch (const std::bad_alloc&) {
     return -1;

@@ -43,7 +43,8 @@ class NativeMatcher:
         if status == -1:
             raise MemoryError('matching: out of memory')
         if status != 0:
-            raise ValueError(f'matching: no train rows or {query.shape[1]}-byte descriptors')
+            raise ValueError(f'matching: no train rows, {query.shape[1]}-byte descriptors or '
+                             f'more than 2^31 rows')
         return index.astype(int)
 
     def match(self, query: np.ndarray, train: np.ndarray, ratio: float, mutual: bool
@@ -61,7 +62,7 @@ class NativeMatcher:
             raise MemoryError('matching: out of memory')
         if count < 0:
             raise ValueError(f'matching: {query.shape[1]}-byte descriptors (a multiple of 8 '
-                             f'is needed)')
+                             f'is needed) or more than 2^31 rows')
         return rows[:, :count].T.astype(int), distance[:count]
 
 
