@@ -195,7 +195,8 @@ def test_the_cloud_helper_computes_numpy_s_clouds_to_the_bit(teddy_folder):
     """The native camera cloud and voxel means equal numpy's bit for bit: real teddy frames
     and a synthetic camera with lens distortion (colours looked up through the raw image),
     strides, voxel sizes, a depth limit that is not a float32 number, holes, NaN and
-    infinite depth; and the union of several keyframes' parts."""
+    infinite depth, float64 depth (left to numpy); and the union of several keyframes'
+    parts."""
     import dataclasses
 
     from kinect_slam.datasets import open_sequence
@@ -224,6 +225,11 @@ def test_the_cloud_helper_computes_numpy_s_clouds_to_the_bit(teddy_folder):
                 assert a.dtype == b.dtype == np.float32
                 np.testing.assert_array_equal(a, b)
         parts.append(native)
+    # float64 depth is numpy's (the helper reads float32: its points would round differently)
+    args = (frames[0].rgb, frames[0].depth_m.astype(np.float64) * 1.0001, frames[0].intrinsics,
+            0.01, 3.1)
+    for a, b in zip(camera_cloud(*args), camera_cloud(*args, native=False)):
+        np.testing.assert_array_equal(a, b)
     points = np.concatenate([p for p, _ in parts]).astype(np.float64) + [0.1, -0.2, 0.3]
     colours = np.concatenate([c for _, c in parts]).astype(np.float64)
     for voxel, with_colours in ((0.01, True), (0.03, False)):

@@ -73,7 +73,9 @@ def camera_cloud(rgb: np.ndarray, depth_m: np.ndarray, intrinsics, voxel: float 
     Computed by the native helper (cloud_native) when it is built, to the bit numpy's below
     (native=False)."""
     rgb, depth_m, intrinsics, _ = _frame_parts((rgb, depth_m, intrinsics, np.eye(4)))
-    helper = cloud_native.helper() if native else None
+    # the helper reads float32 depth (frames hold it so) and 8-bit colour, as given
+    helper = (cloud_native.helper() if native and depth_m.dtype == np.float32
+              and rgb.dtype == np.uint8 else None)
     if helper is not None:
         found = helper.camera_cloud(rgb, depth_m, intrinsics, voxel, max_depth, stride)
         if found is not None:
@@ -116,7 +118,9 @@ def voxel_down_sample(points: np.ndarray, colours: np.ndarray | None, voxel: flo
     is built (native=False: numpy, below), to the bit the same."""
     if not len(points):
         return points, colours
-    helper = cloud_native.helper() if native else None
+    # the helper computes in float64, which float64 input is (float32 would round otherwise)
+    helper = (cloud_native.helper() if native and points.dtype == np.float64
+              and (colours is None or colours.dtype == np.float64) else None)
     if helper is not None:
         found = helper.voxel_mean(points, colours, voxel)
         if found is not None:
