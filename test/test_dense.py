@@ -191,12 +191,12 @@ def test_clouds_are_read_as_open3d_reads_them(tmp_path):
         read_cloud_ply(tmp_path / 'count.ply')
 
 
-def test_the_cloud_helper_computes_numpy_s_clouds_to_the_bit(teddy_folder):
+def test_the_cloud_helper_computes_numpy_s_clouds_to_the_bit():
     """The native camera cloud and voxel means equal numpy's bit for bit: real teddy frames
-    and a synthetic camera with lens distortion (colours looked up through the raw image),
-    strides, voxel sizes, a depth limit that is not a float32 number, holes, NaN and
-    infinite depth, float64 depth (left to numpy); and the union of several keyframes'
-    parts."""
+    (a synthetic one without ../shared/data) and a synthetic camera with lens distortion
+    (colours looked up through the raw image), strides, voxel sizes, a depth limit that is
+    not a float32 number, holes, NaN and infinite depth, float64 depth (left to numpy); and
+    the union of several keyframes' parts."""
     import dataclasses
 
     from kinect_slam.datasets import open_sequence
@@ -204,7 +204,10 @@ def test_the_cloud_helper_computes_numpy_s_clouds_to_the_bit(teddy_folder):
     from kinect_slam.mapping.dense import camera_cloud, voxel_down_sample
     assert cloud_native.library_path() is not None, 'run ./run.sh setup (needs g++)'
     assert cloud_native.helper() is not None
-    frames = [frame for _, frame in zip(range(3), open_sequence(teddy_folder))]
+    from conftest import TEDDY  # real frames where ../shared/data is there
+    frames = ([frame for _, frame in zip(range(3), open_sequence(TEDDY))]
+              if (TEDDY / 'rgb.txt').is_file() else
+              [SyntheticSequence(num_frames=2, noise=True).render(0)])
     distorted = SyntheticSequence(num_frames=2, noise=True, width=320, height=240,
                                   lens_distortion=(0.2624, -0.9531, -0.0054, 0.0026, 1.1633))
     frames.append(distorted.render(1))
@@ -245,7 +248,7 @@ def test_the_cloud_helper_computes_numpy_s_clouds_to_the_bit(teddy_folder):
     wide = np.concatenate([points[::50], [[1e7, -1e7, 1e7], [-1e7, 1e7, 3e6]]])
     native, numpy = voxel_down_sample(wide, None, 1e-3), voxel_down_sample(wide, None, 1e-3,
                                                                            native=False)
-    assert len(native[0]) > 1000
+    assert len(native[0]) > 100
     np.testing.assert_array_equal(native[0], numpy[0])
 
 

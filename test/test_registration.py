@@ -238,18 +238,21 @@ def test_the_native_gicp_cloud_equals_numpy_s():
     assert len(wide.points) == len(numpy.points)
 
 
-def test_the_native_matcher_finds_opencv_s_matches(teddy_folder):
-    """On real frames (consecutive and five apart, ratio and mutual tests on and off) the
-    helper's matches and distances are OpenCV's brute force ones, to the index; and numpy's
-    full distance matrix agrees with both. Its nearest rows are OpenCV's brute-force match."""
+def test_the_native_matcher_finds_opencv_s_matches():
+    """On real frames (synthetic ones without ../shared/data; consecutive and five apart,
+    ratio and mutual tests on and off) the helper's matches and distances are OpenCV's brute
+    force ones, to the index; and numpy's full distance matrix agrees with both. Its nearest
+    rows are OpenCV's brute-force match."""
+    from conftest import TEDDY
     from kinect_slam.datasets import open_sequence
     from kinect_slam.frontend import match_native
     assert match_native.library_path() is not None, 'run ./run.sh setup (needs g++)'
     assert match_native.helper() is not None
     config = FeaturesConfig()
     extractor = FeatureExtractor(config)
-    features = [extractor.extract(frame) for _, frame in zip(range(12), open_sequence(
-        teddy_folder))]
+    source = (open_sequence(TEDDY) if (TEDDY / 'rgb.txt').is_file() else
+              SyntheticSequence(num_frames=12, noise=True, seed=4))
+    features = [extractor.extract(frame) for _, frame in zip(range(12), source)]
     compared = 0
     for ratio, mutual in ((0.8, True), (0.8, False), (0.95, True)):
         config.ratio, config.mutual = ratio, mutual
