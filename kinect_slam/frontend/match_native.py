@@ -5,8 +5,8 @@ check), in one pass and without the Python loops over OpenCV's DMatch objects.
 setup.py builds it as an optional extension next to this module (a C++ compiler at install
 time). `helper()` loads it on first use and checks it against distances computed with numpy;
 when it is not built, the CPU lacks popcnt or the check fails it says why once and returns
-None, and the Matcher uses OpenCV, which finds the same matches (test_features holds the two
-together on real frames).
+None, and the Matcher uses OpenCV, which finds the same matches (test_registration holds the
+two together on real frames).
 """
 from __future__ import annotations
 

@@ -1,11 +1,11 @@
 """The native map-cloud helper `_cloud_native.cpp`, through ctypes: dense.camera_cloud and
-dense.voxel_down_sample computed to the bit in a fraction of numpy's time (a keyframe's cloud:
-about 45 -> 5 ms on teddy, see the C++ file).
+dense.voxel_down_sample computed to the bit in a fraction of numpy's time (a keyframe's cloud
+on teddy: 25-50 -> 8-10 ms; see the C++ file for what it computes).
 
 setup.py builds it as an optional extension next to this module (a C++ compiler at install
-time). `helper()` loads it on first use and checks it against numpy on a small synthetic
-image; when it is not built or fails the check it says why once and returns None, and dense
-computes with numpy.
+time). `helper()` loads it on first use and checks it on known clouds (test_dense holds it to
+numpy on real and synthetic images); when it is not built or fails the check it says why once
+and returns None, and dense computes with numpy.
 """
 from __future__ import annotations
 
