@@ -13,10 +13,11 @@ up to 1.5x between runs):
   sequence would dominate the benchmark). Its time counts the RGBDImage creation and the
   odometry, not the file decoding (the frames are decoded beforehand): a ratio in Open3D's
   favour.
-- warm-up: full SLAM on the first 45 teddy frames (5 keyframes: one place vocabulary), not
-  counted: the process's one-time costs (lazy imports such as GTSAM's and scipy.sparse, the
-  native helpers' load checks) would otherwise land in whichever run comes first. They are
-  start-up, which the command-line rows measure; the runs below measure throughput.
+- warm-up: full SLAM on the first 45 teddy frames (7 keyframes: a place vocabulary is
+  trained), not counted: the process's one-time costs (lazy imports such as GTSAM's and
+  scipy.sparse, the native helpers' load checks) would otherwise land in whichever run comes
+  first. They are start-up, which the command-line rows measure; the runs below measure
+  throughput.
 - odometry: `pipeline.run` with loop closure off (map on), decoding included (reader thread).
 - full SLAM: `pipeline.run` with the default configuration (loop closure and octree on).
 - bag vs folder: the default pipeline on the 40-frame bag against the same 40 frames read from
