@@ -166,6 +166,33 @@ bool Cell(const double* point, const double origin[3], double voxel, int64_t cel
   return true;
 }
 
+// The voxel means of n points and, with_colours, of their colours (colour_of(i, out) writes
+// point i's) into n-row outputs, in numpy's order and rounding (then cast to T); the voxel
+// count, or -2 for a cloud numpy must compute (a point not finite, an index beyond 2^62).
+template <typename T, typename ColourOf>
+int64_t VoxelMeans(const double* points, int64_t n, double voxel, bool with_colours,
+                   ColourOf colour_of, T* out_points, T* out_colours) {
+  if (n == 0) return 0;
+  double origin[3];
+  if (!Origin(points, n, voxel, origin)) return -2;
+  Voxels voxels(n / 4);
+  for (int64_t i = 0; i < n; ++i) {
+    int64_t cell[3];
+    if (!Cell(points + 3 * i, origin, voxel, cell)) return -2;
+    double colour[3];
+    if (with_colours) colour_of(i, colour);
+    voxels.Add(cell, points + 3 * i, with_colours ? colour : nullptr);
+  }
+  const std::vector<int32_t> order = voxels.Order();
+  for (size_t j = 0; j < order.size(); ++j) {
+    for (int k = 0; k < 3; ++k) {
+      out_points[3 * j + k] = static_cast<T>(voxels.Mean(order[j], k));
+      if (with_colours) out_colours[3 * j + k] = static_cast<T>(voxels.Mean(order[j], 3 + k));
+    }
+  }
+  return static_cast<int64_t>(order.size());
+}
+
 }  // namespace
 
 extern "C" {
@@ -226,24 +253,16 @@ int ks_camera_cloud(CameraCloudRequest* request) {
       r.count = n;
       return 0;
     }
-    double origin[3];
-    if (!Origin(points.data(), n, r.voxel, origin)) return -2;
-    Voxels voxels(n / 4);
-    for (int64_t i = 0; i < n; ++i) {
-      int64_t cell[3];
-      if (!Cell(&points[3 * i], origin, r.voxel, cell)) return -2;
-      const uint8_t* c = r.rgb + 3 * pixels[i];
-      const double colour[3] = {c[0] / 255.0, c[1] / 255.0, c[2] / 255.0};
-      voxels.Add(cell, &points[3 * i], colour);
-    }
-    const std::vector<int32_t> order = voxels.Order();
-    for (size_t j = 0; j < order.size(); ++j) {
-      for (int k = 0; k < 3; ++k) {
-        r.points[3 * j + k] = static_cast<float>(voxels.Mean(order[j], k));
-        r.colours[3 * j + k] = static_cast<float>(voxels.Mean(order[j], 3 + k));
-      }
-    }
-    r.count = static_cast<int64_t>(order.size());
+    const uint8_t* rgb = r.rgb;
+    const int64_t count = VoxelMeans(
+        points.data(), n, r.voxel, true,
+        [rgb, &pixels](int64_t i, double* colour) {
+          const uint8_t* c = rgb + 3 * pixels[i];
+          for (int k = 0; k < 3; ++k) colour[k] = c[k] / 255.0;
+        },
+        r.points, r.colours);
+    if (count < 0) return static_cast<int>(count);
+    r.count = count;
     return 0;
   } catch (const std::bad_alloc&) {
     return -1;
@@ -255,24 +274,13 @@ int ks_camera_cloud(CameraCloudRequest* request) {
 // 2^62).
 int64_t ks_voxel_mean(const double* points, const double* colours, int64_t n, double voxel,
                       double* out_points, double* out_colours) {
-  if (n == 0) return 0;
   try {
-    double origin[3];
-    if (!Origin(points, n, voxel, origin)) return -2;
-    Voxels voxels(n / 4);
-    for (int64_t i = 0; i < n; ++i) {
-      int64_t cell[3];
-      if (!Cell(points + 3 * i, origin, voxel, cell)) return -2;
-      voxels.Add(cell, points + 3 * i, colours != nullptr ? colours + 3 * i : nullptr);
-    }
-    const std::vector<int32_t> order = voxels.Order();
-    for (size_t j = 0; j < order.size(); ++j) {
-      for (int k = 0; k < 3; ++k) {
-        out_points[3 * j + k] = voxels.Mean(order[j], k);
-        if (colours != nullptr) out_colours[3 * j + k] = voxels.Mean(order[j], 3 + k);
-      }
-    }
-    return static_cast<int64_t>(order.size());
+    return VoxelMeans(
+        points, n, voxel, colours != nullptr,
+        [colours](int64_t i, double* colour) {
+          for (int k = 0; k < 3; ++k) colour[k] = colours[3 * i + k];
+        },
+        out_points, out_colours);
   } catch (const std::bad_alloc&) {
     return -1;
   }
