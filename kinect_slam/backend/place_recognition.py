@@ -71,8 +71,8 @@ class Vocabulary:
         by the native matcher for binary words when it is built, else by OpenCV's."""
         if len(descriptors) == 0:
             return np.zeros(0, dtype=int)
-        native = match_native.helper() if self.binary and self.words.shape[1] % 8 == 0 else None
-        if native is not None and descriptors.dtype == np.uint8:
+        native = match_native.helper_for(self.words) if self.binary else None
+        if native is not None and descriptors.dtype == self.words.dtype:
             return native.nearest(descriptors, self.words)
         return np.array([m.trainIdx for m in self._matcher.match(descriptors, self.words)])
 

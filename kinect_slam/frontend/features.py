@@ -200,8 +200,7 @@ class Matcher:
         if len(query) < 2 or len(train) < 2:
             empty = np.zeros((0, 2), dtype=int)
             return (empty, np.zeros(0)) if with_distance else empty
-        native = (match_native.helper() if self.native and self.binary
-                  and query.dtype == np.uint8 and query.shape[1] % 8 == 0 else None)
+        native = match_native.helper_for(query) if self.native and self.binary else None
         if native is not None:
             matches, distance = native.match(query, train, self.ratio, self.mutual)
             return (matches, distance) if with_distance else matches

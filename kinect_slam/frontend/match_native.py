@@ -92,11 +92,24 @@ def _load() -> NativeMatcher:
 helper = loaded_once(_load, 'matching: native helper unavailable (%s); using OpenCV')
 
 
+def helper_for(descriptors: np.ndarray) -> NativeMatcher | None:
+    """The helper, for descriptors it takes (uint8 rows a multiple of 8 bytes long: ORB's);
+    None otherwise or when it is unavailable."""
+    if descriptors.dtype != np.uint8 or descriptors.ndim != 2 or descriptors.shape[1] % 8:
+        return None
+    return helper()
+
+
+def hamming_distances(query: np.ndarray, train: np.ndarray) -> np.ndarray:
+    """The full query x train matrix of Hamming distances, with numpy (small inputs)."""
+    return np.unpackbits(query[:, None, :] ^ train[None, :, :], axis=2).sum(axis=2,
+                                                                           dtype=np.int64)
+
+
 def reference_match(query: np.ndarray, train: np.ndarray, ratio: float, mutual: bool
                     ) -> tuple[np.ndarray, np.ndarray]:
     """The same matches from numpy's full distance matrix (small inputs: the check and tests)."""
-    bits = np.unpackbits(query[:, None, :] ^ train[None, :, :], axis=2)
-    distance = bits.sum(axis=2, dtype=np.int64)
+    distance = hamming_distances(query, train)
     nearest = np.argmin(distance, axis=1)  # the first of equal distances, as OpenCV
     d1 = distance[np.arange(len(query)), nearest]
     d2 = np.partition(distance, 1, axis=1)[:, 1]
@@ -124,6 +137,6 @@ def _check(native: NativeMatcher) -> None:
         if (found[0].shape != expected[0].shape or not np.array_equal(found[0], expected[0])
                 or not np.array_equal(found[1], expected[1]) or not len(expected[0])):
             raise HelperUnavailable('its matches differ from numpy\'s (check failed)')
-    distance = np.unpackbits(query[:, None, :] ^ train[None, :, :], axis=2).sum(axis=2)
-    if not np.array_equal(native.nearest(query, train), np.argmin(distance, axis=1)):
+    nearest = np.argmin(hamming_distances(query, train), axis=1)
+    if not np.array_equal(native.nearest(query, train), nearest):
         raise HelperUnavailable('its nearest rows differ from numpy\'s (check failed)')

@@ -251,12 +251,11 @@ class Mapper:
             largest = 0.0
             for keyframe in keyframes:
                 inserted = self._map_poses.get(keyframe.id)
-                if inserted is None:
+                if inserted is None or np.array_equal(inserted, keyframe.T_world_cam):
                     continue
                 delta = invert(inserted) @ keyframe.T_world_cam
-                if not np.array_equal(inserted, keyframe.T_world_cam):
-                    largest = max(largest, translation_norm(delta)
-                                  + rotation_angle(delta) * self._reach_of(keyframe.id))
+                largest = max(largest, translation_norm(delta)
+                              + rotation_angle(delta) * self._reach_of(keyframe.id))
             return largest
 
     def _reach_of(self, key: int) -> float:
