@@ -17,9 +17,9 @@ PYTHON=${PYTHON:-python3}
 as_root() { if [ "$(id -u)" = 0 ]; then "$@"; else sudo "$@"; fi; }
 
 debian_libraries() {
-  # open3d's wheel links libusb, libGL and libgomp; g++ builds the native octree helper;
-  # venv needs python3-venv on Debian
-  local wanted=(libusb-1.0-0 libgl1 libgomp1 g++) missing=()
+  # open3d's wheel links libusb, libGL and libgomp; g++ builds the native helpers, and the PNG
+  # decoder's opens libdeflate; venv needs python3-venv on Debian
+  local wanted=(libusb-1.0-0 libgl1 libgomp1 g++ libdeflate0) missing=()
   command -v dpkg-query >/dev/null || return 0
   for package in "${wanted[@]}"; do
     dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q 'install ok installed' \
@@ -54,12 +54,14 @@ python_packages() {
     # pip reports nothing when an optional helper fails to build: check that each loads
     if "$VENV/bin/python" -c 'from kinect_slam.mapping import octree_native as o, cloud_native as c
 from kinect_slam.frontend import gicp_native as g, refine_native as r, match_native as m
-assert o.helper() and c.helper() and g.helper() and r.helper() and m.helper()' 2>/dev/null; then
+from kinect_slam.io import png_native as p
+assert o.helper() and c.helper() and g.helper() and r.helper() and m.helper() and p.helper()' \
+      2>/dev/null; then
       echo "$want" > "$stamp"
     else
       echo "warning: the native helpers did not build (is g++ installed?); the octree falls" \
            "back to pyoctomap's slower insertion, the map cloud to numpy, GICP to open3d's, the" \
-           "refinement to numpy, the matching to OpenCV's, and" \
+           "refinement to numpy, the matching and PNG decoding to OpenCV's, and" \
            "./run.sh tries again next time" >&2
     fi
   fi

@@ -5,10 +5,11 @@ finds the console scripts that setup.cfg puts in lib/kinect_slam; the launch fil
 and RViz configuration under share/kinect_slam; for colcon also bin/kinect-slam, which a sourced
 workspace has on PATH (pip makes its own console scripts). Builds the native helpers
 (kinect_slam/mapping/_octree_native.cpp and _cloud_native.cpp,
-kinect_slam/frontend/_gicp_native.cpp, _refine_native.cpp and _match_native.cpp, loaded with
-ctypes) when a C++ compiler is there; without them the package still installs, the octree uses
-pyoctomap's own insertion, the map cloud numpy, GICP open3d's, the reprojection refinement
-numpy and the matching OpenCV's brute force.
+kinect_slam/frontend/_gicp_native.cpp, _refine_native.cpp and _match_native.cpp,
+kinect_slam/io/_png_native.cpp, loaded with ctypes) when a C++ compiler is there; without them
+the package still installs, the octree uses pyoctomap's own insertion, the map cloud numpy, GICP
+open3d's, the reprojection refinement numpy, the matching OpenCV's brute force and the PNG
+decoding OpenCV's (as it does where libdeflate.so.0 is missing).
 """
 import sys
 from glob import glob
@@ -53,6 +54,9 @@ setup(
                  Extension('kinect_slam.frontend._match_native',
                            ['kinect_slam/frontend/_match_native.cpp'],
                            language='c++', optional=True,
+                           extra_compile_args=['-O3', '-std=c++14']),
+                 Extension('kinect_slam.io._png_native', ['kinect_slam/io/_png_native.cpp'],
+                           language='c++', optional=True, libraries=['dl'],
                            extra_compile_args=['-O3', '-std=c++14'])],
     python_requires='>=3.10',
     install_requires=[

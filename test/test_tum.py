@@ -152,3 +152,172 @@ def test_real_teddy_folder(teddy_folder):
     frame = next(iter(sequence))
     assert frame.rgb.shape == (480, 640, 3) and frame.depth_m.dtype == np.float32
     assert 0.5 < np.median(frame.depth_m[frame.depth_m > 0]) < 4.0
+
+
+# --- the native PNG decoder (io/png_native) ------------------------------------------------
+
+def png_chunks(data: bytes) -> list[tuple[bytes, bytes]]:
+    """(type, body) of each chunk of a PNG file."""
+    chunks, at = [], 8
+    while at < len(data):
+        length = int.from_bytes(data[at:at + 4], 'big')
+        chunks.append((data[at + 4:at + 8], data[at + 8:at + 8 + length]))
+        at += 12 + length
+    return chunks
+
+
+def png_file(chunks, bad_crc: bytes = b'') -> bytes:
+    """A PNG file of these chunks, each with its CRC (wrong for the chunk type bad_crc)."""
+    import zlib
+    out = b'\x89PNG\r\n\x1a\n'
+    for kind, body in chunks:
+        crc = zlib.crc32(kind + body) ^ (1 if kind == bad_crc else 0)
+        out += len(body).to_bytes(4, 'big') + kind + body + crc.to_bytes(4, 'big')
+    return out
+
+
+def opencv_image(data: bytes, colour: bool):
+    flags = cv2.IMREAD_COLOR_RGB if colour else cv2.IMREAD_UNCHANGED
+    return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+
+
+def test_the_png_helper_decodes_as_opencv_does(tmp_path):
+    """The native decoder gives OpenCV's pixels: the real colour and depth PNGs of teddy and
+    fr1/rpy (OpenCV's own PNGs without ../shared/data), and images of 1x1 to 67x41 pixels
+    written with each row filter and mixes of them (OpenCV writes the sub filter alone),
+    with the image data split over several IDAT chunks and text chunks around them."""
+    from conftest import SHARED_DATA
+    from kinect_slam.io import png_native
+    from kinect_slam.io.images import read_color, read_raw_depth
+    assert png_native.library_path() is not None, 'run ./run.sh setup (needs g++)'
+    decoder = png_native.helper()
+    assert decoder is not None, 'libdeflate.so.0 missing? (./run.sh setup installs libdeflate0)'
+    files = sorted(SHARED_DATA.glob('*/rgb/*.png'))[::40] + sorted(
+        SHARED_DATA.glob('*/depth/*.png'))[::40]
+    if not files:  # OpenCV's PNGs of a synthetic frame
+        from kinect_slam.datasets.synthetic import SyntheticSequence
+        frame = SyntheticSequence(num_frames=2, noise=True, width=160, height=120).render(1)
+        cv2.imwrite(str(tmp_path / 'rgb.png'), frame.rgb[:, :, ::-1])
+        cv2.imwrite(str(tmp_path / 'depth.png'), (frame.depth_m * 5000).astype(np.uint16))
+        files = [tmp_path / 'rgb.png', tmp_path / 'depth.png']
+    assert len(files) >= 2
+    for path in files:
+        data = path.read_bytes()
+        colour = 'depth' not in path.name and 'depth' not in path.parent.name
+        found = decoder.decode(np.frombuffer(data, np.uint8))
+        expected = opencv_image(data, colour)
+        assert found is not None and found.dtype == expected.dtype
+        np.testing.assert_array_equal(found, expected)
+        read = read_color(path) if colour else read_raw_depth(path)
+        np.testing.assert_array_equal(read, expected)
+    rng = np.random.default_rng(7)
+    for height, width in ((1, 1), (1, 9), (13, 1), (41, 67), (32, 32)):
+        smooth = np.add.outer(np.arange(height) * 5, np.arange(width) * 3)
+        colour = np.stack([smooth % 256, rng.integers(0, 256, smooth.shape),
+                           smooth * 7 % 256], axis=2).astype(np.uint8)
+        depth = (smooth * 211 + rng.integers(0, 3000, smooth.shape)).astype(np.uint16)
+        depth[::3, ::2] = 0
+        for image in (colour, depth):
+            for filters in ((0,), (1,), (2,), (3,), (4,), (4, 3, 2, 1, 0), (2, 4, 4, 3, 1)):
+                data = png_native.encode_png(image, filters)
+                found = decoder.decode(np.frombuffer(data, np.uint8))
+                assert found is not None, (image.shape, filters)
+                np.testing.assert_array_equal(found, image)
+                np.testing.assert_array_equal(found, opencv_image(data, image.ndim == 3))
+    chunks = png_chunks(png_native.encode_png(colour, (4, 1, 3)))
+    stream = chunks[1][1]
+    stamp = (2026).to_bytes(2, 'big') + bytes([12, 24, 4, 0, 0])
+    split = [chunks[0], (b'tEXt', b'Comment\x00split'), (b'IDAT', stream[:5]),
+             (b'IDAT', stream[5:300]), (b'IDAT', stream[300:]), (b'tIME', stamp), chunks[2]]
+    data = png_file(split)
+    np.testing.assert_array_equal(decoder.decode(np.frombuffer(data, np.uint8)), colour)
+    np.testing.assert_array_equal(opencv_image(data, True), colour)
+
+
+@pytest.mark.parametrize('damage', [
+    'crc', 'truncated', 'filter 5', 'short data', 'long data', 'no IEND', 'interlaced',
+    'palette', 'rgba', 'grey 8', 'rgb 16', 'tRNS', 'gAMA', 'unknown chunk', 'split IDAT',
+    'not a png'])
+def test_the_png_helper_leaves_other_and_damaged_files_to_opencv(tmp_path, damage):
+    """Files the decoder does not take (other formats, chunks that change the pixels) and
+    damaged ones it declines, and read_color / read_raw_depth then give what OpenCV gives: its
+    image, or its error naming the file."""
+    import zlib
+
+    from kinect_slam.io import png_native
+    from kinect_slam.io.images import read_color, read_raw_depth
+    decoder = png_native.helper()
+    assert decoder is not None
+    rng = np.random.default_rng(3)
+    colour = rng.integers(0, 256, (12, 10, 3), dtype=np.uint8)
+    depth = rng.integers(0, 65536, (12, 10)).astype(np.uint16)
+    chunks = png_chunks(png_native.encode_png(colour, (1, 4)))
+    header = bytearray(chunks[0][1])
+    raw = zlib.decompress(chunks[1][1])
+    crc, data = b'', None
+    if damage == 'crc':
+        crc = b'IDAT'
+    elif damage == 'truncated':
+        chunks[1] = (b'IDAT', chunks[1][1][:-9])
+    elif damage == 'filter 5':
+        chunks[1] = (b'IDAT', zlib.compress(b'\x05' + raw[1:]))
+    elif damage in ('short data', 'long data'):
+        chunks[1] = (b'IDAT', zlib.compress(raw[:-4] if damage == 'short data' else raw + raw))
+    elif damage == 'no IEND':
+        chunks = chunks[:2]
+    elif damage == 'interlaced':
+        header[12] = 1
+    elif damage == 'palette':  # 8-bit indices into 256 grey entries
+        header[9] = 3
+        rows = b''.join(b'\x00' + row.tobytes() for row in colour[:, :, 0])
+        chunks[1:2] = [(b'PLTE', bytes(np.repeat(np.arange(256, dtype=np.uint8), 3))),
+                       (b'IDAT', zlib.compress(rows))]
+    elif damage in ('rgba', 'grey 8', 'rgb 16'):  # valid files of other formats
+        other = {'rgba': np.dstack([colour, colour[:, :, :1]]), 'grey 8': colour[:, :, 0],
+                 'rgb 16': np.dstack([depth] * 3)}[damage]
+        data = cv2.imencode('.png', other)[1].tobytes()
+    elif damage == 'tRNS':
+        chunks.insert(1, (b'tRNS', bytes(6)))
+    elif damage == 'gAMA':
+        chunks.insert(1, (b'gAMA', (45455).to_bytes(4, 'big')))
+    elif damage == 'unknown chunk':
+        chunks.insert(1, (b'abCd', b'data'))
+    elif damage == 'split IDAT':  # IDAT chunks that are not consecutive
+        stream = chunks[1][1]
+        chunks[1:2] = [(b'IDAT', stream[:20]), (b'tEXt', b'a\x00b'), (b'IDAT', stream[20:])]
+    elif damage == 'not a png':
+        data = cv2.imencode('.bmp', colour)[1].tobytes()
+    chunks[0] = (b'IHDR', bytes(header))
+    if data is None:
+        data = png_file(chunks, crc)
+    assert decoder.decode(np.frombuffer(data, np.uint8)) is None
+    path = tmp_path / 'image.png'
+    path.write_bytes(data)
+    for read, colour_read in ((read_color, True), (read_raw_depth, False)):
+        expected = opencv_image(data, colour_read)
+        if expected is not None and (colour_read or (expected.ndim == 2 and expected.dtype in (
+                np.uint16, np.float32))):
+            np.testing.assert_array_equal(read(path), expected)
+        else:
+            with pytest.raises(DataError, match='image.png'):
+                read(path)
+
+
+def test_without_the_png_helper_opencv_decodes(monkeypatch, caplog, small_synthetic_folder):
+    """A helper built from another interface version is refused with one warning; OpenCV
+    decodes the same frames."""
+    import logging
+
+    from kinect_slam.io import png_native
+    from kinect_slam.native import loaded_once
+    expected = [frame for _, frame in zip(range(2), TumSequence(small_synthetic_folder))]
+    monkeypatch.setattr(png_native, 'helper', loaded_once(
+        png_native._load, 'PNG decoding: native helper unavailable (%s)'))
+    monkeypatch.setattr(png_native, 'ABI', png_native.ABI + 1)
+    with caplog.at_level(logging.WARNING, logger='kinect_slam.io.png_native'):
+        found = [frame for _, frame in zip(range(2), TumSequence(small_synthetic_folder))]
+    warnings = [r.getMessage() for r in caplog.records if 'native helper' in r.getMessage()]
+    assert len(warnings) == 1 and 'another version of its source' in warnings[0]
+    for a, b in zip(found, expected):
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+        np.testing.assert_array_equal(a.depth_m, b.depth_m)

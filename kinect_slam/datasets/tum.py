@@ -13,7 +13,7 @@ import numpy as np
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import DataError, FrameError
 from kinect_slam.io.association import associate
-from kinect_slam.io.images import read_image, read_raw_depth
+from kinect_slam.io.images import read_color, read_image, read_raw_depth
 from kinect_slam.io.messages import depth_to_metres
 from kinect_slam.io.trajectory import read_tum_trajectory
 from kinect_slam.types import (CALIBRATED_SIZE, DEFAULT_INTRINSICS, TUM_INTRINSICS, Intrinsics,
@@ -138,18 +138,18 @@ class TumSequence(Sequence):
              depth_name: str) -> RgbdFrame:
         """Load one associated pair; FrameError names the file at fault."""
         rgb_path, depth_path = self.path / rgb_name, self.path / depth_name
-        bgr = read_image(rgb_path, cv2.IMREAD_COLOR, FrameError)
+        rgb = read_color(rgb_path, FrameError)
         raw_depth = read_raw_depth(depth_path, FrameError)
-        if raw_depth.shape != bgr.shape[:2]:
+        if raw_depth.shape != rgb.shape[:2]:
             raise FrameError(f'{depth_path}: size '
                              f'{raw_depth.shape[1]}x{raw_depth.shape[0]} differs'
-                             f' from colour {rgb_path.name} {bgr.shape[1]}x{bgr.shape[0]}')
-        if (bgr.shape[1], bgr.shape[0]) != (self.intrinsics.width, self.intrinsics.height):
-            raise FrameError(f'{rgb_path}: size {bgr.shape[1]}x{bgr.shape[0]} differs from the '
+                             f' from colour {rgb_path.name} {rgb.shape[1]}x{rgb.shape[0]}')
+        if (rgb.shape[1], rgb.shape[0]) != (self.intrinsics.width, self.intrinsics.height):
+            raise FrameError(f'{rgb_path}: size {rgb.shape[1]}x{rgb.shape[0]} differs from the '
                              f'sequence ({self.intrinsics.width}x{self.intrinsics.height})')
         depth_m = depth_to_metres(raw_depth, self.depth_scale)
         if not depth_m.any():  # named here by its own file (RgbdFrame only knows the colour's)
             raise FrameError(f'{depth_path}: depth image has no valid pixel')
-        return RgbdFrame(float(rgb_stamp), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth_m,
+        return RgbdFrame(float(rgb_stamp), rgb, depth_m,
                          self.intrinsics, index=index, source=str(rgb_path),
                          depth_stamp=float(depth_stamp))

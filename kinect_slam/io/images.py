@@ -1,7 +1,9 @@
 """Colour and depth image files.
 
-Files are read as bytes and decoded in memory (cv2.imdecode), so any path the OS accepts works,
-also one that is not valid UTF-8 (cv2.imread crashes on those).
+Files are read as bytes and decoded in memory, so any path the OS accepts works, also one that
+is not valid UTF-8 (cv2.imread crashes on those). The PNGs of RGB-D datasets (8-bit RGB colour,
+16-bit depth) go to the native decoder first (png_native: the same pixels in about half the
+time); every other file, and any it declines, to cv2.imdecode.
 """
 from __future__ import annotations
 
@@ -11,18 +13,28 @@ import cv2
 import numpy as np
 
 from kinect_slam.errors import DataError
+from kinect_slam.io import png_native
 from kinect_slam.io.messages import depth_to_metres
 from kinect_slam.native import captured_stderr, display, noise_text
 
 
-def read_image(path: str | Path, flags: int, error: type[DataError] = DataError) -> np.ndarray:
-    """The decoded image (OpenCV's channel order); `error` (naming the file, with what the
-    decoder said) when it is missing or cannot be decoded. What OpenCV and libpng print about a
-    damaged file goes into that message, not onto stderr."""
+def read_image(path: str | Path, flags: int, error: type[DataError] = DataError,
+               native_channels: int | None = None) -> np.ndarray:
+    """The decoded image (OpenCV's channel order, as cv2.imdecode(data, flags) returns it);
+    `error` (naming the file, with what the decoder said) when it is missing or cannot be
+    decoded. What OpenCV and libpng print about a damaged file goes into that message, not onto
+    stderr. native_channels: 3 or 1 when `flags` asks for RGB colour or the file's own values,
+    for which the native decoder's image (when it takes the file and finds that many channels)
+    is OpenCV's."""
     try:
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as failure:
         raise error(f'{display(path)}: cannot read ({failure.strerror or failure})') from None
+    if native_channels is not None and data.size:
+        decoder = png_native.helper()
+        image = decoder.decode(data) if decoder is not None else None
+        if image is not None and (image.shape[2] if image.ndim == 3 else 1) == native_channels:
+            return image
     image, said = None, []
     if data.size:
         with captured_stderr() as said:
@@ -38,13 +50,13 @@ def read_image(path: str | Path, flags: int, error: type[DataError] = DataError)
 def read_color(path: str | Path, error: type[DataError] = DataError) -> np.ndarray:
     """HxWx3 uint8 RGB of a colour image file (PNG, JPEG, ...)."""
     if hasattr(cv2, 'IMREAD_COLOR_RGB'):  # OpenCV >= 4.10 decodes into RGB order
-        return read_image(path, cv2.IMREAD_COLOR_RGB, error)
+        return read_image(path, cv2.IMREAD_COLOR_RGB, error, native_channels=3)
     return cv2.cvtColor(read_image(path, cv2.IMREAD_COLOR, error), cv2.COLOR_BGR2RGB)
 
 
 def read_raw_depth(path: str | Path, error: type[DataError] = DataError) -> np.ndarray:
     """The stored values of a depth image: single-channel uint16 (units) or float32 (metres)."""
-    raw = read_image(path, cv2.IMREAD_UNCHANGED, error)
+    raw = read_image(path, cv2.IMREAD_UNCHANGED, error, native_channels=1)
     if raw.ndim != 2 or raw.dtype not in (np.uint16, np.float32):
         raise error(f'{display(path)}: depth must be a single-channel 16-bit (or 32-bit '
                     f'float, metres) image, got {raw.dtype} with shape {raw.shape}')
