@@ -176,10 +176,12 @@ def fixed_margins(figure: Figure) -> None:
 def _grid_figure(grid: OccupancyGrid2D, width_in: float = 7.0) -> tuple[Figure, object]:
     """A figure of the grid (free white, unknown grey, occupied black, inflation by
     grid.robot_radius pink) in world metres, y up, each cell a square of pixels."""
-    rgb = np.full(grid.cells.shape + (3,), 0.6)
-    rgb[grid.cells == FREE] = 1.0
-    rgb[grid.inflated() & (grid.cells != OCCUPIED)] = (1.0, 0.75, 0.8)
-    rgb[grid.cells == OCCUPIED] = 0.0
+    # 8-bit colours: matplotlib resamples them to the figure's pixels without normalising
+    # floats (a 1280x1250 picture: 0.43 -> 0.2 s)
+    rgb = np.full(grid.cells.shape + (3,), 153, dtype=np.uint8)
+    rgb[grid.cells == FREE] = 255
+    rgb[grid.inflated() & (grid.cells != OCCUPIED)] = (255, 191, 204)
+    rgb[grid.cells == OCCUPIED] = 0
     # at least 2 inches high: a long, narrow grid still leaves room for its labels
     figure = Figure(figsize=(width_in, max(2.0, width_in * grid.shape[0]
                                           / max(grid.shape[1], 1) + 0.5)))
