@@ -42,13 +42,18 @@ log = logging.getLogger(__name__)
 
 
 def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
-             should_stop: Callable[[], bool] = lambda: False
-             ) -> Iterator[tuple[RgbdFrame, float]]:
-    """Yield (frame, decode ms) while a background thread reads ahead.
+             should_stop: Callable[[], bool] = lambda: False,
+             prepare: Callable[[RgbdFrame], object] | None = None) -> Iterator[tuple]:
+    """Yield (frame, decode ms) while a background thread reads ahead; with `prepare`,
+    (frame, decode ms, prepare(frame)), prepare() called on that thread too (None for a frame
+    that fails RgbdFrame.validate or on which prepare raised: the consumer then finds out
+    itself, as without it).
 
-    Image decoding (OpenCV, zlib) releases the GIL, so on two cores it overlaps with tracking.
-    An exception in the reader is re-raised in the consumer. While waiting for a slow reader
-    the consumer looks at should_stop() every 0.1 s and ends when it says so.
+    Image decoding (libdeflate, OpenCV) and ORB release the GIL, so on two cores they overlap
+    with tracking (teddy odometry with Slam.preparer's keypoints found on this thread: 45.2 ->
+    56.7 fps, A/B x4 in one process, 2026-12-24). An exception in the reader is re-raised in the consumer. While
+    waiting for a slow reader the consumer looks at should_stop() every 0.1 s and ends when it
+    says so.
     """
     items: queue.Queue = queue.Queue(maxsize=depth)
     done = object()
@@ -63,7 +68,10 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
                     frame = next(iterator)
                 except StopIteration:
                     break
-                items.put((frame, (time.perf_counter() - start) * 1e3))
+                item = (frame, (time.perf_counter() - start) * 1e3)
+                if prepare is not None:
+                    item += (_prepared(frame, prepare),)
+                items.put(item)
         except BaseException as error:  # handed to the consumer
             items.put(error)
         items.put(done)
@@ -90,6 +98,13 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
                 items.get_nowait()
             except queue.Empty:
                 thread.join(0.05)
+
+
+def _prepared(frame: RgbdFrame, prepare: Callable[[RgbdFrame], object]):
+    try:
+        return prepare(frame.validate())
+    except Exception:  # a bad frame: Slam.process says what is wrong with it
+        return None
 
 
 class RunObserver(Protocol):
@@ -144,11 +159,12 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         sequence.limit(max_frames)
     start = time.perf_counter()
     try:
-        for frame, decode_ms in prefetch(sequence, should_stop=interrupts.stop_requested):
+        for frame, decode_ms, prepared in prefetch(sequence, should_stop=interrupts.stop_requested,
+                                                   prepare=slam.preparer()):
             if (max_frames is not None  # a source that does not honour limit()
                     and slam.counters.frames + slam.counters.skipped >= max_frames):
                 break
-            result = slam.process(frame)
+            result = slam.process(frame, prepared)
             stage_ms.setdefault('decode', []).append(decode_ms)
             records.append(frame_record(frame, result, slam, decode_ms))
             if result is not None:

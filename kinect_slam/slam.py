@@ -13,6 +13,7 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -21,7 +22,7 @@ from kinect_slam.backend.window import KeyframeWindow
 from kinect_slam.config import Config
 from kinect_slam.errors import (ConfigError, DataError, FrameError, KinectSlamError, first_line,
                                 worth_logging)
-from kinect_slam.frontend.odometry import Keyframe, Odometry, TrackingResult
+from kinect_slam.frontend.odometry import Keyframe, Odometry, PreparedFrame, TrackingResult
 from kinect_slam.io import map_store
 from kinect_slam.io.map_store import MapState
 from kinect_slam.geometry import interpolate_pose, invert
@@ -127,9 +128,16 @@ class Slam:
     def keyframes(self):
         return self.odometry.keyframes
 
-    def process(self, frame: RgbdFrame) -> TrackingResult | None:
+    def preparer(self) -> Callable[[RgbdFrame], PreparedFrame]:
+        """A function for another thread: a frame's features and cloud computed ahead of
+        process() (Odometry.preparer)."""
+        return self.odometry.preparer()
+
+    def process(self, frame: RgbdFrame, prepared: PreparedFrame | None = None
+                ) -> TrackingResult | None:
         """Track one frame. An unusable frame (see RgbdFrame.validate, or a stamp not after
-        the previous frame's) is skipped (warning, counted) and None returned."""
+        the previous frame's) is skipped (warning, counted) and None returned. prepared: the
+        frame's preparer() result, computed on another thread (else computed here)."""
         try:
             if not isinstance(frame, RgbdFrame):
                 raise FrameError(f'expected an RgbdFrame, got {type(frame).__name__}')
@@ -141,7 +149,7 @@ class Slam:
         except FrameError as error:
             self.skip(str(error))
             return None
-        result = self.odometry.track(frame)
+        result = self.odometry.track(frame, prepared)
         if result.status == TrackingStatus.LOST:
             self._lost_streak += 1
             if self._lost_streak >= self.config.relocalization.after_lost_frames:

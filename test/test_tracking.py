@@ -283,3 +283,43 @@ def test_step_errors_and_gross_steps_against_interpolated_truth():
     assert gross_steps(truth, estimate, trusted=trusted) == 1
     outside = Trajectory(np.array([5.0, 5.1]), np.tile(np.eye(4), (2, 1, 1)))
     assert np.isnan(step_errors(truth, outside)[0]).all()
+
+
+def test_keypoints_found_ahead_on_the_reader_track_as_found_inline(tmp_path, sweep,
+                                                                    monkeypatch):
+    """pipeline.run finds each frame's keypoints on its reader thread (Slam.preparer) while the
+    caller tracks the frame before: the poses, statuses and keyframes are those of each frame's
+    keypoints found inline, and a frame that cannot be used (no valid depth) is prepared as
+    None and skipped, as before."""
+    sequence, frames = sweep
+    given = list(frames[:25])
+    given[12] = dataclasses.replace(frames[12], depth_m=np.zeros_like(frames[12].depth_m),
+                                    _gray=None)
+
+    class Frames(type(sequence)):
+        def __iter__(self):
+            return iter(given)
+
+    prepared = []
+    real = Slam.preparer
+
+    def counting(slam):
+        prepare = real(slam)
+
+        def wrapped(frame):
+            prepared.append(frame.index)
+            return prepare(frame)
+        return wrapped
+
+    def run_once(preparer, folder):
+        monkeypatch.setattr(Slam, 'preparer', preparer)
+        return run(Frames(num_frames=25, width=320, height=240, trajectory='sweep'),
+                   Config().apply_overrides(ODOMETRY_ONLY), tmp_path / folder)
+    ahead = run_once(counting, 'ahead')
+    inline = run_once(lambda slam: (lambda frame: None), 'inline')
+    assert sorted(prepared) == [i for i in range(25) if i != 12]  # the bad frame: not prepared
+    assert ahead.metrics['skipped_frames'] == inline.metrics['skipped_frames'] == 1
+    assert [r['status'] for r in ahead.frames] == [r['status'] for r in inline.frames]
+    assert [r.get('keyframe') for r in ahead.frames] == [r.get('keyframe') for r in inline.frames]
+    np.testing.assert_array_equal(ahead.slam.trajectory().poses, inline.slam.trajectory().poses)
+    assert ahead.metrics['ate_rmse_m'] < 0.01

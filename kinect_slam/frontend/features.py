@@ -146,8 +146,11 @@ class FeatureExtractor:
                                     P=K)
         return moved.reshape(-1, 2).astype(np.float64)
 
-    def extract(self, frame: RgbdFrame) -> Features:
-        uv, descriptors, level_scale = self.detect(frame.gray)
+    def extract(self, frame: RgbdFrame, detected: tuple | None = None) -> Features:
+        """The frame's features with depth; detected: detect()'s result for its image, when
+        it was found already."""
+        uv, descriptors, level_scale = detected if detected is not None else self.detect(
+            frame.gray)
         uv = self.undistort(uv, frame.intrinsics)
         depth = sample_depth(frame.depth_m, uv)
         valid = (depth >= self.config.min_depth_m) & (depth <= self.config.max_depth_m)

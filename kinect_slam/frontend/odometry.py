@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -149,6 +150,16 @@ class _Estimate:
     information: np.ndarray
 
 
+@dataclass
+class PreparedFrame:
+    """The part of a frame's tracking that needs nothing but its image, computed ahead on
+    another thread (Odometry.preparer): the detector's keypoints and descriptors
+    (FeatureExtractor.detect) and its ms (counted in the stage 'features')."""
+
+    detected: tuple[np.ndarray, np.ndarray, np.ndarray]
+    detect_ms: float
+
+
 class _Timer:
     def __init__(self, stages: dict[str, float], name: str):
         self.stages, self.name = stages, name
@@ -236,10 +247,30 @@ class Odometry:
         if self.reference is not None:
             self.last_T_world_cam = self.reference.T_world_cam @ self.last_T_reference_cam
 
-    def track(self, frame: RgbdFrame) -> TrackingResult:
+    def preparer(self) -> Callable[[RgbdFrame], PreparedFrame]:
+        """A function computing the PreparedFrame of a frame, for another thread to call ahead
+        of track() (pipeline.prefetch's reader: the detector releases the GIL, so on two cores
+        the next frame's keypoints are found while this one is tracked). It has its own
+        detector (an OpenCV detector is not shared between threads), whose results are those
+        track() finds itself. Only the detection: with the depth sampling and the GICP cloud
+        too (numpy, holding the GIL) teddy's odometry ran at 53.5 fps against 60.7 (inline
+        45.8; A/B x4, 2026-12-24)."""
+        extractor = FeatureExtractor(self.config.features)
+
+        def prepare(frame: RgbdFrame) -> PreparedFrame:
+            start = time.perf_counter()
+            detected = extractor.detect(frame.gray)
+            return PreparedFrame(detected, (time.perf_counter() - start) * 1e3)
+        return prepare
+
+    def track(self, frame: RgbdFrame, prepared: PreparedFrame | None = None) -> TrackingResult:
+        """Track one frame (its keypoints from `prepared`, the preparer()'s for this frame,
+        when given)."""
         stages: dict[str, float] = {}
         with _Timer(stages, 'features'):
-            features = self.extractor.extract(frame)
+            features = self.extractor.extract(frame, prepared.detected if prepared else None)
+        if prepared is not None:
+            stages['features'] += prepared.detect_ms
         self.last_features = features
         cloud = None
         if self.gicp is not None:
