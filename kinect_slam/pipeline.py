@@ -51,9 +51,9 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
 
     Image decoding (libdeflate, OpenCV) and ORB release the GIL, so on two cores they overlap
     with tracking (teddy odometry with Slam.preparer's keypoints found on this thread: 45.2 ->
-    56.7 fps, A/B x4 in one process, 2026-12-24). An exception in the reader is re-raised in the consumer. While
-    waiting for a slow reader the consumer looks at should_stop() every 0.1 s and ends when it
-    says so.
+    56.7 fps, A/B x4 in one process, 2026-12-24). An exception in the reader is re-raised in
+    the consumer. While waiting for a slow reader the consumer looks at should_stop() every
+    0.1 s and ends when it says so.
     """
     items: queue.Queue = queue.Queue(maxsize=depth)
     done = object()
@@ -345,7 +345,8 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     problems, one line each (empty when every result was written).
 
     report: a ReportProcess, which then draws trajectory.png and report.html from the files
-    while this writes the map files; what it does not confirm is drawn here.
+    (and map/map.json's content, handed over) while this writes map/ (on a thread) and the map
+    files; what it does not confirm is drawn here.
 
     A file that cannot be written (disk full, a library error) is reported and the others are
     still written. stop() is asked before each file: when it says so (a second signal) the
@@ -380,11 +381,16 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     if groundtruth is not None and len(trajectory):
         steps.append(('groundtruth.tum', lambda: write_tum_trajectory(
             out / 'groundtruth.tum', groundtruth_window(groundtruth, trajectory)), False))
+    map_document: dict = {}  # map/map.json's content, handed to the report process
     if slam.config.odometry.keep_keyframes:
         log.warning('odometry.keep_keyframes is set: no map/ folder (older keyframes kept their '
                     'pose only), trajectory.tum holds the latest frames')
     elif slam.keyframes:
-        steps.append((f'{MAP_FOLDER}/', lambda: slam.save(out / MAP_FOLDER), True))
+        def map_folder():  # written on a thread while the report starts and the map files
+            state = slam.state()  # are written (savez_compressed's zlib releases the GIL)
+            map_document.update(state.document)
+            return _Beside(lambda: map_store.save_map(out / MAP_FOLDER, state))
+        steps.append((f'{MAP_FOLDER}/', map_folder, True))
     written: set[str] = set()
     drawing = []  # the report process, once it was given the folder
 
@@ -392,7 +398,8 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
         if stop() or 'trajectory.tum' not in written:  # no new work; nor any on stale files
             return
         try:
-            report.begin(out, trajectory_png=len(trajectory) >= 2)
+            report.begin(out, trajectory_png=len(trajectory) >= 2,
+                         map_document=map_document or None)
             drawing.append(report)
         except ReportProcessError as failure:
             log.info('%s; the report is drawn here', failure)
@@ -408,19 +415,32 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
             if stop():  # it may have left some out
                 raise KinectSlamError(f'interrupted while writing; written: {", ".join(paths)}')
         steps.append(('map files', map_files, True))
-    for name, step, slow in steps:
-        if slow and stop():
-            problems.append(f'{name}: not written (interrupted while writing)')
-            continue
+
+    def attempt(name: str, step: Callable[[], object]) -> object:
+        """step(); a failure is a problem of `name` (the other results are still written)."""
         try:
-            step()
-            written.add(name.rstrip('/'))
+            outcome = step()
         except (KinectSlamError, OSError) as failure:
             problems.append(f'{name}: {_reason(failure)}')
             (log.warning if stop() else log.error)('not written: %s', problems[-1])
         except Exception as failure:  # a library below: the other results are still written
             problems.append(f'{name}: {_one_line(failure)}')
             log.exception('%s not written', name)
+        else:
+            if not isinstance(outcome, _Beside):  # written once its thread is done
+                written.add(name.rstrip('/'))
+            return outcome
+        return None
+    beside = []
+    for name, step, slow in steps:
+        if slow and stop():
+            problems.append(f'{name}: not written (interrupted while writing)')
+            continue
+        outcome = attempt(name, step)
+        if isinstance(outcome, _Beside):
+            beside.append((name, outcome))
+    for name, writing in beside:
+        attempt(name, writing.result)
     written.discard('report process')
     for process in drawing:
         try:  # what the report process confirms is not drawn again below
@@ -477,6 +497,29 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
             map_store.remove_map(out / MAP_FOLDER)
         (out / INCOMPLETE).unlink()
     return problems
+
+
+class _Beside:
+    """A call run on a thread beside the steps after it; result() waits for it and raises
+    what it raised."""
+
+    def __init__(self, call: Callable[[], object]):
+        self._outcome, self._failure = None, None
+        self._thread = threading.Thread(target=self._run, args=(call,),
+                                        name='kinect_slam-results', daemon=True)
+        self._thread.start()
+
+    def _run(self, call: Callable[[], object]) -> None:
+        try:
+            self._outcome = call()
+        except BaseException as failure:  # raised again by result()
+            self._failure = failure
+
+    def result(self) -> object:
+        self._thread.join()
+        if self._failure is not None:
+            raise self._failure
+        return self._outcome
 
 
 def groundtruth_window(groundtruth: Trajectory, trajectory: Trajectory,

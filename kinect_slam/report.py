@@ -85,9 +85,11 @@ class RunFolder:
     _evaluation: tuple | None = field(default=None, repr=False)
 
     @classmethod
-    def read(cls, path: str | Path, grid: bool = True) -> 'RunFolder':
+    def read(cls, path: str | Path, grid: bool = True,
+             map_document: dict | None = None) -> 'RunFolder':
         """DataError naming the folder when it holds no trajectory.tum. grid: read map.yaml +
-        map.pgm too (else read_grid() reads them later, once they are written)."""
+        map.pgm too (else read_grid() reads them later, once they are written). map_document:
+        map/map.json's content as the run that writes it gave it (the folder's is not read)."""
         path = Path(path)
         if not (path / 'trajectory.tum').is_file():
             raise DataError(f'{path}: not a run folder (no trajectory.tum)')
@@ -99,7 +101,9 @@ class RunFolder:
         for name, attribute in (('keyframes.tum', 'keyframes'), (GROUNDTRUTH, 'groundtruth')):
             if (path / name).is_file():
                 setattr(run, attribute, read_tum_trajectory(path / name))
-        if (path / 'map' / 'map.json').is_file():
+        if map_document is not None:
+            run.map_document = map_document
+        elif (path / 'map' / 'map.json').is_file():
             run.map_document = _read_json(path / 'map' / 'map.json')
         if (path / 'config.yaml').is_file():
             run.config_text = (path / 'config.yaml').read_text(encoding='utf-8',
@@ -452,15 +456,17 @@ def write_report(folder: str | Path) -> Path:
 
 class ReportDrawing:
     """A report drawn in two steps, as a run writes the files they read (report_process):
-    draw_run_figures() once trajectory.tum, frames.csv, metrics.json and map/ are written,
+    draw_run_figures() once trajectory.tum, frames.csv, metrics.json and map/ are written (or
+    with map/map.json's content given),
     finish() once the map files are (it reads map.yaml and cloud.ply then), writing the page.
 
     names: the figures this drawing draws (None: all). Two report processes share the figures
     that way; one writes the page (write_page) with the other's figures (`entries()`: name,
     title and caption), whose pictures it reads from report/."""
 
-    def __init__(self, folder: str | Path, names=None):
-        self.run = RunFolder.read(folder, grid=False)  # finish() reads the grid
+    def __init__(self, folder: str | Path, names=None, map_document: dict | None = None):
+        # finish() reads the grid; map_document: see RunFolder.read
+        self.run = RunFolder.read(folder, grid=False, map_document=map_document)
         if not len(self.run.trajectory):
             raise DataError(f'{display(self.run.path / "trajectory.tum")}: no pose (the run '
                             f'tracked no frame): nothing to report')

@@ -8,9 +8,10 @@ matplotlib and the report's modules while the run imports its own and tracks the
 draw in two steps as the files they read appear, each its share of the figures (SHARES), side
 by side on the two cores the run leaves idle at its end:
 
-* `begin(folder)`, once the text files and map/ are written: trajectory.png and the figures of
-  the trajectory, the errors, the stage times and the loop closures, while the run writes the
-  octree, the grid and cloud.ply;
+* `begin(folder, map_document)`, once the text files are written: trajectory.png and the
+  figures of the trajectory, the errors, the stage times and the loop closures, while the run
+  writes map/ (whose map.json the parent hands over as `map_document`, so the children need
+  not wait for it), the octree, the grid and cloud.ply;
 * `finish()`, after those: the grid and 3D-map figures; then the first process writes the page
   with the second's figures (their titles and captions come through the parent); it waits for
   the answers.
@@ -182,13 +183,17 @@ class ReportProcess:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def begin(self, folder: str | Path, trajectory_png: bool) -> None:
-        """Draw trajectory.png (when asked) and the figures that need no map files."""
+    def begin(self, folder: str | Path, trajectory_png: bool,
+              map_document: dict | None = None) -> None:
+        """Draw trajectory.png (when asked) and the figures that need no map files.
+        map_document: what map/map.json will hold, for a run that writes it while the report
+        is drawn (None: the children read the folder's)."""
         folder = os.fsdecode(os.path.abspath(folder))
         shares = [None] if len(self._children) == 1 else SHARES
         for index, (child, share) in enumerate(zip(self._children, shares)):
             child.send({'begin': folder, 'trajectory_png': trajectory_png and index == 0,
-                        'figures': None if share is None else list(share)})
+                        'figures': None if share is None else list(share),
+                        'map_document': map_document})
 
     def finish(self, stop: Callable[[], bool] = lambda: False) -> list[str]:
         """Draw the rest and write report.html; returns the files written. ReportProcessError
@@ -275,7 +280,8 @@ def serve(commands, answers, level: int = logging.WARNING) -> None:
         try:
             command = json.loads(line)
             if 'begin' in command:  # the folder, read once
-                drawing = ReportDrawing(Path(command['begin']), command.get('figures'))
+                drawing = ReportDrawing(Path(command['begin']), command.get('figures'),
+                                        command.get('map_document'))
                 if command.get('trajectory_png'):
                     answer['written'].append(plot_run_trajectory(drawing.run).name)
                 drawing.draw_run_figures()
