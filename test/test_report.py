@@ -295,11 +295,14 @@ def _without_report(run_folder, copy):
     return copy
 
 
-@pytest.mark.parametrize('processes', [2, 1])
-def test_the_report_process_draws_what_this_process_draws(small_run, tmp_path, processes):
+@pytest.mark.parametrize('processes, handed', [(2, False), (1, False), (2, True)])
+def test_the_report_process_draws_what_this_process_draws(small_run, tmp_path, processes,
+                                                          handed):
     """The same figures, byte for byte, and the same page (but for its time) from the report
-    processes, sharing the figures or one alone, as from write_report here; the processes are
-    not in this one's process group (a terminal's Ctrl-C is for the run)."""
+    processes, sharing the figures or one alone, as from write_report here; also with map/
+    not written yet and map.json's content handed over (a run writes map/ meanwhile). The
+    processes are not in this one's process group (a terminal's Ctrl-C is
+    for the run)."""
     import os
 
     from kinect_slam.report import plot_run_trajectory
@@ -307,10 +310,22 @@ def test_the_report_process_draws_what_this_process_draws(small_run, tmp_path, p
     assert sorted(sum(SHARES, ())) == sorted(FIGURES)
     there = _without_report(small_run, tmp_path / 'there')
     here = _without_report(small_run, tmp_path / 'here')
+    document = None
+    if handed:
+        document = json.loads((there / 'map' / 'map.json').read_text())
+        shutil.move(there / 'map', tmp_path / 'map')
     with ReportProcess.start(processes) as report:
         assert len(report.pids) == processes
         assert all(os.getpgid(pid) != os.getpgid(0) for pid in report.pids)
-        report.begin(there, trajectory_png=True)
+        report.begin(there, trajectory_png=True, map_document=document)
+        if handed:  # written once the children drew the figures of the run without it
+            import time
+            drawn = [there / 'trajectory.png'] + [there / 'report' / f'{name}.png' for name in
+                                                  FIGURES if name not in ('grid', 'map_3d')]
+            deadline = time.monotonic() + 60
+            while not all(path.is_file() for path in drawn) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            shutil.move(tmp_path / 'map', there / 'map')
         assert sorted(report.finish()) == ['report.html', 'trajectory.png']
     plot_run_trajectory(here)  # first, as a run draws them: the page lists the files there
     write_report(here)
