@@ -142,13 +142,15 @@ class Voxels {
 
 // The voxel grid's origin (each axis's minimum - voxel / 2) of n points, false when a point is
 // not finite (numpy's answer is then not a voxel grid: left to it).
-bool Origin(const double* points, int64_t n, double voxel, double origin[3]) {
+bool Origin(const double* points, int64_t n, double voxel, double origin[3], double high[3]) {
   double low[3] = {points[0], points[1], points[2]};
+  for (int k = 0; k < 3; ++k) high[k] = points[k];
   for (int64_t i = 0; i < n; ++i) {
     for (int k = 0; k < 3; ++k) {
       const double value = points[3 * i + k];
       if (!std::isfinite(value)) return false;
       low[k] = std::min(low[k], value);
+      high[k] = std::max(high[k], value);
     }
   }
   for (int k = 0; k < 3; ++k) origin[k] = low[k] - voxel * 0.5;
@@ -166,15 +168,97 @@ bool Cell(const double* point, const double origin[3], double voxel, int64_t cel
   return true;
 }
 
+// The voxel means of the n points grouped by `order` (pairs of key and point, sorted by key:
+// one voxel a run of equal keys) into out (then cast to T); the voxel count. As numpy's
+// bincount: each point's voxel number first, then one column at a time summed in the points'
+// own order into an array of one double a voxel (small enough for the cache: reading the
+// points in voxel order instead missed it at every point, 50 against 15 ms for 360k points).
+template <typename T, typename ColourOf>
+int64_t SortedMeans(const double* points, const std::vector<std::pair<uint64_t, uint32_t>>& order,
+                    bool with_colours, ColourOf colour_of, T* out_points, T* out_colours) {
+  const int64_t n = static_cast<int64_t>(order.size());
+  std::vector<uint32_t> voxel_of(n);
+  int64_t voxels = 0;
+  for (int64_t j = 0; j < n; ++j) {
+    if (j > 0 && order[j].first != order[j - 1].first) ++voxels;
+    voxel_of[order[j].second] = static_cast<uint32_t>(voxels);
+  }
+  ++voxels;
+  std::vector<double> count(voxels, 0.0), sum(voxels);
+  for (int64_t i = 0; i < n; ++i) count[voxel_of[i]] += 1.0;
+  for (int column = 0; column < (with_colours ? 6 : 3); ++column) {
+    std::fill(sum.begin(), sum.end(), 0.0);
+    if (column < 3) {
+      for (int64_t i = 0; i < n; ++i) sum[voxel_of[i]] += points[3 * i + column];
+    } else {
+      for (int64_t i = 0; i < n; ++i) {
+        double colour[3];
+        colour_of(i, colour);
+        sum[voxel_of[i]] += colour[column - 3];
+      }
+    }
+    T* out = column < 3 ? out_points + column : out_colours + column - 3;
+    for (int64_t v = 0; v < voxels; ++v) out[3 * v] = static_cast<T>(sum[v] / count[v]);
+  }
+  return voxels;
+}
+
+// (key, point) pairs sorted by key, stably (a least-significant-digit radix sort, 11 bits a
+// pass, over the `bits` low bits of the keys).
+void RadixSort(std::vector<std::pair<uint64_t, uint32_t>>* pairs, int bits) {
+  const int kDigit = 11;
+  std::vector<std::pair<uint64_t, uint32_t>> scratch(pairs->size());
+  std::vector<int64_t> start(size_t(1) << kDigit);
+  for (int shift = 0; shift < bits; shift += kDigit) {
+    std::fill(start.begin(), start.end(), 0);
+    const uint64_t mask = (uint64_t(1) << kDigit) - 1;
+    for (const auto& pair : *pairs) ++start[(pair.first >> shift) & mask];
+    int64_t total = 0;
+    for (auto& bucket : start) {
+      const int64_t count = bucket;
+      bucket = total;
+      total += count;
+    }
+    for (const auto& pair : *pairs) scratch[start[(pair.first >> shift) & mask]++] = pair;
+    pairs->swap(scratch);
+  }
+}
+
 // The voxel means of n points and, with_colours, of their colours (colour_of(i, out) writes
 // point i's) into n-row outputs, in numpy's order and rounding (then cast to T); the voxel
 // count, or -2 for a cloud numpy must compute (a point not finite, an index beyond 2^62).
+// Voxels are found in a hash table, or with by_sorting by sorting one key per point (what numpy
+// does) when the index span allows one. A camera's cloud (raster order: neighbouring pixels
+// share a voxel, the table's last voxel is the next point's) takes 12 ms a teddy frame with the
+// table, 17 sorted; the union of keyframe clouds (a point a voxel of each keyframe: every point
+// a lookup that misses the cache) 80-110 ms with the table, 22-32 ms sorted (348k points of a
+// teddy run's map).
 template <typename T, typename ColourOf>
 int64_t VoxelMeans(const double* points, int64_t n, double voxel, bool with_colours,
-                   ColourOf colour_of, T* out_points, T* out_colours) {
+                   ColourOf colour_of, T* out_points, T* out_colours, bool by_sorting) {
   if (n == 0) return 0;
-  double origin[3];
-  if (!Origin(points, n, voxel, origin)) return -2;
+  double origin[3], high[3];
+  if (!Origin(points, n, voxel, origin, high)) return -2;
+  // the largest index of each axis is the highest point's (the index grows with the value)
+  int64_t size[3];
+  if (!Cell(high, origin, voxel, size)) return -2;
+  for (int k = 0; k < 3; ++k) size[k] += 1;
+  if (by_sorting && n < (int64_t(1) << 32) &&
+      static_cast<double>(size[0]) * static_cast<double>(size[1]) *
+              static_cast<double>(size[2]) < kMaxIndex) {
+    std::vector<std::pair<uint64_t, uint32_t>> order(n);
+    for (int64_t i = 0; i < n; ++i) {
+      int64_t c[3];
+      Cell(points + 3 * i, origin, voxel, c);  // below `high`'s: within the span
+      order[i] = {static_cast<uint64_t>((c[0] * size[1] + c[1]) * size[2] + c[2]),
+                  static_cast<uint32_t>(i)};
+    }
+    const uint64_t largest = static_cast<uint64_t>(size[0] * size[1] * size[2] - 1);
+    int bits = 0;
+    while (bits < 64 && (largest >> bits) != 0) ++bits;
+    RadixSort(&order, bits);
+    return SortedMeans(points, order, with_colours, colour_of, out_points, out_colours);
+  }
   Voxels voxels(n / 4);
   for (int64_t i = 0; i < n; ++i) {
     int64_t cell[3];
@@ -260,7 +344,7 @@ int ks_camera_cloud(CameraCloudRequest* request) {
           const uint8_t* c = rgb + 3 * pixels[i];
           for (int k = 0; k < 3; ++k) colour[k] = c[k] / 255.0;
         },
-        r.points, r.colours);
+        r.points, r.colours, false);
     if (count < 0) return static_cast<int>(count);
     r.count = count;
     return 0;
@@ -280,7 +364,7 @@ int64_t ks_voxel_mean(const double* points, const double* colours, int64_t n, do
         [colours](int64_t i, double* colour) {
           for (int k = 0; k < 3; ++k) colour[k] = colours[3 * i + k];
         },
-        out_points, out_colours);
+        out_points, out_colours, true);
   } catch (const std::bad_alloc&) {
     return -1;
   }
