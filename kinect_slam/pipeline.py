@@ -432,13 +432,17 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
             return outcome
         return None
     beside = []
-    for name, step, slow in steps:
-        if slow and stop():
-            problems.append(f'{name}: not written (interrupted while writing)')
-            continue
-        outcome = attempt(name, step)
-        if isinstance(outcome, _Beside):
-            beside.append((name, outcome))
+    try:
+        for name, step, slow in steps:
+            if slow and stop():
+                problems.append(f'{name}: not written (interrupted while writing)')
+                continue
+            outcome = attempt(name, step)
+            if isinstance(outcome, _Beside):
+                beside.append((name, outcome))
+    finally:  # a file of a thread is whole or removed before this returns (also on Ctrl-C)
+        for _, writing in beside:
+            writing.wait()
     for name, writing in beside:
         attempt(name, writing.result)
     written.discard('report process')
@@ -515,8 +519,11 @@ class _Beside:
         except BaseException as failure:  # raised again by result()
             self._failure = failure
 
-    def result(self) -> object:
+    def wait(self) -> None:
         self._thread.join()
+
+    def result(self) -> object:
+        self.wait()
         if self._failure is not None:
             raise self._failure
         return self._outcome
