@@ -129,8 +129,8 @@ class Slam:
         return self.odometry.keyframes
 
     def preparer(self) -> Callable[[RgbdFrame], PreparedFrame]:
-        """A function for another thread: a frame's features and cloud computed ahead of
-        process() (Odometry.preparer)."""
+        """A function for another thread: a frame's keypoints found ahead of process()
+        (Odometry.preparer; pipeline.run calls it on its reader thread)."""
         return self.odometry.preparer()
 
     def process(self, frame: RgbdFrame, prepared: PreparedFrame | None = None

@@ -9,7 +9,7 @@
 // specification (section 9) itself.
 //
 // It decodes only what it can decode exactly as libpng inside OpenCV does, and answers
-// "not mine" (KS_PNG_DECLINED) for everything else, which images.py then gives to cv2.imdecode:
+// "not mine" (kDeclined) for everything else, which images.py then gives to cv2.imdecode:
 //   * non-interlaced 8-bit RGB (colour type 2) and 16-bit greyscale (colour type 0);
 //   * chunks IHDR first, the IDAT chunks in one run, IEND, and between them only chunks that do
 //     not change the pixels (tEXt, zTXt, iTXt, tIME, pHYs); any other chunk (tRNS, gAMA, sBIT,
@@ -215,9 +215,13 @@ int decode(const uint8_t* data, int64_t size, const Header& header, uint8_t* out
     const bool done = unit == 3 ? unfilter<3>(filtered[0], filtered + 1, previous, row, bytes)
                                 : unfilter<2>(filtered[0], filtered + 1, previous, row, bytes);
     if (!done) return kDeclined;
-    if (wide) {
+    if (wide) {  // big-endian samples into the machine's order
       uint8_t* target = out + y * bytes;
+#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ == __ORDER_BIG_ENDIAN__
+      std::memcpy(target, row, size_t(bytes));
+#else
       for (int64_t i = 0; i < bytes; i += 2) target[i] = row[i + 1], target[i + 1] = row[i];
+#endif
     }
     previous = row;
   }

@@ -13,9 +13,10 @@
 //     voxels in the order of their index triples (numpy's sorted unique keys
 //     (i0 * n1 + i1) * n2 + i2, or rows), each the mean of its points summed in their input
 //     order (numpy's bincount).
-// The sums grow in a hash table of index triples as the points come; only the voxels, far
-// fewer than the points, are sorted. A cloud with a point that is not finite, or an index
-// beyond 2^62, is left to numpy (-2).
+// A camera's cloud grows its sums in a hash table of index triples as the points come (only
+// the voxels, far fewer than the points, are sorted); a given cloud's points are radix-sorted
+// by their key, and each column summed in point order (see VoxelMeans). A cloud with a point
+// that is not finite, or an index beyond 2^62, is left to numpy (-2).
 // Built with -ffp-contract=off: no fused multiply-adds, numpy's rounding. One thread (ctypes
 // releases the GIL).
 #include <algorithm>
