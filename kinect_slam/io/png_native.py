@@ -1,6 +1,6 @@
 """The native PNG decoder `_png_native.cpp`, through ctypes: the colour (8-bit RGB) and depth
 (16-bit grey) PNGs of RGB-D datasets decoded with libdeflate's inflate, about twice as fast as
-OpenCV's libpng and zlib (a teddy pair, colour and depth: about 11 -> 6 ms; see the C++ file
+OpenCV's libpng and zlib (a teddy pair, colour and depth: about 10 -> 5.6 ms; see the C++ file
 for which files it takes).
 
 setup.py builds it as an optional extension next to this module; it opens libdeflate
@@ -8,7 +8,7 @@ setup.py builds it as an optional extension next to this module; it opens libdef
 it against OpenCV on images it encodes; when it is not built, libdeflate is missing or the check
 fails it says why once and returns None, and images.py decodes every file with OpenCV. A file
 it does not take (another format, a damaged one) it declines, and OpenCV decodes or reports it:
-the pixels and the messages are OpenCV's either way (test_io holds them together).
+the pixels and the messages are OpenCV's either way (test_tum holds them together).
 """
 from __future__ import annotations
 
