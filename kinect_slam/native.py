@@ -155,10 +155,12 @@ def helper_path(folder: Path, name: str) -> Path | None:
     return None
 
 
-def load_helper(folder: Path, name: str, abi_function: str, abi: int) -> ctypes.CDLL:
+def load_helper(folder: Path, name: str, abi_function: str, abi: int,
+                supported: tuple[str, str] | None = None) -> ctypes.CDLL:
     """The helper library, when it is built and its `abi_function()` returns `abi` (built from
-    the source this code expects); HelperUnavailable saying why otherwise. Its calls release
-    the GIL (ctypes.CDLL)."""
+    the source this code expects); HelperUnavailable saying why otherwise. supported: (the name
+    of a function of the library that returns 1 when it can work here, the reason it cannot).
+    Its calls release the GIL (ctypes.CDLL)."""
     path = helper_path(folder, name)
     if path is None:
         raise HelperUnavailable(f'{name} is not built (setup.py builds it with a C++ compiler)')
@@ -173,6 +175,11 @@ def load_helper(folder: Path, name: str, abi_function: str, abi: int) -> ctypes.
         raise HelperUnavailable(f'{path.name} was built from another version of its source '
                                 f'(interface {found}, expected {abi}); rebuild it: '
                                 f'./run.sh setup')
+    if supported is not None:
+        works = getattr(library, supported[0])
+        works.restype = ctypes.c_int
+        if not works():
+            raise HelperUnavailable(supported[1])
     return library
 
 

@@ -80,11 +80,9 @@ def library_path() -> Path | None:
 
 
 def _load() -> NativeMatcher:
-    library = load_helper(Path(__file__).parent, LIBRARY, 'ks_match_abi', ABI)
-    library.ks_match_supported.restype = ctypes.c_int
-    if not library.ks_match_supported():
-        raise HelperUnavailable('this CPU has no popcnt instruction')
-    native = NativeMatcher(library)
+    native = NativeMatcher(load_helper(
+        Path(__file__).parent, LIBRARY, 'ks_match_abi', ABI,
+        supported=('ks_match_supported', 'this CPU has no popcnt instruction')))
     _check(native)
     return native
 

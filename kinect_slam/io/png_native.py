@@ -50,11 +50,9 @@ class NativePng:
 
 
 def _load() -> NativePng:
-    library = load_helper(Path(__file__).parent, LIBRARY, 'ks_png_abi', ABI)
-    library.ks_png_available.restype = ctypes.c_int
-    if not library.ks_png_available():
-        raise HelperUnavailable('libdeflate.so.0 cannot be opened (Debian: libdeflate0)')
-    native = NativePng(library)
+    native = NativePng(load_helper(
+        Path(__file__).parent, LIBRARY, 'ks_png_abi', ABI,
+        supported=('ks_png_available', 'libdeflate.so.0 cannot be opened (Debian: libdeflate0)')))
     _check(native)
     return native
 
