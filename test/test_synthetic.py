@@ -52,6 +52,20 @@ def test_frames_are_deterministic_and_random_access(noisy):
     assert noisy.intrinsics == Intrinsics(131.25, 131.25, 79.5, 59.5, 160, 120)
 
 
+def test_a_face_looks_the_same_whichever_view_shows_it_first():
+    """The texture atlas is painted face by face as views first show them (a one-frame run
+    needs a few faces): the same texels, and so the same images, in any order."""
+    from kinect_slam.datasets.synthetic import Scene
+    boxes, camera = make_scene('room', 4).boxes, Intrinsics(131.25, 131.25, 79.5, 59.5, 160, 120)
+    poses = camera_trajectory('loop', 40, 4)
+    one, other = Scene(boxes, 4), Scene(boxes, 4)
+    render_view(one, poses[0], camera)
+    late, first = render_view(one, poses[20], camera)[0], render_view(other, poses[20], camera)[0]
+    assert np.array_equal(late, first) and late.std() > 10
+    assert np.array_equal(one.atlas, other.atlas) and one.atlas.any(axis=2).mean() > 0.5
+    assert np.array_equal(one.atlas, make_scene('room', 4).atlas)
+
+
 def test_noise_free_depth_lies_on_the_true_surfaces(clean):
     scene = clean.scene
     for i in (0, 29):

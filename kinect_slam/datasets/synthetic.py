@@ -12,9 +12,10 @@ import functools
 import itertools
 import logging
 import statistics
+import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -32,6 +33,7 @@ FRAME_RATE_HZ = 30.0
 START_STAMP = 1000.0          # s, stamp of frame 0
 DEPTH_DELAY_S = 0.005         # depth stamps trail colour stamps in written TUM folders
 TEXEL_M = 0.004               # texture resolution on every surface
+_PAD = 2                      # texels of replicated border around each face in the atlas
 ROOM_LO, ROOM_HI = np.array([-3.0, -2.5, 0.0]), np.array([3.0, 2.5, 2.8])
 CAMERA_ZONE = np.array([1.2, 0.9])   # |x|, |y| the trajectories stay within
 CLEARANCE_M = 0.6                    # boxes keep at least this far from the camera zone
@@ -96,7 +98,7 @@ class Face:
 
 
 class Scene:
-    """The room (seen from inside) plus boxes, with a texture atlas built on first use.
+    """The room (seen from inside) plus boxes, with a texture atlas painted as views show it.
 
     bounds: 2x3 room corners (m). boxes: list of Box. faces: every textured rectangle.
     patch_sites: where the repeated 0.8 m texture patch lies (rectangles on the walls; empty
@@ -107,6 +109,7 @@ class Scene:
 
     def __init__(self, boxes: list[Box], seed: int = 0, repeated: bool = False):
         self.boxes, self.bounds, self._seed = list(boxes), np.stack([ROOM_LO, ROOM_HI]), seed
+        self._paint_lock, self._made = threading.Lock(), None
         if len(self.boxes) > 41:
             raise ConfigError(f'synthetic scene: face ids are uint8, so at most 41 boxes, '
                               f'got {len(self.boxes)}')
@@ -140,15 +143,34 @@ class Scene:
 
     @property
     def atlas(self) -> np.ndarray:
-        """H x 4096 x 3 uint8 RGB texels (TEXEL_M) of every face, shading baked in."""
-        return self._textures[0]
+        """H x 4096 x 3 uint8 RGB texels (TEXEL_M) of every face, shading baked in (read-only)."""
+        return self.painted(range(len(self.faces)))
 
-    @functools.cached_property
+    def painted(self, faces: Iterable[int]) -> np.ndarray:
+        """The atlas (read-only) with at least `faces` painted. A face's texels are made when a
+        view first shows it (half a second for the room's 66 faces; the default sweep's first
+        view shows 9); they are the same whichever face comes first, since the random numbers
+        of every face were drawn up front, in one order."""
+        atlas = self._textures[0]
+        with self._paint_lock:
+            for k in faces:
+                if self._unpainted[k] is not None:
+                    self._paint(k, *self._unpainted[k])
+                    self._unpainted[k] = None
+        return atlas
+
+    @property
     def _textures(self) -> tuple[np.ndarray, np.ndarray]:
-        """(atlas, lut): lut[:, k] maps a world point p on face k to the atlas pixel
-        x = p . lut[0:3, k] + lut[3, k], y = p . lut[4:7, k] + lut[7, k]."""
+        with self._paint_lock:  # one atlas, also when two threads render the first views
+            if self._made is None:
+                self._made = self._make_textures()
+            return self._made
+
+    def _make_textures(self) -> tuple[np.ndarray, np.ndarray]:
+        """(atlas, lut), the atlas still unpainted: lut[:, k] maps a world point p on face k to
+        the atlas pixel x = p . lut[0:3, k] + lut[3, k], y = p . lut[4:7, k] + lut[7, k]."""
         # a replicated border of `pad` texels: bilinear sampling never reads another face
-        rng, pad, width = np.random.default_rng([self._seed, 3]), 2, 4096
+        rng, pad, width = np.random.default_rng([self._seed, 3]), _PAD, 4096
         sizes = [(int(np.ceil(f.size[0] / TEXEL_M)), int(np.ceil(f.size[1] / TEXEL_M)))
                  for f in self.faces]
         offsets, x, y, shelf = [None] * len(sizes), 0, 0, 0
@@ -157,24 +179,34 @@ class Scene:
             if x + w > width:
                 x, y, shelf = 0, y + shelf, 0
             offsets[k], x, shelf = (x, y), x + w, max(shelf, h)
-        atlas, lut = np.zeros((y + shelf, width, 3), np.uint8), np.zeros((8, 256), np.float32)
-        patch = _texture(200, 200, rng)  # drawn even if unused: 'room' and 'repeated' then agree
+        self._atlas = np.zeros((y + shelf, width, 3), np.uint8)  # painted in place
+        lut = np.zeros((8, 256), np.float32)
+        self._patch = _TextureDraws(200, 200, rng)  # drawn even if unused: 'room' and 'repeated'
+        self._unpainted = []                        # then agree
         for k, (face, (w, h), (x0, y0)) in enumerate(zip(self.faces, sizes, offsets)):
-            tex = _texture(w, h, rng)
-            for site in self.patch_sites:
-                if face.owner == -1 and site.normal @ face.normal > 0.5:  # the wall it lies on
-                    u0, v0 = np.round((site.origin - face.origin) @ np.stack(
-                        [face.u_axis, face.v_axis], axis=1) / TEXEL_M).astype(int)
-                    tex[v0:v0 + 200, u0:u0 + 200] = patch
-            tex = cv2.GaussianBlur(tex, (0, 0), 0.7)  # pre-filter against minification aliasing
-            tex = cv2.multiply(tex, self._shading(face, w, h), dtype=cv2.CV_8U)
-            atlas[y0:y0 + h + 2 * pad, x0:x0 + w + 2 * pad] = cv2.copyMakeBorder(
-                tex, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+            self._unpainted.append((w, h, x0, y0, _TextureDraws(w, h, rng)))
             ax, ay = face.u_axis / TEXEL_M, face.v_axis / TEXEL_M  # texel i is centred on pixel i
             lut[:, k] = [*ax, x0 + pad - 0.5 - face.origin @ ax,
                          *ay, y0 + pad - 0.5 - face.origin @ ay]
+        atlas = self._atlas.view()
         atlas.flags.writeable = False
         return atlas, lut
+
+    def _paint(self, k: int, w: int, h: int, x0: int, y0: int, draws: '_TextureDraws') -> None:
+        """Face k's texels (and its border) into the atlas."""
+        face = self.faces[k]
+        tex = draws.paint()
+        for site in self.patch_sites:
+            if face.owner == -1 and site.normal @ face.normal > 0.5:  # the wall it lies on
+                if isinstance(self._patch, _TextureDraws):
+                    self._patch = self._patch.paint()
+                u0, v0 = np.round((site.origin - face.origin) @ np.stack(
+                    [face.u_axis, face.v_axis], axis=1) / TEXEL_M).astype(int)
+                tex[v0:v0 + 200, u0:u0 + 200] = self._patch
+        tex = cv2.GaussianBlur(tex, (0, 0), 0.7)  # pre-filter against minification aliasing
+        tex = cv2.multiply(tex, self._shading(face, w, h), dtype=cv2.CV_8U)
+        self._atlas[y0:y0 + h + 2 * _PAD, x0:x0 + w + 2 * _PAD] = cv2.copyMakeBorder(
+            tex, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_REPLICATE)
 
     @staticmethod
     def _shading(face: Face, w: int, h: int, step: int = 16) -> np.ndarray:
@@ -285,43 +317,68 @@ class Scene:
         return cv2.remap(self.atlas, map_x, map_y, cv2.INTER_LINEAR).reshape(-1, 3)[:len(points)]
 
 
-def _texture(w: int, h: int, rng: np.random.Generator) -> np.ndarray:
-    """h x w x 3 uint8 albedo: multi-scale value noise under random shapes and glyphs."""
-    def noise(scale_m, channels, cells=(w, h)):  # value noise of feature size scale_m
-        grid = rng.uniform(-1, 1, (int(h * TEXEL_M / scale_m) + 2, int(w * TEXEL_M / scale_m) + 2,
-                                   channels)).astype(np.float32)
-        return cv2.resize(grid, cells, interpolation=cv2.INTER_CUBIC).reshape(*cells[::-1], -1)
+class _TextureDraws:
+    """The random numbers of one h x w texture, drawn at once (`paint()` makes the texture
+    from them later): every face's are drawn from the scene's generator in one order, so a face
+    painted first or last gets the same texels."""
 
-    # colour varies slowly: build it on a 3 cm grid and upsample once
-    coarse = (w // 8 + 1, h // 8 + 1)
-    colour = rng.uniform(70, 190, 3) + 50 * noise(0.6, 3, coarse) + 35 * noise(0.15, 3, coarse)
-    colour = cv2.resize(colour.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-    grain = 30 * noise(0.04, 1) + 18 * noise(0.012, 1)
-    tex = np.clip(colour + grain, 0, 255).astype(np.uint8)
-    n = int(45 * w * h * TEXEL_M ** 2) + 3  # shapes per m^2
-    size = np.exp(rng.uniform(np.log(0.015), np.log(0.25), n)) / TEXEL_M  # texels
-    centre = rng.uniform(0, 1, (n, 2)) * (w, h)
-    angle = rng.uniform(0, np.pi, n)
-    axis = np.stack([np.cos(angle), np.sin(angle)], axis=1) * size[:, None] / 2
-    across = axis[:, ::-1] * [-1, 1] * rng.uniform(0.2, 1, (n, 1))
-    rects = np.stack([centre + axis + across, centre + axis - across, centre - axis - across,
-                      centre - axis + across], axis=1).astype(np.int32)
-    ends = (centre + 2 * axis).astype(np.int32).tolist()
-    kinds, colours = rng.integers(0, 4, n), rng.integers(0, 256, (n, 3)).tolist()
-    letters = rng.choice(list('ABDEFGHKMNPRSTWXYZ2345789'), (n, 3))
-    glyphs = [''.join(g[:m]) for g, m in zip(letters, rng.integers(1, 4, n))]
-    thick, points = np.maximum(1, size / 15).astype(int).tolist(), centre.astype(int).tolist()
-    for k in range(n):
-        if kinds[k] == 0:
-            cv2.fillConvexPoly(tex, rects[k], colours[k], cv2.LINE_AA)
-        elif kinds[k] == 1:
-            cv2.circle(tex, points[k], int(size[k] / 2) + 1, colours[k], -1, cv2.LINE_AA)
-        elif kinds[k] == 2:
-            cv2.line(tex, points[k], ends[k], colours[k], thick[k], cv2.LINE_AA)
-        else:
-            cv2.putText(tex, glyphs[k], points[k], cv2.FONT_HERSHEY_SIMPLEX, size[k] / 30,
-                        colours[k], thick[k], cv2.LINE_AA)
-    return tex
+    def __init__(self, w: int, h: int, rng: np.random.Generator):
+        self.w, self.h = w, h
+        def grid(scale_m, channels):  # value noise of feature size scale_m  # noqa: E306
+            return rng.uniform(-1, 1, (int(h * TEXEL_M / scale_m) + 2,
+                                       int(w * TEXEL_M / scale_m) + 2, channels)).astype(
+                                           np.float32)
+        self.tint = rng.uniform(70, 190, 3)
+        self.colour_grids = grid(0.6, 3), grid(0.15, 3)
+        self.grain_grids = grid(0.04, 1), grid(0.012, 1)
+        n = int(45 * w * h * TEXEL_M ** 2) + 3  # shapes per m^2
+        self.size = np.exp(rng.uniform(np.log(0.015), np.log(0.25), n)) / TEXEL_M  # texels
+        self.centre = rng.uniform(0, 1, (n, 2)) * (w, h)
+        self.angle = rng.uniform(0, np.pi, n)
+        self.width = rng.uniform(0.2, 1, (n, 1))
+        self.kinds, self.colours = rng.integers(0, 4, n), rng.integers(0, 256, (n, 3)).tolist()
+        self.letters = rng.choice(list('ABDEFGHKMNPRSTWXYZ2345789'), (n, 3))
+        self.lengths = rng.integers(1, 4, n)
+
+    def paint(self) -> np.ndarray:
+        """h x w x 3 uint8 albedo: multi-scale value noise under random shapes and glyphs."""
+        w, h = self.w, self.h
+        def noise(grid, cells=(w, h)):  # noqa: E306
+            return cv2.resize(grid, cells, interpolation=cv2.INTER_CUBIC).reshape(*cells[::-1],
+                                                                                  -1)
+        # colour varies slowly: build it on a 3 cm grid and upsample once
+        coarse = (w // 8 + 1, h // 8 + 1)
+        colour = (self.tint + 50 * noise(self.colour_grids[0], coarse)
+                  + 35 * noise(self.colour_grids[1], coarse))
+        colour = cv2.resize(colour.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+        grain = noise(self.grain_grids[0])
+        grain *= 30
+        fine = noise(self.grain_grids[1])
+        fine *= 18
+        grain += fine
+        colour += grain
+        flat = colour.reshape(h, -1)  # one channel: cv2's scalars then apply to every value
+        tex = cv2.min(cv2.max(flat, 0.0), 255.0).astype(np.uint8).reshape(h, w, 3)  # np.clip
+        size, centre = self.size, self.centre
+        axis = np.stack([np.cos(self.angle), np.sin(self.angle)], axis=1) * size[:, None] / 2
+        across = axis[:, ::-1] * [-1, 1] * self.width
+        rects = np.stack([centre + axis + across, centre + axis - across,
+                          centre - axis - across, centre - axis + across], axis=1).astype(np.int32)
+        ends = (centre + 2 * axis).astype(np.int32).tolist()
+        kinds, colours = self.kinds, self.colours
+        glyphs = [''.join(g[:m]) for g, m in zip(self.letters, self.lengths)]
+        thick, points = np.maximum(1, size / 15).astype(int).tolist(), centre.astype(int).tolist()
+        for k in range(len(size)):
+            if kinds[k] == 0:
+                cv2.fillConvexPoly(tex, rects[k], colours[k], cv2.LINE_AA)
+            elif kinds[k] == 1:
+                cv2.circle(tex, points[k], int(size[k] / 2) + 1, colours[k], -1, cv2.LINE_AA)
+            elif kinds[k] == 2:
+                cv2.line(tex, points[k], ends[k], colours[k], thick[k], cv2.LINE_AA)
+            else:
+                cv2.putText(tex, glyphs[k], points[k], cv2.FONT_HERSHEY_SIMPLEX, size[k] / 30,
+                            colours[k], thick[k], cv2.LINE_AA)
+        return tex
 
 
 # (centre x, y, size x, y, z, yaw) of the floor boxes, all CLEARANCE_M from the camera zone
@@ -355,7 +412,7 @@ def _layout(rng: np.random.Generator) -> list[Box]:
 
 @functools.lru_cache(maxsize=4)
 def make_scene(kind: str = 'room', seed: int = 0) -> Scene:
-    """The scene of a seed (cached: its texture atlas takes about a second to build).
+    """The scene of a seed (cached: its texture atlas takes most of a second to paint).
 
     kind 'room': every surface textured differently; 'repeated': besides, the same 0.8 m texture
     patch hangs on all four walls, to confuse place recognition.
@@ -437,7 +494,8 @@ def render_view(scene: Scene, T_world_cam: np.ndarray, intrinsics: Intrinsics):
     windows = [_box_window(box, T_cam_world, K, W, H) for box in scene.boxes]
     depth, face = scene.cast(o, d, windows)
     map_x, map_y = scene.atlas_coords([float(o[a]) + depth * d[a] for a in range(3)], face)
-    return cv2.remap(scene.atlas, map_x, map_y, cv2.INTER_LINEAR), depth
+    atlas = scene.painted(np.flatnonzero(np.bincount(face.ravel(), minlength=len(scene.faces))))
+    return cv2.remap(atlas, map_x, map_y, cv2.INTER_LINEAR), depth
 
 
 @functools.cache
