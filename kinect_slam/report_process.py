@@ -3,10 +3,12 @@ other results.
 
 The figures cost about two seconds of matplotlib at the end of every run (its import, 0.3-0.6 s,
 and seven figures to draw, 0.1-0.4 s each): as long as all the other results together. The
-command line starts these processes when a run starts (`ReportProcess.start`). They import
+command line starts the first process when a run starts (`ReportProcess.start`). It imports
 matplotlib and the report's modules while the run imports its own and tracks the frames, then
-draw in two steps as the files they read appear, each its share of the figures (SHARES), side
-by side on the two cores the run leaves idle at its end:
+forks the second (the imports, about a second of CPU, are paid once: the run's frames compete
+with them for the same two cores). The two draw in two steps as the files they read appear,
+each its share of the figures (SHARES), side by side on the two cores the run leaves idle at its
+end:
 
 * `begin(folder, map_document)`, once the text files are written: trajectory.png and the
   figures of the trajectory, the errors, the stage times and the loop closures, while the run
@@ -20,14 +22,17 @@ Whatever goes wrong on that side (a process cannot start, dies, a figure raises,
 within `ANSWER_TIMEOUT_S`) is reported by `finish()` as a ReportProcessError, and the run draws
 in its own process what was not confirmed: a report is never lost to this.
 
-Protocol: one JSON object per line on a child's stdin, one JSON answer line each on its
-stdout: {"ok": true, "written": [...], "entries": [...], "log": [[level, message], ...]} or
-{"error": "...", "log": ...}; the log records are the child's, logged again by the parent (its
-handlers, its throttle). Paths travel as os.fsdecode text (JSON escapes the surrogates of
-non-UTF-8 bytes). A child runs in a session of its own, so a terminal's Ctrl-C and hang-up,
-which reach the run's whole process group, are for the run alone: the run decides what is
+Protocol: a child's first line, once it has imported, is {"ready": its pid}; then one JSON
+object per line on a child's stdin, one JSON answer line each on its stdout: {"ok": true,
+"written": [...], "entries": [...], "log": [[level, message], ...]} or {"error": "...",
+"log": ...}; the log records are the child's, logged again by the parent (its handlers, its
+throttle). The second child's pipes are two more the parent makes and the first passes on.
+Paths travel as os.fsdecode text (JSON escapes the surrogates of non-UTF-8 bytes). A child
+runs in a session of its own, so a terminal's Ctrl-C and hang-up, which reach the run's whole
+process group, are for the run alone: the run decides what is
 still written. A child ends when its stdin closes, and is killed when the process that started
-it ends (Linux; start it from a thread that lives as long as the run, as the command line does).
+it ends (Linux; start it from a thread that lives as long as the run, as the command line does):
+the second when the first ends, so the parent ends the second first.
 """
 from __future__ import annotations
 
@@ -67,10 +72,11 @@ class ReportProcessError(KinectSlamError):
 class _Child:
     """One report process: its commands sent, answers read (JSON lines)."""
 
-    def __init__(self, process: subprocess.Popen):
+    def __init__(self, process: 'subprocess.Popen | _Forked'):
         self.process = process
         self.pending = 0  # commands sent whose answer was not read yet
         self.buffer = b''
+        self.ready = False  # its first line, {"ready": pid}, was read
 
     def send(self, command: dict) -> None:
         try:
@@ -80,9 +86,41 @@ class _Child:
             raise ReportProcessError(f'report process gone ({failure})') from None
         self.pending += 1
 
+    def wait_ready(self, deadline: float) -> None:
+        """Until its first line came (it has imported; the second child exists then)."""
+        while not self.ready:
+            self._take_ready_line(self._line(deadline, lambda: False))
+
     def answer(self, deadline: float, stop: Callable[[], bool]) -> dict | None:
         """The next answer; None when stop() said so first (what is there already is read
         before stop() or the deadline can end the wait)."""
+        line = self._line(deadline, stop)
+        while line is not None and not self.ready:
+            self._take_ready_line(line)
+            line = self._line(deadline, stop)
+        if line is None:
+            return None
+        self.pending -= 1
+        try:
+            answer = json.loads(line)
+        except ValueError:
+            raise ReportProcessError(f'report process: unreadable answer {line[:80]!r}') from None
+        if not isinstance(answer, dict):
+            raise ReportProcessError(f'report process: unreadable answer {line[:80]!r}')
+        return answer
+
+    def _take_ready_line(self, line: bytes) -> None:
+        try:
+            pid = int(json.loads(line)['ready'])
+        except (ValueError, KeyError, TypeError):
+            raise ReportProcessError(
+                f'report process: unreadable first line {line[:80]!r}') from None
+        if isinstance(self.process, _Forked):
+            self.process.pid = pid
+        self.ready = True
+
+    def _line(self, deadline: float, stop: Callable[[], bool]) -> bytes | None:
+        """Its next line; None when stop() said so first."""
         stream = self.process.stdout
         while b'\n' not in self.buffer:
             remaining = deadline - time.monotonic()
@@ -97,17 +135,11 @@ class _Child:
                 chunk = os.read(stream.fileno(), 65536)
                 if not chunk:
                     code = self.process.wait()
-                    raise ReportProcessError(f'report process ended (exit status {code})')
+                    raise ReportProcessError('report process ended' + (
+                        '' if code is None else f' (exit status {code})'))
                 self.buffer += chunk
         line, self.buffer = self.buffer.split(b'\n', 1)
-        self.pending -= 1
-        try:
-            answer = json.loads(line)
-        except ValueError:
-            raise ReportProcessError(f'report process: unreadable answer {line[:80]!r}') from None
-        if not isinstance(answer, dict):
-            raise ReportProcessError(f'report process: unreadable answer {line[:80]!r}')
-        return answer
+        return line
 
     def end(self) -> None:
         """Stop it mid-work: SIGTERM first, on which it removes the file it is writing
@@ -134,6 +166,11 @@ class _Child:
                     process.stdin.close()  # it ends after the command it is on
                 except OSError:
                     pass
+                if not self.ready:  # the second's pid: it is waited for, not left to the first
+                    try:
+                        self.wait_ready(time.monotonic() + 5.0)
+                    except ReportProcessError:
+                        pass
             try:
                 process.wait(timeout=5.0)
             except subprocess.TimeoutExpired:
@@ -145,37 +182,102 @@ class _Child:
                 pass
 
 
+class _Forked:
+    """The second report process as the parent sees it, where a Popen would be: the first
+    forked it, so it is not this process's child. Its pipes are this process's; its pid is
+    known from its ready line (before that, it lives as long as the first may still fork it)."""
+
+    def __init__(self, first: subprocess.Popen, stdin, stdout):
+        self.first, self.stdin, self.stdout = first, stdin, stdout
+        self.pid: int | None = None
+
+    def poll(self) -> int | None:
+        """None while it runs (its exit status is the first's to collect: -1 once ended)."""
+        if self.pid is None:
+            return self.first.poll() and -1
+        try:
+            with open(f'/proc/{self.pid}/stat') as stat:  # ended: a zombie, or another's pid
+                fields = stat.read().rsplit(')', 1)[1].split()
+            running = fields[0] != 'Z' and int(fields[1]) == self.first.pid
+        except FileNotFoundError:
+            running = False
+        except OSError:  # no /proc: it answers signal 0 while it exists
+            try:
+                os.kill(self.pid, 0)
+                running = True
+            except OSError:
+                running = False
+        return None if running else -1
+
+    def wait(self, timeout: float | None = None) -> int | None:
+        """Until it has ended; at once when its pid is not known (it never said it was up:
+        it then owes nothing, and ends with the first)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.pid is not None and self.poll() is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired('report process', timeout)
+            time.sleep(0.01)
+        return None
+
+    def terminate(self) -> None:
+        self._signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self._signal(signal.SIGKILL)
+
+    def _signal(self, number: int) -> None:
+        if self.pid is not None and self.poll() is None:
+            try:
+                os.kill(self.pid, number)
+            except OSError:  # it has just ended
+                pass
+
+
 class ReportProcess:
     """The parent's end: start(), begin(folder), finish(), close() (also as a context). It
     drives up to two report processes, which share the figures (SHARES)."""
 
-    def __init__(self, processes: list[subprocess.Popen]):
+    def __init__(self, processes: 'list[subprocess.Popen | _Forked]'):
         self._children = [_Child(process) for process in processes]
         self.written: list[str] = []  # files the children confirmed (names within the folder)
         self._entries: list[dict] = []  # the second one's figures, for the page
 
     @property
     def pids(self) -> list[int]:
+        """The children's pids, once they are up (it waits for their imports)."""
+        deadline = time.monotonic() + ANSWER_TIMEOUT_S
+        for child in self._children:
+            child.wait_ready(deadline)
         return [child.process.pid for child in self._children]
 
     @classmethod
     def start(cls, processes: int = 2) -> 'ReportProcess | None':
         """The children started (they import while the caller goes on); None when none can
         be. processes: 1 or 2 (two draw the figures side by side: half the wait at the end of
-        a run, for a second interpreter's imports while the frames are tracked)."""
-        started = []
-        for _ in range(processes):
-            try:
-                started.append(subprocess.Popen(
-                    [sys.executable, '-c', CHILD, str(logging.getLogger().getEffectiveLevel()),
-                     str(os.getpid())],
-                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, close_fds=True,
-                    start_new_session=True))  # a terminal's Ctrl-C or hang-up is for the run
-            except OSError as failure:
-                log.info('no%s report process (%s)%s', ' second' if started else '', failure,
-                         '' if started else ': the report is drawn at the end')
-                break
-        return cls(started) if started else None
+        a run; the second is forked by the first once it has imported, where there is fork)."""
+        second = processes >= 2 and hasattr(os, 'fork')
+        pipes = [os.pipe(), os.pipe()] if second else []  # its commands, its answers
+        # the second's ends: the first gets them and gives them on
+        passed = (pipes[0][0], pipes[1][1]) if second else ()
+        try:
+            first = subprocess.Popen(
+                [sys.executable, '-c', CHILD, str(logging.getLogger().getEffectiveLevel()),
+                 str(os.getpid()), ','.join(map(str, passed))],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, close_fds=True, pass_fds=passed,
+                start_new_session=True)  # a terminal's Ctrl-C or hang-up is for the run
+        except OSError as failure:
+            for read, write in pipes:
+                os.close(read)
+                os.close(write)
+            log.info('no report process (%s): the report is drawn at the end', failure)
+            return None
+        children = [first]
+        if second:
+            for end in passed:
+                os.close(end)
+            children.append(_Forked(first, os.fdopen(pipes[0][1], 'wb'),
+                                    os.fdopen(pipes[1][0], 'rb')))
+        return cls(children)
 
     def __enter__(self) -> 'ReportProcess':
         return self
@@ -220,8 +322,8 @@ class ReportProcess:
 
     def close(self) -> None:
         """End the children: at once those that owe nothing, else after their work, and in
-        any case within a few seconds."""
-        for child in self._children:
+        any case within a few seconds (the second first: it ends with the first)."""
+        for child in reversed(self._children):
             child.close()
 
     # ------------------------------------------------------------------------------ helpers
@@ -248,7 +350,7 @@ class ReportProcess:
                 self.written += answer.get('written', [])
 
     def _end(self) -> None:
-        for child in self._children:
+        for child in reversed(self._children):  # the second first: it ends with the first
             child.end()
 
 
@@ -265,14 +367,21 @@ class _Collect(logging.Handler):
         self.records.append([record.levelno, record.getMessage()])
 
 
-def serve(commands, answers, level: int = logging.WARNING) -> None:
-    """The child's loop: commands (binary lines) in, answers out, until the input ends."""
+def serve(commands, answers, level: int = logging.WARNING,
+          second: tuple[int, int] | None = None) -> None:
+    """The child's loop: commands (binary lines) in, answers out, until the input ends.
+    second: the file descriptors of another child's commands and answers, forked here once
+    the imports are done (it then serves those)."""
     collect = _Collect()
     root = logging.getLogger()
     root.handlers[:] = [collect]
     root.setLevel(level)
     from kinect_slam.report import ReportDrawing, plot_run_trajectory, warm_up
     warm_up()
+    if second is not None:
+        commands, answers = _fork(commands, answers, *second)
+    answers.write(json.dumps({'ready': os.getpid()}).encode('ascii') + b'\n')
+    answers.flush()
     drawing = None
     for line in commands:
         collect.records = []
@@ -320,6 +429,28 @@ def _end_with_parent(parent: int) -> None:
         os._exit(0)
 
 
+def _fork(commands, answers, their_commands: int, their_answers: int):
+    """The second child, forked from this one (single-threaded, imports done): it serves
+    their_commands and their_answers, this one its own; each closes the other's ends, so that
+    either one's end shows as the end of its pipes."""
+    first = os.getpid()
+    try:
+        child = os.fork()
+    except OSError:  # its pipes end: the parent draws its share
+        child = -1
+    if child:  # the first
+        os.close(their_commands)
+        os.close(their_answers)
+        signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # it is reaped when it ends
+        return commands, answers
+    answers.close()
+    null = os.open(os.devnull, os.O_RDONLY)  # the first's commands are not for this one
+    os.dup2(null, 0)
+    os.close(null)
+    _end_with_parent(first)  # PR_SET_PDEATHSIG is not inherited
+    return os.fdopen(their_commands, 'rb'), os.fdopen(their_answers, 'wb')
+
+
 def _terminated(number: int, frame) -> None:
     raise SystemExit(1)  # unwinds: the file being written is removed, not left half-written
 
@@ -330,10 +461,11 @@ def main(argv: list[str]) -> None:
     level = int(argv[0]) if argv else logging.WARNING
     if len(argv) > 1:
         _end_with_parent(int(argv[1]))
+    second = tuple(map(int, argv[2].split(','))) if len(argv) > 2 and argv[2] else None
     answers = os.fdopen(os.dup(1), 'wb')
     os.dup2(2, 1)  # what a library prints goes to stderr, not into the answers
     try:
-        serve(sys.stdin.buffer, answers, level)
+        serve(sys.stdin.buffer, answers, level, second)
     except (BrokenPipeError, KeyboardInterrupt):  # the parent is gone
         pass
     except SystemExit:  # SIGTERM: the run ended it
