@@ -1,4 +1,5 @@
 """Shared fixtures: the real data folder (tests skip when absent) and small synthetic data."""
+import logging
 import os
 import sys
 from importlib.machinery import PathFinder
@@ -31,6 +32,18 @@ def _test_the_installed_package() -> None:
 
 
 _test_the_installed_package()
+
+
+@pytest.fixture(autouse=True)
+def _root_logging_as_it_was():
+    """A command line run in a test (main() with -q, say) sets the root logger's level for the
+    process: put it back, so that the next test's caplog sees warnings."""
+    root = logging.getLogger()
+    level = root.level
+    yield
+    root.setLevel(level)
+
+
 SHARED_DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'
 TEDDY = SHARED_DATA / 'rgbd_dataset_freiburg3_teddy_0-149'
 TEDDY_BAG = SHARED_DATA / 'rgbd_dataset_freiburg3_teddy_0-39.bag'
