@@ -45,19 +45,29 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
              should_stop: Callable[[], bool] = lambda: False,
              prepare: Callable[[RgbdFrame], object] | None = None) -> Iterator[tuple]:
     """Yield (frame, decode ms) while a background thread reads ahead; with `prepare`,
-    (frame, decode ms, prepare(frame)), prepare() called on that thread too (None for a frame
-    that fails RgbdFrame.validate or on which prepare raised: the consumer then finds out
-    itself, as without it).
+    (frame, decode ms, prepare(frame)), prepare() called on a second thread while the first
+    reads the next frame (None for a frame that fails RgbdFrame.validate or on which prepare
+    raised: the consumer then finds out itself, as without it).
 
     Image decoding (libdeflate, OpenCV) and ORB release the GIL, so on two cores they overlap
-    with tracking (teddy odometry with Slam.preparer's keypoints found on this thread: 45.2 ->
-    56.7 fps, A/B x4 in one process, 2026-12-24). An exception in the reader is re-raised in
-    the consumer. While waiting for a slow reader the consumer looks at should_stop() every
-    0.1 s and ends when it says so.
+    with each other and with tracking (teddy odometry with Slam.preparer's keypoints found on
+    the reader thread: 45.2 -> 56.7 fps, A/B x4 in one process, 2026-12-24). An exception in
+    a reader is re-raised in the consumer. While waiting for a slow reader the consumer looks
+    at should_stop() every 0.1 s and ends when it says so.
     """
     items: queue.Queue = queue.Queue(maxsize=depth)
+    decoded: queue.Queue = queue.Queue(maxsize=2) if prepare is not None else items
     done = object()
     stop = threading.Event()
+
+    def put(into: queue.Queue, item) -> bool:  # False once the consumer has stopped
+        while not stop.is_set():
+            try:
+                into.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
 
     def reader():
         try:
@@ -68,16 +78,30 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
                     frame = next(iterator)
                 except StopIteration:
                     break
-                item = (frame, (time.perf_counter() - start) * 1e3)
-                if prepare is not None:
-                    item += (_prepared(frame, prepare),)
-                items.put(item)
+                if not put(decoded, (frame, (time.perf_counter() - start) * 1e3)):
+                    return
         except BaseException as error:  # handed to the consumer
-            items.put(error)
-        items.put(done)
+            put(decoded, error)
+        put(decoded, done)
 
-    thread = threading.Thread(target=reader, name='kinect_slam-prefetch', daemon=True)
-    thread.start()
+    def preparer():
+        while not stop.is_set():
+            try:
+                item = decoded.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            if item is done or isinstance(item, BaseException):
+                put(items, item)
+                return
+            if not put(items, item + (_prepared(item[0], prepare),)):
+                return
+
+    threads = [threading.Thread(target=reader, name='kinect_slam-prefetch', daemon=True)]
+    if prepare is not None:
+        threads.append(threading.Thread(target=preparer, name='kinect_slam-prepare',
+                                        daemon=True))
+    for thread in threads:
+        thread.start()
     try:
         while True:
             try:
@@ -93,11 +117,8 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
             yield item
     finally:
         stop.set()
-        while thread.is_alive():  # unblock a reader waiting on a full queue
-            try:
-                items.get_nowait()
-            except queue.Empty:
-                thread.join(0.05)
+        for thread in threads:  # each gives up within 0.05 s (a frame being read is finished)
+            thread.join()
 
 
 def _prepared(frame: RgbdFrame, prepare: Callable[[RgbdFrame], object]):
