@@ -25,7 +25,10 @@ up to 1.5x between runs):
 - command line: `kinect-slam run` on teddy as a user runs it (imports, start-up, final
   optimization, every output), wall time against its tracking time (metrics.json elapsed_s:
   the frame loop and the final optimization), the same with the optional `--mesh`, and
-  `kinect-slam run synthetic --max-frames 1`.
+  `kinect-slam run synthetic --max-frames 1`. Each command runs once untimed first, without
+  PYTHONDONTWRITEBYTECODE (these machines set it): the timed run finds its modules compiled
+  in __pycache__ as any run after the first does (pip compiles them on install; an editable
+  install or a colcon build on the first run).
 - `--long 3000`: only full SLAM on a 3000-frame synthetic loop: frame times per tenth of the
   run (median, 95th percentile) and resident memory per keyframe.
 """
@@ -96,12 +99,15 @@ def command_line(arguments: list[str]) -> tuple[float, float, dict | None]:
     `kinect-slam run ARGUMENTS --out TMP -q`, and its metrics.json. On a shared machine the CPU
     time moves less than the wall time."""
     executable = Path(sys.executable).with_name('kinect-slam')
+    environment = {name: value for name, value in os.environ.items()
+                   if name != 'PYTHONDONTWRITEBYTECODE'}
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / 'run'
+        command = [str(executable), 'run', *arguments, '--out', str(out), '-q']
+        subprocess.run(command, capture_output=True, env=environment)  # the bytecode written
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         start = time.perf_counter()
-        done = subprocess.run([str(executable), 'run', *arguments, '--out', str(out), '-q'],
-                              capture_output=True, text=True)
+        done = subprocess.run(command, capture_output=True, text=True, env=environment)
         wall = time.perf_counter() - start
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
