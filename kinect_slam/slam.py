@@ -130,7 +130,7 @@ class Slam:
 
     def preparer(self) -> Callable[[RgbdFrame], PreparedFrame]:
         """A function for another thread: a frame's keypoints found ahead of process()
-        (Odometry.preparer; pipeline.run calls it on its reader thread)."""
+        (Odometry.preparer; pipeline.run calls it on its second reader thread)."""
         return self.odometry.preparer()
 
     def process(self, frame: RgbdFrame, prepared: PreparedFrame | None = None
