@@ -20,6 +20,8 @@ up to 1.5x between runs):
   throughput.
 - odometry: `pipeline.run` with loop closure off (map on), decoding included (reader thread).
 - full SLAM: `pipeline.run` with the default configuration (loop closure and octree on).
+  Each of the two runs `--repeats` times (default 3), alternating with the other; the table
+  shows the median run of each, and every run's fps is printed.
 - bag vs folder: the default pipeline on the 40-frame bag against the same 40 frames read from
   the folder.
 - command line: `kinect-slam run` on teddy as a user runs it (imports, start-up, final
@@ -92,6 +94,11 @@ def project_run(data: str | Path, overrides: dict, max_frames: int | None = None
     if max_frames is not None:
         config.set('data.max_frames', max_frames)
     return run(open_sequence(data), config).metrics
+
+
+def median_run(taken: list[dict]) -> dict:
+    """The run of median fps (the lower middle one of an even count)."""
+    return sorted(taken, key=lambda metrics: metrics['fps'])[(len(taken) - 1) // 2]
 
 
 def command_line(arguments: list[str]) -> tuple[float, float, dict | None]:
@@ -199,6 +206,10 @@ def main() -> int:
     parser.add_argument('--open3d-frames', type=int, default=30,
                         help='frames of teddy Open3D runs on (default 30)')
     parser.add_argument('--skip-cli', action='store_true', help='no `kinect-slam run` timings')
+    parser.add_argument('--repeats', type=int, default=3,
+                        help='runs of odometry and of full SLAM, alternating; the table shows '
+                        "each one's median run (default 3: one 3-second run against Open3D's "
+                        '29 pairs over 17 s caught the machine\'s slow moments alone)')
     parser.add_argument('--data', type=Path, default=DATA, help=f'data folder (default {DATA})')
     parser.add_argument('--long', type=int, default=0, metavar='FRAMES',
                         help='only the flat-cost run: full SLAM on a synthetic loop of FRAMES '
@@ -229,8 +240,11 @@ def main() -> int:
     warm_up = project_run(teddy, {}, max_frames=45)
     print(f'warm-up (full SLAM, 45 frames, the one-time costs included): {warm_up["fps"]:.1f} '
           f'fps')
-    odometry = project_run(teddy, {'loop_closure.enabled': False})
-    full = project_run(teddy, {})
+    runs: dict[str, list[dict]] = {'odometry': [], 'full': []}
+    for _ in range(args.repeats):  # alternating: a slow minute of the machine hits both
+        runs['odometry'].append(project_run(teddy, {'loop_closure.enabled': False}))
+        runs['full'].append(project_run(teddy, {}))
+    odometry, full = (median_run(runs[name]) for name in ('odometry', 'full'))
     rows = [('odometry (no loop closure, map on)', odometry), ('full SLAM (default)', full)]
     bag = folder = None
     if teddy_bag.is_file():
@@ -242,6 +256,9 @@ def main() -> int:
         rows += [(f'teddy bag ({bag["frames"]} frames, bz2)', bag),
                  (f'teddy folder, same {folder["frames"]} frames', folder)]
 
+    for name, taken in runs.items():
+        print(f'{name} fps, {len(taken)} runs alternating (the row: the median run): '
+              + ' / '.join(f'{metrics["fps"]:.1f}' for metrics in taken))
     print('\nStage medians [ms] (decode: reader thread, overlapping tracking)\n')
     print('| run | frames | fps | ATE [cm] | ' + ' | '.join(STAGES) + ' |')
     print('|---' * (4 + len(STAGES)) + '|')
