@@ -129,7 +129,8 @@ RUN_IMPORTS = {  # what `kinect-slam run` imports before and after tracking
     'open3d (only with --mesh or gicp.backend open3d)': ['open3d'],
     'the whole run': ['kinect_slam.cli', 'kinect_slam.pipeline', 'kinect_slam.backend.pose_graph',
                       'kinect_slam.mapping.mapper', 'kinect_slam.mapping.export'],
-    'the report process (while the run goes on; the second is forked from it)': ['kinect_slam.report', 'kinect_slam.plotting'],
+    'the report process (while the run goes on; the second is forked from it)':
+        ['kinect_slam.report', 'kinect_slam.plotting'],
 }
 
 

@@ -614,11 +614,15 @@ def test_compressed_depth_codecs_round_trip(good_frames):
     close, PNG exact; a message without its PNG is one clear FrameError."""
     from kinect_slam.errors import FrameError
     from kinect_slam.io.messages import compressed_depth_to_metres, compressed_to_rgb
+    from kinect_slam.io import png_native
     frame = good_frames[0]
     header = Header(frame_id='cam')
-    depth = compressed_depth_to_metres(messages.compressed_depth_msg(header, frame.depth_m),
-                                       'd')
+    message = messages.compressed_depth_msg(header, frame.depth_m)
+    depth = compressed_depth_to_metres(message, 'd')
     np.testing.assert_array_equal(depth, np.round(frame.depth_m * 1000) / np.float32(1000))
+    if png_native.helper() is not None:  # what was decoded above, by the native helper
+        assert png_native.decoded(np.frombuffer(bytes(message.data), np.uint8)[12:], 1) \
+            is not None
     depth = compressed_depth_to_metres(
         messages.compressed_depth_msg(header, frame.depth_m, '32FC1'), 'd')
     valid = frame.depth_m > 0
@@ -626,8 +630,10 @@ def test_compressed_depth_codecs_round_trip(good_frames):
     a = messages.DEPTH_QUANTIZATION * (messages.DEPTH_QUANTIZATION + 1)
     step = frame.depth_m[valid] ** 2 / a  # d(depth)/d(inverse) at one quantization step
     assert np.all(np.abs(depth[valid] - frame.depth_m[valid]) <= step * 1.01)
-    png = compressed_to_rgb(messages.compressed_rgb_msg(header, frame.rgb, 'png'), 'c')
-    np.testing.assert_array_equal(png, frame.rgb)
+    message = messages.compressed_rgb_msg(header, frame.rgb, 'png')
+    np.testing.assert_array_equal(compressed_to_rgb(message, 'c'), frame.rgb)
+    if png_native.helper() is not None:
+        assert png_native.decoded(np.frombuffer(bytes(message.data), np.uint8), 3) is not None
     jpeg = compressed_to_rgb(messages.compressed_rgb_msg(header, frame.rgb), 'c')
     assert np.abs(jpeg.astype(int) - frame.rgb).mean() < 8
     broken = messages.compressed_depth_msg(header, frame.depth_m)

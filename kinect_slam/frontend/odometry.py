@@ -249,8 +249,8 @@ class Odometry:
 
     def preparer(self) -> Callable[[RgbdFrame], PreparedFrame]:
         """A function computing the PreparedFrame of a frame, for another thread to call ahead
-        of track() (pipeline.prefetch's second reader: the detector releases the GIL, so on two cores
-        the next frame's keypoints are found while this one is tracked). It has its own
+        of track() (pipeline.prefetch's second reader: the detector releases the GIL, so on two
+        cores the next frame's keypoints are found while this one is tracked). It has its own
         detector (an OpenCV detector is not shared between threads), whose results are those
         track() finds itself. Only the detection: with the depth sampling and the GICP cloud
         too (numpy, holding the GIL) teddy's odometry ran at 53.5 fps against 60.7 (inline

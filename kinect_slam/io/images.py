@@ -30,10 +30,9 @@ def read_image(path: str | Path, flags: int, error: type[DataError] = DataError,
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as failure:
         raise error(f'{display(path)}: cannot read ({failure.strerror or failure})') from None
-    if native_channels is not None and data.size:
-        decoder = png_native.helper()
-        image = decoder.decode(data) if decoder is not None else None
-        if image is not None and (image.shape[2] if image.ndim == 3 else 1) == native_channels:
+    if native_channels is not None:
+        image = png_native.decoded(data, native_channels)
+        if image is not None:
             return image
     image, said = None, []
     if data.size:

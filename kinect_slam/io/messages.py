@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from kinect_slam.errors import DataError, FrameError
+from kinect_slam.io import png_native
 from kinect_slam.types import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -128,7 +129,11 @@ def compressed_to_rgb(msg, topic: str) -> np.ndarray:
     """HxWx3 uint8 RGB of a sensor_msgs/CompressedImage of image_transport's `compressed`
     transport (JPEG or PNG of a bgr8, rgb8 or mono8 image; `format` e.g. 'rgb8; jpeg
     compressed bgr8': OpenCV decodes to BGR whatever the source order was)."""
-    image = _decode(msg, topic, np.frombuffer(msg.data, dtype=np.uint8), 'compressed image')
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    image = png_native.decoded(data, 3)  # a PNG of 8-bit colour: RGB already
+    if image is not None:
+        return image
+    image = _decode(msg, topic, data, 'compressed image')
     if image.dtype != np.uint8:
         raise FrameError(f'{topic}: compressed image of {image.dtype} pixels, expected 8-bit '
                          f'colour')
@@ -151,7 +156,10 @@ def compressed_depth_to_metres(msg, topic: str, depth_scale_16u: float = 1000.0)
         raise FrameError(f'{topic}: compressedDepth message of {data.size} bytes has no image '
                          f'after its {COMPRESSED_DEPTH_HEADER.size}-byte header')
     _, quant_a, quant_b = COMPRESSED_DEPTH_HEADER.unpack_from(data)
-    image = _decode(msg, topic, data[COMPRESSED_DEPTH_HEADER.size:], 'compressedDepth PNG')
+    png = data[COMPRESSED_DEPTH_HEADER.size:]
+    image = png_native.decoded(png, 1)  # 16-bit grey, as compressed_depth_image_transport's
+    if image is None:
+        image = _decode(msg, topic, png, 'compressedDepth PNG')
     if image.dtype != np.uint16 or image.ndim != 2:
         raise FrameError(f'{topic}: compressedDepth PNG must be 16-bit single-channel')
     if encoding.lower() == '16uc1':

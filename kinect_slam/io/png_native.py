@@ -60,6 +60,17 @@ def _load() -> NativePng:
 helper = loaded_once(_load, 'PNG decoding: native helper unavailable (%s); using OpenCV')
 
 
+def decoded(data: np.ndarray, channels: int) -> np.ndarray | None:
+    """The helper's image of encoded bytes `data` (uint8) when it is built, takes them and
+    finds `channels` channels: 3, HxWx3 uint8 RGB; 1, HxW uint16, the file's own values
+    (OpenCV's pixels either way); None otherwise, for OpenCV to decode or report."""
+    decoder = helper() if data.size else None
+    image = decoder.decode(data) if decoder is not None else None
+    if image is not None and (image.shape[2] if image.ndim == 3 else 1) == channels:
+        return image
+    return None
+
+
 def library_path() -> Path | None:
     """The built helper next to this module, or None."""
     return helper_path(Path(__file__).parent, LIBRARY)
