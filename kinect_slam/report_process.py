@@ -29,10 +29,10 @@ object per line on a child's stdin, one JSON answer line each on its stdout: {"o
 throttle). The second child's pipes are two more the parent makes and the first passes on.
 Paths travel as os.fsdecode text (JSON escapes the surrogates of non-UTF-8 bytes). A child
 runs in a session of its own, so a terminal's Ctrl-C and hang-up, which reach the run's whole
-process group, are for the run alone: the run decides what is
-still written. A child ends when its stdin closes, and is killed when the process that started
-it ends (Linux; start it from a thread that lives as long as the run, as the command line does):
-the second when the first ends, so the parent ends the second first.
+process group, are for the run alone: the run decides what is still written. A child ends when
+its stdin closes, and is killed when the process that started it ends (Linux; start it from a
+thread that lives as long as the run, as the command line does): the second when the first
+ends, so the parent ends the second first.
 """
 from __future__ import annotations
 
@@ -255,8 +255,18 @@ class ReportProcess:
         """The children started (they import while the caller goes on); None when none can
         be. processes: 1 or 2 (two draw the figures side by side: half the wait at the end of
         a run; the second is forked by the first once it has imported, where there is fork)."""
-        second = processes >= 2 and hasattr(os, 'fork')
-        pipes = [os.pipe(), os.pipe()] if second else []  # its commands, its answers
+        pipes = []  # the second's commands and answers
+        if processes >= 2 and hasattr(os, 'fork'):
+            try:
+                pipes = [os.pipe()]
+                pipes.append(os.pipe())
+            except OSError as failure:  # out of file descriptors: one process draws it all
+                log.info('no second report process (%s)', failure)
+                for read, write in pipes:
+                    os.close(read)
+                    os.close(write)
+                pipes = []
+        second = bool(pipes)
         # the second's ends: the first gets them and gives them on
         passed = (pipes[0][0], pipes[1][1]) if second else ()
         try:

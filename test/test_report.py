@@ -343,6 +343,32 @@ def test_the_report_process_draws_what_this_process_draws(small_run, tmp_path, p
     assert not diff, '\n'.join(line[:200] for line in diff[:12])
 
 
+def test_with_no_pipes_for_the_second_report_process_the_first_draws_alone(small_run, tmp_path,
+                                                                          monkeypatch):
+    """Out of file descriptors for the second's pipes: one process draws every figure, and the
+    pipe made before the failure is closed."""
+    import os
+
+    from kinect_slam import report_process
+    real, calls = os.pipe, []
+
+    def pipe():
+        calls.append(1)
+        if len(calls) == 2:  # start()'s second pipe
+            raise OSError(24, 'Too many open files')
+        return real()
+    open_fds = len(os.listdir('/proc/self/fd'))
+    monkeypatch.setattr(report_process.os, 'pipe', pipe)
+    folder = _without_report(small_run, tmp_path / 'run')
+    with report_process.ReportProcess.start(2) as report:
+        monkeypatch.setattr(report_process.os, 'pipe', real)
+        assert len(report.pids) == 1
+        report.begin(folder, trajectory_png=True)
+        assert sorted(report.finish()) == ['report.html', 'trajectory.png']
+    assert all((folder / 'report' / f'{name}.png').is_file() for name in FIGURES)
+    assert len(os.listdir('/proc/self/fd')) == open_fds
+
+
 def test_a_report_process_error_names_its_cause(tmp_path):
     from kinect_slam.report_process import ReportProcess, ReportProcessError
     with ReportProcess.start() as report:
