@@ -52,9 +52,9 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
     Image decoding (libdeflate, OpenCV) and ORB release the GIL, so on two cores they overlap
     with each other and with tracking (teddy odometry, A/B x4 in one process, 2026-12-24:
     Slam.preparer's keypoints found on the reader thread 45.2 -> 56.7 fps; on a second one,
-    median 45.3 -> 51.3 at that hour's load). An exception in
-    a reader is re-raised in the consumer. While waiting for a slow reader the consumer looks
-    at should_stop() every 0.1 s and ends when it says so.
+    median 45.3 -> 51.3 at that hour's load). An exception in a reader is re-raised in the
+    consumer. While waiting for a slow reader the consumer looks at should_stop() every 0.1 s
+    and ends when it says so.
     """
     items: queue.Queue = queue.Queue(maxsize=depth)
     decoded: queue.Queue = queue.Queue(maxsize=2) if prepare is not None else items
