@@ -135,14 +135,14 @@ ROS_TOOLS = ('colcon', 'ros2')
 ROS_MODULES = ('tf2_ros', 'launch_ros', 'octomap_msgs.msg')
 
 
-def require_ros_tools() -> None:
-    """Skip the module unless a ROS 2 environment is sourced (./run.sh test sources
-    /opt/ros/jazzy or the underlay it builds from ../shared/ros2); fail when run.sh sourced one
-    and its tools are still missing."""
+def require_ros_tools(tools=ROS_TOOLS, modules=ROS_MODULES) -> None:
+    """Skip the module (or the test calling it) unless a ROS 2 environment is sourced
+    (./run.sh test sources /opt/ros/jazzy or the underlay it builds from ../shared/ros2); fail
+    when run.sh sourced one and `tools` or `modules` are still missing."""
     import importlib.util
     import shutil
-    missing = [tool for tool in ROS_TOOLS if shutil.which(tool) is None]
-    missing += [name for name in ROS_MODULES if importlib.util.find_spec(name.split('.')[0])
+    missing = [tool for tool in tools if shutil.which(tool) is None]
+    missing += [name for name in modules if importlib.util.find_spec(name.split('.')[0])
                 is None]
     if not missing:
         return

@@ -10,10 +10,12 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 import zlib
 from pathlib import Path
@@ -273,27 +275,50 @@ def _has_mapped(process: subprocess.Popen, library: str) -> bool:
         return False
 
 
-def _frames_started(out: Path):
-    """The run is past its start-up: the output folder is checked just before the first frame."""
-    return lambda: out.is_dir()
+class _Watched:
+    """A `kinect-slam run` with a progress line per frame (--progress-every 0), its stderr read
+    on a thread, so a test can act after a number of frames rather than after a sleep (a fixed
+    2 s was past the end of the 90 frames on a faster machine)."""
+
+    def __init__(self, folder: Path, out: Path, *extra: str):
+        self.process = _start(folder, out, '--progress-every', '0', *extra)
+        self.lines: list[str] = []
+        self.frames = 0
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.process.stderr:
+            self.lines.append(line)
+            done = re.search(r': (\d+)/\d+ frames', line)
+            if done:
+                self.frames = int(done.group(1))
+
+    def wait_for_frames(self, count: int) -> None:
+        _wait_for(lambda: self.frames >= count, self.process)
+
+    def finish(self, timeout: float = 300.0) -> str:
+        """Wait for the process; its stderr."""
+        self.process.wait(timeout=timeout)
+        self._reader.join(timeout=30)
+        self.process.stdout.close()
+        return ''.join(self.lines)
 
 
-@pytest.mark.slow  # 29-37 s each on two shared cores (start-up, 90 frames, writing)
 @pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM, signal.SIGHUP],
                          ids=lambda signum: signum.name)
 def test_a_signal_ends_the_run_with_its_results_saved(tmp_path, signal_folder, signum):
     """Fails before issue 14: SIGTERM and SIGHUP saved nothing and printed nothing."""
     out = tmp_path / 'out'
-    process = _start(signal_folder, out)
-    _wait_for(_frames_started(out), process)
-    time.sleep(2.0)
-    process.send_signal(signum)
-    stdout, stderr = process.communicate(timeout=300)
-    assert process.returncode == 128 + signum, stderr
+    run = _Watched(signal_folder, out)
+    run.wait_for_frames(10)
+    run.process.send_signal(signum)
+    stderr = run.finish()
+    assert run.process.returncode == 128 + signum, stderr
     assert 'Traceback' not in stderr
     assert not (out / 'INCOMPLETE').exists()
     metrics = json.loads((out / 'metrics.json').read_text())
-    assert metrics['interrupted'] and 0 < metrics['frames'] < 90
+    assert metrics['interrupted'] and 10 <= metrics['frames'] < 90
     from kinect_slam.io.trajectory import read_tum_trajectory
     assert len(read_tum_trajectory(out / 'trajectory.tum')) == metrics['frames']
     _assert_whole_results(out)
@@ -317,19 +342,17 @@ def test_a_signal_during_start_up_exits_quietly(tmp_path, signal_folder, signum)
     assert not out.exists()
 
 
-@pytest.mark.slow  # 18 s on two shared cores
 def test_a_second_signal_while_writing_leaves_whole_files_marked_incomplete(
         tmp_path, signal_folder):
     """Fails before issue 14: no metrics.json, map/ empty or map.bt missing."""
     out = tmp_path / 'out'
-    process = _start(signal_folder, out)
-    _wait_for(_frames_started(out), process)
-    time.sleep(1.0)
-    process.send_signal(signal.SIGINT)
-    _wait_for(lambda: (out / 'INCOMPLETE').exists(), process)
-    process.send_signal(signal.SIGINT)
-    stdout, stderr = process.communicate(timeout=300)
-    assert process.returncode == 130, stderr
+    run = _Watched(signal_folder, out)
+    run.wait_for_frames(10)
+    run.process.send_signal(signal.SIGINT)
+    _wait_for(lambda: (out / 'INCOMPLETE').exists(), run.process)
+    run.process.send_signal(signal.SIGINT)
+    stderr = run.finish()
+    assert run.process.returncode == 130, stderr
     assert 'Traceback' not in stderr
     # the small files are always written; whatever else is there is whole
     for name in ('trajectory.tum', 'metrics.json', 'keyframes.tum', 'config.yaml',
@@ -340,7 +363,6 @@ def test_a_second_signal_while_writing_leaves_whole_files_marked_incomplete(
         assert 'not written (interrupted while writing)' in (out / 'INCOMPLETE').read_text()
 
 
-@pytest.mark.slow  # 80 s on two shared cores (two runs)
 def test_a_kill_while_writing_over_a_complete_run_leaves_whole_files(tmp_path, signal_folder):
     """SIGKILL (nothing can be handled) while a second run writes over a complete first one:
     every file is the first run's or the second's, whole; the folder says INCOMPLETE."""
@@ -349,17 +371,26 @@ def test_a_kill_while_writing_over_a_complete_run_leaves_whole_files(tmp_path, s
     first.communicate(timeout=300)
     assert first.returncode == 0 and not (out / 'INCOMPLETE').exists()
     second = _start(signal_folder, out)
-    _wait_for(lambda: (out / 'INCOMPLETE').exists(), second)
-    time.sleep(0.2)
+
+    def second_run_writing() -> bool:
+        """Its metrics.json (written whole, early) is there: the map and the report are not
+        (a fixed 0.2 s after INCOMPLETE appeared is close to a whole write on a fast machine)."""
+        if not (out / 'INCOMPLETE').exists():
+            return False
+        with contextlib.suppress(OSError, ValueError):
+            return json.loads((out / 'metrics.json').read_text())['frames'] == 90
+        return False
+    _wait_for(second_run_writing, second)
     second.kill()
     second.communicate(timeout=60)
+    assert second.returncode == -signal.SIGKILL
     assert (out / 'INCOMPLETE').exists()
     _assert_whole_results(out)
 
 
 # ------------------------------------------------------------------------------ paths
 
-@pytest.mark.slow  # 22 s on two shared cores
+@pytest.mark.slow  # 22 s on two shared cores when written; 6.6 s on 2026-12-24
 def test_paths_that_are_not_utf8_work_everywhere(tmp_path, small_synthetic_folder):
     """A TUM folder, an output folder, a config file and a query image whose names hold bytes
     that are not UTF-8. Fails before issue 14: a segfault in the TUM reader (cv2.imread), then
@@ -696,7 +727,7 @@ def test_a_run_folder_marked_incomplete_is_not_a_finished_batch_task(tmp_path):
     assert not run_finished(tmp_path)
 
 
-@pytest.mark.slow  # 17 s on two shared cores (a local Dask cluster, one 30-frame run)
+@pytest.mark.slow  # a local Dask cluster, one 30-frame run: 17 s when written, 8 s on 2026-12-24
 def test_sigterm_cancels_a_batch_like_ctrl_c(tmp_path):
     """SIGTERM to `kinect-slam batch` on its local cluster: the unfinished tasks are cancelled,
     the tables written for what finished, exit 143, no traceback. Before, the handlers for

@@ -708,6 +708,7 @@ def test_a_first_pair_that_waited_for_tf_does_not_start_a_live_stream(executor):
     pair, a second behind the pairs queued meanwhile, is skipped as stale and a newer one is the
     first frame. Before, it was the first keyframe and a live node lost every later frame
     (bench_node_latency: 114 of 115 lost)."""
+    ros_env.require_ros_tools(tools=(), modules=('tf2_ros',))  # no TF, no wait for a mounting
     from kinect_slam.datasets.synthetic import SyntheticSequence
     frames = list(SyntheticSequence(num_frames=45, width=320, height=240))
     topics = dict(rgb_topic='stale/rgb', depth_topic='stale/depth', info_topic='stale/info')
