@@ -5,6 +5,20 @@ print them as one line.
 """
 
 
+import logging
+
+# libraries whose debug messages are about themselves (matplotlib's font search: 270 lines of
+# a -vv run): at most their information, even at -vv
+QUIET_LIBRARIES = ('matplotlib', 'PIL')
+
+
+def quiet_libraries(level: int) -> None:
+    """QUIET_LIBRARIES' loggers at `level`, but never below INFO (the command line's logging
+    and the report processes' call it with their root level)."""
+    for name in QUIET_LIBRARIES:
+        logging.getLogger(name).setLevel(max(level, logging.INFO))
+
+
 def first_line(error: BaseException) -> str:
     """The first line of an exception's message (GTSAM's and rclpy's run over several)."""
     text = str(error).strip()

@@ -16,6 +16,8 @@ from typing import IO, Iterable, Iterator, TypeVar
 
 from tqdm import tqdm
 
+from kinect_slam.errors import quiet_libraries
+
 DEFAULT_INTERVAL_S = 10.0  # seconds between progress lines when stderr is not a terminal
 SHOWN_PER_CAUSE = 3  # warnings of one cause shown in full before they are held back
 HELD_BACK_REPORT_S = 30.0  # a held-back cause is shown again, with its count, this often
@@ -236,4 +238,5 @@ def configure_logging(quiet: int = 0, verbose: int = 0,
         root.removeHandler(old)  # main() may run more than once in a process (the tests)
     root.addHandler(handler)
     root.setLevel(log_level(quiet, verbose))
+    quiet_libraries(root.level)
     return throttle

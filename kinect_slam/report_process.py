@@ -48,7 +48,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from kinect_slam.errors import KinectSlamError
+from kinect_slam.errors import KinectSlamError, quiet_libraries
 
 log = logging.getLogger(__name__)
 
@@ -386,6 +386,7 @@ def serve(commands, answers, level: int = logging.WARNING,
     root = logging.getLogger()
     root.handlers[:] = [collect]
     root.setLevel(level)
+    quiet_libraries(level)
     from kinect_slam.report import ReportDrawing, plot_run_trajectory, warm_up
     warm_up()
     if second is not None:

@@ -169,6 +169,23 @@ def test_the_throttle_counts_per_cause_and_shows_held_back_ones_again():
     assert isinstance(throttle, WarningThrottle)
 
 
+def test_debug_shows_ours_not_matplotlib_s_font_search():
+    """-vv: kinect_slam's debug messages, not the 270 lines of matplotlib's font search that a
+    fr1/rpy run's report printed (its information and warnings still show)."""
+    stream = io.StringIO()
+    configure_logging(verbose=2, stream=stream)
+    try:
+        logging.getLogger('kinect_slam.test_debug').debug('ours')
+        logging.getLogger('matplotlib.font_manager').debug('findfont: score(...)')
+        logging.getLogger('matplotlib.font_manager').warning('no such font')
+        logging.getLogger('PIL.PngImagePlugin').debug('STREAM b"IHDR"')
+    finally:
+        root = logging.getLogger()
+        for handler in [h for h in root.handlers if isinstance(h, _TqdmHandler)]:
+            root.removeHandler(handler)
+    assert stream.getvalue().splitlines() == ['DEBUG: ours', 'WARNING: no such font']
+
+
 def test_the_summary_counts_what_the_library_sampled_itself(small_synthetic_folder, tmp_path,
                                                              capsys):
     """A reader skips a frame 10 times and logs the 1st-3rd and the 10th (worth_logging),
