@@ -41,6 +41,9 @@ from kinect_slam.types import RgbdFrame, TrackingStatus, Trajectory
 log = logging.getLogger(__name__)
 
 
+READER_JOIN_S = 5.0  # how long the end of a run waits for a reader thread in a read
+
+
 def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
              should_stop: Callable[[], bool] = lambda: False,
              prepare: Callable[[RgbdFrame], object] | None = None) -> Iterator[tuple]:
@@ -119,7 +122,10 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
     finally:
         stop.set()
         for thread in threads:  # each gives up within 0.05 s (a frame being read is finished)
-            thread.join()
+            thread.join(timeout=READER_JOIN_S)
+            if thread.is_alive():  # stuck in a read (a stalled network file system): a daemon
+                log.warning('a frame reader is still reading after %g s; the run ends '
+                            'without it', READER_JOIN_S)
 
 
 def _prepared(frame: RgbdFrame, prepare: Callable[[RgbdFrame], object]):

@@ -388,6 +388,32 @@ def test_a_kill_while_writing_over_a_complete_run_leaves_whole_files(tmp_path, s
     _assert_whole_results(out)
 
 
+def test_a_reader_stuck_in_a_read_does_not_hold_the_run(monkeypatch, caplog):
+    """A read that never returns (a FIFO named like a PNG, a stalled network file system):
+    a stop still ends prefetch; it waits READER_JOIN_S for the reader, then goes on without it.
+    Before, it waited for ever, and neither Ctrl-C nor SIGTERM ended the run."""
+    from kinect_slam import pipeline
+    from kinect_slam.datasets.synthetic import SyntheticSequence
+    monkeypatch.setattr(pipeline, 'READER_JOIN_S', 0.2)
+    release = threading.Event()
+    good = list(SyntheticSequence(num_frames=2, width=64, height=48))
+
+    def frames():
+        yield from good
+        release.wait(60)  # the third read never returns
+    got: list = []
+    start = time.monotonic()
+    try:
+        for item in pipeline.prefetch(frames(), should_stop=lambda: len(got) >= 2):
+            got.append(item)
+        elapsed = time.monotonic() - start
+    finally:
+        release.set()
+    assert [frame for frame, _ in got] == good
+    assert elapsed < 5.0
+    assert 'a frame reader is still reading after 0.2 s; the run ends without it' in caplog.text
+
+
 # ------------------------------------------------------------------------------ paths
 
 @pytest.mark.slow  # 22 s on two shared cores when written; 6.6 s on 2026-12-24

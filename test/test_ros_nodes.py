@@ -642,6 +642,36 @@ def test_compressed_depth_codecs_round_trip(good_frames):
         compressed_depth_to_metres(broken, 'd')
 
 
+def test_hostile_compressed_payloads_are_frame_errors_naming_the_topic(good_frames):
+    """A BMP claiming 70000x70000 made OpenCV throw cv2.error (an internal error of the node,
+    not a bad frame); a PNG header claiming 16384x16384 in a few kB is refused before a decoder
+    allocates it."""
+    import struct
+    import zlib
+
+    from kinect_slam.errors import FrameError
+    from kinect_slam.io.messages import compressed_depth_to_metres, compressed_to_rgb
+    header = Header(frame_id='cam')
+    frame = good_frames[0]
+    bmp = (struct.pack('<2sIHHI', b'BM', 54, 0, 0, 54)
+           + struct.pack('<IiiHHIIiiII', 40, 70000, 70000, 1, 24, 0, 0, 0, 0, 0, 0))
+    message = messages.compressed_rgb_msg(header, frame.rgb, 'png')
+    message.data = bmp
+    with pytest.raises(FrameError, match=r'^c: cannot decode the compressed image'):
+        compressed_to_rgb(message, 'c')
+    png = bytes(messages.compressed_rgb_msg(header, frame.rgb, 'png').data)
+    ihdr = (16384).to_bytes(4, 'big') * 2 + png[24:29]
+    bomb = png[:8] + png[8:12] + b'IHDR' + ihdr + zlib.crc32(b'IHDR' + ihdr).to_bytes(4, 'big') \
+        + png[33:]
+    message.data = bomb
+    with pytest.raises(FrameError, match=r'^c: PNG header says 16384x16384, more than its'):
+        compressed_to_rgb(message, 'c')
+    depth = messages.compressed_depth_msg(header, frame.depth_m)
+    depth.data = bytes(depth.data)[:12] + bomb
+    with pytest.raises(FrameError, match=r'^d: PNG header says 16384x16384'):
+        compressed_depth_to_metres(depth, 'd')
+
+
 def test_player_publishes_clock_at_the_frame_stamps(executor, good_frames):
     from rosgraph_msgs.msg import Clock
 

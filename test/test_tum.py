@@ -87,6 +87,58 @@ def test_bad_frames_are_skipped_and_counted(tmp_path, small_synthetic_folder):
     assert 'differs' in sequence.skipped[2]
 
 
+def test_one_odd_sized_first_image_is_skipped_not_the_sequence(tmp_path,
+                                                               small_synthetic_folder):
+    """The sequence's size is the one most of its first colour images have. Before, it was
+    the first readable image's: a 160x120 frame 0 (and its depth) made every other frame
+    'differs from the sequence', and the run tracked that one frame."""
+    folder = copy_folder(small_synthetic_folder, tmp_path / 'odd')
+    rgb_names = sorted((folder / 'rgb').iterdir())
+    depth_names = sorted((folder / 'depth').iterdir())
+    for path in (rgb_names[0], depth_names[0]):
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(path), cv2.resize(image, (160, 120), interpolation=cv2.INTER_NEAREST))
+    sequence = TumSequence(folder, intrinsics=Intrinsics(262.5, 262.5, 159.5, 119.5))
+    frames = list(sequence)
+    assert (sequence.intrinsics.width, sequence.intrinsics.height) == (320, 240)
+    assert len(frames) == 19 and len(sequence.skipped) == 1
+    assert rgb_names[0].name in sequence.skipped[0] and '160x120' in sequence.skipped[0]
+
+
+def test_a_fifo_or_an_impossible_png_header_is_a_skipped_frame(tmp_path,
+                                                               small_synthetic_folder):
+    """A named pipe where a PNG should be was opened and read for ever (Ctrl-C could not
+    end the run); a header claiming 16384x16384 in a few kB had the decoder allocate 768 MB
+    first. Both are now refused before any read or allocation, one line naming the file."""
+    import os
+    import zlib
+    folder = copy_folder(small_synthetic_folder, tmp_path / 'hostile')
+    rgb_names = sorted((folder / 'rgb').iterdir())
+    rgb_names[3].unlink()
+    os.mkfifo(rgb_names[3])
+    chunks = png_chunks(rgb_names[5].read_bytes())
+    ihdr = (16384).to_bytes(4, 'big') * 2 + chunks[0][1][8:]
+    rgb_names[5].write_bytes(png_file([(b'IHDR', ihdr)] + chunks[1:]))
+    assert zlib.crc32(b'IHDR' + ihdr) == int.from_bytes(rgb_names[5].read_bytes()[29:33], 'big')
+    sequence = TumSequence(folder, intrinsics=Intrinsics(262.5, 262.5, 159.5, 119.5))
+    frames = list(sequence)  # returns: the FIFO is not opened
+    assert len(frames) == 18 and len(sequence.skipped) == 2
+    assert sequence.skipped[0].endswith(f'{rgb_names[3].name}: not a regular file')
+    assert ('PNG header says 16384x16384, more than its' in sequence.skipped[1]
+            and rgb_names[5].name in sequence.skipped[1])
+
+
+def test_no_readable_first_colour_image_names_the_first_and_why(tmp_path,
+                                                                small_synthetic_folder):
+    folder = copy_folder(small_synthetic_folder, tmp_path / 'unreadable')
+    rgb_names = sorted((folder / 'rgb').iterdir())
+    for path in rgb_names:
+        path.write_bytes(b'not a png')
+    with pytest.raises(DataError, match=rf'none of the first 20 colour images can be read '
+                                        rf'\(the first: .*{rgb_names[0].name}: not a readable'):
+        TumSequence(folder)
+
+
 def test_rows_out_of_order_are_sorted_and_repeated_stamps_dropped(tmp_path,
                                                                    small_synthetic_folder):
     reference = TumSequence(small_synthetic_folder)

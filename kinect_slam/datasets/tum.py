@@ -4,22 +4,25 @@ from __future__ import annotations
 
 import logging
 import re
+from collections import Counter
 from pathlib import Path
 from typing import Iterator
 
-import cv2
 import numpy as np
 
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import DataError, FrameError
 from kinect_slam.io.association import associate
-from kinect_slam.io.images import read_color, read_image, read_raw_depth
+from kinect_slam.io.images import image_size, read_color, read_raw_depth
 from kinect_slam.io.messages import depth_to_metres
 from kinect_slam.io.trajectory import read_tum_trajectory
 from kinect_slam.types import (CALIBRATED_SIZE, DEFAULT_INTRINSICS, TUM_INTRINSICS, Intrinsics,
                                RgbdFrame)
 
 log = logging.getLogger(__name__)
+
+SIZE_SAMPLE = 5  # readable colour images whose most common size is the sequence's
+SIZE_SCAN = 50  # looked at, at most, for them
 
 TUM_DEPTH_SCALE = 5000.0  # depth PNG units per metre
 
@@ -109,20 +112,32 @@ class TumSequence(Sequence):
 
     def _intrinsics(self, override: Intrinsics | None) -> Intrinsics:
         base = override or intrinsics_for_folder(self.path)
-        # the image size comes from the first colour image that can be read
-        for _, rgb_name, _, _ in self._pairs[:10]:
+        width, height = self._image_size()
+        if override is None and (width, height) != CALIBRATED_SIZE:
+            log.info('%s: %dx%d images, the %dx%d calibration scaled to them', self.path,
+                     width, height, *CALIBRATED_SIZE)
+            return base.scaled(width, height, CALIBRATED_SIZE).validate(str(self.path))
+        return base.with_size(width, height).validate(
+            '--intrinsics' if override else str(self.path))
+
+    def _image_size(self) -> tuple[int, int]:
+        """The size most of the first SIZE_SAMPLE readable colour images have (among the
+        first SIZE_SCAN): one odd image at the start does not decide it for the sequence,
+        whose other frames would all be skipped as the wrong size."""
+        sizes, first_failure = [], ''
+        for _, rgb_name, _, _ in self._pairs[:SIZE_SCAN]:
             try:
-                image = read_image(self.path / rgb_name, cv2.IMREAD_UNCHANGED)
-            except DataError:
+                sizes.append(image_size(self.path / rgb_name))
+            except DataError as error:
+                first_failure = first_failure or str(error)
                 continue
-            height, width = image.shape[:2]
-            if override is None and (width, height) != CALIBRATED_SIZE:
-                log.info('%s: %dx%d images, the %dx%d calibration scaled to them', self.path,
-                         width, height, *CALIBRATED_SIZE)
-                return base.scaled(width, height, CALIBRATED_SIZE).validate(str(self.path))
-            return base.with_size(width, height).validate(
-                '--intrinsics' if override else str(self.path))
-        raise DataError(f'{self.path}: none of the first colour images can be read')
+            if len(sizes) == SIZE_SAMPLE:
+                break
+        if not sizes:
+            raise DataError(f'{self.path}: none of the first {min(SIZE_SCAN, len(self._pairs))}'
+                            f' colour images can be read (the first: {first_failure})')
+        counts = Counter(sizes)
+        return max(sizes, key=lambda size: counts[size])  # the earliest of the most common
 
     def __len__(self) -> int:
         return self.limited(len(self._pairs))
@@ -139,14 +154,14 @@ class TumSequence(Sequence):
         """Load one associated pair; FrameError names the file at fault."""
         rgb_path, depth_path = self.path / rgb_name, self.path / depth_name
         rgb = read_color(rgb_path, FrameError)
+        if (rgb.shape[1], rgb.shape[0]) != (self.intrinsics.width, self.intrinsics.height):
+            raise FrameError(f'{rgb_path}: size {rgb.shape[1]}x{rgb.shape[0]} differs from the '
+                             f'sequence ({self.intrinsics.width}x{self.intrinsics.height})')
         raw_depth = read_raw_depth(depth_path, FrameError)
         if raw_depth.shape != rgb.shape[:2]:
             raise FrameError(f'{depth_path}: size '
                              f'{raw_depth.shape[1]}x{raw_depth.shape[0]} differs'
                              f' from colour {rgb_path.name} {rgb.shape[1]}x{rgb.shape[0]}')
-        if (rgb.shape[1], rgb.shape[0]) != (self.intrinsics.width, self.intrinsics.height):
-            raise FrameError(f'{rgb_path}: size {rgb.shape[1]}x{rgb.shape[0]} differs from the '
-                             f'sequence ({self.intrinsics.width}x{self.intrinsics.height})')
         depth_m = depth_to_metres(raw_depth, self.depth_scale)
         if not depth_m.any():  # named here by its own file (RgbdFrame only knows the colour's)
             raise FrameError(f'{depth_path}: depth image has no valid pixel')

@@ -7,6 +7,8 @@ time); every other file, and any it declines, to cv2.imdecode.
 """
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
 
 import cv2
@@ -26,12 +28,15 @@ def read_image(path: str | Path, flags: int, error: type[DataError] = DataError,
     stderr. native_channels: 3 or 1 when `flags` asks for RGB colour or the file's own values,
     for which the native decoder's image (when it takes the file and finds that many channels)
     is OpenCV's."""
-    try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except OSError as failure:
-        raise error(f'{display(path)}: cannot read ({failure.strerror or failure})') from None
+    data = _file_bytes(path, error)
+    claimed = png_native.claims_too_much(data)
+    if claimed:
+        raise error(f'{display(path)}: {claimed}')
     if native_channels is not None:
-        image = png_native.decoded(data, native_channels)
+        try:
+            image = png_native.decoded(data, native_channels)
+        except MemoryError:
+            raise error(f'{display(path)}: out of memory decoding it') from None
         if image is not None:
             return image
     image, said = None, []
@@ -44,6 +49,26 @@ def read_image(path: str | Path, flags: int, error: type[DataError] = DataError,
     if image is None:
         raise error(f'{display(path)}: not a readable image{noise_text(said)}')
     return image
+
+
+def _file_bytes(path: str | Path, error: type[DataError]) -> np.ndarray:
+    try:
+        if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO or a device would block a
+            raise error(f'{display(path)}: not a regular file')  # read that never ends
+        return np.fromfile(path, dtype=np.uint8)
+    except OSError as failure:
+        raise error(f'{display(path)}: cannot read ({failure.strerror or failure})') from None
+
+
+def image_size(path: str | Path, error: type[DataError] = DataError) -> tuple[int, int]:
+    """(width, height) of an image file: a PNG's from its header (nothing decoded), any other
+    from decoding it; `error` as read_image raises it."""
+    data = _file_bytes(path, error)
+    size = png_native.png_size(data)
+    if size is not None and not png_native.claims_too_much(data):
+        return size
+    height, width = read_image(path, cv2.IMREAD_UNCHANGED, error).shape[:2]
+    return width, height
 
 
 def read_color(path: str | Path, error: type[DataError] = DataError) -> np.ndarray:

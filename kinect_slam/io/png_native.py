@@ -13,6 +13,7 @@ the pixels and the messages are OpenCV's either way (test_tum holds them togethe
 from __future__ import annotations
 
 import ctypes
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +70,36 @@ def decoded(data: np.ndarray, channels: int) -> np.ndarray | None:
     if image is not None and (image.shape[2] if image.ndim == 3 else 1) == channels:
         return image
     return None
+
+
+PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+# deflate's largest compression ratio (258-byte matches in 2-bit codes): no stream of n bytes
+# inflates to more than about 1032 n
+DEFLATE_MAX_RATIO = 1032
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> samples per pixel
+
+
+def png_size(data: np.ndarray) -> tuple[int, int] | None:
+    """(width, height) in a PNG file's header, None when `data` does not start like one."""
+    if data.size < 33 or bytes(data[:8]) != PNG_SIGNATURE or bytes(data[12:16]) != b'IHDR':
+        return None
+    return struct.unpack('>II', bytes(data[16:24]))
+
+
+def claims_too_much(data: np.ndarray) -> str:
+    """Why a PNG header cannot be true ('' when it can, or the data is no PNG): its image is
+    more than the rest of the file can inflate to. Such a header (a damaged or hostile file)
+    would have a decoder allocate it first: 768 MB for 16384x16384 RGB in a 428 KB file."""
+    size = png_size(data)
+    if size is None:
+        return ''
+    width, height = size
+    bit_depth, colour_type = int(data[24]), int(data[25])
+    row = 1 + (width * _PNG_CHANNELS.get(colour_type, 4) * max(bit_depth, 1) + 7) // 8
+    if height * row <= DEFLATE_MAX_RATIO * data.size + 1024:
+        return ''
+    return (f'PNG header says {width}x{height}, more than its {data.size} bytes can hold '
+            f'(a damaged file)')
 
 
 def library_path() -> Path | None:
