@@ -13,7 +13,12 @@ RPE over 1 s, gross steps (per-frame motion wrong by more than 3 cm or 3 degrees
 ground truth) and of them those tracking accepted (from one tracked frame to the next tracked
 one, weak and lost frames left out), lost and weak frames, keyframes, loops, fps and the CPU
 time of the run (all threads: steadier than fps on a shared machine).
-Usage: python benchmarks/bench_tracking.py [--only NAME ...] [--no-synthetic]
+
+`--seeds N` runs each row with the RANSAC seeds 0..N-1 and shows each figure as the mean, with
+the smallest and largest in brackets. On fr1/rpy a change in the third decimal of one frame's
+pose moves the 200-frame ATE by up to a centimetre, so one seed cannot tell a better tracker
+from a lucky one; compare means over seeds.
+Usage: python benchmarks/bench_tracking.py [--only NAME ...] [--no-synthetic] [--seeds N]
 """
 from __future__ import annotations
 
@@ -64,15 +69,29 @@ def cell(value, fmt: str) -> str:
     return '-' if value is None else format(value, fmt)
 
 
+def spread(values: list, fmt: str, scale: float = 1.0) -> str:
+    """One figure over the seeds: the value, or the mean (smallest-largest); '-' if missing."""
+    known = [scale * v for v in values if v is not None]
+    if not known:
+        return '-'
+    if len(known) == 1:
+        return format(known[0], fmt)
+    return (f'{format(sum(known) / len(known), fmt)} ({format(min(known), fmt)}-'
+            f'{format(max(known), fmt)})')
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--only', nargs='*', help='sequences whose name holds one of these')
     parser.add_argument('--no-synthetic', action='store_true')
+    parser.add_argument('--seeds', type=int, default=1,
+                        help='RANSAC seeds 0..N-1 per row: mean (smallest-largest)')
     args = parser.parse_args()
     found = sequences(args.only, not args.no_synthetic)
     print(f'{datetime.date.today()}; {platform.node()} ({os.cpu_count()} cores, load '
           f'{os.getloadavg()[0]:.1f}); Python {platform.python_version()}; ground truth: '
-          'motion capture (TUM), exact (synthetic)')
+          'motion capture (TUM), exact (synthetic)'
+          + (f'; RANSAC seeds 0-{args.seeds - 1}' if args.seeds > 1 else ''))
     print('| sequence | mode | tracking | ATE [cm] | ATE as published [cm] | RPE [cm/s] | '
           'RPE [deg/s] | gross steps | of them tracked | lost | weak | keyframes | loops | fps | '
           'CPU [s] |')
@@ -80,25 +99,28 @@ def main() -> None:
     for name, opener in found.items():
         for mode, overrides in MODES.items():
             for tracking, extra in (('old', OLD), ('new', [])):
-                config = Config().apply_overrides(['mapping.enabled=false', *overrides, *extra])
-                sequence = opener()
-                progress = RunProgress(len(sequence), f'{name} {mode} {tracking}')
-                cpu = time.process_time()
-                metrics = run(sequence, config, observers=[progress]).metrics
-                cpu = time.process_time() - cpu
-                ate = metrics.get('ate_rmse_m')
-                rpe = metrics.get('rpe_trans_rmse_m_per_s')
-                online = metrics.get('online_ate_rmse_m')
-                print(f"| {name} | {mode} | {tracking} | {cell(ate and 100 * ate, '.2f')} | "
-                      f"{cell(online and 100 * online, '.2f')} | "
-                      f"{cell(rpe and 100 * rpe, '.2f')} | "
-                      f"{cell(metrics.get('rpe_rot_rmse_deg_per_s'), '.2f')} | "
-                      f"{cell(metrics.get('gross_steps'), 'd')} | "
-                      f"{cell(metrics.get('gross_steps_tracked'), 'd')} | "
-                      f"{metrics['lost_frames']} | "
-                      f"{metrics['weak_frames']} | {metrics['keyframes']} | "
-                      f"{metrics['loop_closures_accepted']} | {metrics['fps']:.1f} | {cpu:.1f} |",
-                      flush=True)
+                runs = []
+                for seed in range(args.seeds):
+                    config = Config().apply_overrides(['mapping.enabled=false', *overrides,
+                                                       *extra, f'ransac.seed={seed}'])
+                    sequence = opener()
+                    progress = RunProgress(len(sequence), f'{name} {mode} {tracking} {seed}')
+                    cpu = time.process_time()
+                    metrics = run(sequence, config, observers=[progress]).metrics
+                    metrics['cpu_s'] = time.process_time() - cpu
+                    runs.append(metrics)
+
+                def column(key: str, fmt: str, scale: float = 1.0) -> str:
+                    return spread([metrics.get(key) for metrics in runs], fmt, scale)
+                print(f"| {name} | {mode} | {tracking} | {column('ate_rmse_m', '.2f', 100)} | "
+                      f"{column('online_ate_rmse_m', '.2f', 100)} | "
+                      f"{column('rpe_trans_rmse_m_per_s', '.2f', 100)} | "
+                      f"{column('rpe_rot_rmse_deg_per_s', '.2f')} | "
+                      f"{column('gross_steps', '.3g')} | {column('gross_steps_tracked', '.3g')} | "
+                      f"{column('lost_frames', '.3g')} | {column('weak_frames', '.3g')} | "
+                      f"{column('keyframes', '.3g')} | "
+                      f"{column('loop_closures_accepted', '.3g')} | "
+                      f"{column('fps', '.1f')} | {column('cpu_s', '.1f')} |", flush=True)
 
 
 if __name__ == '__main__':
