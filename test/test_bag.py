@@ -399,12 +399,81 @@ def test_explicit_topic_not_in_bag(tmp_path):
     assert '--depth-topic' in str(error.value) and RGB in str(error.value)
 
 
+def compressed_scene(messages: Messages, colour_format: str, damaged_first: bool = False):
+    """scene()'s records with the images as image_transport records them: colour on
+    <topic>/compressed (PNG or JPEG of bgr8), depth on <topic>/compressedDepth (the 12-byte
+    header, then a 16-bit PNG of millimetres). damaged_first: the first colour message's bytes
+    are cut short."""
+    import struct
+    records, expected = scene(messages)
+    compressed_type = 'sensor_msgs/msg/CompressedImage'
+    make = messages.types[compressed_type]
+    out, first = [], True
+    for topic, msgtype, record_ns, msg in records:
+        if msgtype != 'sensor_msgs/msg/Image':
+            out.append((topic, msgtype, record_ns, msg))
+            continue
+        pixels = np.frombuffer(msg.data, np.uint8)
+        if topic == RGB:
+            bgr = cv2.cvtColor(pixels.reshape(HEIGHT, WIDTH, 3), cv2.COLOR_RGB2BGR)
+            data = cv2.imencode('.png' if colour_format == 'png' else '.jpg', bgr)[1].tobytes()
+            if damaged_first and first:
+                data, first = data[:40], False
+            out.append((RGB + '/compressed', compressed_type, record_ns,
+                        make(msg.header, f'rgb8; {colour_format} compressed bgr8',
+                             np.frombuffer(data, np.uint8))))
+        else:
+            millimetres = pixels.view(np.uint16).reshape(msg.height, msg.width)
+            data = (struct.pack('<iff', 0, 0.0, 0.0)
+                    + cv2.imencode('.png', millimetres)[1].tobytes())
+            out.append((DEPTH + '/compressedDepth', compressed_type, record_ns,
+                        make(msg.header, '16UC1; compressedDepth png',
+                             np.frombuffer(data, np.uint8))))
+    return out, expected
+
+
+@pytest.mark.parametrize('kind, colour_format', [('ros2-mcap', 'png'), ('ros1-bz2', 'jpeg')])
+def test_a_bag_of_compressed_and_compressed_depth_topics(tmp_path, kind, colour_format):
+    """Bags recorded with image_transport hold sensor_msgs/CompressedImage: colour (PNG, or
+    JPEG as OpenCV decodes it) and compressedDepth (millimetres exact) read as raw images are,
+    their topics and size found from the first message. Before, 'no sensor_msgs/msg/Image
+    topic'."""
+    messages = Messages(ros1=kind.startswith('ros1'))
+    records, expected = compressed_scene(messages, colour_format)
+    sequence = BagSequence(write_bag(tmp_path / 'compressed', kind, messages, records))
+    assert (sequence.rgb_topic, sequence.depth_topic) == (RGB + '/compressed',
+                                                          DEPTH + '/compressedDepth')
+    assert sequence.intrinsics == INTRINSICS and sequence.info_topic == RGB_INFO
+    frames = list(sequence)
+    assert len(frames) == 4 and sequence.skipped == []
+    for frame, rgb, depth_m, stamp in zip(frames, expected['rgb'], expected['depth'],
+                                          expected['stamps']):
+        if colour_format == 'jpeg':  # what OpenCV decodes of the same JPEG, in RGB order
+            jpeg = cv2.imencode('.jpg', cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1]
+            rgb = cv2.cvtColor(cv2.imdecode(jpeg, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        np.testing.assert_array_equal(frame.rgb, rgb)
+        np.testing.assert_array_equal(frame.depth_m, depth_m)
+        assert frame.stamp == pytest.approx(stamp, abs=1e-9)
+
+
+def test_an_undecodable_first_compressed_message_is_a_skipped_frame(tmp_path):
+    messages = Messages(ros1=False)
+    records, expected = compressed_scene(messages, 'png', damaged_first=True)
+    sequence = BagSequence(write_bag(tmp_path / 'damaged', 'ros2-mcap', messages, records))
+    frames = list(sequence)
+    assert (sequence.intrinsics.width, sequence.intrinsics.height) == (WIDTH, HEIGHT)
+    assert len(frames) == 3 and len(sequence.skipped) == 1
+    assert sequence.skipped[0].startswith(f'{RGB}/compressed: cannot decode the compressed')
+    np.testing.assert_array_equal(frames[0].rgb, expected['rgb'][1])
+
+
 def test_bag_without_images(tmp_path):
     messages = Messages(ros1=True)
     records = [('/tf', messages.tf_type, T0_NS,
                 messages.tf([(T0_NS, 'world', 'kinect', np.eye(4))]))]
     path = write_bag(tmp_path / 'only_tf', 'ros1', messages, records)
-    with pytest.raises(DataError, match='only_tf.bag.*no sensor_msgs/msg/Image topic'):
+    with pytest.raises(DataError, match='only_tf.bag.*no sensor_msgs/msg/Image or '
+                                        'sensor_msgs/msg/CompressedImage topic'):
         BagSequence(path)
 
 

@@ -25,7 +25,8 @@ from kinect_slam.datasets.chunks import ChunkCache, ChunksAhead
 from kinect_slam.errors import DataError, FrameError
 from kinect_slam.geometry import make_pose, quat_to_rotation
 from kinect_slam.io.association import associate
-from kinect_slam.io.messages import (camera_info_to_intrinsics, encoding_kind, image_to_depth,
+from kinect_slam.io.messages import (camera_info_to_intrinsics, compressed_depth_to_metres,
+                                     compressed_to_rgb, encoding_kind, image_to_depth,
                                      image_to_rgb, stamp_to_sec)
 from kinect_slam.io.trajectory import read_tum_trajectory
 from kinect_slam.types import Intrinsics, RgbdFrame, Trajectory
@@ -33,6 +34,9 @@ from kinect_slam.types import Intrinsics, RgbdFrame, Trajectory
 log = logging.getLogger(__name__)
 
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
+# image_transport's `compressed` (JPEG or PNG colour) and `compressedDepth` (PNG depth) messages
+COMPRESSED_TYPE = 'sensor_msgs/msg/CompressedImage'
+IMAGE_TYPES = (IMAGE_TYPE, COMPRESSED_TYPE)
 CAMERA_INFO_TYPE = 'sensor_msgs/msg/CameraInfo'
 TF_TYPES = ('tf/msg/tfMessage', 'tf2_msgs/msg/TFMessage')
 GROUNDTRUTH_ROOT = 'world'  # root frame of the motion-capture chain in TUM bags
@@ -95,7 +99,9 @@ class _ImageTopic:
     (connection id, position among that connection's messages), which locate it again.
     """
 
-    encoding: str | None = None
+    encoding: str | None = None  # a CompressedImage's `format`
+    kind: str | None = None  # 'colour', 'depth' or None (not one this reader converts)
+    compressed: bool = False  # CompressedImage, on image_transport's <base topic>/<transport>
     frame_id: str = ''
     width: int = 0
     height: int = 0
@@ -108,9 +114,11 @@ class BagSequence(Sequence):
     """RGB-D frames from a ROS 1 or ROS 2 bag.
 
     Topics are detected when not given: image topics are sensor_msgs/Image, colour or depth by
-    the encoding of their first message; the CameraInfo is the one sharing the colour image's
-    frame_id (or else its topic namespace). Colour and depth are associated by header stamp
-    (nearest within `max_diff` seconds); a frame's stamp is its colour header stamp.
+    the encoding of their first message, or sensor_msgs/CompressedImage as image_transport
+    records them (`compressedDepth` formats depth, the others colour); the CameraInfo is the
+    one sharing the colour image's frame_id (or else its topic namespace). Colour and depth
+    are associated by header stamp (nearest within `max_diff` seconds); a frame's stamp is its
+    colour header stamp.
 
     intrinsics: overrides the CameraInfo. depth_scale: 16UC1 units per metre (default 1000);
     32FC1 depth is always metres. Ground truth (T_world_optical, optical = the colour image's
@@ -177,14 +185,15 @@ class BagSequence(Sequence):
 
     def _check_topics(self, topic_types: dict[str, str], rgb_topic, depth_topic, info_topic):
         listing = ', '.join(f'{t} ({m})' for t, m in sorted(topic_types.items())) or 'none'
-        if IMAGE_TYPE not in topic_types.values():
-            raise DataError(f'{self.path}: no {IMAGE_TYPE} topic in the bag; topics: {listing}')
-        for flag, topic, msgtype in (('--rgb-topic', rgb_topic, IMAGE_TYPE),
-                                     ('--depth-topic', depth_topic, IMAGE_TYPE),
-                                     ('--info-topic', info_topic, CAMERA_INFO_TYPE)):
-            if topic is not None and topic_types.get(topic) != msgtype:
+        if not set(IMAGE_TYPES) & set(topic_types.values()):
+            raise DataError(f'{self.path}: no {IMAGE_TYPE} or {COMPRESSED_TYPE} topic in the '
+                            f'bag; topics: {listing}')
+        for flag, topic, msgtypes in (('--rgb-topic', rgb_topic, IMAGE_TYPES),
+                                      ('--depth-topic', depth_topic, IMAGE_TYPES),
+                                      ('--info-topic', info_topic, (CAMERA_INFO_TYPE,))):
+            if topic is not None and topic_types.get(topic) not in msgtypes:
                 problem = ('is not in the bag' if topic not in topic_types
-                           else f'is {topic_types[topic]}, not {msgtype}')
+                           else f'is {topic_types[topic]}, not {" or ".join(msgtypes)}')
                 raise DataError(f'{self.path}: {flag} {topic} {problem}; topics: {listing}')
 
     def _scan(self, reader: AnyReader, rgb_topic, depth_topic):
@@ -192,20 +201,20 @@ class BagSequence(Sequence):
         CameraInfo of each topic, and the tf edges {child: [(stamp, parent, T_parent_child)]}."""
         wanted = {rgb_topic, depth_topic} if rgb_topic and depth_topic else None
         connections = [c for c in reader.connections
-                       if (c.msgtype == IMAGE_TYPE and (wanted is None or c.topic in wanted))
+                       if (c.msgtype in IMAGE_TYPES and (wanted is None or c.topic in wanted))
                        or c.msgtype == CAMERA_INFO_TYPE or c.msgtype in TF_TYPES]
         images: dict[str, _ImageTopic] = {}
         infos, tf_edges, counts = {}, {}, {}
         for connection, raw, damage in _messages(reader, self.path, connections,
                                                  self._chunk_cache, fill=True):
             topic, msgtype = connection.topic, connection.msgtype
-            if msgtype == IMAGE_TYPE:
+            if msgtype in IMAGE_TYPES:
                 scan = images.setdefault(topic, _ImageTopic())
                 scan.keys.append((connection.id, counts.setdefault(connection.id, 0)))
                 counts[connection.id] += 1
             elif msgtype == CAMERA_INFO_TYPE and topic in infos:
                 continue
-            if damage and msgtype != IMAGE_TYPE:
+            if damage and msgtype not in IMAGE_TYPES:
                 continue  # ChunksAhead said which chunk and why, once
             try:
                 if damage:
@@ -213,7 +222,7 @@ class BagSequence(Sequence):
                 msg = reader.deserialize(raw, msgtype)
             except AnyReaderError as error:
                 message = f'{self.path.name}: unreadable {topic} message ({error})'
-                if msgtype == IMAGE_TYPE:  # a skipped frame once the topic is chosen
+                if msgtype in IMAGE_TYPES:  # a skipped frame once the topic is chosen
                     scan.stamps.append(np.nan)
                     scan.unreadable.append(message)
                 else:
@@ -222,7 +231,13 @@ class BagSequence(Sequence):
             if msgtype == IMAGE_TYPE:
                 if scan.encoding is None:
                     scan.encoding, scan.frame_id = msg.encoding, msg.header.frame_id
+                    scan.kind = encoding_kind(msg.encoding)
                     scan.width, scan.height = int(msg.width), int(msg.height)
+                scan.stamps.append(stamp_to_sec(msg.header.stamp))
+            elif msgtype == COMPRESSED_TYPE:
+                if scan.encoding is None and not self._learn_compressed(scan, msg, topic):
+                    scan.stamps.append(np.nan)  # undecodable: the topic learns from the next
+                    continue
                 scan.stamps.append(stamp_to_sec(msg.header.stamp))
             elif msgtype == CAMERA_INFO_TYPE:
                 infos[topic] = msg
@@ -234,19 +249,35 @@ class BagSequence(Sequence):
                          _transform_to_pose(transform.transform)))
         return images, infos, tf_edges
 
+    @staticmethod
+    def _learn_compressed(scan: _ImageTopic, msg, topic: str) -> bool:
+        """A compressed topic's kind and size from its first message, decoded (its header
+        says neither); False (recorded as a skipped frame) when it cannot be decoded."""
+        kind = 'depth' if 'compresseddepth' in msg.format.lower() else 'colour'
+        try:
+            image = (compressed_depth_to_metres if kind == 'depth' else compressed_to_rgb)(
+                msg, topic)
+        except FrameError as error:
+            scan.unreadable.append(str(error))
+            return False
+        scan.encoding, scan.kind, scan.frame_id = msg.format, kind, msg.header.frame_id
+        scan.compressed = True
+        scan.height, scan.width = (int(n) for n in image.shape[:2])
+        return True
+
     def _choose_image(self, kind: str, flag: str, topic: str | None,
                       images: dict[str, _ImageTopic]) -> str:
         """The image topic of `kind` ('colour' or 'depth'): `topic` if given and of that kind,
         else the only topic whose first message has such an encoding."""
         listing = ', '.join(f'{t} ({s.encoding})' for t, s in sorted(images.items()))
         if topic is not None:
-            encoding = images[topic].encoding if topic in images else None
-            if encoding_kind(encoding) != kind:
-                raise DataError(f'{self.path}: {flag} {topic}: encoding {encoding!r} is not a '
-                                f'{kind} encoding this reader converts; image topics: {listing}')
+            scan = images.get(topic, _ImageTopic())
+            if scan.kind != kind:
+                raise DataError(f'{self.path}: {flag} {topic}: encoding {scan.encoding!r} is '
+                                f'not a {kind} encoding this reader converts; image topics: '
+                                f'{listing}')
             return topic
-        candidates = [t for t, s in sorted(images.items())
-                      if encoding_kind(s.encoding) == kind]
+        candidates = [t for t, s in sorted(images.items()) if s.kind == kind]
         if len(candidates) == 1:
             return candidates[0]
         if not candidates:
@@ -266,8 +297,9 @@ class BagSequence(Sequence):
                             f'(--intrinsics fx,fy,cx,cy)')
         frame = _frame_name(rgb.frame_id)
         candidates = sorted(t for t, m in infos.items() if _frame_name(m.header.frame_id) == frame)
-        if len(candidates) != 1:
-            namespace = self.rgb_topic.rsplit('/', 1)[0]
+        if len(candidates) != 1:  # the CameraInfo beside the (base) image topic
+            base = self.rgb_topic.rsplit('/', 1)[0] if rgb.compressed else self.rgb_topic
+            namespace = base.rsplit('/', 1)[0]
             in_namespace = [t for t in (candidates or sorted(infos))
                             if t.rsplit('/', 1)[0] == namespace]
             candidates = in_namespace or candidates
@@ -357,9 +389,11 @@ class BagSequence(Sequence):
         """Colour (HxWx3 uint8 RGB) or depth (HxW float32 m) array, or the error text."""
         try:
             msg = reader.deserialize(raw, connection.msgtype)
+            compressed = connection.msgtype == COMPRESSED_TYPE
             if connection.topic == self.rgb_topic:
-                return image_to_rgb(msg, connection.topic)
-            return image_to_depth(msg, connection.topic, self.depth_scale)
+                return (compressed_to_rgb if compressed else image_to_rgb)(msg, connection.topic)
+            return (compressed_depth_to_metres if compressed else image_to_depth)(
+                msg, connection.topic, self.depth_scale)
         except FrameError as error:
             return str(error)
         except AnyReaderError as error:
