@@ -13,6 +13,7 @@ import io
 import json
 import logging
 import queue
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -217,6 +218,8 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
                       slam.counters.frames)
     finally:
         sequence.limit(previous_limit)
+    if hasattr(sequence, 'log_last_skip'):
+        sequence.log_last_skip()
     interrupted = interrupted or interrupts.stop_requested()
     if interrupted:
         log.warning('interrupted: writing the %d frames processed so far', slam.counters.frames)
@@ -243,6 +246,10 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         elif problems and not error:
             error = (f'{display(out / INCOMPLETE)}: {len(problems)} result(s) not written: '
                      f'{problems[0]}')
+        late = interrupts.received()
+        if late is not None and not interrupted and not problems:  # the exit status says it
+            log.warning('%s while the results were written, after the last frame: all of '
+                        'them were written', signal.Signals(late).name)
     outcome = RunResult(out, metrics, slam, interrupted, error, stage_ms, records)
     for observer in observers:
         try:

@@ -188,11 +188,12 @@ def test_debug_shows_ours_not_matplotlib_s_font_search():
 
 def test_the_summary_counts_what_the_library_sampled_itself(small_synthetic_folder, tmp_path,
                                                              capsys):
-    """A reader skips a frame 10 times and logs the 1st-3rd and the 10th (worth_logging),
-    each with its occurrence count: the command's summary says 10 skips, 7 of them not shown
-    (it said '4 warnings like ...' before)."""
+    """A reader skips a frame 12 times and logs the 1st-3rd and the 10th (worth_logging),
+    each with its occurrence count, and the 12th at the end of the run: the command's summary
+    says 12 skips, 9 of them not shown (it said '4 warnings like ...' at first, then 10)."""
     folder = shutil.copytree(small_synthetic_folder, tmp_path / 'half')
-    for path in sorted((folder / 'depth').iterdir())[::2]:
+    depth = sorted((folder / 'depth').iterdir())
+    for path in depth[::2] + [depth[1], depth[3]]:
         cv2.imwrite(str(path), np.zeros((240, 320), np.uint16))
     assert main(['run', str(folder), '--out', str(tmp_path / 'out'), '--intrinsics',
                  SMALL_INTRINSICS, '--no-loop-closure']) == 0
@@ -200,8 +201,9 @@ def test_the_summary_counts_what_the_library_sampled_itself(small_synthetic_fold
     assert sum(line.startswith('WARNING: skipping frame') for line in err) == 3
     summary = [line for line in err if ' warnings like ' in line]
     assert len(summary) == 1 and summary[0].startswith(
-        'kinect-slam: 10 warnings like "skipping frame (10 so far): ') \
-        and summary[0].endswith('(7 not shown)'), err
+        'kinect-slam: 12 warnings like "skipping frame (12 in all): ') \
+        and summary[0].endswith('(9 not shown)'), err
+    assert json.loads((tmp_path / 'out' / 'metrics.json').read_text())['skipped_frames'] == 12
 
 
 def test_synth_and_localize_over_several_images_show_progress(tmp_path, small_synthetic_folder,

@@ -388,6 +388,25 @@ def test_a_kill_while_writing_over_a_complete_run_leaves_whole_files(tmp_path, s
     _assert_whole_results(out)
 
 
+def test_a_signal_after_the_last_frame_says_all_results_were_written(
+        tmp_path, small_synthetic_folder, monkeypatch, caplog):
+    """A signal once the frames are done (while the results are written) changes the exit
+    status to 128 + the signal; before, nothing said why: the run was complete, every result
+    written, metrics.json not 'interrupted'. Now one warning says so."""
+    from kinect_slam import interrupts, pipeline
+    from kinect_slam.config import Config
+    from kinect_slam.datasets import open_sequence
+    from kinect_slam.types import Intrinsics
+    monkeypatch.setattr(interrupts, 'received', lambda: signal.SIGTERM)
+    sequence = open_sequence(small_synthetic_folder,
+                             intrinsics=Intrinsics(262.5, 262.5, 159.5, 119.5))
+    result = pipeline.run(sequence, Config().apply_overrides(['loop_closure.enabled=false']),
+                          tmp_path / 'out')
+    assert not result.interrupted and result.metrics['frames'] == 20
+    assert ('SIGTERM while the results were written, after the last frame: all of them were '
+            'written') in caplog.text
+
+
 def test_a_reader_stuck_in_a_read_does_not_hold_the_run(monkeypatch, caplog):
     """A read that never returns (a FIFO named like a PNG, a stalled network file system):
     a stop still ends prefetch; it waits READER_JOIN_S for the reader, then goes on without it.

@@ -52,3 +52,11 @@ class Sequence(abc.ABC):
         if worth_logging(count):
             log.warning('skipping frame%s: %s', f' ({count} so far)' if count > 3 else '',
                         message, extra={'occurrences': count})
+
+    def log_last_skip(self) -> None:
+        """At the end of a run: the last skip, when skip() left it out, so that the count of
+        the skips' last warning (and of the command's summary line) is the run's."""
+        count = len(self.skipped)
+        if count and not worth_logging(count):
+            log.warning('skipping frame%s: %s', f' ({count} in all)', self.skipped[-1],
+                        extra={'occurrences': count})
