@@ -1,10 +1,9 @@
-"""One exception hierarchy for the library.
+"""One exception hierarchy for the library, and how the errors and warnings of its libraries
+reach a user.
 
 Messages name the file, topic, field or config key at fault, so the CLI and the ROS nodes can
 print them as one line.
 """
-
-
 import logging
 
 # libraries whose debug messages are about themselves (matplotlib's font search: 270 lines of
