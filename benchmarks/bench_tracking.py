@@ -19,6 +19,7 @@ the smallest and largest in brackets. On fr1/rpy a change in the third decimal o
 pose moves the 200-frame ATE by up to a centimetre, so one seed cannot tell a better tracker
 from a lucky one; compare means over seeds.
 Usage: python benchmarks/bench_tracking.py [--only NAME ...] [--no-synthetic] [--seeds N]
+       [--set SECTION.KEY=VALUE ...]
 """
 from __future__ import annotations
 
@@ -86,12 +87,15 @@ def main() -> None:
     parser.add_argument('--no-synthetic', action='store_true')
     parser.add_argument('--seeds', type=int, default=1,
                         help='RANSAC seeds 0..N-1 per row: mean (smallest-largest)')
+    parser.add_argument('--set', nargs='*', default=[], metavar='SECTION.KEY=VALUE',
+                        help='config overrides for every row (after the old tracking\'s)')
     args = parser.parse_args()
     found = sequences(args.only, not args.no_synthetic)
     print(f'{datetime.date.today()}; {platform.node()} ({os.cpu_count()} cores, load '
           f'{os.getloadavg()[0]:.1f}); Python {platform.python_version()}; ground truth: '
           'motion capture (TUM), exact (synthetic)'
-          + (f'; RANSAC seeds 0-{args.seeds - 1}' if args.seeds > 1 else ''))
+          + (f'; RANSAC seeds 0-{args.seeds - 1}' if args.seeds > 1 else '')
+          + (f'; --set {" ".join(args.set)}' if args.set else ''))
     print('| sequence | mode | tracking | ATE [cm] | ATE as published [cm] | RPE [cm/s] | '
           'RPE [deg/s] | gross steps | of them tracked | lost | weak | keyframes | loops | fps | '
           'CPU [s] |')
@@ -102,7 +106,8 @@ def main() -> None:
                 runs = []
                 for seed in range(args.seeds):
                     config = Config().apply_overrides(['mapping.enabled=false', *overrides,
-                                                       *extra, f'ransac.seed={seed}'])
+                                                       *extra, *args.set,
+                                                       f'ransac.seed={seed}'])
                     sequence = opener()
                     progress = RunProgress(len(sequence), f'{name} {mode} {tracking} {seed}')
                     cpu = time.process_time()

@@ -196,9 +196,12 @@ def test_a_full_disk_leaves_whole_files_and_an_incomplete_marker(
         status, err = cli(capfd, 'run', small_synthetic_folder, '--out', out, '--intrinsics',
                           SMALL_INTRINSICS, '--no-loop-closure')
         assert status == 1
-        assert 'result(s) not written' in err[-1] and 'No space left on device' in err[-1]
+        # which file meets the full disk first depends on the timing of map/'s thread beside
+        # the map files; OctoMap's writer says it its own way (a CI run got that one first)
+        full = ('No space left on device', 'cannot write the octree map (is the disk full?)')
+        assert 'result(s) not written' in err[-1] and any(text in err[-1] for text in full)
         missing = (out / 'INCOMPLETE').read_text()
-        assert 'No space left on device' in missing
+        assert any(text in missing for text in full)
         _assert_whole_results(out)
         assert not [p.name for p in out.iterdir() if '.partial' in p.name]
 
