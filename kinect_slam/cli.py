@@ -83,8 +83,8 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f'{self.prog}: error: {one_line(message)} (see {self.prog} --help)\n')
 
 
-def _number(kind: type, low: float, strict: bool):
-    """argparse type: a finite `kind` above (strict) or at least `low`."""
+def _number(kind: type, low: float, strict: bool, high: float | None = None):
+    """argparse type: a finite `kind` above (strict) or at least `low`, at most `high`."""
     def parse(text: str):
         try:
             value = kind(text)
@@ -94,11 +94,14 @@ def _number(kind: type, low: float, strict: bool):
         if not math.isfinite(value) or (value <= low if strict else value < low):
             raise argparse.ArgumentTypeError(f'must be {">" if strict else ">="} {low:g}, got '
                                              f'{text!r}')
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f'must be <= {high:g}, got {text!r}')
         return value
     return parse
 
 
 POSITIVE, COUNT, SEED = _number(float, 0, True), _number(int, 1, False), _number(int, 0, False)
+SYNTHETIC_FRAMES = _number(int, 1, False, high=1_000_000)  # a rendered sequence's length
 SECONDS = _number(float, 0, False)
 # stages that run on some frames only: their median is over those
 PARTIAL_STAGES = {'arbiter': ' where run', 'backend': ' of keyframes',
@@ -124,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = commands.add_parser('demo', help='synthetic sequence -> run -> eval')
     demo.add_argument('dir', nargs='?', type=Path, default=Path('results/demo'))
-    demo.add_argument('--frames', type=COUNT, default=120)
+    demo.add_argument('--frames', type=SYNTHETIC_FRAMES, default=120)
     demo.add_argument('--seed', type=SEED, default=0)
 
     localize = commands.add_parser('localize', help='localize colour images in a saved map')
@@ -156,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     synth = commands.add_parser('synth', help='write a synthetic sequence as a TUM folder')
     synth.add_argument('out', type=Path)
-    synth.add_argument('--frames', type=COUNT, default=120)
+    synth.add_argument('--frames', type=SYNTHETIC_FRAMES, default=120)
     synth.add_argument('--seed', type=SEED, default=0)
     synth.add_argument('--trajectory', choices=('sweep', 'loop'), default='sweep')
     synth.add_argument('--scene', choices=('room', 'repeated'), default='room')

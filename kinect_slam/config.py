@@ -19,7 +19,7 @@ from typing import Any, Iterable
 import yaml
 
 from kinect_slam.errors import ConfigError, KinectSlamError, first_line
-from kinect_slam.files import write_text_atomic
+from kinect_slam.files import require_regular_file, write_text_atomic
 
 
 @dataclass(frozen=True)
@@ -94,10 +94,10 @@ class FeaturesConfig:
     """Keypoints and descriptors, and how they are matched."""
 
     type: str = setting('orb', one_of('orb', 'sift', 'surf'))
-    max_features: int = setting(1000, at_least(1))
+    max_features: int = setting(1000, Rule(1, 100_000))  # more: OpenCV's bad_alloc
     grid: bool = False  # spatially even detection (grid bucketing)
     orb_scale_factor: float = setting(1.2, above(1))
-    orb_levels: int = setting(8, at_least(1))
+    orb_levels: int = setting(8, Rule(1, 32))  # 1.2**31: a 640x480 image is 2x2 pixels
     orb_fast_threshold: int = setting(20, at_least(0))
     surf_hessian_threshold: float = setting(100.0, at_least(0))
     surf_isotropic: bool = True  # own SURF: Hessian also from the image turned 45 degrees
@@ -307,7 +307,10 @@ class LocalizationConfig:
 class OctreeConfig:
     """OctoMap parameters (defaults: octomap_server's)."""
 
-    resolution: float = setting(0.05, above(0))  # m, edge of the finest voxel
+    # m, edge of the finest voxel. Finer is not a finer map of Kinect depth (its noise is
+    # about 1 cm at 1 m): 3 synthetic frames took 1.3 GB at 1 cm, 3.9 GB at 5 mm, 17 GB at
+    # 2 mm, and 0.1 mm ended the process in OctoMap's std::bad_alloc
+    resolution: float = setting(0.05, at_least(0.01))
     max_range: float = 4.0  # m; longer rays are cut here and only mark free space; <= 0: unlimited
     # probability an endpoint's voxel is occupied, per measurement
     prob_hit: float = setting(0.7, Rule(0.5, 1, True, True))
@@ -568,6 +571,7 @@ def read_yaml(path: Path, error: type[KinectSlamError], what: str, with_lines: b
     with_lines: return (parsed, {'key.subkey': line}) with the 1-based line of every mapping key
     (nested keys dotted), for messages about a key's value.
     """
+    require_regular_file(path, error)
     try:
         text = Path(path).read_bytes().decode('utf-8')
         parsed = yaml.safe_load(text)
@@ -588,15 +592,19 @@ def read_yaml(path: Path, error: type[KinectSlamError], what: str, with_lines: b
     return (parsed, lines) if with_lines else parsed
 
 
-def _key_lines(node: Any, prefix: str = '') -> dict[str, int]:
-    """{'key.subkey': 1-based line} of the mapping keys in a composed YAML node."""
+def _key_lines(node: Any, prefix: str = '', seen: set[int] | None = None) -> dict[str, int]:
+    """{'key.subkey': 1-based line} of the mapping keys in a composed YAML node. A node
+    that aliases one already walked is not walked again: through nested aliases an 800-byte
+    file ('billion laughs') would otherwise name hundreds of millions of keys."""
+    seen = set() if seen is None else seen
     lines: dict[str, int] = {}
-    if isinstance(node, yaml.MappingNode):
+    if isinstance(node, yaml.MappingNode) and id(node) not in seen:
+        seen.add(id(node))
         for key, value in node.value:
             if isinstance(key, yaml.ScalarNode):
                 name = prefix + str(key.value)
                 lines[name] = key.start_mark.line + 1
-                lines.update(_key_lines(value, name + '.'))
+                lines.update(_key_lines(value, name + '.', seen))
     return lines
 
 

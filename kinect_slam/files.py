@@ -9,12 +9,25 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import uuid
 from pathlib import Path
 from typing import Iterable, Iterator
 
 from kinect_slam.errors import DataError
 from kinect_slam.native import display, native_path
+
+
+def require_regular_file(path: str | os.PathLike, error: type[DataError] = DataError) -> None:
+    """`error` naming `path` when it exists and is not a regular file: reading a FIFO or a
+    device blocks (or never ends), and neither Ctrl-C nor SIGTERM would end that read. A
+    missing path is left to the read that follows, which says so."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return
+    if not stat.S_ISREG(mode):
+        raise error(f'{display(path)}: not a regular file')
 
 
 def temporary_name(path: Path) -> Path:

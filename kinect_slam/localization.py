@@ -20,7 +20,7 @@ from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary
 from kinect_slam.config import Config, LocalizationConfig
 from kinect_slam.errors import DataError, FrameError
 from kinect_slam.geometry import invert, make_pose, transform_points
-from kinect_slam.io.images import read_color, read_depth
+from kinect_slam.io.images import image_size, read_color, read_depth
 from kinect_slam.slam import Slam
 from kinect_slam.types import Intrinsics, RgbdFrame
 
@@ -172,12 +172,13 @@ class Localizer:
         """Localize a colour image file (with its registered depth image, if given: 16-bit
         with depth_scale units per metre, or 32-bit float metres). intrinsics default to the map
         camera's, which needs the image to have its size; DataError names the file at fault."""
+        given = intrinsics is not None
+        if not given:  # an image of another size is refused before it is decoded
+            intrinsics = self.map_camera(*image_size(image_path), str(image_path),
+                                         'give --intrinsics fx,fy,cx,cy[,k1,k2,p1,p2[,k3]]')
         rgb = read_color(image_path)
         height, width = rgb.shape[:2]
-        if intrinsics is None:
-            intrinsics = self.map_camera(width, height, str(image_path),
-                                         'give --intrinsics fx,fy,cx,cy[,k1,k2,p1,p2[,k3]]')
-        else:
+        if given:
             intrinsics = intrinsics.with_size(width, height).validate('--intrinsics')
             if self.slam.keyframes[0].intrinsics.distorted and not intrinsics.distorted:
                 log.info('%s: --intrinsics give no lens distortion (the map camera has one): '

@@ -53,6 +53,39 @@ def test_bad_yaml_and_missing_file(tmp_path):
         load_config(tmp_path / 'y.yaml')
 
 
+def test_a_yaml_alias_bomb_or_a_fifo_is_one_line_at_once(tmp_path):
+    """800 bytes of nested aliases ('billion laughs': 9 levels of 9) took minutes and 4.8 GB
+    naming every key for the messages; a FIFO as the file was read for ever."""
+    import os
+
+    import yaml
+
+    from kinect_slam.config import _key_lines
+
+    def bomb(levels: int) -> str:
+        rows = ['x0: &x0 {' + ', '.join(f'k{i}: 1' for i in range(9)) + '}']
+        rows += [f'x{n}: &x{n} {{' + ', '.join(f'k{i}: *x{n - 1}' for i in range(9)) + '}'
+                 for n in range(1, levels)]
+        return '\n'.join(rows) + '\n'
+    # 5 levels named 672 603 keys before (0.6 s); each mapping is named once now
+    assert len(_key_lines(yaml.compose(bomb(5), Loader=yaml.SafeLoader))) == 5 + 5 * 9
+    (tmp_path / 'laughs.yaml').write_text(bomb(9))
+    with pytest.raises(ConfigError, match=r"laughs.yaml:1: unknown config key 'x0.k0'"):
+        load_config(tmp_path / 'laughs.yaml')
+    os.mkfifo(tmp_path / 'fifo.yaml')
+    with pytest.raises(ConfigError, match=r'fifo.yaml: not a regular file'):
+        load_config(tmp_path / 'fifo.yaml')
+
+
+@pytest.mark.parametrize('key, value', [('features.max_features', 100_001),
+                                        ('features.orb_levels', 33)])
+def test_values_opencv_cannot_allocate_are_refused(key, value):
+    """2147483647 features or pyramid levels passed the rules and ended in OpenCV's
+    std::bad_alloc (a run of 0 frames, `error: error: std::bad_alloc`)."""
+    with pytest.raises(ConfigError, match=key.split('.')[1]):
+        Config().set(key, value)
+
+
 def test_renamed_sections_are_refused_with_their_new_name(tmp_path):
     (tmp_path / 'old.yaml').write_text('relocalisation:\n  min_inliers: 20\n')
     with pytest.raises(ConfigError, match="section 'relocalisation' is now 'relocalization'"):

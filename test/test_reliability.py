@@ -54,7 +54,7 @@ def one_line(lines: list[str], *expected: str) -> str:
 
 @pytest.mark.parametrize('args, message', [
     (['--association', '-0.5'], 'data.association_max_diff must be > 0, got -0.5'),
-    (['--set', 'octree.resolution=0'], 'octree.resolution must be > 0, got 0.0'),
+    (['--set', 'octree.resolution=0'], 'octree.resolution must be >= 0.01, got 0.0'),
     (['--set', 'mapping.depth_stride=0'], 'mapping.depth_stride must be >= 1, got 0'),
     (['--depth-scale', 'nan'], 'data.depth_scale must be a finite number > 0, got nan'),
     (['--depth-scale', 'inf'], 'data.depth_scale must be a finite number > 0, got inf'),
@@ -95,7 +95,7 @@ def test_attribute_assigned_values_are_checked_by_slam():
     from kinect_slam.slam import Slam
     config = Config()
     config.octree.resolution = float('nan')
-    with pytest.raises(ConfigError, match='octree.resolution must be a finite number > 0'):
+    with pytest.raises(ConfigError, match='octree.resolution must be a finite number >= 0.01'):
         Slam(config)
 
 
@@ -577,11 +577,28 @@ def _edit_arrays(edit):
     (_edit_document(lambda d: _set(d, ('odometry', 'velocity'), np.diag([2, 2, 2, 1]).tolist())),
      'map.json: odometry.velocity: expected a rigid transform'),
     (_edit_document(lambda d: _set(d, ('config', 'octree', 'resolution'), -1)),
-     'map.json: octree.resolution must be > 0, got -1'),
+     'map.json: octree.resolution must be >= 0.01, got -1'),
     (_edit_arrays(lambda a: a.update(k0_points=np.full_like(a['k0_points'], np.nan))),
      'keyframes.npz: k0_points: expected a'),
     (_edit_arrays(lambda a: a.update(k0_uv=np.array([None, 'x'], dtype=object))),
      'keyframes.npz: damaged or not a kinect_slam map file (it holds Python objects'),
+    # the rest passed the checks and ended localize in a traceback (a fault-injection pass)
+    (_edit_arrays(lambda a: a.update(k1_descriptors=np.tile(a['k1_descriptors'], 2))),
+     "keyframes.npz: k1_descriptors: expected "),  # keyframes of two descriptor widths
+    (_edit_arrays(lambda a: a.update(k0_descriptors=a['k0_descriptors'].astype(np.float32))),
+     'keyframes.npz: k0_descriptors: expected '),  # float descriptors in an ORB map
+    (_edit_arrays(lambda a: a.update({f'k{i}_{n}': a[f'k{i}_{n}'][:0] for i in range(2) for n
+                                      in ('uv', 'descriptors', 'points', 'level_scale')})),
+     'keyframes.npz: k*_descriptors: expected the features of at least one keyframe'),
+    (_edit_document(lambda d: _set(d, ('config', 'features', 'type'), 'sift')),
+     "map.json: config.features.type: expected 'orb', the descriptors' type, got 'sift'"),
+    (_edit_document(lambda d: _set(d, ('descriptor', 'binary'), False)),
+     'map.json: descriptor: expected a type (orb, sift, surf) and its binary flag'),
+    (_edit_document(lambda d: _set(d, ('keyframes', 1, 'T_world_cam', 0, 3), 1e300)),
+     'map.json: keyframes[1].T_world_cam: expected a rigid transform (rotation and translation, '
+     'within 1e+09 m)'),
+    (lambda folder: ((folder / 'keyframes.npz').unlink(), os.mkfifo(folder / 'keyframes.npz')),
+     'keyframes.npz: not a regular file'),  # np.load waited for ever
 ])
 def test_a_damaged_map_is_refused_in_one_line(tmp_path, small_run, small_synthetic_folder,
                                               capfd, damage, message):

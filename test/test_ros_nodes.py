@@ -530,7 +530,7 @@ def test_slam_map_parameters_are_the_config_keys(executor, tmp_path):
             assert node.get_parameter('mapping.keep_images').value is True
         finally:
             node.destroy_node()
-    with pytest.raises(ConfigError, match=r'octree.resolution must be > 0, got 0.0'):
+    with pytest.raises(ConfigError, match=r'octree.resolution must be >= 0.01, got 0.0'):
         make(RgbdSlamNode, executor, parameter_overrides=params(octree__resolution=0.0))
 
 

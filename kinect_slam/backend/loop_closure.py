@@ -78,6 +78,9 @@ class KeyframeVerifier:
 
     def verify(self, features: Features, cloud, K: np.ndarray, keyframe: Keyframe,
                query_key: int = -1) -> Match | None:
+        if not len(keyframe.features.descriptors):  # a keyframe with no features matches none
+            self._reject('too few matches')
+            return None
         matches = self.odometry.matcher.match(features.descriptors, keyframe.features.descriptors)
         if len(matches) < self.min_inliers:
             self._reject('too few matches')

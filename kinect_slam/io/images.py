@@ -7,14 +7,13 @@ time); every other file, and any it declines, to cv2.imdecode.
 """
 from __future__ import annotations
 
-import os
-import stat
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from kinect_slam.errors import DataError
+from kinect_slam.files import require_regular_file
 from kinect_slam.io import png_native
 from kinect_slam.io.messages import depth_to_metres
 from kinect_slam.native import captured_stderr, display, noise_text
@@ -52,9 +51,8 @@ def read_image(path: str | Path, flags: int, error: type[DataError] = DataError,
 
 
 def _file_bytes(path: str | Path, error: type[DataError]) -> np.ndarray:
+    require_regular_file(path, error)
     try:
-        if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO or a device would block a
-            raise error(f'{display(path)}: not a regular file')  # read that never ends
         return np.fromfile(path, dtype=np.uint8)
     except OSError as failure:
         raise error(f'{display(path)}: cannot read ({failure.strerror or failure})') from None

@@ -24,13 +24,16 @@ from pathlib import Path
 import numpy as np
 
 from kinect_slam.errors import DataError, first_line
-from kinect_slam.files import temporary_name
+from kinect_slam.files import require_regular_file, temporary_name
+from kinect_slam.io.trajectory import MAX_POSITION_M
 
 log = logging.getLogger(__name__)
 
 # version 3: keyframes may carry `distortion` (their keypoints are undistorted); a build that
 # reads only 2 would ignore it. Version 2 maps are read as maps without distortion.
 FORMAT, VERSION = 'kinect_slam.map', 3
+BINARY_DESCRIPTORS = {'orb': True, 'sift': False, 'surf': False}  # features.type: binary?
+ORB_BYTES = 32  # an ORB descriptor's width
 READABLE_VERSIONS = (2, 3)
 TOKEN_KEY = 'save_token'  # in keyframes.npz, equal to map.json's `token`
 DOCUMENT, ARRAYS, VOCABULARY = 'map.json', 'keyframes.npz', 'vocabulary.npz'
@@ -153,6 +156,7 @@ def load_map(path: str | Path) -> MapState:
 
 
 def _read_arrays(path: Path) -> dict[str, np.ndarray]:
+    require_regular_file(path)
     try:
         with np.load(path) as arrays:
             return {name: arrays[name] for name in arrays.files}
@@ -220,8 +224,10 @@ class _Checker:
         if T is not None:
             R = T[:3, :3]
             if (np.abs(T[3] - (0, 0, 0, 1)).max() > 1e-9
-                    or np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0):
-                self.fail(where, 'a rigid transform (rotation and translation)', value)
+                    or np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0
+                    or np.abs(T[:3, 3]).max() > MAX_POSITION_M):
+                self.fail(where, f'a rigid transform (rotation and translation, within '
+                          f'{MAX_POSITION_M:g} m)', value)
         return T
 
     def keyframe_id(self, value, where: str, ids: int, optional: bool = False):
@@ -249,8 +255,15 @@ def check_document(document, file: Path) -> None:
         check.fail('config', 'an object of config sections', document['config'])
     check.pose(document['T_map_world'], 'T_map_world', optional=True)
     descriptor = check.mapping(document['descriptor'], 'descriptor', ('type', 'binary'))
-    if not isinstance(descriptor['type'], str) or not isinstance(descriptor['binary'], bool):
-        check.fail('descriptor', 'a type name and a binary flag', descriptor)
+    if (descriptor['type'] not in BINARY_DESCRIPTORS
+            or descriptor['binary'] is not BINARY_DESCRIPTORS[descriptor['type']]):
+        check.fail('descriptor', 'a type (' + ', '.join(BINARY_DESCRIPTORS) + ') and its binary '
+                   'flag', descriptor)
+    features = document['config'].get('features')
+    if isinstance(features, dict) and features.get('type', descriptor['type']) != descriptor[
+            'type']:  # the map's own config must describe its descriptors
+        check.fail('config.features.type', f'{descriptor["type"]!r}, the descriptors\' type',
+                   features.get('type'))
     keyframes = check.sequence(document['keyframes'], 'keyframes')
     if not keyframes:
         check.fail('keyframes', 'at least one keyframe', show=False)
@@ -344,6 +357,11 @@ def check_arrays(arrays: dict[str, np.ndarray], document: dict, file: Path) -> N
     points, level_scale) or its optional cloud (cloud, covariances, normals) and map points are
     missing, of the wrong shape or type, or hold non-finite numbers."""
     check = _Checker(file)
+    layout = None  # (width, dtype) of every keyframe's descriptors: the first one's
+    dtype = np.uint8 if document['descriptor']['binary'] else np.float32
+    if document['descriptor']['type'] == 'orb':
+        layout = (ORB_BYTES, np.dtype(np.uint8))
+    features = 0
     for entry in document['keyframes']:
         prefix = f'k{entry["id"]}_'
         for name in ('uv', 'descriptors', 'points', 'level_scale'):
@@ -351,10 +369,15 @@ def check_arrays(arrays: dict[str, np.ndarray], document: dict, file: Path) -> N
                 check.fail(prefix + name, "the array (the keyframe's features)", show=False)
         count = len(arrays[prefix + 'uv']) if arrays[prefix + 'uv'].ndim else -1
         descriptors = arrays[prefix + 'descriptors']
-        if descriptors.ndim != 2 or len(descriptors) != count or descriptors.dtype not in (
-                np.uint8, np.float32):
-            check.fail(prefix + 'descriptors', f'{count} rows of uint8 or float32',
+        if descriptors.ndim == 2 and layout is None:
+            layout = (descriptors.shape[1], descriptors.dtype)
+        if (descriptors.ndim != 2 or len(descriptors) != count or descriptors.dtype != dtype
+                or descriptors.shape[1] == 0
+                or (descriptors.shape[1], descriptors.dtype) != layout):
+            check.fail(prefix + 'descriptors', f'{count} rows of {np.dtype(dtype).name} with '
+                       f'the columns of every keyframe\'s ({layout[0] if layout else "?"})',
                        f'{descriptors.shape} {descriptors.dtype}')
+        features += max(count, 0)
         shapes = {'uv': (count, 2), 'points': (count, 3), 'level_scale': (count,)}
         cloud = arrays.get(prefix + 'cloud')
         if cloud is not None:
@@ -373,6 +396,8 @@ def check_arrays(arrays: dict[str, np.ndarray], document: dict, file: Path) -> N
                     or not np.all(np.isfinite(array))):
                 check.fail(prefix + name, f'a {shape} array of finite numbers',
                            f'{array.shape} {array.dtype}')
+    if not features:  # nothing to match a frame or an image against
+        check.fail('k*_descriptors', 'the features of at least one keyframe', 'none', show=False)
 
 
 def check_vocabulary(vocabulary: dict[str, np.ndarray], arrays: dict[str, np.ndarray],

@@ -13,7 +13,7 @@ from typing import IO, Iterator, Union
 import numpy as np
 
 from kinect_slam.errors import DataError
-from kinect_slam.files import write_text_atomic
+from kinect_slam.files import require_regular_file, write_text_atomic
 from kinect_slam.geometry import pose_from_tum, pose_to_tum
 from kinect_slam.native import display
 from kinect_slam.types import Trajectory
@@ -30,6 +30,8 @@ def open_text(path_or_file: PathOrFile, mode: str = 'r') -> Iterator[tuple[IO[st
     """Yield (text handle, name for messages); a path is opened and closed, a handle is not."""
     if isinstance(path_or_file, (str, os.PathLike)):
         name = os.fspath(path_or_file)
+        if 'r' in mode:
+            require_regular_file(name)
         try:
             handle = open(name, mode, encoding='utf-8')
         except OSError as error:
