@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,35 @@ import yaml
 
 from kinect_slam.errors import ConfigError, KinectSlamError, first_line
 from kinect_slam.files import require_regular_file, write_text_atomic
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2's floats: `1e-3` and `1E6` are numbers, as users
+    write them (YAML 1.1 wants a dot, `1.0e-3`, and reads the others as text: 'must be a
+    number, got '1e-3''), and a key twice in one mapping refused (PyYAML keeps the last one:
+    a batch SPEC's second configuration of one name replaced the first without a word);
+    everything else as safe_load reads it."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if not isinstance(key, (str, int, float, bool)):
+                continue  # unhashable keys are safe_load's to refuse
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f'the key {key!r} twice in one mapping', key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
+_Loader.add_implicit_resolver(
+    'tag:yaml.org,2002:float',
+    re.compile(r'^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$'), list('-+0123456789'))
+
+
+def _load_yaml(text: str):
+    return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
 
 
 @dataclass(frozen=True)
@@ -434,7 +464,7 @@ class Config:
             if not sep or not key.strip():
                 raise ConfigError(f'--set {item!r}: expected SECTION.KEY=VALUE')
             try:
-                parsed = yaml.safe_load(value)
+                parsed = _load_yaml(value)
             except yaml.YAMLError:
                 raise ConfigError(f'--set {item!r}: the value is not valid YAML') from None
             self.set(key.strip(), parsed)
@@ -574,8 +604,8 @@ def read_yaml(path: Path, error: type[KinectSlamError], what: str, with_lines: b
     require_regular_file(path, error)
     try:
         text = Path(path).read_bytes().decode('utf-8')
-        parsed = yaml.safe_load(text)
-        lines = _key_lines(yaml.compose(text, Loader=yaml.SafeLoader)) if with_lines else {}
+        parsed = _load_yaml(text)
+        lines = _key_lines(yaml.compose(text, Loader=_Loader)) if with_lines else {}
     except OSError as failure:
         raise error(f'{path}: cannot read {what} ({failure.strerror or failure})') from None
     except UnicodeDecodeError:

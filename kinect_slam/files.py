@@ -49,7 +49,10 @@ def atomic_output(path: str | os.PathLike, native: bool = False) -> Iterator[str
                 yield alias
         else:
             yield str(temporary)
-        os.replace(temporary, final)
+        try:
+            os.replace(temporary, final)
+        except OSError as error:  # e.g. a folder where the file goes: name the file, not the
+            raise OSError(error.errno, error.strerror, os.fspath(final)) from None  # temporary
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(temporary)

@@ -86,6 +86,26 @@ def test_values_opencv_cannot_allocate_are_refused(key, value):
         Config().set(key, value)
 
 
+def test_numbers_with_an_exponent_are_numbers(tmp_path):
+    """YAML 1.1 (PyYAML) reads 1e-3 as text: 'must be a number, got '1e-3''. Files and --set
+    read YAML 1.2's floats; a quoted one stays text."""
+    config = Config().apply_overrides(['gicp.max_correction_m=4e-2', 'octree.resolution=2E-2'])
+    assert (config.gicp.max_correction_m, config.octree.resolution) == (0.04, 0.02)
+    (tmp_path / 'c.yaml').write_text('octree:\n  resolution: 3e-2\n')
+    assert load_config(tmp_path / 'c.yaml').octree.resolution == 0.03
+    with pytest.raises(ConfigError, match="must be a number, got '3e-2'"):
+        Config().apply_overrides(['octree.resolution="3e-2"'])
+
+
+def test_a_key_twice_in_one_mapping_is_refused(tmp_path):
+    """PyYAML keeps the last of two equal keys: a config's first value, or a batch SPEC's
+    first configuration of one name, vanished without a word."""
+    (tmp_path / 'c.yaml').write_text('octree:\n  resolution: 0.1\n  resolution: 0.2\n')
+    with pytest.raises(ConfigError, match=r"c.yaml:3:3: not valid YAML \(the key 'resolution' "
+                                          r"twice in one mapping\)"):
+        load_config(tmp_path / 'c.yaml')
+
+
 def test_renamed_sections_are_refused_with_their_new_name(tmp_path):
     (tmp_path / 'old.yaml').write_text('relocalisation:\n  min_inliers: 20\n')
     with pytest.raises(ConfigError, match="section 'relocalisation' is now 'relocalization'"):

@@ -206,6 +206,16 @@ def test_a_full_disk_leaves_whole_files_and_an_incomplete_marker(
         assert not [p.name for p in out.iterdir() if '.partial' in p.name]
 
 
+def test_a_folder_where_a_result_goes_is_named_not_the_temporary(tmp_path):
+    """Before, the message named the hidden temporary ('.99269e02c1a2.partial: Is a
+    directory', compare --png DIR)."""
+    from kinect_slam.files import write_text_atomic
+    (tmp_path / 'plot.png').mkdir()
+    with pytest.raises(IsADirectoryError, match=r"Is a directory: '.*/plot\.png'$"):
+        write_text_atomic(tmp_path / 'plot.png', 'x')
+    assert [p.name for p in tmp_path.iterdir()] == ['plot.png']
+
+
 def test_an_interrupted_write_keeps_the_previous_file(tmp_path):
     from kinect_slam.files import atomic_output, write_text_atomic
     target = write_text_atomic(tmp_path / 'metrics.json', '{"frames": 1}\n')
