@@ -35,6 +35,17 @@ def temporary_name(path: Path) -> Path:
     return path.with_name(f'.{uuid.uuid4().hex[:12]}.partial{path.suffix}')
 
 
+_writing: set[str] = set()  # the temporaries of this process's atomic_output blocks
+
+
+def remove_partial_files() -> None:
+    """Remove the temporaries of the writes in progress: for a process about to end at once
+    (os._exit, which unwinds nothing)."""
+    for name in list(_writing):
+        with contextlib.suppress(OSError):
+            os.unlink(name)
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, native: bool = False) -> Iterator[str]:
     """Yield a temporary path to write `path`'s new content to; when the block ends normally
@@ -43,6 +54,7 @@ def atomic_output(path: str | os.PathLike, native: bool = False) -> Iterator[str
     native_path), for writers such as OpenCV, open3d and OctoMap."""
     final = Path(path)
     temporary = temporary_name(final)
+    _writing.add(str(temporary))
     try:
         if native:
             with native_path(temporary) as alias:
@@ -56,6 +68,7 @@ def atomic_output(path: str | os.PathLike, native: bool = False) -> Iterator[str
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(temporary)
+        _writing.discard(str(temporary))
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:

@@ -26,6 +26,7 @@ import datetime
 import html
 import json
 import logging
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -95,7 +96,7 @@ class RunFolder:
             raise DataError(f'{path}: not a run folder (no trajectory.tum)')
         run = cls(path, read_tum_trajectory(path / 'trajectory.tum'))
         if (path / 'metrics.json').is_file():
-            run.metrics = _read_json(path / 'metrics.json')
+            run.metrics = _check_metrics(_read_json(path / 'metrics.json'), path / 'metrics.json')
         if (path / 'frames.csv').is_file():
             run.frames = read_frames_csv(path / 'frames.csv')
         for name, attribute in (('keyframes.tum', 'keyframes'), (GROUNDTRUTH, 'groundtruth')):
@@ -103,8 +104,10 @@ class RunFolder:
                 setattr(run, attribute, read_tum_trajectory(path / name))
         if map_document is not None:
             run.map_document = map_document
-        elif (path / 'map' / 'map.json').is_file():
-            run.map_document = _read_json(path / 'map' / 'map.json')
+        elif (path / 'map' / 'map.json').is_file():  # checked as a map load checks it
+            from kinect_slam.io import map_store
+            folder, run.map_document = map_store.read_document(path / 'map')
+            map_store.check_document(run.map_document, folder / map_store.DOCUMENT)
         if (path / 'config.yaml').is_file():
             run.config_text = (path / 'config.yaml').read_text(encoding='utf-8',
                                                                errors='replace')
@@ -219,9 +222,12 @@ def read_frames_csv(path: Path) -> list[dict]:
     """frames.csv rows by column name: numbers as floats (integers as int), True / False as
     booleans, empty cells dropped, other text kept (a status or cause)."""
     with open(path, newline='', encoding='utf-8', errors='replace') as handle:
-        return [{key: _cell(value) for key, value in row.items()
-                 if key is not None and value not in ('', None)}
-                for row in csv.DictReader(handle)]
+        try:
+            return [{key: _cell(value) for key, value in row.items()
+                     if key is not None and value not in ('', None)}
+                    for row in csv.DictReader(handle)]
+        except csv.Error as error:  # e.g. a field over csv's limit of 131072 characters
+            raise DataError(f'{display(path)}: unreadable ({error})') from None
 
 
 def _cell(text: str):
@@ -239,6 +245,28 @@ def _cell(text: str):
 
 def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _check_metrics(metrics: dict, path: Path) -> dict:
+    """`metrics` when the fields the report shows have their types (DataError naming the file
+    and field otherwise: a damaged metrics.json ended `report` in a format error)."""
+    for key, _, _ in SUMMARY:
+        value = metrics.get(key)
+        if value is None:
+            continue
+        if key in ('sequence', 'error'):
+            ok, wanted = isinstance(value, str), 'text'
+        elif key == 'interrupted':
+            ok, wanted = isinstance(value, bool), 'true or false'
+        else:
+            ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
+                  and math.isfinite(value))
+            wanted = 'a finite number'
+        if not ok:
+            raise DataError(f'{display(path)}: {key}: expected {wanted}, got {value!r}'[:200])
+    if not isinstance(metrics.get('skip_reasons', []), list):
+        raise DataError(f'{display(path)}: skip_reasons: expected a list')
+    return metrics
 
 
 def _read_json(path: Path) -> dict:

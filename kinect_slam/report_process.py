@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Callable
 
 from kinect_slam.errors import KinectSlamError, quiet_libraries
+from kinect_slam.files import remove_partial_files
 
 log = logging.getLogger(__name__)
 
@@ -463,7 +464,12 @@ def _fork(commands, answers, their_commands: int, their_answers: int):
 
 
 def _terminated(number: int, frame) -> None:
-    raise SystemExit(1)  # unwinds: the file being written is removed, not left half-written
+    """SIGTERM (the run ends the child): the file being written is removed, then the process
+    ends at once. Not by raising SystemExit to unwind: landing in a weakref callback or a
+    __del__ (matplotlib's transforms have them), the exception was printed as 'Exception
+    ignored ... Traceback' onto the run's stderr, and the child drew on."""
+    remove_partial_files()
+    os._exit(1)
 
 
 def main(argv: list[str]) -> None:
@@ -479,8 +485,6 @@ def main(argv: list[str]) -> None:
         serve(sys.stdin.buffer, answers, level, second)
     except (BrokenPipeError, KeyboardInterrupt):  # the parent is gone
         pass
-    except SystemExit:  # SIGTERM: the run ended it
-        os._exit(1)
     # every answer is flushed and every file written atomically: nothing is left to tear down
     # (the interpreter's own teardown of matplotlib and scipy would keep the run waiting 0.2 s)
     os._exit(0)

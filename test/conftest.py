@@ -34,14 +34,20 @@ def _test_the_installed_package() -> None:
 _test_the_installed_package()
 
 
+ROOT_LEVEL = logging.getLogger().level  # before any test or fixture ran a command line
+
+
 @pytest.fixture(autouse=True)
 def _root_logging_as_it_was():
     """A command line run in a test (main() with -q, say) sets the root logger's level for the
-    process: put it back, so that the next test's caplog sees warnings."""
+    process: set it back, so that the next test's caplog sees warnings. To the level of before
+    the session, not of before the test: a module fixture's command line runs before this
+    fixture starts (small_run's -q left the level at ERROR for the rest of test_report's
+    module, and the tests after it that read warnings from caplog saw none)."""
     root = logging.getLogger()
-    level = root.level
+    root.setLevel(ROOT_LEVEL)
     yield
-    root.setLevel(level)
+    root.setLevel(ROOT_LEVEL)
 
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'

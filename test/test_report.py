@@ -7,6 +7,7 @@ import re
 import shutil
 import subprocess
 import tempfile
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -152,6 +153,48 @@ def test_plots_have_content_labelled_axes_and_units(small_run):
     stages = [c[:-3] for c in columns if c.endswith('_ms') and c != 'decode_ms']
     legend = [t.get_text() for t in figures['stage_times'].figure.axes[0].get_legend().get_texts()]
     assert legend[:len(stages)] == stages
+
+
+def _edit_json(name: str, edit):
+    def damage(folder: Path):
+        document = json.loads((folder / name).read_text())
+        edit(document)
+        (folder / name).write_text(json.dumps(document))
+    return damage
+
+
+@pytest.mark.parametrize('damage, message', [
+    (_edit_json('metrics.json', lambda m: m.update(fps='fast')),
+     "metrics.json: fps: expected a finite number, got 'fast'"),
+    (_edit_json('metrics.json', lambda m: m.update(sequence=[1, 2])),
+     'metrics.json: sequence: expected text, got [1, 2]'),
+    (_edit_json('metrics.json', lambda m: m.update(skip_reasons=5)),
+     'metrics.json: skip_reasons: expected a list'),
+    (lambda folder: (folder / 'frames.csv').write_text('stamp,status\n1,' + 'x' * 200_000 + '\n'),
+     'frames.csv: unreadable (field larger than field limit'),
+    (_edit_json('map/map.json', lambda d: d.update(T_map_world='x')),
+     "map/map.json: T_map_world: expected a 4x4 matrix of finite numbers, got 'x'"),
+    (_edit_json('map/map.json', lambda d: d['keyframes'][1].update(stamp='x')),
+     "map/map.json: keyframes[1].stamp: expected a finite number, got 'x'"),
+    (lambda folder: (folder / 'map.yaml').write_text((folder / 'map.yaml').read_text().replace(
+        'resolution: 0.', 'resolution: 1.0e-300 #')),
+     'map.yaml: resolution must be positive (at least 0.0001 m), got 1e-300'),
+    (lambda folder: (folder / 'cloud.ply').write_bytes(
+        b'ply\nformat ascii 1.0\nelement vertex 100000000000\nproperty float x\n'
+        b'property float y\nproperty float z\nend_header\n0 0 0\n'),
+     'cloud.ply: its header claims 100000000000 points in 117 bytes'),
+])
+def test_a_damaged_run_folder_is_one_line(small_run, tmp_path, capfd, damage, message):
+    """What a fault-injection pass found ending `report` in a traceback: metrics.json fields
+    of another type, a frames.csv field over csv's limit, a map.json that a map load would
+    refuse, a map.yaml resolution of 1e-300, a PLY header claiming 1e11 points (std::bad_alloc
+    in open3d)."""
+    run_copy = Path(shutil.copytree(small_run, tmp_path / 'run'))
+    damage(run_copy)
+    capfd.readouterr()
+    assert main(['report', str(run_copy)]) == 1
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and err[0].startswith('kinect-slam: error: '), err
 
 
 def test_unknown_columns_and_statuses_are_read_defensively(small_run, tmp_path):

@@ -31,6 +31,10 @@ def to_image(cells: np.ndarray) -> np.ndarray:
     return image[::-1].copy()
 
 
+# finer cells make a robot's footprint kernel of millions of cells (1e-300: a numpy error)
+MIN_RESOLUTION_M = 1e-4
+
+
 def write_map_server(directory: str | Path, name: str, cells: np.ndarray, resolution: float,
                      origin: np.ndarray) -> dict[str, Path]:
     """Write `<name>.pgm` (P5), `<name>.yaml` (trinary) and `<name>.png` of grid cells.
@@ -77,8 +81,9 @@ def read_map_server(yaml_path: str | Path) -> tuple[np.ndarray, float, np.ndarra
     except (TypeError, ValueError):
         raise DataError(f'{yaml_path}: resolution, origin [x, y, yaw], negate and the '
                         f'thresholds must be numbers') from None
-    if not (np.isfinite(resolution) and resolution > 0):
-        raise DataError(f'{yaml_path}: resolution must be positive, got {resolution}')
+    if not (np.isfinite(resolution) and resolution >= MIN_RESOLUTION_M):
+        raise DataError(f'{yaml_path}: resolution must be positive (at least '
+                        f'{MIN_RESOLUTION_M:g} m), got {resolution}')
     if len(origin) != 3 or abs(origin[2]) > 1e-9:
         raise DataError(f'{yaml_path}: origin must be [x, y, 0] (rotated maps are not '
                         f'supported), got {meta["origin"]}')

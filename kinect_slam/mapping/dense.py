@@ -225,6 +225,10 @@ def read_cloud_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
                 if {'red', 'green', 'blue'} <= set(names):
                     colours = np.stack([data['red'], data['green'], data['blue']], 1) / 255.0
                 return points, colours
+            size = os.fstat(handle.fileno()).st_size
+            if count is not None and count > size:  # not even a byte a point: a damaged count
+                raise DataError(f'{display(path)}: its header claims {count} points in '  # that
+                                f'{size} bytes')  # open3d would allocate first (1e11: bad_alloc)
     except (OSError, UnicodeDecodeError, ValueError, IndexError) as failure:
         raise DataError(f'{display(path)}: unreadable PLY ({failure})') from None
     import open3d as o3d  # another writer's layout
