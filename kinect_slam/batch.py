@@ -21,6 +21,7 @@ import io
 import itertools
 import json
 import logging
+import math
 import os
 import socket
 import time
@@ -42,6 +43,7 @@ from kinect_slam.types import Intrinsics
 log = logging.getLogger(__name__)
 
 SPEC_KEYS = ('out', 'config', 'set', 'sequences', 'configurations', 'grid')
+MAX_GRID_POINTS = 10_000  # configurations a grid may make (each is a run per sequence)
 PATH_OPTIONS = ('intrinsics', 'rgb_topic', 'depth_topic', 'info_topic')
 SYNTHETIC_OPTIONS = ('frames', 'size', 'seed')
 TASK_FILE = 'batch.json'  # what the batch adds to a run folder: task, worker, wall time
@@ -340,6 +342,14 @@ def _grid_points(grid: Any, path: Path) -> list[tuple[str, dict]]:
         if not isinstance(values, list) or not values:
             raise ConfigError(f'{_where(path, f"grid.{key}")}: expected a non-empty list of '
                               f'values')
+        texts = [_scalar_text(value) for value in values]
+        twice = next((text for n, text in enumerate(texts) if text in texts[:n]), None)
+        if twice is not None:  # two tasks of one name would write one run folder
+            raise ConfigError(f'{_where(path, f"grid.{key}")}: the value {twice} twice')
+    combinations = math.prod(len(values) for values in grid.values())
+    if combinations > MAX_GRID_POINTS:  # before they are made: 10 keys of 10 values hung
+        raise ConfigError(f'{_where(path, "grid")}: {combinations} combinations; at most '
+                          f'{MAX_GRID_POINTS}')
     keys = [str(key) for key in grid]
     points = []
     for values in itertools.product(*grid.values()):

@@ -54,6 +54,19 @@ def test_grid_and_named_configurations_combine(tmp_path):
             .configurations] == ['default']
 
 
+def test_a_grid_value_twice_or_a_grid_too_large_is_refused(tmp_path):
+    """[orb, orb] made two tasks of one name writing one run folder (two workers at once);
+    10 keys of 10 values hung while their 10^10 combinations were made."""
+    with pytest.raises(ConfigError, match=r'spec.yaml: grid.features.type: the value orb twice'):
+        load_spec(write_spec(tmp_path, {'sequences': ['synthetic'],
+                                        'grid': {'features.type': ['orb', 'orb']}}))
+    grid = {'ransac.max_iterations': list(range(1, 11)), 'ransac.min_inliers': list(range(3, 13)),
+            'gicp.max_iterations': list(range(1, 11)), 'odometry.local_keyframes': [1, 2, 3],
+            'features.max_features': list(range(500, 510)), 'window.size': list(range(2, 12))}
+    with pytest.raises(ConfigError, match=r'spec.yaml: grid: 300000 combinations; at most 10000'):
+        load_spec(write_spec(tmp_path, {'sequences': ['synthetic'], 'grid': grid}))
+
+
 def test_paths_and_globs_resolve_from_the_spec_folder(tmp_path, small_synthetic_folder):
     (tmp_path / 'data').mkdir()
     for name in ('a.bag', 'b.bag'):
