@@ -218,8 +218,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
                       slam.counters.frames)
     finally:
         sequence.limit(previous_limit)
-    if hasattr(sequence, 'log_last_skip'):
-        sequence.log_last_skip()
+    sequence.log_last_skip()
     interrupted = interrupted or interrupts.stop_requested()
     if interrupted:
         log.warning('interrupted: writing the %d frames processed so far', slam.counters.frames)

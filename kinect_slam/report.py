@@ -259,8 +259,7 @@ def _check_metrics(metrics: dict, path: Path) -> dict:
         elif key == 'interrupted':
             ok, wanted = isinstance(value, bool), 'true or false'
         else:
-            ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
-                  and math.isfinite(value))
+            ok = _is_number(value) and math.isfinite(value)
             wanted = 'a finite number'
         if not ok:
             raise DataError(f'{display(path)}: {key}: expected {wanted}, got {value!r}'[:200])

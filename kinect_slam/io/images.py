@@ -28,9 +28,7 @@ def read_image(path: str | Path, flags: int, error: type[DataError] = DataError,
     for which the native decoder's image (when it takes the file and finds that many channels)
     is OpenCV's."""
     data = _file_bytes(path, error)
-    claimed = png_native.claims_too_much(data)
-    if claimed:
-        raise error(f'{display(path)}: {claimed}')
+    png_native.refuse_impossible_header(data, display(path), error)
     if native_channels is not None:
         try:
             image = png_native.decoded(data, native_channels)
@@ -62,8 +60,9 @@ def image_size(path: str | Path, error: type[DataError] = DataError) -> tuple[in
     """(width, height) of an image file: a PNG's from its header (nothing decoded), any other
     from decoding it; `error` as read_image raises it."""
     data = _file_bytes(path, error)
+    png_native.refuse_impossible_header(data, display(path), error)
     size = png_native.png_size(data)
-    if size is not None and not png_native.claims_too_much(data):
+    if size is not None:
         return size
     height, width = read_image(path, cv2.IMREAD_UNCHANGED, error).shape[:2]
     return width, height

@@ -117,12 +117,6 @@ def image_to_depth(msg, topic: str, depth_scale_16u: float = 1000.0) -> np.ndarr
     return depth_to_metres(_pixels(msg, topic, 1, dtype)[:, :, 0], depth_scale_16u)
 
 
-def _refuse_impossible_png(data: np.ndarray, topic: str) -> None:
-    claimed = png_native.claims_too_much(data)
-    if claimed:  # before any decoder allocates what the header says
-        raise FrameError(f'{topic}: {claimed}')
-
-
 def _decode(msg, topic: str, data: np.ndarray, what: str) -> np.ndarray:
     image = None
     if data.size:
@@ -141,7 +135,7 @@ def compressed_to_rgb(msg, topic: str) -> np.ndarray:
     transport (JPEG or PNG of a bgr8, rgb8 or mono8 image; `format` e.g. 'rgb8; jpeg
     compressed bgr8': OpenCV decodes to BGR whatever the source order was)."""
     data = np.frombuffer(msg.data, dtype=np.uint8)
-    _refuse_impossible_png(data, topic)
+    png_native.refuse_impossible_header(data, topic, FrameError)
     image = png_native.decoded(data, 3)  # a PNG of 8-bit colour: RGB already
     if image is not None:
         return image
@@ -169,7 +163,7 @@ def compressed_depth_to_metres(msg, topic: str, depth_scale_16u: float = 1000.0)
                          f'after its {COMPRESSED_DEPTH_HEADER.size}-byte header')
     _, quant_a, quant_b = COMPRESSED_DEPTH_HEADER.unpack_from(data)
     png = data[COMPRESSED_DEPTH_HEADER.size:]
-    _refuse_impossible_png(png, topic)
+    png_native.refuse_impossible_header(png, topic, FrameError)
     image = png_native.decoded(png, 1)  # 16-bit grey, as compressed_depth_image_transport's
     if image is None:
         image = _decode(msg, topic, png, 'compressedDepth PNG')

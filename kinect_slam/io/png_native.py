@@ -86,20 +86,20 @@ def png_size(data: np.ndarray) -> tuple[int, int] | None:
     return struct.unpack('>II', bytes(data[16:24]))
 
 
-def claims_too_much(data: np.ndarray) -> str:
-    """Why a PNG header cannot be true ('' when it can, or the data is no PNG): its image is
-    more than the rest of the file can inflate to. Such a header (a damaged or hostile file)
-    would have a decoder allocate it first: 768 MB for 16384x16384 RGB in a 428 KB file."""
+def refuse_impossible_header(data: np.ndarray, name: str, error: type[Exception]) -> None:
+    """`error` ('{name}: PNG header says ...') when `data` is a PNG whose header claims an
+    image more than the rest of the file can inflate to, before any decoder sees it: such a
+    header (a damaged or hostile file) would have a decoder allocate it first, 768 MB for
+    16384x16384 RGB in a 428 KB file. Data that is no PNG passes."""
     size = png_size(data)
     if size is None:
-        return ''
+        return
     width, height = size
     bit_depth, colour_type = int(data[24]), int(data[25])
     row = 1 + (width * _PNG_CHANNELS.get(colour_type, 4) * max(bit_depth, 1) + 7) // 8
-    if height * row <= DEFLATE_MAX_RATIO * data.size + 1024:
-        return ''
-    return (f'PNG header says {width}x{height}, more than its {data.size} bytes can hold '
-            f'(a damaged file)')
+    if height * row > DEFLATE_MAX_RATIO * data.size + 1024:
+        raise error(f'{name}: PNG header says {width}x{height}, more than its {data.size} '
+                    f'bytes can hold (a damaged file)')
 
 
 def library_path() -> Path | None:
