@@ -1,12 +1,14 @@
 #!/usr/bin/env python3
 """Tracking benchmark: the gross-error guard, local map and keyframe window against the tracking
-before them, on every real sequence in ../shared/data, a synthetic loop with depth distortion and
-a synthetic sweep through fr1's lens (colour distorted, depth registered to K, exact truth).
+before them, on every real sequence in ../shared/data, a synthetic loop with depth distortion, a
+synthetic sweep through fr1's lens (colour distorted, depth registered to K, exact truth) and a
+synthetic turn on the spot through a 30 ms rolling shutter.
 
 For each sequence, odometry alone (what `rgbd_odometry` publishes) and full SLAM (loop closure),
 each with today's defaults ('new') and with the earlier tracking ('old': features kept whenever
 GICP disagrees, keypoints not undistorted, matching into the reference keyframe only, no
-window, a 1-sigma loop kernel, loop edges that GICP may correct by up to 5 cm / 3 degrees).
+window, a 1-sigma loop kernel, loop edges that GICP may correct by up to 5 cm / 3 degrees, the
+rows of a rolling shutter taken for one instant).
 Prints one markdown table: ATE RMSE of the final trajectory and of the poses as they were
 published frame by frame (before the window and loop closures moved them: what a robot got),
 RPE over 1 s, gross steps (per-frame motion wrong by more than 3 cm or 3 degrees against the
@@ -39,10 +41,11 @@ from kinect_slam.types import TUM_INTRINSICS
 
 DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'
 
-# the loop gate was gicp.max_correction_*
+# the loop gate was gicp.max_correction_*; the rows were taken for one instant
 OLD = ['odometry.verify=false', 'features.undistort=false', 'odometry.local_keyframes=1',
        'window.enabled=false', 'loop_closure.cauchy_scale=1.0',
-       'loop_closure.max_gicp_correction_m=0.05', 'loop_closure.max_gicp_correction_deg=3.0']
+       'loop_closure.max_gicp_correction_m=0.05', 'loop_closure.max_gicp_correction_deg=3.0',
+       'data.readout_s=0']
 MODES = {'odometry': ['loop_closure.enabled=false'], 'full': []}
 
 
@@ -60,6 +63,9 @@ def sequences(names: list[str] | None, synthetic: bool) -> dict:
         found['synthetic sweep, fr1 lens'] = lambda: SyntheticSequence(
             num_frames=150, trajectory='sweep', seed=1,
             lens_distortion=TUM_INTRINSICS['freiburg1'].distortion)
+        found['synthetic shake, 30 ms rolling shutter'] = lambda: SyntheticSequence(
+            num_frames=150, width=320, height=240, trajectory='shake', seed=1,
+            readout_s=0.03)
     if names:
         found = {name: opener for name, opener in found.items()
                  if any(wanted in name for wanted in names)}

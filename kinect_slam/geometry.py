@@ -150,6 +150,40 @@ def depth_to_points(depth_m: np.ndarray, K: np.ndarray, stride: int = 1,
     return backproject(u * stride, v * stride, d[v, u], K)
 
 
+def row_times(rows: np.ndarray, height: int, readout_s: float) -> np.ndarray:
+    """Seconds from the middle row's exposure to each (sub-pixel) row's in a rolling-shutter
+    image read out top to bottom in readout_s (row 0 first)."""
+    return (np.asarray(rows, dtype=np.float64) + 0.5 - height / 2.0) * (readout_s / height)
+
+
+def deskew_points(points: np.ndarray, times_s: np.ndarray, omega: np.ndarray,
+                  velocity: np.ndarray | None = None, directions: np.ndarray | None = None,
+                  covariances: np.ndarray | None = None):
+    """Nx3 optical-frame points each measured times_s (N) after the reference time by a camera
+    moving with the body twist (omega rad/s, velocity m/s or None for none): the same points in
+    the camera frame of the reference time, P + (omega x P + velocity) t. First order in the
+    motion within a readout: at 150 deg/s, 15 ms from the middle row turn 2.3 degrees, and the
+    second-order term is 0.08 % of a point's distance. directions (Nx3 normals) and
+    covariances (Nx3x3) turn with the points, to first order too.
+
+    Returns the points, or (points, directions, covariances) when either is given."""
+    times = np.asarray(times_s, dtype=np.float64)[:, None]
+    angles = times * np.asarray(omega, dtype=np.float64)[None, :]  # N rotation vectors
+    moved = points + np.cross(angles, points)
+    if velocity is not None:
+        moved += times * np.asarray(velocity, dtype=np.float64)[None, :]
+    if directions is None and covariances is None:
+        return moved
+    turned = None if directions is None else directions + np.cross(angles, directions)
+    if covariances is not None:
+        W = np.zeros((len(angles), 3, 3))  # skew(angle) per point: R = I + W to first order
+        W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -angles[:, 2], angles[:, 1], -angles[:, 0]
+        W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = angles[:, 2], -angles[:, 1], angles[:, 0]
+        WC = W @ covariances
+        covariances = covariances + WC + WC.transpose(0, 2, 1)  # R C R^T, first order
+    return moved, turned, covariances
+
+
 def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Nx2 pixel coordinates of Nx3 optical-frame points (z > 0 assumed)."""
     z = points[:, 2]

@@ -31,6 +31,9 @@ class Intrinsics:
     A Kinect registers its depth image in the colour camera's pinhole geometry (K only), while
     the colour image itself keeps its lens distortion: keypoints are undistorted with these
     coefficients (FeatureExtractor) and the depth image is used as it is.
+    readout_s: a rolling shutter's readout, seconds from the first row's exposure to the last
+    row's (0: a global shutter, or unknown). Tracking then moves each row's points to the time
+    of the middle row (Odometry, geometry.deskew_points).
     """
 
     fx: float
@@ -40,11 +43,13 @@ class Intrinsics:
     width: int = 640
     height: int = 480
     distortion: tuple[float, ...] = ()
+    readout_s: float = 0.0
 
     def __post_init__(self):
         # a tuple of floats, () for none: equal (and hashable) however it was given
         coefficients = tuple(float(v) for v in self.distortion)
         object.__setattr__(self, 'distortion', coefficients if any(coefficients) else ())
+        object.__setattr__(self, 'readout_s', float(self.readout_s))
 
     @property
     def distorted(self) -> bool:
@@ -79,6 +84,9 @@ class Intrinsics:
                                 or not all(np.isfinite(v) for v in self.distortion)):
             raise DataError(f'{source}: distortion must be 4 or 5 finite coefficients '
                             f'(k1, k2, p1, p2[, k3]), got {list(self.distortion)}')
+        if not 0 <= self.readout_s <= MAX_READOUT_S:
+            raise DataError(f'{source}: rolling-shutter readout must be 0-{MAX_READOUT_S} s, '
+                            f'got {self.readout_s}')
         if self.fx <= 0 or self.fy <= 0:
             raise DataError(f'{source}: focal lengths must be positive, '
                             f'got fx={self.fx} fy={self.fy}')
@@ -97,17 +105,18 @@ class Intrinsics:
 
     def with_size(self, width: int, height: int) -> 'Intrinsics':
         return Intrinsics(self.fx, self.fy, self.cx, self.cy, int(width), int(height),
-                          self.distortion)
+                          self.distortion, self.readout_s)
 
     def scaled(self, width: int, height: int, from_size: tuple[int, int] = (640, 480)
                ) -> 'Intrinsics':
         """The same camera at another image size (a Kinect in QVGA mode, a downscaled
         dataset): the focal lengths scale with the size, the principal point about the image
         corner (pixel centres at integers). The distortion, a function of normalised image
-        coordinates, stays."""
+        coordinates, stays, and so does the readout time."""
         sx, sy = width / from_size[0], height / from_size[1]
         return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5,
-                          (self.cy + 0.5) * sy - 0.5, int(width), int(height), self.distortion)
+                          (self.cy + 0.5) * sy - 0.5, int(width), int(height), self.distortion,
+                          self.readout_s)
 
     @classmethod
     def parse(cls, text: str, width: int | None = None, height: int | None = None
@@ -141,15 +150,25 @@ def _raw_pixel_map(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
                                        cv2.CV_32FC1)
 
 
-# Calibrations published with the TUM RGB-D benchmark (colour camera, ROS default for fr3).
+MAX_READOUT_S = 1.0  # a longer readout is a typo (a frame rate, or milliseconds)
+# A Kinect v1 (and an Asus Xtion) colour camera is a rolling shutter read out at VGA timing: at
+# 30 Hz, 480 of the frame's 525 line times (the rest is vertical blanking), so the last row is
+# exposed 480 / 525 / 30 s = 30.5 ms after the first. Not fitted to any sequence: on fr1/rpy
+# the correction helps at 20-40 ms and a readout of the wrong sign wrecks the tracking (README).
+KINECT_READOUT_S = 480 / 525 / 30
+
+# Calibrations published with the TUM RGB-D benchmark (colour camera, ROS default for fr3), with
+# the Kinect's rolling-shutter readout.
 # fr1 and fr2 images are not undistorted: their distortion is published with them (fr3's
 # images are).
 TUM_INTRINSICS = {
     'freiburg1': Intrinsics(517.3, 516.5, 318.6, 255.3,
-                            distortion=(0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
+                            distortion=(0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
+                            readout_s=KINECT_READOUT_S),
     'freiburg2': Intrinsics(520.9, 521.0, 325.1, 249.7,
-                            distortion=(0.2312, -0.7849, -0.0033, -0.0001, 0.9172)),
-    'freiburg3': Intrinsics(535.4, 539.2, 320.1, 247.6),
+                            distortion=(0.2312, -0.7849, -0.0033, -0.0001, 0.9172),
+                            readout_s=KINECT_READOUT_S),
+    'freiburg3': Intrinsics(535.4, 539.2, 320.1, 247.6, readout_s=KINECT_READOUT_S),
 }
 # The benchmark's default when a folder name names no sensor (ROS's default Kinect calibration).
 # These calibrations are for 640x480 images (CALIBRATED_SIZE).

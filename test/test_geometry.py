@@ -72,3 +72,33 @@ def test_depth_to_points_skips_invalid():
     depth[3, 0] = 9.0
     points = g.depth_to_points(depth, K, max_depth=5.0)
     np.testing.assert_allclose(points, [[0.0, -0.02, 2.0]], atol=1e-7)
+
+
+def test_deskewing_undoes_a_rolling_shutter_s_motion():
+    """Points each seen at its row's time by a camera turning (and moving) at a known twist
+    come back to the middle row's camera frame, to first order in the motion within the
+    readout; normals turn with them and covariances are rotated, R C R^T."""
+    rng = np.random.default_rng(0)
+    mid = np.column_stack([rng.uniform(-1, 1, 200), rng.uniform(-1, 1, 200),
+                           rng.uniform(1, 4, 200)])
+    omega, velocity = np.radians([30.0, -80.0, 20.0]), np.array([0.2, 0.0, -0.1])
+    times = g.row_times(rng.uniform(0, 480, 200), 480, 0.03)
+    assert g.row_times(np.array([239.5]), 480, 0.03)[0] == pytest.approx(0.0)
+    assert g.row_times(np.array([-0.5, 479.5]), 480, 0.03) == pytest.approx([-0.015, 0.015])
+    # the camera at time t: T(t) = T_mid [exp(omega t) | velocity t]; a point seen then
+    seen = np.array([g.transform_points(g.invert(g.make_pose(g.exp_so3(omega * t),
+                                                             velocity * t)), p[None])[0]
+                     for p, t in zip(mid, times)])
+    normals = np.tile([0.0, 0.0, -1.0], (200, 1))
+    covariances = np.tile(np.diag([1e-4, 4e-4, 9e-4]), (200, 1, 1))
+    back, turned, rotated = g.deskew_points(seen, times, omega, velocity, normals, covariances)
+    assert np.array_equal(g.deskew_points(seen, times, omega, velocity), back)
+    R = g.exp_so3(omega * times[0])  # the normals and covariances turn with the points
+    assert turned[0] == pytest.approx(R @ normals[0], abs=5e-4)
+    assert rotated[0] == pytest.approx(R @ covariances[0] @ R.T, abs=1e-6)
+    # 1.3 degrees at most in half a readout: the first-order error is theta^2 / 2, 2.6e-4 of a
+    # point's range
+    assert (np.linalg.norm(back - mid, axis=1) / np.linalg.norm(mid, axis=1)).max() < 3e-4
+    assert np.abs(seen - mid).max() > 0.02  # what it undid
+    # without the velocity only the turn is undone
+    assert np.abs(g.deskew_points(seen, times, omega) - back).max() > 1e-3

@@ -12,6 +12,7 @@ from kinect_slam.geometry import invert, rotation_angle
 from kinect_slam.localization import Localizer
 from kinect_slam.pipeline import run
 from kinect_slam.slam import Slam
+from kinect_slam.types import KINECT_READOUT_S
 
 
 def config(**values):
@@ -56,7 +57,8 @@ def test_teddy_loop_closure_no_worse_and_no_false_loops(teddy_slam, teddy_odomet
 
 
 def test_bag_and_folder_give_the_same_trajectory(teddy_bag, teddy_folder):
-    first_40 = config(data__max_frames=40)
+    # the same camera: a freiburg folder's Kinect readout, which a bag does not name
+    first_40 = config(data__max_frames=40, data__readout_s=KINECT_READOUT_S)
     from_bag = run(open_sequence(teddy_bag), first_40, evaluate=False).slam.trajectory()
     from_folder = run(open_sequence(teddy_folder), first_40, evaluate=False).slam.trajectory()
     assert len(from_bag) == len(from_folder) == 40

@@ -306,3 +306,82 @@ def test_without_the_matching_helper_opencv_matches(monkeypatch, caplog, views):
     floats = np.random.default_rng(0).normal(size=(40, 64)).astype(np.float32)
     monkeypatch.setattr(match_native, 'helper', lambda: pytest.fail('float descriptors'))
     assert len(Matcher(config, False).match(floats, floats)) == 40
+
+
+def _rolling_problem(omega_deg, n=300, seed=0, noise_px=0.5):
+    """Matches of a known motion whose source image comes from a rolling shutter (30 ms, top
+    row first) turning at omega: the source's points and pixels each at its row's time, found
+    by iterating the row a point falls on; the target's a global shutter's."""
+    from kinect_slam.geometry import row_times
+    rng = np.random.default_rng(seed)
+    K = np.array([[520.0, 0, 320], [0, 520, 240], [0, 0, 1]])
+    uv_target = np.column_stack([rng.uniform(0, 640, n), rng.uniform(0, 480, n)])
+    z = rng.uniform(1, 3, n)
+    target = np.column_stack([(uv_target[:, 0] - 320) * z / 520,
+                              (uv_target[:, 1] - 240) * z / 520, z])
+    T = make_pose(exp_so3(np.radians([1.0, 2.0, -1.0])), [0.02, -0.01, 0.01])
+    omega = np.radians(omega_deg)
+    mid = (target - T[:3, 3]) @ T[:3, :3]  # the source camera's, at the middle row's time
+    times = np.zeros(n)
+    for _ in range(6):
+        seen = mid - times[:, None] * np.cross(omega, mid)
+        uv_source = np.column_stack([520 * seen[:, 0] / seen[:, 2] + 320,
+                                     520 * seen[:, 1] / seen[:, 2] + 240])
+        times = row_times(uv_source[:, 1], 480, 0.03)
+    uv_source = uv_source + rng.normal(0, noise_px, uv_source.shape)
+    uv_target = uv_target + rng.normal(0, noise_px, uv_target.shape)
+    return T, omega, mid, (seen, uv_source, times, target, uv_target, K)
+
+
+@pytest.mark.parametrize('omega_deg', [(20, -70, 15), (5, -60, 40), (0, 0, 0)])
+def test_the_rolling_refinement_measures_the_angular_velocity_from_the_skew(omega_deg):
+    """From the motion and a prior of 0 (17 deg/s), one frame's 300 matches give its angular
+    velocity within 1 deg/s and the motion within 0.5 mm / 0.02 degree; the plain
+    refinement, which takes the rows for one time, is centimetres and degrees off."""
+    from kinect_slam.frontend.reprojection import refine_pose_rolling
+    T, omega, _, (points, uv, times, target, uv_target, K) = _rolling_problem(omega_deg)
+    found, information, measured = refine_pose_rolling(
+        T, np.zeros(3), np.radians(17.0) ** -2, points, uv, times, target, uv_target, K,
+        iterations=20)
+    assert np.degrees(np.linalg.norm(measured - omega)) < 1.0
+    assert translation_error(found, T) < 5e-4 and rotation_error_deg(found, T) < 0.02
+    assert np.all(np.linalg.eigvalsh(information) > 0)
+    plain, _ = refine_pose(T, points, uv, target, uv_target, K, iterations=20)
+    if any(omega_deg):
+        assert rotation_error_deg(plain, T) > 0.1
+
+
+def test_the_rolling_refinement_helper_equals_numpy():
+    """The native helper's 9-parameter Gauss-Newton computes numpy's: with views (a local
+    map's points), pyramid scales and outliers; too few residuals raise LinAlgError."""
+    from kinect_slam.frontend.reprojection import refine_pose_rolling
+    T, omega, _, (points, uv, times, target, uv_target, K) = _rolling_problem((10, -50, 20))
+    n = len(uv)
+    views = np.tile(np.eye(4), (n, 1, 1))
+    views[::2] = make_pose(exp_so3([0.0, 0.02, 0.01]), [0.03, -0.01, 0.02])
+    seen = np.einsum('nij,nj->ni', views[:, :3, :3], target) + views[:, :3, 3]
+    uv_view = np.column_stack([K[0, 0] * seen[:, 0] / seen[:, 2] + K[0, 2],
+                               K[1, 1] * seen[:, 1] / seen[:, 2] + K[1, 2]])
+    uv_view[:10] += 20.0
+    scale = 1.2 ** np.random.default_rng(1).integers(0, 4, n)
+    start = make_pose(exp_so3([0.01, -0.01, 0.0]), [0.01, 0.0, -0.01]) @ T
+    for case in (dict(), dict(T_view_target=views, uv_target=uv_view)):
+        inputs = dict(uv_target=case.pop('uv_target', uv_target), K=K, scale_source=scale,
+                      scale_target=scale, **case)
+        native = refine_pose_rolling(start, np.radians([5.0, -30, 0]), 10.0, points, uv, times,
+                                     target, **inputs)
+        numpy = refine_pose_rolling(start, np.radians([5.0, -30, 0]), 10.0, points, uv, times,
+                                    target, **inputs, native=False)
+        for a, b in zip(native, numpy):
+            assert np.abs(a - b).max() < 1e-7 * max(1.0, np.abs(b).max())
+    with pytest.raises(np.linalg.LinAlgError):
+        refine_pose_rolling(start, np.zeros(3), 10.0, points[:3], uv[:3], times[:3],
+                            target[:3], uv_target[:3], K)
+
+
+def translation_error(A, B):
+    return float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+
+
+def rotation_error_deg(A, B):
+    return float(np.degrees(rotation_angle(A[:3, :3].T @ B[:3, :3])))

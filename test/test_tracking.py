@@ -323,3 +323,85 @@ def test_keypoints_found_ahead_on_the_reader_track_as_found_inline(tmp_path, swe
     assert [r.get('keyframe') for r in ahead.frames] == [r.get('keyframe') for r in inline.frames]
     np.testing.assert_array_equal(ahead.slam.trajectory().poses, inline.slam.trajectory().poses)
     assert ahead.metrics['ate_rmse_m'] < 0.01
+
+
+@pytest.fixture(scope='module')
+def shaken():
+    """fr1/rpy's motion in miniature: 60 frames turning on the spot at 47 deg/s (median), seen
+    through a global shutter and through a 30 ms rolling shutter (colour and depth)."""
+    def frames(readout_s):
+        sequence = SyntheticSequence(num_frames=60, width=320, height=240, trajectory='shake',
+                                     seed=1, readout_s=readout_s)
+        return sequence, list(sequence)
+    return frames(0.0), frames(0.03)
+
+
+def test_a_rolling_shutter_is_tracked_as_well_as_a_global_one(shaken, tmp_path):
+    """Taking the rows for one instant makes the odometry drift several times more than
+    through a global shutter; estimating each frame's angular velocity with its pose and
+    deskewing the rows (the default for a camera with a readout) brings it back to within a
+    third of the global shutter's."""
+    (global_sequence, global_frames), (rolling, rolling_frames) = shaken
+    assert rolling.intrinsics.readout_s == 0.03 and global_sequence.intrinsics.readout_s == 0
+
+    def odometry_ate(sequence, frames, overrides=()):
+        _, results = _track(frames, ODOMETRY_ONLY + list(overrides))
+        estimate = Trajectory(np.array([r.stamp for r in results]),
+                              np.array([r.T_world_cam for r in results]))
+        return ate(sequence.groundtruth, estimate).rmse, results
+    global_ate, _ = odometry_ate(global_sequence, global_frames)
+    ignored_ate, _ = odometry_ate(rolling, rolling_frames, ['data.readout_s=0'])
+    deskewed_ate, results = odometry_ate(rolling, rolling_frames)
+    assert ignored_ate > 3 * global_ate, (ignored_ate, global_ate)
+    assert deskewed_ate < 1.33 * global_ate, (deskewed_ate, global_ate)
+    # the velocity each frame was deskewed with is in its diagnostics, near the true speed
+    truth = [np.degrees(rotation_angle(invert(a) @ b)) * 30.0 for a, b in
+             zip(rolling.groundtruth.poses[1:-1], rolling.groundtruth.poses[2:])]
+    measured = [r.diagnostics()['deskew_deg_per_s'] for r in results[2:]]
+    assert np.median(np.abs(np.subtract(measured, truth))) < 10.0
+    assert all(r.diagnostics()['deskew_deg_per_s'] == 0.0 for r in
+               _track(global_frames[:5], ODOMETRY_ONLY)[1])
+
+
+def test_the_readout_comes_from_the_camera_or_the_config(tmp_path):
+    """TUM's freiburg folders are a Kinect's (30.5 ms: 480 of 525 line times at 30 Hz); other
+    folders, bags, ROS topics and synthetic sequences have none unless given; data.readout_s
+    overrides the camera's; a readout beyond a second, or below 0, is refused."""
+    from kinect_slam.datasets.synthetic import write_tum_folder
+    from kinect_slam.datasets.tum import TumSequence
+    from kinect_slam.errors import ConfigError, DataError
+    from kinect_slam.frontend.odometry import Odometry
+    from kinect_slam.types import KINECT_READOUT_S
+    assert KINECT_READOUT_S == pytest.approx(0.0305, abs=1e-4)
+    folder = tmp_path / 'rgbd_dataset_freiburg1_x'
+    write_tum_folder(SyntheticSequence(num_frames=3, width=320, height=240), folder)
+    frame = next(iter(TumSequence(folder)))
+    assert frame.intrinsics.readout_s == KINECT_READOUT_S
+    assert Odometry(Config()).readout_s(frame) == KINECT_READOUT_S
+    assert Odometry(Config().apply_overrides(['data.readout_s=0'])).readout_s(frame) == 0
+    assert SyntheticSequence(num_frames=2).intrinsics.readout_s == 0
+    other = tmp_path / 'my_camera'
+    write_tum_folder(SyntheticSequence(num_frames=3, width=320, height=240), other)
+    assert TumSequence(other).intrinsics.readout_s == 0
+    with pytest.raises(ConfigError, match='readout_s'):
+        Config().apply_overrides(['data.readout_s=2'])
+    with pytest.raises(DataError, match='readout'):
+        Intrinsics(525, 525, 320, 240, readout_s=-0.01).validate('camera')
+
+
+def test_tracking_state_keeps_the_recent_poses_for_the_angular_velocity(shaken):
+    """state() / restore() carry the last two tracked poses: a restored tracker deskews the
+    next frame with the same angular velocity and gives the same pose."""
+    from kinect_slam.frontend.odometry import Odometry
+    _, (rolling, frames) = shaken
+    config = Config().apply_overrides(ODOMETRY_ONLY)
+    first = Odometry(config)
+    for frame in frames[:6]:
+        first.track(frame)
+    state = first.state()
+    assert len(state['recent']) == 2
+    second = Odometry(config)
+    second.restore(state, first.keyframes)
+    a, b = first.track(frames[6]), second.track(frames[6])
+    assert a.deskew_deg_per_s == pytest.approx(b.deskew_deg_per_s)
+    assert np.allclose(a.T_world_cam, b.T_world_cam)

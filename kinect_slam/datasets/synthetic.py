@@ -23,13 +23,14 @@ import numpy as np
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import ConfigError, DataError
 from kinect_slam.files import prepare_output_folder
-from kinect_slam.geometry import invert, make_pose, pose_to_tum
+from kinect_slam.geometry import interpolate_pose, invert, make_pose, pose_to_tum, row_times
 from kinect_slam.native import display
 from kinect_slam.types import DEFAULT_INTRINSICS, Intrinsics, RgbdFrame, Trajectory
 
 log = logging.getLogger(__name__)
 
 FRAME_RATE_HZ = 30.0
+ROLLING_BANDS = 24  # a rolling shutter's rows are rendered in this many bands of one pose each
 START_STAMP = 1000.0          # s, stamp of frame 0
 DEPTH_DELAY_S = 0.005         # depth stamps trail colour stamps in written TUM folders
 TEXEL_M = 0.004               # texture resolution on every surface
@@ -437,6 +438,8 @@ def camera_trajectory(kind: str, num_frames: int, seed: int = 0) -> np.ndarray:
     'sweep': sums of sinusoids, at most ~2.3 cm and ~2 deg per frame at 30 Hz, panning slowly
     round the room. 'loop': one ~6 m circuit of an ellipse looking outward, spread over all
     frames, the last pose equal to the first (>= 300 frames give handheld-like speeds).
+    'shake': turning on the spot, as fr1/rpy does: yaw, pitch and roll waves of 47 deg/s
+    median and 70 at most, within a centimetre of one place.
     """
     rng = np.random.default_rng([seed, 1])
     phase = rng.uniform(0, 2 * np.pi, 16)
@@ -449,6 +452,12 @@ def camera_trajectory(kind: str, num_frames: int, seed: int = 0) -> np.ndarray:
         yaw = phase[8] + rng.choice([-0.4, 0.4]) * t + wave(9, 0.45, 0.8) + wave(10, 0.04, 3.1)
         pitch = -0.25 + wave(11, 0.12, 0.6) + wave(12, 0.02, 2.9)
         roll = wave(13, 0.05, 0.7) + wave(14, 0.01, 3.3)
+    elif kind == 'shake':
+        t = np.arange(num_frames) / FRAME_RATE_HZ
+        def wave(k, amp, rad_s): return amp * np.sin(rad_s * t + phase[k])  # noqa: E704
+        x, y, z = wave(0, 0.01, 1.3), wave(1, 0.01, 1.9), 1.45 + wave(2, 0.005, 0.7)
+        yaw = phase[3] + wave(4, 0.4, 2.1)
+        pitch, roll = -0.2 + wave(5, 0.28, 2.9), wave(6, 0.2, 1.7)
     elif kind == 'loop':
         s = 2 * np.pi * np.arange(num_frames) / (num_frames - 1)
         def wave(k, amp, cycles): return amp * np.sin(cycles * s + phase[k])  # noqa: E704
@@ -457,7 +466,8 @@ def camera_trajectory(kind: str, num_frames: int, seed: int = 0) -> np.ndarray:
         z = 1.45 + wave(2, 0.1, 2)
         yaw, pitch, roll = angle + wave(3, 0.25, 2), -0.2 + wave(4, 0.06, 3), wave(5, 0.04, 2)
     else:
-        raise ConfigError(f"synthetic trajectory: expected 'sweep' or 'loop', got {kind!r}")
+        raise ConfigError(f"synthetic trajectory: expected 'sweep', 'shake' or 'loop', "
+                          f"got {kind!r}")
     poses = np.array([make_pose(_camera_rotation(*angles), p) for angles, p in
                       zip(zip(yaw, pitch, roll), np.stack([x, y, z], axis=1))])
     if kind == 'loop':
@@ -480,6 +490,28 @@ def _box_window(box: Box, T_cam_world: np.ndarray, K: np.ndarray, width: int, he
     lo = np.clip(np.floor(uv.min(axis=0)) - 1, 0, [width, height]).astype(int)
     hi = np.clip(np.ceil(uv.max(axis=0)) + 2, 0, [width, height]).astype(int)
     return np.s_[lo[1]:hi[1], lo[0]:hi[0]] if np.all(hi > lo) else None
+
+
+def render_rolling(scene: Scene, band_poses: list[np.ndarray], intrinsics: Intrinsics):
+    """render_view through a rolling shutter: the rows in len(band_poses) equal bands, top
+    first, each seen from its own T_world_cam (the pose at its middle row's time)."""
+    K, W, H = intrinsics.K, intrinsics.width, intrinsics.height
+    xn = ((np.arange(W) - K[0, 2]) / K[0, 0]).astype(np.float32)[None, :]
+    edges = np.linspace(0, H, len(band_poses) + 1).round().astype(int)
+    points, depths, faces = [[], [], []], [], []
+    for (top, bottom), T_world_cam in zip(zip(edges[:-1], edges[1:]), band_poses):
+        R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
+        yn = ((np.arange(top, bottom) - K[1, 2]) / K[1, 1]).astype(np.float32)[:, None]
+        d = [float(R[a, 0]) * xn + float(R[a, 1]) * yn + float(R[a, 2]) for a in range(3)]
+        depth, face = scene.cast(o, d)
+        for a in range(3):
+            points[a].append(float(o[a]) + depth * d[a])
+        depths.append(depth)
+        faces.append(face)
+    face = np.vstack(faces)
+    map_x, map_y = scene.atlas_coords([np.vstack(p) for p in points], face)
+    atlas = scene.painted(np.flatnonzero(np.bincount(face.ravel(), minlength=len(scene.faces))))
+    return cv2.remap(atlas, map_x, map_y, cv2.INTER_LINEAR), np.vstack(depths)
 
 
 def render_view(scene: Scene, T_world_cam: np.ndarray, intrinsics: Intrinsics):
@@ -549,8 +581,8 @@ def apply_kinect_depth_model(depth_true: np.ndarray, rng: np.random.Generator,
 class SyntheticSequence(Sequence):
     """Rendered RGB-D frames of the synthetic room, with exact ground truth T_world_cam.
 
-    trajectory: 'sweep' or 'loop' (see camera_trajectory); scene: 'room' or 'repeated' (see
-    make_scene). Intrinsics are the ROS default Kinect's scaled to width x height. noise=False
+    trajectory: 'sweep', 'shake' or 'loop' (see camera_trajectory); scene: 'room' or 'repeated'
+    (see make_scene). Intrinsics are the ROS default Kinect's scaled to width x height. noise=False
     gives exact depth (still 0 outside the sensor range) and noise-free colour. Stamps start at
     START_STAMP, FRAME_RATE_HZ apart.
     depth_distortion: the systematic radial depth error of an uncalibrated Kinect (Herrera et
@@ -560,11 +592,15 @@ class SyntheticSequence(Sequence):
     lens_distortion: OpenCV's (k1, k2, p1, p2[, k3]) of the colour camera, as a Kinect v1 gives
     its images: the colour image distorted by the lens, the depth image registered to K's
     pinhole image; the intrinsics carry the coefficients.
+    readout_s: a rolling shutter's readout (Intrinsics.readout_s, which the intrinsics carry):
+    colour and depth rows are rendered in ROLLING_BANDS bands, each from the trajectory's pose
+    at its time (interpolated between frames); the ground truth is the middle row's pose.
     """
 
     def __init__(self, num_frames: int = 120, seed: int = 0, trajectory: str = 'sweep',
                  scene: str = 'room', width: int = 640, height: int = 480, noise: bool = True,
-                 depth_distortion: float = 0.0, lens_distortion: tuple[float, ...] = ()):
+                 depth_distortion: float = 0.0, lens_distortion: tuple[float, ...] = (),
+                 readout_s: float = 0.0):
         super().__init__()
         self.depth_distortion = depth_distortion
         if num_frames < 2:
@@ -572,8 +608,8 @@ class SyntheticSequence(Sequence):
         self.seed, self.noise, self.trajectory_kind = seed, noise, trajectory
         self.name = f'synthetic-{scene}-{trajectory}-{seed}'
         self.intrinsics = DEFAULT_INTRINSICS.scaled(width, height)
-        self.intrinsics = dataclasses.replace(self.intrinsics,
-                                              distortion=lens_distortion).validate('synthetic')
+        self.intrinsics = dataclasses.replace(self.intrinsics, distortion=lens_distortion,
+                                              readout_s=readout_s).validate('synthetic')
         self._lens_map = None
         poses = camera_trajectory(trajectory, num_frames, seed)
         self.groundtruth = Trajectory(START_STAMP + np.arange(num_frames) / FRAME_RATE_HZ, poses)
@@ -605,11 +641,26 @@ class SyntheticSequence(Sequence):
         for i in range(len(self)):
             yield self.render(i)
 
+    def _band_poses(self, i: int) -> list[np.ndarray]:
+        """The poses of frame i's ROLLING_BANDS row bands: the trajectory at each band's
+        middle row's time, geodesically between frame i and its neighbour on that side (beyond
+        the first or last frame, extrapolated from the nearest pair)."""
+        poses, height = self.groundtruth.poses, self.intrinsics.height
+        centres = (np.arange(ROLLING_BANDS) + 0.5) * height / ROLLING_BANDS - 0.5
+        out = []
+        for offset in row_times(centres, height, self.intrinsics.readout_s) * FRAME_RATE_HZ:
+            a = min(max(i + int(np.floor(offset)), 0), len(poses) - 2)  # frames a and a + 1
+            out.append(interpolate_pose(poses[a], poses[a + 1], i + offset - a))
+        return out
+
     def render(self, i: int) -> RgbdFrame:
         """Frame i (0 <= i < len(self)), the same on every call."""
         if not 0 <= i < len(self.groundtruth):
             raise IndexError(f'{self.name}: frame {i} outside 0..{len(self.groundtruth) - 1}')
-        rgb, depth = render_view(self.scene, self.groundtruth.poses[i], self.intrinsics)
+        if self.intrinsics.readout_s:
+            rgb, depth = render_rolling(self.scene, self._band_poses(i), self.intrinsics)
+        else:
+            rgb, depth = render_view(self.scene, self.groundtruth.poses[i], self.intrinsics)
         if self.intrinsics.distorted:
             rgb = cv2.remap(rgb, *self._lens(), cv2.INTER_LINEAR)
         rng = np.random.default_rng([self.seed, 2, i])

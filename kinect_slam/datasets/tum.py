@@ -69,7 +69,9 @@ def read_file_list(path: Path) -> tuple[np.ndarray, list[str], list[str]]:
 
 
 def intrinsics_for_folder(path: Path) -> Intrinsics:
-    """The benchmark's calibration for the sensor named in the folder name (freiburg1/2/3)."""
+    """The benchmark's calibration for the sensor named in the folder name (freiburg1/2/3, with
+    a Kinect's rolling-shutter readout); else the default Kinect intrinsics and no readout (a
+    folder in the TUM layout may hold any camera's frames: `kinect-slam synth` writes them so)."""
     match = re.search(r'freiburg(\d)', path.resolve().name)
     if match and f'freiburg{match.group(1)}' in TUM_INTRINSICS:
         return TUM_INTRINSICS[f'freiburg{match.group(1)}']

@@ -1,10 +1,24 @@
 """Frame-to-keyframe RGB-D odometry: features -> matching -> RANSAC -> reprojection refinement
--> GICP, chained with 4x4 transforms and carried by a constant-velocity prior when lost."""
+-> GICP, chained with 4x4 transforms and carried by a constant-velocity prior when lost.
+
+A rolling-shutter camera (Intrinsics.readout_s, or data.readout_s) exposes its rows one after
+the other, so under fast rotation every row sees the scene from another pose: on fr1/rpy, at
+up to 150 degrees a second, the last row is 4.5 degrees on from the first. The frame's angular
+velocity is estimated with its pose: the reprojection refinement (refine_pose_rolling) models
+each row's time, starting from the step before's velocity as a prior; the matching and RANSAC
+use the features moved to the middle row's time with that prior, GICP and the keyframes the
+features and cloud moved with the refined velocity (deskew). The step before's velocity alone
+is 17 degrees a second off (median on fr1/rpy; 58 true): deskewing with it, or with the frame's
+own step, measured worse than not deskewing (README). The first keyframe, seen before any
+motion, is deskewed once the second frame is tracked. Rotation only: a handheld camera's
+translation over a readout (a few millimetres) is below what a frame's step measures (9 cm/s
+off), and estimating it too measured worse."""
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -13,9 +27,10 @@ from kinect_slam.config import Config
 from kinect_slam.frontend.features import FeatureExtractor, Features, Matcher
 from kinect_slam.frontend.ransac import RigidRansac
 from kinect_slam.frontend.registration import TOO_FEW_POINTS, Gicp, GicpCloud
-from kinect_slam.frontend.reprojection import refine_pose
-from kinect_slam.geometry import (exp_so3, invert, log_so3, make_pose, orthonormalize,
-                                  rotation_angle, transform_points, translation_norm, within)
+from kinect_slam.frontend.reprojection import refine_pose, refine_pose_rolling
+from kinect_slam.geometry import (deskew_points, exp_so3, invert, log_so3, make_pose,
+                                  orthonormalize, project, rotation_angle, row_times,
+                                  transform_points, translation_norm, within)
 from kinect_slam.types import Intrinsics, RgbdFrame, TrackingStatus
 
 log = logging.getLogger(__name__)
@@ -26,6 +41,16 @@ FEW_RANSAC_INLIERS = 'few RANSAC inliers'
 OFF_THE_PRIOR = 'far from the motion prior'
 FEW_INLIERS = 'few feature inliers, no usable geometry'
 ESTIMATES_DISAGREE = 'features and GICP disagree'
+
+# a frame is registered again with its own step's twist when that moves the image's edge rows
+# by more than this against the motion prior's (pixels)
+# The prior on a frame's angular velocity in the joint refinement: the step before's, with the
+# median of its error on fr1/rpy against the motion capture as its sigma (rad/s)
+OMEGA_PRIOR_SIGMA = np.radians(17.0)
+MAX_OMEGA = 2 * np.pi  # rad/s: a faster estimate is a failure of the refinement, not a motion
+# an angular velocity is taken over at most this long (longer: the frames between were weak or
+# lost, and their motion is not known well enough to deskew with)
+MAX_VELOCITY_SPAN_S = 0.2
 
 @dataclass
 class Keyframe:
@@ -104,11 +129,14 @@ class TrackingResult:
     # which estimate the pose is: 'features', 'gicp', 'fused' (both), 'features+arbiter'
     hypothesis: str = ''
     local_keyframes: int = 0  # keyframes in the local map the features were matched against
+    # rolling shutter: the angular speed the rows were moved to the middle row's time with
+    # (deg/s, as the features' refinement measured it; 0: not deskewed)
+    deskew_deg_per_s: float = 0.0
     stage_ms: dict[str, float] = field(default_factory=dict)
 
     def diagnostics(self) -> dict:
-        """The per-frame record of frames.csv and the nodes' diagnostics (DIAGNOSTIC_COLUMNS,
-        then one `<stage>_ms` column per timed stage)."""
+        """The per-frame record of frames.csv and the nodes' diagnostics (these fields, then
+        one `<stage>_ms` column per timed stage)."""
         record = {'stamp': self.stamp, 'status': str(self.status), 'cause': self.cause,
                   'reason': self.reason,
                   'keyframe': self.is_keyframe, 'keyframe_id': self.keyframe_id,
@@ -117,7 +145,8 @@ class TrackingResult:
                   'gicp_accepted': self.gicp_accepted, 'gicp_fitness': self.gicp_fitness,
                   'gicp_rmse_m': self.gicp_rmse, 'gicp_correction_m': self.gicp_correction_m,
                   'gicp_correction_deg': self.gicp_correction_deg,
-                  'hypothesis': self.hypothesis, 'local_keyframes': self.local_keyframes}
+                  'hypothesis': self.hypothesis, 'local_keyframes': self.local_keyframes,
+                  'deskew_deg_per_s': self.deskew_deg_per_s}
         record.update({f'{stage}_ms': ms for stage, ms in self.stage_ms.items()})
         return record
 
@@ -151,6 +180,26 @@ class _Estimate:
 
 
 @dataclass
+class _Rolling:
+    """A rolling-shutter frame's registration: its features and cloud as measured (each row at
+    its own time), and its angular velocity (rad/s, body frame): the prior, then what the
+    features' joint refinement measured."""
+
+    readout_s: float
+    omega: np.ndarray
+    features: Features
+    cloud: GicpCloud | None
+    _deskewed: tuple | None = None  # (omega, the cloud deskewed with it)
+
+    def deskewed_cloud(self, intrinsics: Intrinsics) -> GicpCloud | None:
+        """The cloud moved to the middle row's time with omega as it is now (once per omega)."""
+        if self._deskewed is None or not np.array_equal(self._deskewed[0], self.omega):
+            self._deskewed = (self.omega.copy(), deskew(None, self.cloud, intrinsics,
+                                                        self.readout_s, self.omega)[1])
+        return self._deskewed[1]
+
+
+@dataclass
 class PreparedFrame:
     """The part of a frame's tracking that needs nothing but its image, computed ahead on
     another thread (Odometry.preparer): the detector's keypoints and descriptors
@@ -168,7 +217,45 @@ class _Timer:
         self.start = time.perf_counter()
 
     def __exit__(self, *exc):
-        self.stages[self.name] = (time.perf_counter() - self.start) * 1e3
+        # adds up: a frame registered twice (rolling shutter) counts both
+        self.stages[self.name] = (self.stages.get(self.name, 0.0)
+                                  + (time.perf_counter() - self.start) * 1e3)
+
+
+def angular_velocity(T_world_a: np.ndarray, T_world_b: np.ndarray, seconds: float
+                     ) -> np.ndarray:
+    """The constant body-frame angular velocity (rad/s) that turns a camera from pose a to
+    pose b in `seconds`."""
+    return log_so3(T_world_a[:3, :3].T @ T_world_b[:3, :3]) / seconds
+
+
+def _span(start: float, end: float) -> float | None:
+    """end - start (s) when an angular velocity may be taken over it (MAX_VELOCITY_SPAN_S)."""
+    span = end - start
+    return span if 0 < span <= MAX_VELOCITY_SPAN_S else None
+
+
+def deskew(features: Features | None, cloud: GicpCloud | None, intrinsics: Intrinsics,
+           readout_s: float, omega: np.ndarray) -> tuple[Features | None, GicpCloud | None]:
+    """The frame's features and GICP cloud moved to the middle row's time (geometry.
+    deskew_points) for a camera turning at omega (rad/s, body frame), each row by its offset in
+    the readout; the features' pixels with them (the pinhole image at that time). The inputs
+    are left as they are."""
+    K, height = intrinsics.K, intrinsics.height
+    if features is not None and len(features):
+        points = deskew_points(features.points_cam,
+                               row_times(features.uv[:, 1], height, readout_s), omega)
+        features = replace(features, points_cam=points, uv=project(points, K))
+    if cloud is not None and len(cloud.points):
+        # normals and covariances turn with the points (leaving them as they were measured
+        # worse on fr1/rpy: 2.05 -> 2.29 cm full SLAM, 3.23 -> 3.70 cm odometry, seeds 0-3)
+        rows = K[1, 1] * cloud.points[:, 1] / cloud.points[:, 2] + K[1, 2]
+        points, normals, covariances = deskew_points(
+            cloud.points, row_times(rows, height, readout_s), omega, None,
+            cloud.normals, cloud.covariances)
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        cloud = GicpCloud(points, normals, covariances)
+    return features, cloud
 
 
 def fuse(T_a, info_a, T_b, info_b):
@@ -202,6 +289,10 @@ class Odometry:
         self.last_features: Features | None = None
         self.last_cloud = None  # the last frame's GICP cloud (for relocalization)
         self.velocity = np.eye(4)  # T_prev_last: the last frame-to-frame motion
+        # (stamp, T_world_cam) of the last two tracked frames: the angular velocity to deskew
+        # a rolling shutter's rows with
+        self.recent: deque = deque(maxlen=2)
+        self._first_skewed = True  # the first keyframe is as measured until the second frame
         self.last_stamp: float | None = None
 
     @property
@@ -215,6 +306,7 @@ class Odometry:
         self.last_T_reference_cam = T_keyframe_cam.copy()
         self.last_T_world_cam = keyframe.T_world_cam @ T_keyframe_cam
         self.velocity = np.eye(4)  # the motion before the loss says nothing about now
+        self.recent.clear()
         self.last_stamp = stamp
         return self.last_T_world_cam
 
@@ -226,6 +318,7 @@ class Odometry:
             'last_T_world_cam': (self.last_T_world_cam.tolist()
                                  if self.last_T_world_cam is not None else None),
             'velocity': self.velocity.tolist(),
+            'recent': [[stamp, T.tolist()] for stamp, T in self.recent],
             'last_stamp': self.last_stamp,
             'ransac_rng': self.ransac.rng.bit_generator.state,
         }
@@ -239,13 +332,22 @@ class Odometry:
         if state['last_T_world_cam'] is not None:
             self.last_T_world_cam = np.asarray(state['last_T_world_cam'], dtype=np.float64)
         self.velocity = np.asarray(state['velocity'], dtype=np.float64)
+        self._first_skewed = False  # the saved keyframes are as they were tracked against
+        self.recent.clear()  # a state saved before it has none: no angular velocity yet
+        self.recent.extend((float(stamp), np.asarray(T, dtype=np.float64))
+                           for stamp, T in state.get('recent', []))
         self.last_stamp = state['last_stamp']
         self.ransac.rng.bit_generator.state = state['ransac_rng']
 
     def keyframes_moved(self) -> None:
         """Re-anchor the last pose after the back-end changed keyframe poses."""
         if self.reference is not None:
+            before = self.last_T_world_cam
             self.last_T_world_cam = self.reference.T_world_cam @ self.last_T_reference_cam
+            if before is not None:  # the recent frames move with the last one
+                moved = self.last_T_world_cam @ invert(before)
+                self.recent = deque(((stamp, moved @ T) for stamp, T in self.recent),
+                                    maxlen=self.recent.maxlen)
 
     def preparer(self) -> Callable[[RgbdFrame], PreparedFrame]:
         """A function computing the PreparedFrame of a frame, for another thread to call ahead
@@ -285,8 +387,36 @@ class Odometry:
                                                  if self.config.odometry.constant_velocity
                                                  else np.eye(4))
         init_T_keyframe_cam = invert(keyframe.T_world_cam) @ initial_guess
+        readout = self.readout_s(frame)
+        rolling = None
+        if readout > 0:
+            omega = np.zeros(3)  # rad/s, body frame: the step before's, or none known
+            if len(self.recent) == 2 and _span(self.recent[0][0], self.recent[1][0]):
+                (start, T_start), (end, T_end) = self.recent
+                omega = angular_velocity(T_start, T_end, end - start)
+            rolling = _Rolling(readout, omega, features, cloud)
+            with _Timer(stages, 'deskew'):  # for the matching and RANSAC
+                features, _ = deskew(features, None, frame.intrinsics, readout, omega)
         T_keyframe_cam, information, result = self._register(frame, features, cloud, keyframe,
-                                                             init_T_keyframe_cam, stages)
+                                                             init_T_keyframe_cam, stages, rolling)
+        if (rolling is not None and self._first_skewed and keyframe.id == 0
+                and result.status == TrackingStatus.TRACKED):
+            # the first keyframe was kept as measured (no motion known then): deskew it with
+            # the first tracked step's angular velocity, when that step is short enough
+            self._first_skewed = False
+            span = _span(keyframe.stamp, frame.stamp)
+            if span:
+                first = angular_velocity(keyframe.T_world_cam,
+                                         keyframe.T_world_cam @ T_keyframe_cam, span)
+                keyframe.features, keyframe.cloud = deskew(keyframe.features, keyframe.cloud,
+                                                           keyframe.intrinsics, readout, first)
+        if rolling is not None:  # with the angular velocity the features measured
+            with _Timer(stages, 'deskew'):
+                features, _ = deskew(rolling.features, None, frame.intrinsics, readout,
+                                     rolling.omega)
+                cloud = rolling.deskewed_cloud(frame.intrinsics)
+            result.deskew_deg_per_s = float(np.degrees(np.linalg.norm(rolling.omega)))
+        self.last_features, self.last_cloud = features, cloud
         if result.status == TrackingStatus.LOST:
             T_keyframe_cam = init_T_keyframe_cam
             log.warning('frame %d (t=%.3f): tracking lost (%s), pose from the motion prior',
@@ -298,6 +428,7 @@ class Odometry:
         T_world_cam[:3, :3] = orthonormalize(T_world_cam[:3, :3])
         if result.status == TrackingStatus.TRACKED:
             self.velocity = invert(self.last_T_world_cam) @ T_world_cam
+            self.recent.append((frame.stamp, T_world_cam.copy()))
         # when weak or lost, keep the velocity: an unverified pose must not steer the prior
         result.T_world_cam, result.T_keyframe_cam = T_world_cam, T_keyframe_cam
         result.keyframe_id, result.information = keyframe.id, information
@@ -310,14 +441,21 @@ class Odometry:
         result.stage_ms = stages
         return result
 
+    def readout_s(self, frame: RgbdFrame) -> float:
+        """The rolling-shutter readout of the frame's camera (data.readout_s overrides it)."""
+        configured = self.config.data.readout_s
+        return frame.intrinsics.readout_s if configured is None else configured
+
     def _first(self, frame, features, cloud, stages) -> TrackingResult:
         T = np.eye(4)
         self._add_keyframe(frame, features, cloud, T)
         self.last_T_world_cam, self.last_stamp = T, frame.stamp
+        self.recent.append((frame.stamp, T))
         return TrackingResult(frame.stamp, T, np.eye(4), 0, TrackingStatus.FIRST, True,
                               stage_ms=stages)
 
-    def _register(self, frame, features, cloud, keyframe, init_T_keyframe_cam, stages):
+    def _register(self, frame, features, cloud, keyframe, init_T_keyframe_cam, stages,
+                  rolling: '_Rolling | None' = None):
         """T_keyframe_cam and its information from features and GICP, and the result: TRACKED
         when the evidence verifies it, WEAK when it does not, LOST when there is no estimate.
 
@@ -333,7 +471,10 @@ class Odometry:
         result = TrackingResult(frame.stamp, np.eye(4), np.eye(4), keyframe.id,
                                 TrackingStatus.TRACKED, False)
         feature = self._feature_estimate(frame, features, keyframe, init_T_keyframe_cam, stages,
-                                         result)
+                                         result, rolling)
+        if rolling is not None:
+            with _Timer(stages, 'deskew'):  # with the angular velocity the features measured
+                cloud = rolling.deskewed_cloud(frame.intrinsics)
         if feature is None:
             result.status = TrackingStatus.LOST
             return init_T_keyframe_cam, np.eye(6), result
@@ -491,7 +632,7 @@ class Odometry:
         return matches[first], len(found)
 
     def _feature_estimate(self, frame, features, keyframe, init_T_keyframe_cam, stages,
-                          result) -> '_Estimate | None':
+                          result, rolling: '_Rolling | None' = None) -> '_Estimate | None':
         """Matching against the local map, RANSAC and the reprojection refinement; None
         (result.reason says why) when they give no estimate or one far from the motion prior."""
         cfg = self.config
@@ -518,13 +659,16 @@ class Odometry:
             inliers = matches[ransac.inliers]
             s, t = inliers[:, 0], inliers[:, 1]
             with _Timer(stages, 'refine'):
-                estimate = _Estimate(*refine_pose(
-                    estimate.T, features.points_cam[s], features.uv[s], local.points[t],
-                    local.uv[t], frame.intrinsics.K, cfg.refinement.pixel_sigma,
-                    cfg.refinement.iterations, scale_source=features.level_scale[s],
-                    scale_target=local.level_scale[t],
-                    T_view_target=(None if local.T_view_reference is None
-                                   else local.T_view_reference[t])))
+                if rolling is not None:
+                    estimate = self._refine_rolling(estimate, frame, rolling, s, local, t)
+                else:
+                    estimate = _Estimate(*refine_pose(
+                        estimate.T, features.points_cam[s], features.uv[s], local.points[t],
+                        local.uv[t], frame.intrinsics.K, cfg.refinement.pixel_sigma,
+                        cfg.refinement.iterations, scale_source=features.level_scale[s],
+                        scale_target=local.level_scale[t],
+                        T_view_target=(None if local.T_view_reference is None
+                                       else local.T_view_reference[t])))
         # a feature estimate far from the motion prior is a failure, not a jump
         deviation = invert(init_T_keyframe_cam) @ estimate.T
         if (translation_norm(deviation) > cfg.odometry.max_translation_per_frame_m
@@ -535,6 +679,28 @@ class Odometry:
                              f'{np.degrees(rotation_angle(deviation)):.1f} deg '
                              f'off the motion prior')
             return None
+        return estimate
+
+    def _refine_rolling(self, estimate: '_Estimate', frame: RgbdFrame, rolling: '_Rolling',
+                        s: np.ndarray, local: LocalMap, t: np.ndarray) -> '_Estimate':
+        """The reprojection refinement with the frame's angular velocity estimated too
+        (refine_pose_rolling, on the features as measured); rolling.omega becomes what it
+        measured, unless that is not a motion (the estimate is then refined without it)."""
+        cfg, raw = self.config.refinement, rolling.features
+        try:
+            T, information, omega = refine_pose_rolling(
+                estimate.T, rolling.omega, OMEGA_PRIOR_SIGMA ** -2, raw.points_cam[s],
+                raw.uv[s], row_times(raw.uv[s, 1], frame.intrinsics.height, rolling.readout_s),
+                local.points[t], local.uv[t], frame.intrinsics.K, cfg.pixel_sigma,
+                cfg.iterations, scale_source=raw.level_scale[s],
+                scale_target=local.level_scale[t],
+                T_view_target=(None if local.T_view_reference is None
+                               else local.T_view_reference[t]))
+        except np.linalg.LinAlgError:  # too few residuals to take a step
+            return estimate
+        if np.all(np.isfinite(T)) and np.linalg.norm(omega) < MAX_OMEGA:
+            rolling.omega = omega
+            return _Estimate(T, information)
         return estimate
 
     def _agree(self, T_a: np.ndarray, T_b: np.ndarray, limits: str = 'correction') -> bool:

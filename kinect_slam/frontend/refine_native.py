@@ -16,7 +16,7 @@ import numpy as np
 from kinect_slam.native import HelperUnavailable, helper_path, load_helper, loaded_once
 
 LIBRARY = '_refine_native'
-ABI = 1  # ks_refine_abi() of a build whose interface matches this module
+ABI = 2  # ks_refine_abi() of a build whose interface matches this module
 
 
 class _Request(ctypes.Structure):
@@ -28,8 +28,10 @@ class _Request(ctypes.Structure):
                 ('cy', ctypes.c_double), ('pixel_sigma', ctypes.c_double),
                 ('huber_px', ctypes.c_double), ('converged_step', ctypes.c_double),
                 ('iterations', ctypes.c_int32), ('symmetric', ctypes.c_int32),
-                ('transform', ctypes.c_double * 16), ('information', ctypes.c_double * 36),
-                ('sigma0_sq', ctypes.c_double), ('steps', ctypes.c_int32)]
+                ('transform', ctypes.c_double * 16), ('information', ctypes.c_double * 81),
+                ('sigma0_sq', ctypes.c_double), ('steps', ctypes.c_int32),
+                ('times_source', ctypes.c_void_p), ('omega', ctypes.c_double * 3),
+                ('omega_information', ctypes.c_double)]
 
 
 class NativeRefinement:
@@ -40,8 +42,11 @@ class NativeRefinement:
 
     def refine(self, T_target_source, points_source, uv_source, points_target, uv_target, K,
                pixel_sigma, iterations, huber_px, symmetric, scale_source, scale_target,
-               T_view_target, converged_step) -> tuple[np.ndarray, np.ndarray, float]:
-        """(T, H in (rho, phi) order, variance of unit weight): see the C++ file."""
+               T_view_target, converged_step, times_source=None, omega=None,
+               omega_information: float = 0.0):
+        """(T, H in (rho, phi) order, variance of unit weight): see the C++ file. With
+        times_source (a rolling shutter; symmetric only) the angular velocity is estimated too,
+        from omega: (T, H 9x9 in (rho, phi, omega) order, variance, omega)."""
         n = len(uv_source)
         arrays = [np.ascontiguousarray(a, dtype=np.float64) for a in
                   (points_source, uv_source, points_target, uv_target, scale_source,
@@ -52,6 +57,11 @@ class NativeRefinement:
             views = np.ascontiguousarray(T_view_target, dtype=np.float64)
             arrays.append(views)
             shapes.append((n, 4, 4))
+        times = None
+        if times_source is not None:
+            times = np.ascontiguousarray(times_source, dtype=np.float64)
+            arrays.append(times)
+            shapes.append((n,))
         if any(a.shape != shape for a, shape in zip(arrays, shapes)):
             raise ValueError('refinement: the matched arrays must have one row per match')
         request = _Request(
@@ -62,12 +72,22 @@ class NativeRefinement:
             converged_step=float(converged_step), iterations=int(iterations),
             symmetric=int(bool(symmetric)),
             transform=(ctypes.c_double * 16)(*np.asarray(T_target_source,
-                                                         dtype=np.float64).ravel()))
-        if self._refine(ctypes.byref(request)) != 0:
+                                                         dtype=np.float64).ravel()),
+            times_source=times.ctypes.data if times is not None else None,
+            omega=(ctypes.c_double * 3)(*(np.zeros(3) if omega is None else
+                                          np.asarray(omega, dtype=np.float64))),
+            omega_information=float(omega_information))
+        status = self._refine(ctypes.byref(request))
+        if status == 2:
+            raise ValueError('refinement: a rolling shutter needs the symmetric residuals')
+        if status != 0:
             raise MemoryError('refinement: out of memory')
-        return (np.array(request.transform, dtype=np.float64).reshape(4, 4),
-                np.array(request.information, dtype=np.float64).reshape(6, 6),
-                float(request.sigma0_sq))
+        T = np.array(request.transform, dtype=np.float64).reshape(4, 4)
+        if times is None:
+            return (T, np.array(request.information[:36], dtype=np.float64).reshape(6, 6),
+                    float(request.sigma0_sq))
+        return (T, np.array(request.information, dtype=np.float64).reshape(9, 9),
+                float(request.sigma0_sq), np.array(request.omega, dtype=np.float64))
 
 
 def library_path() -> Path | None:

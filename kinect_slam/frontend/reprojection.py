@@ -1,4 +1,5 @@
-"""Motion-only refinement of a relative pose on symmetric reprojection error.
+"""Motion-only refinement of a relative pose on symmetric reprojection error (for a rolling
+shutter's source image with its angular velocity too: refine_pose_rolling).
 
 Kinect depth is far noisier along the ray (1-3 cm at 2-4 m) than a keypoint is across it (about
 a pixel), so after RANSAC the pose is refined on pixel residuals in both images instead of on
@@ -159,3 +160,108 @@ def refine_matches(T_target_source: np.ndarray, source, target, matches: np.ndar
                        target.uv[t], K, pixel_sigma, iterations,
                        scale_source=source.level_scale[s], scale_target=target.level_scale[t],
                        **options)
+
+
+def refine_pose_rolling(T_target_source: np.ndarray, omega: np.ndarray, omega_information: float,
+                        points_source: np.ndarray, uv_source: np.ndarray,
+                        times_source: np.ndarray, points_target: np.ndarray,
+                        uv_target: np.ndarray, K: np.ndarray, pixel_sigma: float = 1.0,
+                        iterations: int = 10, huber_px: float = 2.0,
+                        scale_source: np.ndarray | None = None,
+                        scale_target: np.ndarray | None = None,
+                        T_view_target: np.ndarray | None = None, native: bool = True):
+    """refine_pose (symmetric) for a source image from a rolling shutter, with the source
+    camera's angular velocity estimated too: (T, 6x6 pose information with the velocity
+    marginalised, omega rad/s).
+
+    The source's points and pixels are as measured, each row at its own time: times_source (N,
+    s from the reference time, geometry.row_times). Its points are taken to the reference time
+    with omega before they are moved into the target, and the target's points are seen from the
+    source camera turned by omega for their row's time. The target's points and pixels are of a
+    reference time already (a deskewed keyframe). omega starts from the given one, a prior with
+    omega_information (per (rad/s)^2 on each axis, in the units of the pixel residuals' weights).
+    The skew this models moves the edge rows by a pixel at 8 deg/s (30 ms readout, f 525): on
+    synthetic frames 300 matches give omega within 1 deg/s (test_registration), where a
+    frame's step from the last one is off by about 10.
+    The native helper computes it when it is built (native=False: numpy), the same to rounding.
+    Raises np.linalg.LinAlgError when no step could be taken (too few residuals).
+    """
+    ones = np.ones(len(uv_source))
+    scale_source = ones if scale_source is None else scale_source
+    scale_target = ones if scale_target is None else scale_target
+    helper = refine_native.helper() if native else None
+    if helper is not None:
+        T, H, _, w = helper.refine(T_target_source, points_source, uv_source, points_target,
+                                   uv_target, K, pixel_sigma, iterations, huber_px, True,
+                                   scale_source, scale_target, T_view_target, CONVERGED_STEP,
+                                   times_source, omega, omega_information)
+    else:
+        T, H, w = _gauss_newton_rolling(T_target_source, omega, omega_information,
+                                        points_source, uv_source, times_source, points_target,
+                                        uv_target, K, pixel_sigma, iterations, huber_px,
+                                        scale_source, scale_target, T_view_target)
+    # the pose's information with omega marginalised (Schur complement), rotation first
+    pose = H[:6, :6] - H[:6, 6:] @ np.linalg.solve(H[6:, 6:], H[6:, :6])
+    order = [3, 4, 5, 0, 1, 2]
+    return T, pose[np.ix_(order, order)], w
+
+
+def _gauss_newton_rolling(T_target_source, omega, omega_information, points_source, uv_source,
+                          times_source, points_target, uv_target, K, pixel_sigma, iterations,
+                          huber_px, scale_source, scale_target, T_view_target):
+    """refine_pose_rolling's loop in numpy: (T, H 9x9 in (rho, phi, omega) order, omega)."""
+    n = len(uv_source)
+    if T_view_target is not None:
+        R_view, t_view = T_view_target[:, :3, :3], T_view_target[:, :3, 3]
+    T, w = T_target_source.copy(), np.asarray(omega, dtype=np.float64).copy()
+    prior = w.copy()
+    times = np.asarray(times_source, dtype=np.float64)
+    weight_scale = 1.0 / pixel_sigma ** 2
+    H = np.zeros((9, 9))
+    for _ in range(iterations):
+        R, t = T[:3, :3], T[:3, 3]
+        # source points at the reference time: p_s + t (omega x p_s) = p_s - t [p_s]x omega
+        mid = points_source + times[:, None] * np.cross(w, points_source)
+        d_mid_d_w = -times[:, None, None] * _skew_batch(points_source)
+        p = mid @ R.T + t
+        dp = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -_skew_batch(p),
+                             R @ d_mid_d_w], 2)  # d p / d (rho, phi, omega)
+        if T_view_target is None:
+            q = p
+        else:
+            q = np.einsum('nij,nj->ni', R_view, p) + t_view
+            dp = R_view @ dp
+        ok = q[:, 2] > 0.05
+        J1 = _projection_jacobian(q[ok], K) @ dp[ok]
+        r1, s1 = _project(q[ok], K) - uv_target[ok], scale_target[ok]
+        # target points seen from the source camera at their row's time:
+        # m = R^T (p_t - t), seen turned back by t omega: m - t (omega x m) = m + t [m]x omega
+        m = (points_target - t) @ R
+        seen = m - times[:, None] * np.cross(w, m)
+        ok2 = seen[:, 2] > 0.05
+        RT = R.T
+        dm = np.concatenate([np.broadcast_to(-RT, (n, 3, 3)), RT @ _skew_batch(points_target),
+                             times[:, None, None] * _skew_batch(m)], 2)
+        J2 = _projection_jacobian(seen[ok2], K) @ dm[ok2]
+        r2, s2 = _project(seen[ok2], K) - uv_source[ok2], scale_source[ok2]
+        J, r, level = np.concatenate([J1, J2]), np.concatenate([r1, r2]), np.concatenate([s1, s2])
+        if len(r) < 9:
+            break
+        norm = np.linalg.norm(r, axis=1) / level
+        weights = weight_scale / level ** 2 * np.where(norm <= huber_px, 1.0,
+                                                       huber_px / np.maximum(norm, 1e-12))
+        J_rows = J.reshape(-1, 9)
+        J_weighted = J_rows * np.repeat(weights, 2)[:, None]
+        H = J_rows.T @ J_weighted
+        g = J_weighted.T @ r.reshape(-1)
+        H[6:, 6:] += omega_information * np.eye(3)  # the prior on omega
+        g[6:] += omega_information * (w - prior)
+        try:
+            delta = -np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            break
+        T = make_pose(exp_so3(delta[3:6]), delta[:3]) @ T
+        w = w + delta[6:]
+        if np.linalg.norm(delta[:6]) < CONVERGED_STEP:
+            break
+    return T, H, w
