@@ -115,8 +115,9 @@ class DataConfig:
     # a ROS camera_info describes the raw image also when the rectified one is subscribed to
     camera_info_distortion: bool = False
     # s, a rolling-shutter colour camera's readout (first row to last; 0: global shutter); None
-    # = the source's: a Kinect's 0.0305 for TUM folders (types.KINECT_READOUT_S), 0 for bags,
-    # ROS topics and synthetic sequences, whose camera it is not known to be
+    # = the source's: a Kinect's 0.0305 for TUM's freiburg folders (types.KINECT_READOUT_S), a
+    # synthetic sequence's own, 0 for other folders, bags and ROS topics (whose camera it is not
+    # known to be: a Kinect, or TUM's bags, want 0.0305)
     readout_s: float | None = setting(None, Rule(0, 1))
     # MiB of decompressed ROS 1 bag chunks the opening pass keeps for playback (bz2 paid once
     # for them instead of twice); 256: about 120 VGA frames

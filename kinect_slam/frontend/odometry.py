@@ -42,8 +42,6 @@ OFF_THE_PRIOR = 'far from the motion prior'
 FEW_INLIERS = 'few feature inliers, no usable geometry'
 ESTIMATES_DISAGREE = 'features and GICP disagree'
 
-# a frame is registered again with its own step's twist when that moves the image's edge rows
-# by more than this against the motion prior's (pixels)
 # The prior on a frame's angular velocity in the joint refinement: the step before's, with the
 # median of its error on fr1/rpy against the motion capture as its sigma (rad/s)
 OMEGA_PRIOR_SIGMA = np.radians(17.0)
@@ -217,7 +215,7 @@ class _Timer:
         self.start = time.perf_counter()
 
     def __exit__(self, *exc):
-        # adds up: a frame registered twice (rolling shutter) counts both
+        # adds up: a stage timed more than once in a frame (deskew) counts every time
         self.stages[self.name] = (self.stages.get(self.name, 0.0)
                                   + (time.perf_counter() - self.start) * 1e3)
 
@@ -450,7 +448,7 @@ class Odometry:
         T = np.eye(4)
         self._add_keyframe(frame, features, cloud, T)
         self.last_T_world_cam, self.last_stamp = T, frame.stamp
-        self.recent.append((frame.stamp, T))
+        self.recent.append((frame.stamp, T.copy()))
         return TrackingResult(frame.stamp, T, np.eye(4), 0, TrackingStatus.FIRST, True,
                               stage_ms=stages)
 
@@ -659,8 +657,10 @@ class Odometry:
             inliers = matches[ransac.inliers]
             s, t = inliers[:, 0], inliers[:, 1]
             with _Timer(stages, 'refine'):
-                if rolling is not None:
-                    estimate = self._refine_rolling(estimate, frame, rolling, s, local, t)
+                refined = (self._refine_rolling(estimate, frame, rolling, s, local, t)
+                           if rolling is not None else None)
+                if refined is not None:
+                    estimate = refined
                 else:
                     estimate = _Estimate(*refine_pose(
                         estimate.T, features.points_cam[s], features.uv[s], local.points[t],
@@ -682,10 +682,11 @@ class Odometry:
         return estimate
 
     def _refine_rolling(self, estimate: '_Estimate', frame: RgbdFrame, rolling: '_Rolling',
-                        s: np.ndarray, local: LocalMap, t: np.ndarray) -> '_Estimate':
+                        s: np.ndarray, local: LocalMap, t: np.ndarray) -> '_Estimate | None':
         """The reprojection refinement with the frame's angular velocity estimated too
         (refine_pose_rolling, on the features as measured); rolling.omega becomes what it
-        measured, unless that is not a motion (the estimate is then refined without it)."""
+        measured. None when it could not step or found no motion (the caller then refines
+        without it, and the rows are deskewed with the prior)."""
         cfg, raw = self.config.refinement, rolling.features
         try:
             T, information, omega = refine_pose_rolling(
@@ -697,11 +698,11 @@ class Odometry:
                 T_view_target=(None if local.T_view_reference is None
                                else local.T_view_reference[t]))
         except np.linalg.LinAlgError:  # too few residuals to take a step
-            return estimate
+            return None
         if np.all(np.isfinite(T)) and np.linalg.norm(omega) < MAX_OMEGA:
             rolling.omega = omega
             return _Estimate(T, information)
-        return estimate
+        return None
 
     def _agree(self, T_a: np.ndarray, T_b: np.ndarray, limits: str = 'correction') -> bool:
         """Two estimates of one pose agree within the limits of: 'gicp' (two GICP runs from
