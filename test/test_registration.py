@@ -153,6 +153,18 @@ def matched(views):
                                     a.intrinsics.K), fb.level_scale[s], fa.level_scale[t]
 
 
+def _local_map_views(points_target, K):
+    """A local map's views of target points (every other one seen from another keyframe) and
+    their pixels there, 10 of them wrong by 20 px."""
+    views = np.tile(np.eye(4), (len(points_target), 1, 1))
+    views[::2] = make_pose(exp_so3([0.0, 0.02, 0.01]), [0.03, -0.01, 0.02])
+    seen = np.einsum('nij,nj->ni', views[:, :3, :3], points_target) + views[:, :3, 3]
+    uv_view = np.column_stack([K[0, 0] * seen[:, 0] / seen[:, 2] + K[0, 2],
+                               K[1, 1] * seen[:, 1] / seen[:, 2] + K[1, 2]])
+    uv_view[:10] += 20.0
+    return views, uv_view
+
+
 def test_the_refinement_helper_is_built_and_equals_numpy(matched):
     """The native Gauss-Newton computes numpy's: one-sided and symmetric, with views (a local
     map's points), pyramid scales, outliers under the Huber weights, the variance factor, and
@@ -162,14 +174,7 @@ def test_the_refinement_helper_is_built_and_equals_numpy(matched):
     assert refine_native.helper() is not None
     T0, arrays, scale_source, scale_target = matched
     points_source, uv_source, points_target, uv_target, K = arrays
-    n = len(uv_source)
-    views = np.tile(np.eye(4), (n, 1, 1))
-    views[::2] = make_pose(exp_so3([0.0, 0.02, 0.01]), [0.03, -0.01, 0.02])
-    # seen from their own view: those pixels, 10 of them wrong by 20 px
-    seen = np.einsum('nij,nj->ni', views[:, :3, :3], points_target) + views[:, :3, 3]
-    uv_view = np.column_stack([K[0, 0] * seen[:, 0] / seen[:, 2] + K[0, 2],
-                               K[1, 1] * seen[:, 1] / seen[:, 2] + K[1, 2]])
-    uv_view[:10] += 20.0
+    views, uv_view = _local_map_views(points_target, K)
     behind = points_source.copy()
     behind[:5, 2] = -1.0  # five source points behind the camera
     start = make_pose(exp_so3([0.01, -0.01, 0.0]), [0.01, 0.0, -0.01]) @ T0
@@ -356,14 +361,8 @@ def test_the_rolling_refinement_helper_equals_numpy():
     map's points), pyramid scales and outliers; too few residuals raise LinAlgError."""
     from kinect_slam.frontend.reprojection import refine_pose_rolling
     T, omega, _, (points, uv, times, target, uv_target, K) = _rolling_problem((10, -50, 20))
-    n = len(uv)
-    views = np.tile(np.eye(4), (n, 1, 1))
-    views[::2] = make_pose(exp_so3([0.0, 0.02, 0.01]), [0.03, -0.01, 0.02])
-    seen = np.einsum('nij,nj->ni', views[:, :3, :3], target) + views[:, :3, 3]
-    uv_view = np.column_stack([K[0, 0] * seen[:, 0] / seen[:, 2] + K[0, 2],
-                               K[1, 1] * seen[:, 1] / seen[:, 2] + K[1, 2]])
-    uv_view[:10] += 20.0
-    scale = 1.2 ** np.random.default_rng(1).integers(0, 4, n)
+    views, uv_view = _local_map_views(target, K)
+    scale = 1.2 ** np.random.default_rng(1).integers(0, 4, len(uv))
     start = make_pose(exp_so3([0.01, -0.01, 0.0]), [0.01, 0.0, -0.01]) @ T
     for case in (dict(), dict(T_view_target=views, uv_target=uv_view)):
         inputs = dict(uv_target=case.pop('uv_target', uv_target), K=K, scale_source=scale,

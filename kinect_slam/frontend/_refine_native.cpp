@@ -24,7 +24,7 @@
 // source's angular velocity omega is estimated too, a 9-vector (rho, phi, omega) and H 9x9:
 // the source points are taken to the reference time, s + t (omega x s), before they are moved
 // into the target, and the target points are seen from the source camera turned back by
-// t omega, m - t (omega x m) with m = R^T (p_t - t); omega has the prior omega_prior with
+// t omega, m - t (omega x m) with m = R^T (p_t - t); the omega given is also its prior, with
 // omega_information on each axis.
 #include <algorithm>
 #include <cmath>
