@@ -25,6 +25,8 @@ CHI2_2_MEDIAN = 1.3863
 # Gauss-Newton stops when its step (radians and metres) is below this: 10 um and 0.6 mdeg; on
 # teddy and fr1/rpy the ATE moved by < 0.1 um against 1e-8, with about 4 instead of 7 iterations
 CONVERGED_STEP = 1e-5
+# (rho, phi) -> (phi, rho): the informations returned put the rotation first, as open3d's do
+ROTATION_FIRST = [3, 4, 5, 0, 1, 2]
 
 
 def _projection_jacobian(q: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -82,32 +84,47 @@ def refine_pose(T_target_source: np.ndarray, points_source: np.ndarray, uv_sourc
                                         symmetric, scale_source, scale_target, T_view_target,
                                         CONVERGED_STEP)
     else:
-        T, H, sigma0_sq = _gauss_newton(T_target_source, points_source, uv_source, points_target,
-                                        uv_target, K, pixel_sigma, iterations, huber_px,
-                                        symmetric, scale_source, scale_target, T_view_target)
+        T, H, sigma0_sq, _ = _gauss_newton(T_target_source, points_source, uv_source,
+                                           points_target, uv_target, K, pixel_sigma, iterations,
+                                           huber_px, symmetric, scale_source, scale_target,
+                                           T_view_target)
     if variance_factor:
         H = H / max(sigma0_sq, min_variance_factor)
-    # reorder (rho, phi) -> (phi, rho): rotation first, as open3d's information matrices
-    order = [3, 4, 5, 0, 1, 2]
-    return T, H[np.ix_(order, order)]
+    return T, H[np.ix_(ROTATION_FIRST, ROTATION_FIRST)]
 
 
 def _gauss_newton(T_target_source, points_source, uv_source, points_target, uv_target, K,
                   pixel_sigma, iterations, huber_px, symmetric, scale_source, scale_target,
-                  T_view_target):
-    """refine_pose's loop in numpy: (T, H in (rho, phi) order, variance of unit weight)."""
+                  T_view_target, times_source=None, omega=None, omega_information=0.0):
+    """refine_pose's loop in numpy: (T, H in (rho, phi) order, variance of unit weight, None).
+
+    With times_source (refine_pose_rolling; symmetric) the source's angular velocity is a
+    parameter too, from omega with that prior: (T, H 9x9 in (rho, phi, omega) order, variance,
+    omega)."""
     if T_view_target is not None:
         R_view, t_view = T_view_target[:, :3, :3], T_view_target[:, :3, 3]
+    rolling = times_source is not None
+    P = 9 if rolling else 6
+    if rolling:
+        times = np.asarray(times_source, dtype=np.float64)
+        prior = np.asarray(omega, dtype=np.float64)
+        w = prior.copy()
     T = T_target_source.copy()
     weight_scale = 1.0 / pixel_sigma ** 2
-    H = np.zeros((6, 6))
+    H = np.zeros((P, P))
     sigma0_sq = 1.0
     for _ in range(iterations):
         R, t = T[:3, :3], T[:3, 3]
         blocks_J, blocks_r, blocks_s = [], [], []
-        p = points_source @ R.T + t  # source points in the target frame
-        # d p / d (rho, phi) = [I, -[p]x]
-        dp = np.concatenate([np.broadcast_to(np.eye(3), (len(p), 3, 3)), -_skew_batch(p)], 2)
+        source = points_source
+        if rolling:  # the source points at the reference time: p_s + t (omega x p_s)
+            source = points_source + times[:, None] * np.cross(w, points_source)
+        p = source @ R.T + t  # source points in the target frame
+        # d p / d (rho, phi) = [I, -[p]x]; d p / d omega = R (-t [p_s]x)
+        columns = [np.broadcast_to(np.eye(3), (len(p), 3, 3)), -_skew_batch(p)]
+        if rolling:
+            columns.append(R @ (-times[:, None, None] * _skew_batch(points_source)))
+        dp = np.concatenate(columns, 2)
         if T_view_target is None:
             q = p
         else:  # seen from its own view: q = R_view p + t_view, dq = R_view dp
@@ -119,35 +136,46 @@ def _gauss_newton(T_target_source, points_source, uv_source, points_target, uv_t
         blocks_s.append(scale_target[ok])
         if symmetric:
             q2 = (points_target - t) @ R  # R^T (p - t): target points seen from the source camera
+            m = q2
+            if rolling:  # seen at the row's time, turned back: m - t (omega x m)
+                q2 = m - times[:, None] * np.cross(w, m)
             ok2 = q2[:, 2] > 0.05
-            # d q2 / d (rho, phi) = [-R^T, R^T [p]x]
+            # d q2 / d (rho, phi) = [-R^T, R^T [p]x]; d q2 / d omega = t [m]x
             RT = R.T
-            dq2 = np.concatenate([np.broadcast_to(-RT, (ok2.sum(), 3, 3)),
-                                  RT @ _skew_batch(points_target[ok2])], 2)
+            columns = [np.broadcast_to(-RT, (ok2.sum(), 3, 3)),
+                       RT @ _skew_batch(points_target[ok2])]
+            if rolling:
+                columns.append(times[ok2, None, None] * _skew_batch(m[ok2]))
+            dq2 = np.concatenate(columns, 2)
             blocks_J.append(_projection_jacobian(q2[ok2], K) @ dq2)
             blocks_r.append(_project(q2[ok2], K) - uv_source[ok2])
             blocks_s.append(scale_source[ok2])
-        J = np.concatenate(blocks_J)  # N x 2 x 6
+        J = np.concatenate(blocks_J)  # N x 2 x P
         r = np.concatenate(blocks_r)  # N x 2
-        if len(r) < 6:
+        if len(r) < P:
             break
         level = np.concatenate(blocks_s)
         norm = np.linalg.norm(r, axis=1) / level
-        w = weight_scale / level ** 2 * np.where(norm <= huber_px, 1.0,
-                                                 huber_px / np.maximum(norm, 1e-12))
-        J_rows = J.reshape(-1, 6)  # two rows per residual, both with the residual's weight
-        J_weighted = J_rows * np.repeat(w, 2)[:, None]
+        weights = weight_scale / level ** 2 * np.where(norm <= huber_px, 1.0,
+                                                       huber_px / np.maximum(norm, 1e-12))
+        J_rows = J.reshape(-1, P)  # two rows per residual, both with the residual's weight
+        J_weighted = J_rows * np.repeat(weights, 2)[:, None]
         H = J_rows.T @ J_weighted
         g = J_weighted.T @ r.reshape(-1)
         sigma0_sq = float(np.median((norm / pixel_sigma) ** 2) / CHI2_2_MEDIAN)
+        if rolling:  # the prior on omega
+            H[6:, 6:] += omega_information * np.eye(3)
+            g[6:] += omega_information * (w - prior)
         try:
             delta = -np.linalg.solve(H, g)
         except np.linalg.LinAlgError:
             break
-        T = make_pose(exp_so3(delta[3:]), delta[:3]) @ T
-        if np.linalg.norm(delta) < CONVERGED_STEP:
+        T = make_pose(exp_so3(delta[3:6]), delta[:3]) @ T
+        if rolling:
+            w = w + delta[6:]
+        if np.linalg.norm(delta[:6]) < CONVERGED_STEP:
             break
-    return T, H, sigma0_sq
+    return T, H, sigma0_sq, (w if rolling else None)
 
 
 def refine_matches(T_target_source: np.ndarray, source, target, matches: np.ndarray,
@@ -196,72 +224,10 @@ def refine_pose_rolling(T_target_source: np.ndarray, omega: np.ndarray, omega_in
                                    scale_source, scale_target, T_view_target, CONVERGED_STEP,
                                    times_source, omega, omega_information)
     else:
-        T, H, w = _gauss_newton_rolling(T_target_source, omega, omega_information,
-                                        points_source, uv_source, times_source, points_target,
-                                        uv_target, K, pixel_sigma, iterations, huber_px,
-                                        scale_source, scale_target, T_view_target)
+        T, H, _, w = _gauss_newton(T_target_source, points_source, uv_source, points_target,
+                                   uv_target, K, pixel_sigma, iterations, huber_px, True,
+                                   scale_source, scale_target, T_view_target, times_source,
+                                   omega, omega_information)
     # the pose's information with omega marginalised (Schur complement), rotation first
     pose = H[:6, :6] - H[:6, 6:] @ np.linalg.solve(H[6:, 6:], H[6:, :6])
-    order = [3, 4, 5, 0, 1, 2]
-    return T, pose[np.ix_(order, order)], w
-
-
-def _gauss_newton_rolling(T_target_source, omega, omega_information, points_source, uv_source,
-                          times_source, points_target, uv_target, K, pixel_sigma, iterations,
-                          huber_px, scale_source, scale_target, T_view_target):
-    """refine_pose_rolling's loop in numpy: (T, H 9x9 in (rho, phi, omega) order, omega)."""
-    n = len(uv_source)
-    if T_view_target is not None:
-        R_view, t_view = T_view_target[:, :3, :3], T_view_target[:, :3, 3]
-    T, w = T_target_source.copy(), np.asarray(omega, dtype=np.float64).copy()
-    prior = w.copy()
-    times = np.asarray(times_source, dtype=np.float64)
-    weight_scale = 1.0 / pixel_sigma ** 2
-    H = np.zeros((9, 9))
-    for _ in range(iterations):
-        R, t = T[:3, :3], T[:3, 3]
-        # source points at the reference time: p_s + t (omega x p_s) = p_s - t [p_s]x omega
-        mid = points_source + times[:, None] * np.cross(w, points_source)
-        d_mid_d_w = -times[:, None, None] * _skew_batch(points_source)
-        p = mid @ R.T + t
-        dp = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -_skew_batch(p),
-                             R @ d_mid_d_w], 2)  # d p / d (rho, phi, omega)
-        if T_view_target is None:
-            q = p
-        else:
-            q = np.einsum('nij,nj->ni', R_view, p) + t_view
-            dp = R_view @ dp
-        ok = q[:, 2] > 0.05
-        J1 = _projection_jacobian(q[ok], K) @ dp[ok]
-        r1, s1 = _project(q[ok], K) - uv_target[ok], scale_target[ok]
-        # target points seen from the source camera at their row's time:
-        # m = R^T (p_t - t), seen turned back by t omega: m - t (omega x m) = m + t [m]x omega
-        m = (points_target - t) @ R
-        seen = m - times[:, None] * np.cross(w, m)
-        ok2 = seen[:, 2] > 0.05
-        RT = R.T
-        dm = np.concatenate([np.broadcast_to(-RT, (n, 3, 3)), RT @ _skew_batch(points_target),
-                             times[:, None, None] * _skew_batch(m)], 2)
-        J2 = _projection_jacobian(seen[ok2], K) @ dm[ok2]
-        r2, s2 = _project(seen[ok2], K) - uv_source[ok2], scale_source[ok2]
-        J, r, level = np.concatenate([J1, J2]), np.concatenate([r1, r2]), np.concatenate([s1, s2])
-        if len(r) < 9:
-            break
-        norm = np.linalg.norm(r, axis=1) / level
-        weights = weight_scale / level ** 2 * np.where(norm <= huber_px, 1.0,
-                                                       huber_px / np.maximum(norm, 1e-12))
-        J_rows = J.reshape(-1, 9)
-        J_weighted = J_rows * np.repeat(weights, 2)[:, None]
-        H = J_rows.T @ J_weighted
-        g = J_weighted.T @ r.reshape(-1)
-        H[6:, 6:] += omega_information * np.eye(3)  # the prior on omega
-        g[6:] += omega_information * (w - prior)
-        try:
-            delta = -np.linalg.solve(H, g)
-        except np.linalg.LinAlgError:
-            break
-        T = make_pose(exp_so3(delta[3:6]), delta[:3]) @ T
-        w = w + delta[6:]
-        if np.linalg.norm(delta[:6]) < CONVERGED_STEP:
-            break
-    return T, H, w
+    return T, pose[np.ix_(ROTATION_FIRST, ROTATION_FIRST)], w
