@@ -61,9 +61,12 @@ ANSWER_TIMEOUT_S = 120.0  # a report of a long run draws in seconds; beyond this
 
 
 # the two processes' shares of the figures (FIGURE_ORDER), about equal in drawing time: the
-# first draws trajectory.png with its figures and writes the page
-SHARES = (('trajectory_top', 'trajectory_side', 'map_3d'),
-          ('errors', 'stage_times', 'loop_closures', 'grid'))
+# first draws trajectory.png with its figures and writes the page. Each ends on a map figure,
+# the dearer (the grid, 0.1-0.25 s) in the one that is done first with the others: with the
+# grid in the second, which also has the errors figure (the dearest, 0.15-0.25 s), teddy's
+# runs ended 0.11 s later (median of 4 alternations, 2026-12-24, load 1)
+SHARES = (('trajectory_top', 'trajectory_side', 'grid'),
+          ('errors', 'stage_times', 'loop_closures', 'map_3d'))
 
 
 class ReportProcessError(KinectSlamError):
