@@ -29,7 +29,7 @@ from kinect_slam.errors import ConfigError, KinectSlamError
 from kinect_slam.evaluation import evaluate_files
 from kinect_slam.geometry import pose_to_tum
 from kinect_slam.native import display
-from kinect_slam.types import Intrinsics
+from kinect_slam.types import KINECT_READOUT_S, Intrinsics
 
 log = logging.getLogger('kinect_slam')
 
@@ -103,6 +103,7 @@ def _number(kind: type, low: float, strict: bool, high: float | None = None):
 POSITIVE, COUNT, SEED = _number(float, 0, True), _number(int, 1, False), _number(int, 0, False)
 SYNTHETIC_FRAMES = _number(int, 1, False, high=1_000_000)  # a rendered sequence's length
 SECONDS = _number(float, 0, False)
+READOUT = _number(float, 0, False, high=1.0)  # a rolling shutter's, as data.readout_s
 # stages that run on some frames only: their median is over those
 PARTIAL_STAGES = {'arbiter': ' where run', 'backend': ' of keyframes',
                   'relocalize': ' where lost'}
@@ -115,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest='command', required=True, parser_class=_Parser)
 
     run = commands.add_parser('run', help='run on a TUM folder, a bag or "synthetic[:loop]"')
-    run.add_argument('data', help='TUM RGB-D folder, ROS 1/2 bag, or synthetic[:loop|:repeated]')
+    run.add_argument('data', help='TUM RGB-D folder, ROS 1/2 bag, or '
+                     'synthetic[:loop|:repeated|:shake]')
     _add_run_arguments(run)
 
     evaluate = commands.add_parser('eval', help='ATE and RPE of a trajectory against ground truth')
@@ -161,7 +163,11 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument('out', type=Path)
     synth.add_argument('--frames', type=SYNTHETIC_FRAMES, default=120)
     synth.add_argument('--seed', type=SEED, default=0)
-    synth.add_argument('--trajectory', choices=('sweep', 'loop'), default='sweep')
+    synth.add_argument('--trajectory', choices=('sweep', 'loop', 'shake'), default='sweep',
+                       help='shake: turning on the spot, as fr1/rpy does')
+    synth.add_argument('--readout', type=READOUT, default=0.0, metavar='SECONDS',
+                       help='render through a rolling shutter of this readout (a Kinect: '
+                       f'{KINECT_READOUT_S:.4f}); default 0, a global shutter')
     synth.add_argument('--scene', choices=('room', 'repeated'), default='room')
 
     batch = commands.add_parser('batch', help='every sequence x configuration of a SPEC, on Dask')
@@ -420,11 +426,14 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from kinect_slam.datasets.synthetic import SyntheticSequence, write_tum_folder
     from kinect_slam.progress import Progress
     sequence = SyntheticSequence(num_frames=args.frames, seed=args.seed,
-                                 trajectory=args.trajectory, scene=args.scene)
+                                 trajectory=args.trajectory, scene=args.scene,
+                                 readout_s=args.readout)
     with Progress(len(sequence), 'synth', 'frame', args.progress_every,
                   enabled=not args.quiet) as progress:
         path = write_tum_folder(sequence, args.out, on_frame=lambda _: progress.update(1))
     print(f'wrote {len(sequence)} frames to {path}')
+    if args.readout:  # a TUM folder names no readout (only freiburg folders get a Kinect's)
+        print(f'rolling shutter: track it with --set data.readout_s={args.readout:g}')
     return 0
 
 

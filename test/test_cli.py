@@ -293,3 +293,33 @@ def test_non_utf8_text_files_are_one_line(tmp_path, capsys):
     assert main(['eval', str(bad), str(bad)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and 'gt.txt: not a UTF-8 text file' in err[0], err
+
+
+def test_synth_renders_a_rolling_shutter_and_says_how_to_track_it(tmp_path, capsys):
+    """`synth --trajectory shake --readout R` writes the frames SyntheticSequence renders
+    through that rolling shutter (row bands from their own poses, not one global pose), and
+    says that the folder needs data.readout_s, which a TUM folder cannot carry."""
+    import cv2
+    out = tmp_path / 'shake'
+    assert main(['synth', str(out), '--frames', '3', '--trajectory', 'shake',
+                 '--readout', '0.0305', '-q']) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == (
+        'rolling shutter: track it with --set data.readout_s=0.0305')
+    rolling = list(SyntheticSequence(num_frames=3, trajectory='shake', readout_s=0.0305))
+    global_ = list(SyntheticSequence(num_frames=3, trajectory='shake'))
+    names = [line.split()[1] for line in (out / 'rgb.txt').read_text().splitlines()
+             if not line.startswith('#')]
+    for name, frame, other in zip(names, rolling, global_):
+        written = cv2.cvtColor(cv2.imread(str(out / name)), cv2.COLOR_BGR2RGB)
+        assert np.array_equal(written, frame.rgb)
+        assert np.mean(np.abs(written.astype(int) - other.rgb)) > 1.0  # the rows were skewed
+
+
+def test_synthetic_shake_carries_a_kinect_readout():
+    from kinect_slam.datasets import open_sequence
+    from kinect_slam.types import KINECT_READOUT_S
+    sequence = open_sequence('synthetic:shake')
+    assert isinstance(sequence, SyntheticSequence)
+    assert (len(sequence), sequence.trajectory_kind) == (150, 'shake')
+    assert sequence.intrinsics.readout_s == KINECT_READOUT_S
+    assert open_sequence('synthetic').intrinsics.readout_s == 0.0

@@ -106,6 +106,7 @@ def test_attribute_assigned_values_are_checked_by_slam():
      "kinect-slam run: error: argument --max-frames: invalid int value: 'abc'"),
     (['synth', 'x', '--frames', '0'], 'argument --frames: must be >= 1'),
     (['synth', 'x', '--progress-every', 'nan'], "argument --progress-every: must be >= 0"),
+    (['synth', 'x', '--readout', '1.5'], "argument --readout: must be <= 1, got '1.5'"),
 ])
 def test_command_line_errors_are_one_line(capfd, args, message):
     """Fails before issue 14: argparse's usage block (8 lines), and a traceback for

@@ -17,23 +17,30 @@ def names_synthetic(source: str | Path) -> bool:
     return (text == 'synthetic' or text.startswith('synthetic:')) and not Path(text).exists()
 
 
-SYNTHETIC_KINDS = ('sweep', 'loop', 'repeated')
+SYNTHETIC_KINDS = ('sweep', 'loop', 'repeated', 'shake')
 
 
 def synthetic_sequence(kind: str = 'sweep', frames: int | None = None, seed: int = 0,
                        width: int = 640, height: int = 480) -> Sequence:
-    """The generated sequence `synthetic:KIND` (sweep, loop or repeated) names; frames None
-    takes the kind's default length (loop 300, the others 120), width x height in pixels."""
+    """The generated sequence `synthetic:KIND` names; frames None takes the kind's default
+    length (loop 300, shake 150, the others 120), width x height in pixels.
+
+    sweep: the slow pan; loop: around the room and back to the start; repeated: the sweep with
+    one texture patch on every wall; shake: turning on the spot as fr1/rpy does (47 deg/s
+    median), seen through a Kinect's rolling shutter (types.KINECT_READOUT_S, carried by the
+    intrinsics, so tracking deskews it)."""
     from kinect_slam.datasets.synthetic import SyntheticSequence
+    from kinect_slam.types import KINECT_READOUT_S
     if kind not in SYNTHETIC_KINDS:
         raise DataError(f'synthetic:{kind}: unknown synthetic sequence (synthetic, '
-                        f'synthetic:loop, synthetic:repeated)')
+                        + ', '.join(f'synthetic:{other}' for other in SYNTHETIC_KINDS[1:]) + ')')
     # the loop needs ~300 frames for handheld speeds (about 2 cm and 2 deg per frame)
-    default_frames = 300 if kind == 'loop' else 120
+    default_frames = {'loop': 300, 'shake': 150}.get(kind, 120)
     return SyntheticSequence(num_frames=default_frames if frames is None else frames, seed=seed,
-                             trajectory='loop' if kind == 'loop' else 'sweep',
+                             trajectory=kind if kind in ('loop', 'shake') else 'sweep',
                              scene='repeated' if kind == 'repeated' else 'room',
-                             width=width, height=height)
+                             width=width, height=height,
+                             readout_s=KINECT_READOUT_S if kind == 'shake' else 0.0)
 
 
 def open_sequence(path: str | Path, *, max_diff: float = 0.02, depth_scale: float | None = None,
@@ -47,8 +54,8 @@ def open_sequence(path: str | Path, *, max_diff: float = 0.02, depth_scale: floa
     bag_cache_mb: decompressed ROS 1 chunks kept from the opening pass for playback (default
     bag.CHUNK_CACHE_MB).
 
-    `synthetic`, `synthetic:loop` and `synthetic:repeated` generate a sequence on the fly (a
-    file or folder of that very name is opened instead).
+    `synthetic` and `synthetic:KIND` (loop, repeated, shake: synthetic_sequence) generate a
+    sequence on the fly (a file or folder of that very name is opened instead).
     """
     text = str(path)
     if names_synthetic(text):
