@@ -58,8 +58,12 @@ def orthonormalize(R: np.ndarray) -> np.ndarray:
 
 
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix from (qx, qy, qz, qw); the quaternion is normalized first."""
-    x, y, z, w = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    """Rotation matrix from (qx, qy, qz, qw); the quaternion is normalized first (scaled by its
+    largest component before: the norm of components near 1e300 would overflow to infinity and
+    the rotation come out as the identity)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.abs(q).max()
+    x, y, z, w = q / np.linalg.norm(q)
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],

@@ -31,6 +31,17 @@ def test_quaternion_round_trip_and_convention():
     np.testing.assert_allclose(g.quat_to_rotation(q) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
 
 
+@pytest.mark.parametrize('scale', [1e-150, 1e300])
+def test_quaternions_of_any_finite_scale_are_normalized(scale):
+    """Components near 1e300 overflowed the norm to infinity: the rotation came out as the
+    identity, silently (a TUM row or a ROS message with such a quaternion)."""
+    q = np.array([0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
+    np.testing.assert_allclose(g.quat_to_rotation(q * scale), g.quat_to_rotation(q),
+                               atol=1e-12)
+    T = g.pose_from_tum([1.0, 2.0, 3.0, *(q * scale)])
+    np.testing.assert_allclose(T[:3, :3] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+
+
 def test_tum_row_round_trip():
     rng = np.random.default_rng(2)
     T = random_pose(rng)

@@ -64,7 +64,7 @@ def parse_tum_row(line: str, where: str) -> np.ndarray | None:
         raise DataError(f'{where}: non-finite value in {text!r}')
     if np.abs(values[1:4]).max() > MAX_POSITION_M:  # arithmetic on it would overflow
         raise DataError(f'{where}: position beyond {MAX_POSITION_M:g} m in {text[:80]!r}')
-    if np.linalg.norm(values[4:8]) < 1e-9:
+    if np.abs(values[4:8]).max() < 1e-9:  # (not its norm: 1e300 components overflow it)
         raise DataError(f'{where}: quaternion (qx qy qz qw) has zero norm')
     return values
 
