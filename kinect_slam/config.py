@@ -217,6 +217,13 @@ class OdometryConfig:
     keyframe_rotation_deg: float = setting(10.0, above(0))
     # new keyframe when inliers fall below this share
     keyframe_min_inlier_ratio: float = setting(0.2, FRACTION)
+    # Where that rule fires, the frame tracks poorly against its keyframe (on fr1/rpy such
+    # frames were 1.57 cm off, median, against 0.42 cm for the frames that became no keyframe):
+    # the frame before, when it tracked better against the same keyframe, becomes the keyframe
+    # instead and the frame is tracked again against it. false: the frame itself. None: true
+    # for odometry alone (loop_closure off, as in rgbd_odometry), false with loop closure,
+    # where it measured worse (README: Tracking on hard data)
+    keyframe_from_previous: bool | None = None
     constant_velocity: bool = True
     # larger jumps are treated as tracking failures
     max_translation_per_frame_m: float = setting(0.3, above(0))

@@ -195,6 +195,8 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
                 break
             result = slam.process(frame, prepared)
             stage_ms.setdefault('decode', []).append(decode_ms)
+            if result is not None and result.keyframe_from_previous:
+                mark_keyframe(records, slam.odometry.keyframe.stamp)
             records.append(frame_record(frame, result, slam, decode_ms))
             if result is not None:
                 for stage, ms in result.stage_ms.items():
@@ -279,6 +281,15 @@ def frame_record(frame: RgbdFrame, result: TrackingResult | None, slam: Slam,
     else:
         record = result.diagnostics()
     return {'frame': frame.index, **record, 'decode_ms': decode_ms}
+
+
+def mark_keyframe(records: list[dict], stamp: float) -> None:
+    """The record of the frame at `stamp` says it became a keyframe (one frame late: see
+    odometry.keyframe_from_previous); the frames between, if any, were skipped."""
+    for record in reversed(records):
+        if record['stamp'] == stamp and record['status'] != 'skipped':
+            record['keyframe'] = True
+            return
 
 
 def write_frames_csv(path: Path, records: list[dict]) -> None:

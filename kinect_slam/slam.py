@@ -98,6 +98,7 @@ class Slam:
         self._lost_run: list[int] = []  # _appended counts of the frames lost since tracking
         self._path_length: dict[int, float] = {}
         self.last_result: TrackingResult | None = None
+        self._last_frame: RgbdFrame | None = None  # (odometry.keyframe_from_previous)
         self.graph = self.loop_closer = None
         if self.config.loop_closure.enabled:
             from kinect_slam.backend.pose_graph import PoseGraph  # gtsam: only when needed
@@ -150,6 +151,17 @@ class Slam:
             self.skip(str(error))
             return None
         result = self.odometry.track(frame, prepared)
+        if result.keyframe_from_previous:
+            # the frame before became the keyframe: it goes to the back-end now, as a keyframe
+            # of its own would have (its result says so from now on)
+            before = self.last_result
+            before.is_keyframe = True
+            start = time.perf_counter()
+            self._add_keyframe(before, self._last_frame)
+            self._release_old_keyframes()
+            result.stage_ms['backend'] = (time.perf_counter() - start) * 1e3
+            self._anchors[-1] = (self.odometry.keyframe.id, np.eye(4))
+        self._last_frame = frame
         if result.status == TrackingStatus.LOST:
             self._lost_streak += 1
             if self._lost_streak >= self.config.relocalization.after_lost_frames:

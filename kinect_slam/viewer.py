@@ -113,7 +113,7 @@ class RerunViewer:
         self._positions.append(T_world_cam[:3, 3].copy())
         recording.log('world/trajectory', rr.LineStrips3D([np.array(self._positions)],
                                                           colors=[40, 120, 255]))
-        if result.is_keyframe:
+        if result.is_keyframe or result.keyframe_from_previous:
             millimetres = np.clip(np.round(frame.depth_m * 1000.0), 0, 65535).astype(np.uint16)
             recording.log('world/camera/image/depth', rr.DepthImage(millimetres, meter=1000.0))
             self._log_keyframes(slam)

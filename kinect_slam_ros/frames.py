@@ -139,6 +139,12 @@ class OdometryChain:
         self._last_corrected = np.array(T_world_cam, dtype=float)
         return self.T_odom_cam
 
+    def rebase(self, keyframe_id: int) -> None:
+        """The last frame became keyframe `keyframe_id` after its update (one frame late,
+        odometry.keyframe_from_previous): the next frame's motion is measured from it."""
+        if self._anchor is not None:
+            self._anchor = (keyframe_id, np.eye(4))
+
     def T_world_odom(self) -> np.ndarray:
         """The correction map -> odom in the library's world axes (identity before any jump)."""
         if self.T_odom_cam is None:

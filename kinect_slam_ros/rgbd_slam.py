@@ -168,6 +168,10 @@ class RgbdSlamNode(RgbdTrackerNode):
     def on_result(self, frame: RgbdFrame, result: TrackingResult, header: Header) -> None:
         slam = self.slam
         corrected = slam.current_pose()
+        if result.keyframe_from_previous:  # the frame before became the keyframe
+            self.chain.rebase(slam.odometry.keyframe.id)
+            if self._last_stamp_msg is not None:  # its input stamp
+                self._keyframe_stamps[slam.odometry.keyframe.id] = self._last_stamp_msg
         T_odom_cam = self.chain.update(result.keyframe_id, result.T_keyframe_cam, corrected,
                                        result.is_keyframe, slam.odometry.keyframe.id)
         frames, child = self.frames, self.child_frame(header)
@@ -192,8 +196,9 @@ class RgbdSlamNode(RgbdTrackerNode):
             transforms.append(transform_stamped(odom_header, child, T_odom_child))
         self.tf.send(transforms)
         self._last_stamp_msg = header.stamp
-        if result.is_keyframe:
-            self._keyframe_stamps[slam.odometry.keyframe.id] = header.stamp
+        if result.is_keyframe or result.keyframe_from_previous:
+            if result.is_keyframe:
+                self._keyframe_stamps[slam.odometry.keyframe.id] = header.stamp
             keyframes = slam.keyframe_trajectory()
             stamps = [self._keyframe_stamps.get(key, stamp)  # the input stamps, exactly
                       for key, stamp in enumerate(keyframes.stamps)]

@@ -53,6 +53,7 @@ def _root_logging_as_it_was():
 SHARED_DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'
 TEDDY = SHARED_DATA / 'rgbd_dataset_freiburg3_teddy_0-149'
 TEDDY_BAG = SHARED_DATA / 'rgbd_dataset_freiburg3_teddy_0-39.bag'
+RPY = SHARED_DATA / 'rgbd_dataset_freiburg1_rpy_0-199'
 
 
 @pytest.fixture(scope='session')
@@ -60,6 +61,13 @@ def teddy_folder() -> Path:
     if not (TEDDY / 'rgb.txt').is_file():
         pytest.skip(f'real data not present at {TEDDY}')
     return TEDDY
+
+
+@pytest.fixture(scope='session')
+def rpy_folder() -> Path:
+    if not (RPY / 'rgb.txt').is_file():
+        pytest.skip(f'real data not present at {RPY}')
+    return RPY
 
 
 @pytest.fixture(scope='session')

@@ -121,6 +121,23 @@ def test_odometry_chain_is_continuous_across_corrections():
     np.testing.assert_allclose(T_odom_cam, truth, atol=1e-12)
 
 
+def test_odometry_chain_follows_a_keyframe_made_one_frame_late():
+    """odometry.keyframe_from_previous: a frame becomes keyframe 1 after its update, and the
+    next frame comes tracked against it; rebase() keeps the chain on the relative motions
+    while the back-end moves the keyframes (without it the corrected poses would bridge, and
+    the correction would enter odom)."""
+    rng = np.random.default_rng(5)
+    step = make_pose(exp_so3([0.0, 0.02, 0.01]), [0.04, 0.0, 0.01])
+    chain = OdometryChain()
+    chain.update(0, np.eye(4), np.eye(4), True, 0)
+    chain.update(0, step, step, False)  # frame 1 against keyframe 0: it becomes keyframe 1
+    correction = random_pose(rng, 0.1)  # the back-end, adding keyframe 1, moves the map
+    chain.rebase(1)
+    T_odom_cam = chain.update(1, step, correction @ step @ step, False)
+    np.testing.assert_allclose(T_odom_cam, step @ step, atol=1e-12)
+    np.testing.assert_allclose(chain.T_world_odom(), correction, atol=1e-12)
+
+
 def test_sync_pairs_nearest_within_slop():
     sync = ApproximateSync(slop=0.02)
     assert sync.add('colour', 1.000, 'c1') is None

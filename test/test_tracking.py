@@ -59,8 +59,10 @@ def test_a_swapped_colour_image_never_becomes_a_tracked_keyframe(sweep, frame, o
     assert max(later) < 0.015
     assert all(r.status == TrackingStatus.TRACKED for r in results[frame + 1:])
 
-    # the old behaviour (features kept whenever GICP disagrees) takes the wrong pose as a keyframe
-    _, old = _track(swapped, ODOMETRY_ONLY + ['odometry.verify=false'])
+    # the old behaviour (features kept whenever GICP disagrees, a frame with few inliers made
+    # the keyframe itself) takes the wrong pose as a keyframe
+    _, old = _track(swapped, ODOMETRY_ONLY + ['odometry.verify=false',
+                                              'odometry.keyframe_from_previous=false'])
     error = invert(_truth(sequence, frame)) @ old[frame].T_world_cam
     assert old[frame].status == TrackingStatus.TRACKED and old[frame].is_keyframe
     assert translation_norm(error) > 0.03 or np.degrees(rotation_angle(error)) > 3
@@ -256,6 +258,53 @@ def test_frames_csv_holds_the_diagnostics_of_every_frame(tmp_path, sweep):
     assert result.metrics['tracking_ms'] == pytest.approx(np.median(totals), rel=1e-4)
     assert result.metrics['tracking_ms_p95'] == pytest.approx(np.percentile(totals, 95),
                                                               rel=1e-4)
+
+
+def test_a_frame_with_few_inliers_leaves_the_keyframe_to_the_frame_before(tmp_path, sweep):
+    """odometry.keyframe_from_previous, with the inlier rule made the only keyframe rule (half
+    the features, no distance or angle rule) and no window (nothing moves a keyframe): each
+    frame that fires the rule leaves the keyframe to the frame before, at that frame's own
+    tracked pose, and is tracked against it; the back-end, the trajectory and frames.csv take
+    the frame before as the keyframe; the poses stay within 2 cm of the truth. Off, the frames
+    that fire the rule are the keyframes (fr1/rpy: README, Tracking on hard data)."""
+    sequence, frames = sweep
+    rules = ODOMETRY_ONLY + ['window.enabled=false', 'odometry.keyframe_min_inlier_ratio=0.5',
+                             'odometry.keyframe_rotation_deg=90',
+                             'odometry.keyframe_translation_m=5']
+    slam, results = _track(frames, rules)
+    assert slam.odometry.keyframe_from_previous  # the default for odometry alone
+    late = [i for i, result in enumerate(results) if result.keyframe_from_previous]
+    assert len(late) >= 5
+    by_frame = {keyframe.frame_index: keyframe for keyframe in slam.keyframes}
+    trajectory = slam.trajectory()
+    for i in late:
+        before, keyframe = results[i - 1], by_frame[i - 1]
+        assert before.is_keyframe and not results[i].is_keyframe
+        assert results[i].keyframe_id == keyframe.id
+        assert results[i].status == TrackingStatus.TRACKED
+        np.testing.assert_allclose(keyframe.T_world_cam, before.T_world_cam, atol=1e-12)
+        np.testing.assert_allclose(trajectory.poses[i - 1], keyframe.T_world_cam, atol=1e-12)
+        np.testing.assert_allclose(trajectory.poses[i], keyframe.T_world_cam
+                                   @ results[i].T_keyframe_cam, atol=1e-12)
+        assert float(results[i].stage_ms['backend']) > 0  # the keyframe's back-end work
+    assert sorted(by_frame) == [0] + [i - 1 for i in late]  # every later keyframe came so
+    # (1.6 cm at most, 1.3 off: here the frames that fire the rule track as well as the ones
+    # before them, so the switch only adds keyframes to the chain; on fr1/rpy they do not)
+    errors = [translation_norm(invert(_truth(sequence, i)) @ trajectory.poses[i])
+              for i in range(len(frames))]
+    assert max(errors) < 0.02
+
+    result = run(_Frames(frames, sequence), Config().apply_overrides(rules), tmp_path)
+    with open(tmp_path / 'frames.csv') as handle:
+        rows = list(csv.DictReader(handle))
+    assert [i for i, row in enumerate(rows) if row['keyframe_from_previous'] == 'True'] == late
+    assert [i for i, row in enumerate(rows) if row['keyframe'] == 'True'] == sorted(by_frame)
+    assert result.metrics['keyframes'] == len(by_frame)
+
+    off, old = _track(frames, rules + ['odometry.keyframe_from_previous=false'])
+    assert not any(result.keyframe_from_previous for result in old)
+    assert [keyframe.frame_index for keyframe in off.keyframes] == [0] + [
+        i for i, result in enumerate(old) if result.is_keyframe and i > 0]
 
 
 def test_step_errors_and_gross_steps_against_interpolated_truth():

@@ -51,6 +51,21 @@ MAX_OMEGA = 2 * np.pi  # rad/s: a faster estimate is a failure of the refinement
 MAX_VELOCITY_SPAN_S = 0.2
 
 @dataclass
+class _Candidate:
+    """The last frame, tracked and no keyframe: what makes it the keyframe in the place of the
+    next frame (odometry.keyframe_from_previous)."""
+
+    frame_index: int
+    stamp: float
+    T_keyframe_cam: np.ndarray
+    keyframe_id: int
+    inliers: int
+    features: Features
+    cloud: GicpCloud | None
+    intrinsics: Intrinsics
+
+
+@dataclass
 class Keyframe:
     """A frame that later frames are tracked against. T_world_cam is the optical frame's pose."""
 
@@ -130,6 +145,9 @@ class TrackingResult:
     # rolling shutter: the angular speed the rows were moved to the middle row's time with
     # (deg/s, as the features' refinement measured it; 0: not deskewed)
     deskew_deg_per_s: float = 0.0
+    # the frame before this one became keyframe `keyframe_id` in its place, and this one was
+    # tracked against it (odometry.keyframe_from_previous; Slam gives that frame to the back-end)
+    keyframe_from_previous: bool = False
     stage_ms: dict[str, float] = field(default_factory=dict)
 
     def diagnostics(self) -> dict:
@@ -144,7 +162,8 @@ class TrackingResult:
                   'gicp_rmse_m': self.gicp_rmse, 'gicp_correction_m': self.gicp_correction_m,
                   'gicp_correction_deg': self.gicp_correction_deg,
                   'hypothesis': self.hypothesis, 'local_keyframes': self.local_keyframes,
-                  'deskew_deg_per_s': self.deskew_deg_per_s}
+                  'deskew_deg_per_s': self.deskew_deg_per_s,
+                  'keyframe_from_previous': self.keyframe_from_previous}
         record.update({f'{stage}_ms': ms for stage, ms in self.stage_ms.items()})
         return record
 
@@ -292,6 +311,10 @@ class Odometry:
         self.recent: deque = deque(maxlen=2)
         self._first_skewed = True  # the first keyframe is as measured until the second frame
         self.last_stamp: float | None = None
+        self._candidate: _Candidate | None = None  # the last frame, if tracked and no keyframe
+        from_previous = config.odometry.keyframe_from_previous
+        self.keyframe_from_previous = (not config.loop_closure.enabled if from_previous is None
+                                       else from_previous)
 
     @property
     def keyframe(self) -> Keyframe | None:
@@ -305,6 +328,7 @@ class Odometry:
         self.last_T_world_cam = keyframe.T_world_cam @ T_keyframe_cam
         self.velocity = np.eye(4)  # the motion before the loss says nothing about now
         self.recent.clear()
+        self._candidate = None
         self.last_stamp = stamp
         return self.last_T_world_cam
 
@@ -335,6 +359,7 @@ class Odometry:
         self.recent.extend((float(stamp), np.asarray(T, dtype=np.float64))
                            for stamp, T in state.get('recent', []))
         self.last_stamp = state['last_stamp']
+        self._candidate = None  # (its images are not saved: the back-end could not take it)
         self.ransac.rng.bit_generator.state = state['ransac_rng']
 
     def keyframes_moved(self) -> None:
@@ -415,6 +440,15 @@ class Odometry:
                 cloud = rolling.deskewed_cloud(frame.intrinsics)
             result.deskew_deg_per_s = float(np.degrees(np.linalg.norm(rolling.omega)))
         self.last_features, self.last_cloud = features, cloud
+        candidate, self._candidate = self._candidate, None
+        if (candidate is not None and self.keyframe_from_previous
+                and result.status == TrackingStatus.TRACKED
+                and candidate.keyframe_id == keyframe.id and candidate.inliers > result.inliers
+                and self._few_inliers(result, len(features))):
+            promoted = self._from_candidate(frame, features, cloud, keyframe, candidate,
+                                            T_keyframe_cam, result, stages)
+            if promoted is not None:
+                keyframe, T_keyframe_cam, information = promoted
         if result.status == TrackingStatus.LOST:
             T_keyframe_cam = init_T_keyframe_cam
             log.warning('frame %d (t=%.3f): tracking lost (%s), pose from the motion prior',
@@ -431,9 +465,13 @@ class Odometry:
         result.T_world_cam, result.T_keyframe_cam = T_world_cam, T_keyframe_cam
         result.keyframe_id, result.information = keyframe.id, information
         result.is_keyframe = (result.status == TrackingStatus.TRACKED
+                              and not result.keyframe_from_previous
                               and self._needs_keyframe(T_keyframe_cam, result, len(features)))
         if result.is_keyframe:
             self._add_keyframe(frame, features, cloud, T_world_cam)
+        elif result.status == TrackingStatus.TRACKED:
+            self._candidate = _Candidate(frame.index, frame.stamp, T_keyframe_cam, keyframe.id,
+                                         result.inliers, features, cloud, frame.intrinsics)
         self.last_T_world_cam, self.last_stamp = T_world_cam, frame.stamp
         self.last_T_reference_cam = np.eye(4) if result.is_keyframe else T_keyframe_cam
         result.stage_ms = stages
@@ -735,8 +773,37 @@ class Odometry:
             return True
         if np.degrees(rotation_angle(T_keyframe_cam)) > cfg.keyframe_rotation_deg:
             return True
+        return self._few_inliers(result, n_features)
+
+    def _few_inliers(self, result: TrackingResult, n_features: int) -> bool:
+        """The keyframe rule on the inliers: fewer than keyframe_min_inlier_ratio of the
+        features (the frame's or the keyframe's, the fewer)."""
         reference = max(1, min(n_features, len(self.keyframe.features)))
-        return result.inliers < cfg.keyframe_min_inlier_ratio * reference
+        return result.inliers < self.config.odometry.keyframe_min_inlier_ratio * reference
+
+    def _from_candidate(self, frame, features, cloud, keyframe: Keyframe, candidate: _Candidate,
+                        T_keyframe_cam, result: TrackingResult, stages):
+        """The frame before (candidate) made the keyframe in this frame's place, and this frame
+        tracked against it: (the new keyframe, T_keyframe_cam, information), with result's
+        diagnostics those of that tracking; None (nothing changed) when it is not TRACKED."""
+        new = Keyframe(len(self.keyframes), candidate.frame_index, candidate.stamp,
+                       keyframe.T_world_cam @ candidate.T_keyframe_cam, candidate.features,
+                       candidate.cloud, candidate.intrinsics)
+        T_new_cam, information, step = self._register(
+            frame, features, cloud, new, invert(candidate.T_keyframe_cam) @ T_keyframe_cam, stages)
+        if step.status != TrackingStatus.TRACKED:
+            return None
+        log.info('frame %d (t=%.3f): %d inliers against keyframe %d, the frame before (%d, '
+                 'with %d) became keyframe %d', frame.index, frame.stamp, result.inliers,
+                 keyframe.id, candidate.frame_index, candidate.inliers, new.id)
+        for name in ('matches', 'inliers', 'gicp_accepted', 'gicp_fitness', 'gicp_rmse',
+                     'gicp_correction_m', 'gicp_correction_deg', 'local_keyframes', 'reason',
+                     'hypothesis'):
+            setattr(result, name, getattr(step, name))
+        result.keyframe_from_previous = True
+        self.keyframes.append(new)
+        self.reference = new
+        return new, T_new_cam, information
 
     def _add_keyframe(self, frame, features, cloud, T_world_cam) -> None:
         self.reference = Keyframe(len(self.keyframes), frame.index, frame.stamp,
