@@ -153,13 +153,9 @@ class Slam:
         result = self.odometry.track(frame, prepared)
         if result.keyframe_from_previous:
             # the frame before became the keyframe: it goes to the back-end now, as a keyframe
-            # of its own would have (its result says so from now on)
-            before = self.last_result
-            before.is_keyframe = True
-            start = time.perf_counter()
-            self._add_keyframe(before, self._last_frame)
-            self._release_old_keyframes()
-            result.stage_ms['backend'] = (time.perf_counter() - start) * 1e3
+            # of its own would have (its result says so from now on), in this frame's time
+            self.last_result.is_keyframe = True
+            self._to_back_end(self.last_result, self._last_frame, result)
             self._anchors[-1] = (self.odometry.keyframe.id, np.eye(4))
         self._last_frame = frame
         if result.status == TrackingStatus.LOST:
@@ -180,10 +176,7 @@ class Slam:
         self.counters.recovered += result.status == TrackingStatus.RECOVERED
         if result.is_keyframe:
             # the keyframe's back-end work (window, loop closure, map) is this frame's too
-            start = time.perf_counter()
-            self._add_keyframe(result, frame)
-            self._release_old_keyframes()
-            result.stage_ms['backend'] = (time.perf_counter() - start) * 1e3
+            self._to_back_end(result, frame, result)
             self._anchors.append((self.odometry.keyframe.id, np.eye(4)))
         else:
             recovered = result.status == TrackingStatus.RECOVERED
@@ -233,6 +226,15 @@ class Slam:
                         extra={'occurrences': count})
 
     # --- back-end ----------------------------------------------------------------------
+    def _to_back_end(self, result: TrackingResult, frame: RgbdFrame,
+                     timed: TrackingResult) -> None:
+        """The new keyframe (odometry.keyframe, of `result` and `frame`) to the back-end; its
+        time is `timed`'s 'backend' stage."""
+        start = time.perf_counter()
+        self._add_keyframe(result, frame)
+        self._release_old_keyframes()
+        timed.stage_ms['backend'] = (time.perf_counter() - start) * 1e3
+
     def _add_keyframe(self, result: TrackingResult, frame: RgbdFrame) -> None:
         keyframe = self.odometry.keyframe
         previous = self.keyframes[result.keyframe_id] if keyframe.id > 0 else None

@@ -312,13 +312,16 @@ class Odometry:
         self._first_skewed = True  # the first keyframe is as measured until the second frame
         self.last_stamp: float | None = None
         self._candidate: _Candidate | None = None  # the last frame, if tracked and no keyframe
-        from_previous = config.odometry.keyframe_from_previous
-        self.keyframe_from_previous = (not config.loop_closure.enabled if from_previous is None
-                                       else from_previous)
 
     @property
     def keyframe(self) -> Keyframe | None:
         return self.reference
+
+    @property
+    def keyframe_from_previous(self) -> bool:
+        """odometry.keyframe_from_previous as it applies: its None is true for odometry alone."""
+        setting = self.config.odometry.keyframe_from_previous
+        return not self.config.loop_closure.enabled if setting is None else setting
 
     def relocalize(self, keyframe: Keyframe, T_keyframe_cam: np.ndarray, stamp: float
                    ) -> np.ndarray:
