@@ -207,6 +207,18 @@ class GicpConfig:
     # so the information grows at most 20x over the model's
     min_variance_factor: float = setting(0.05, above(0))
     weight: float = setting(1.0, at_least(0))  # extra factor on the GICP information when fusing
+    # GICP aligns the depth alone, and a Kinect's depth geometry may not be the colour
+    # camera's: under a turn R its translation is then off as if the depth camera sat at c
+    # from the colour camera's centre, by (R - I) c (fr1/rpy, GICP converged from the motion
+    # capture's pose over 5-frame steps: 2.1 cm RMS off, c of 5.5 cm; teddy: 0.44 cm, c of
+    # 0.4 cm). With lever on, tracking estimates c from the frames that both the features and
+    # GICP registered (t_features - t_gicp = (R - I) c, least squares with a zero-mean prior
+    # of lever_prior_m per axis) and adds (|c|^2 / 3) (R - I)(R - I)^T to GICP's translation
+    # covariance before fusing the two. None: on for odometry alone (loop_closure off, as in
+    # rgbd_odometry), off with loop closure, where it measured worse (README: Tracking on
+    # hard data)
+    lever: bool | None = None
+    lever_prior_m: float = setting(0.01, above(0))
 
 
 @dataclass

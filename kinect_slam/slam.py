@@ -583,6 +583,8 @@ class Slam:
             'window_edges': counters.window_edges - counters.window_edges_removed,
             'optimization_ms': counters.optimization_ms,
         }
+        if self.odometry.gicp_lever:  # the depth geometry's offset GICP was fused with
+            metrics['depth_offset_m'] = self.odometry.lever.offset_m.tolist()
         if self.loop_closer is not None:
             closer = self.loop_closer
             metrics['loop_closures_rejected'] += (closer.rejected_drift

@@ -334,6 +334,21 @@ def test_relocalization_after_covered_camera_and_a_jump():
 
 
 @pytest.mark.slow
+def test_a_saved_map_keeps_the_depth_geometry_s_offset(tmp_path, loop_sequence):
+    """Odometry alone measures the offset of the depth geometry on the way (gicp.lever); a
+    map saved and loaded goes on from what was measured, not from the prior again."""
+    config = Config().apply_overrides(['loop_closure.enabled=false'])
+    first = Slam(config)
+    for i in range(0, 60, 3):
+        first.process(loop_sequence.render(i))
+    measured = first.odometry.lever
+    assert first.odometry.gicp_lever and measured.normal[0, 0] > 1.5 / 0.01 ** 2
+    first.save(tmp_path / 'map')
+    resumed = Slam.load(tmp_path / 'map').odometry.lever
+    np.testing.assert_array_equal(resumed.normal, measured.normal)
+    np.testing.assert_array_equal(resumed.rhs, measured.rhs)
+
+
 def test_save_load_continue_equals_uninterrupted(tmp_path, loop_sequence):
     frames = [loop_sequence.render(i) for i in range(0, 300, 3)]  # faster motion, fewer frames
     whole = Slam(Config())

@@ -45,12 +45,14 @@ def test_teddy_loop_closure_no_worse_and_no_false_loops(teddy_slam, teddy_odomet
     # Odometry alone re-optimizes the keyframe window, with loop closure the window refines
     # each tracking edge once before the pose graph takes it: without loops (none on teddy) the
     # two differ by a fraction of a millimetre (0.44 against 0.41 cm, 2026-12-17), on the same
-    # keyframes (odometry alone also leaves the keyframe of a frame with few inliers to the
-    # frame before, which loop closure does not: 0.39 cm, 2026-12-24)
-    same_keyframes = run(open_sequence(teddy_folder), config(
-        loop_closure__enabled=False, odometry__keyframe_from_previous=False))
-    assert teddy_slam.metrics['ate_rmse_m'] <= same_keyframes.metrics['ate_rmse_m'] + 5e-4
-    assert teddy_odometry.metrics['ate_rmse_m'] <= same_keyframes.metrics['ate_rmse_m']
+    # tracking. Odometry alone also leaves the keyframe of a frame with few inliers to the
+    # frame before and fuses GICP with its lever, which loop closure does not (0.41 cm with
+    # both, 2026-12-24): on this slow sequence together within half a millimetre too.
+    same_tracking = run(open_sequence(teddy_folder), config(
+        loop_closure__enabled=False, odometry__keyframe_from_previous=False,
+        gicp__lever=False))
+    assert teddy_slam.metrics['ate_rmse_m'] <= same_tracking.metrics['ate_rmse_m'] + 5e-4
+    assert teddy_odometry.metrics['ate_rmse_m'] <= same_tracking.metrics['ate_rmse_m'] + 5e-4
     groundtruth = open_sequence(teddy_folder).groundtruth
     slam = teddy_slam.slam
     frame_stamp = {k.id: k.stamp for k in slam.keyframes}
@@ -64,16 +66,25 @@ def test_teddy_loop_closure_no_worse_and_no_false_loops(teddy_slam, teddy_odomet
 def test_fr1_rpy_odometry_accepts_no_gross_step(rpy_folder):
     """The hard sequence (fast rotation, blur, a rolling shutter), odometry alone as
     rgbd_odometry publishes it: no step wrong by more than 3 cm or 3 degrees accepted as
-    tracked, and the ATE within 3 cm (2.66 on 2026-12-24, 3.23 before a frame with few inliers
-    left the keyframe to the frame before; the issue asks for 2.5). With that switch off, the
-    keyframes of such frames carry their error: 3.22 cm."""
+    tracked, and the ATE within the issue's 2.5 cm (2.09 on 2026-12-24; RANSAC seeds 0-3
+    1.96-2.10). Each of the odometry's switches for this data is worth millimetres: without
+    GICP's lever (the uncertainty of its translation under a turn, from the depth geometry's
+    offset measured on the way) 2.66 cm, without keyframes from the frame before as well
+    3.22 cm."""
     metrics = run(open_sequence(rpy_folder), config(loop_closure__enabled=False)).metrics
     assert metrics['frames'] == 200 and metrics['lost_frames'] == 0
     assert metrics['gross_steps_tracked'] == 0 and metrics['weak_frames'] <= 2
-    assert metrics['ate_rmse_m'] <= 0.03
-    off = run(open_sequence(rpy_folder), config(
-        loop_closure__enabled=False, odometry__keyframe_from_previous=False)).metrics
-    assert off['ate_rmse_m'] > metrics['ate_rmse_m'] + 0.003
+    assert metrics['ate_rmse_m'] <= 0.025
+    # the depth geometry's offset it measured (-2.5, 0.2, -5.5 cm; GICP converged from the
+    # motion capture's poses behaves as if it were -1.3, -0.1, -5.3 cm)
+    assert 0.04 < np.linalg.norm(metrics['depth_offset_m']) < 0.08
+    no_lever = run(open_sequence(rpy_folder), config(
+        loop_closure__enabled=False, gicp__lever=False)).metrics
+    assert no_lever['ate_rmse_m'] > metrics['ate_rmse_m'] + 0.003
+    neither = run(open_sequence(rpy_folder), config(
+        loop_closure__enabled=False, gicp__lever=False,
+        odometry__keyframe_from_previous=False)).metrics
+    assert neither['ate_rmse_m'] > no_lever['ate_rmse_m'] + 0.003
 
 
 def test_bag_and_folder_give_the_same_trajectory(teddy_bag, teddy_folder):

@@ -7,8 +7,9 @@ from kinect_slam.config import FeaturesConfig, RansacConfig
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.frontend.features import FeatureExtractor, Matcher
 from kinect_slam.frontend.ransac import RigidRansac
-from kinect_slam.frontend.registration import Gicp
-from kinect_slam.frontend.reprojection import refine_pose
+from kinect_slam.frontend.odometry import fuse
+from kinect_slam.frontend.registration import Gicp, GicpCloud, LeverEstimate, with_lever
+from kinect_slam.frontend.reprojection import refine_matches, refine_pose
 from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle
 
 
@@ -108,6 +109,104 @@ def test_gicp_rejects_a_far_initial_guess(views):
                       gicp.make_cloud(b.depth_m, b.intrinsics.K))
     far = make_pose(exp_so3([0.0, 0.3, 0.0]), [0.5, 0.0, 0.0]) @ T_a_b
     assert not gicp.register(source, target, far).accepted
+
+
+def test_the_lever_grows_the_translation_s_covariance_by_its_turn():
+    """with_lever adds lever^2 (R - I)(R - I)^T to the translation block of the covariance
+    (information perturbed on the left, rotation first), nothing for no turn or no lever, and
+    keeps a singular information (a plane: no translation along it) finite."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6))
+    information = A @ A.T + 6 * np.eye(6)
+    T = make_pose(exp_so3([0.05, -0.12, 0.08]), [0.01, 0.02, -0.01])
+    R_minus_I = T[:3, :3] - np.eye(3)
+    grown = np.linalg.inv(information)
+    grown[3:, 3:] += 0.03 ** 2 * R_minus_I @ R_minus_I.T
+    np.testing.assert_allclose(np.linalg.inv(with_lever(information, T, 0.03)), grown,
+                               rtol=1e-9, atol=1e-14)
+    np.testing.assert_array_equal(with_lever(information, T, 0.0), information)
+    np.testing.assert_allclose(with_lever(information, make_pose(np.eye(3), [0.1, 0, 0]), 0.03),
+                               information)
+    plane = information.copy()
+    plane[5, :] = plane[:, 5] = 0.0
+    levered = with_lever(plane, T, 0.03)
+    assert np.all(np.isfinite(levered)) and np.linalg.eigvalsh(levered).min() > -1e-9
+
+
+def test_the_lever_estimate_finds_the_depth_geometry_s_offset():
+    """LeverEstimate on turns whose GICP translation is off by (R - I) c (c = 2, 0, -5 cm) and
+    whose two estimates carry their own noise (features 3 mm, GICP 1 mm): c within 5 mm after
+    300 frames; from a few frames the prior keeps it small; with no offset it stays small."""
+    rng = np.random.default_rng(7)
+
+    def measured(offset, frames):
+        lever = LeverEstimate(0.01)
+        information = np.diag([1e5, 1e5, 1e5, 1 / 0.003 ** 2, 1 / 0.003 ** 2, 1 / 0.003 ** 2])
+        gicp_information = np.diag([1e6, 1e6, 1e6, 1e6, 1e6, 1e6])
+        for _ in range(frames):
+            T = make_pose(exp_so3(rng.normal(scale=0.08, size=3)), rng.normal(scale=0.01, size=3))
+            T_features, T_gicp = T.copy(), T.copy()
+            T_features[:3, 3] += rng.normal(scale=0.003, size=3)
+            T_gicp[:3, 3] += -(T[:3, :3] - np.eye(3)) @ offset + rng.normal(scale=0.001, size=3)
+            lever.add(T_features, information, T_gicp, gicp_information)
+        return lever
+
+    c = np.array([0.02, 0.0, -0.05])
+    found = measured(c, 300)
+    assert np.abs(found.offset_m - c).max() < 0.005
+    assert abs(found.lever_m - np.linalg.norm(c) / np.sqrt(3)) < 0.003
+    assert np.linalg.norm(measured(c, 2).offset_m) < np.linalg.norm(c) / 2
+    assert np.linalg.norm(measured(np.zeros(3), 300).offset_m) < 0.005
+    restored = LeverEstimate(0.01)
+    restored.restore(found.state())
+    np.testing.assert_array_equal(restored.offset_m, found.offset_m)
+
+
+def test_the_lever_keeps_an_offset_depth_geometry_from_pulling_the_fused_pose():
+    """A turn on the spot (8 degrees, exact views) whose depth geometry sits 5 cm from the
+    colour camera's centre (both clouds moved by c): GICP is off by exactly (R - I) c, 6.7 mm,
+    and fused as it claims to be sure it pulls the features' estimate (3.5 mm off) further off
+    (7.9 mm). With the lever's uncertainty (|c| / sqrt(3) per axis, as gicp.lever takes it)
+    GICP keeps the rotation and the features the translation: 0.9 mm. Depth that is the
+    colour camera's loses little."""
+    sequence = SyntheticSequence(num_frames=30, width=320, height=240, noise=False, seed=1,
+                                 trajectory='shake')
+    a, b = sequence.render(10), sequence.render(15)
+    T_a_b = invert(sequence.groundtruth.poses[10]) @ sequence.groundtruth.poses[15]
+    assert 6 < np.degrees(rotation_angle(T_a_b)) < 10 and np.linalg.norm(T_a_b[:3, 3]) < 0.003
+    config = FeaturesConfig()
+    extractor = FeatureExtractor(config)
+    fa, fb = extractor.extract(a), extractor.extract(b)
+    matches = Matcher(config, True).match(fb.descriptors, fa.descriptors)
+    ransac = RigidRansac(RansacConfig()).estimate(fb.points_cam[matches[:, 0]],
+                                                  fa.points_cam[matches[:, 1]])
+    T_features, information = refine_matches(ransac.T_target_source, fb, fa,
+                                             matches[ransac.inliers], a.intrinsics.K)
+    gicp = Gicp(GicpConfig(max_iterations=30))
+    c = np.array([0.03, 0.0, 0.04])
+
+    def cloud(view, offset):
+        made = gicp.make_cloud(view.depth_m, view.intrinsics.K)
+        return GicpCloud(made.points + offset, made.normals, made.covariances)
+
+    def error_m(T):
+        return np.linalg.norm((invert(T_a_b) @ T)[:3, 3])
+
+    def fused(registration, lever_m):
+        T = registration.T_target_source
+        return fuse(T_features, information, T,
+                    with_lever(registration.information, T, lever_m))[0]
+
+    offset = gicp.register(cloud(b, c), cloud(a, c), T_a_b)
+    biased = T_a_b[:3, 3] - (T_a_b[:3, :3] - np.eye(3)) @ c
+    assert np.linalg.norm(offset.T_target_source[:3, 3] - biased) < 0.001
+    assert error_m(offset.T_target_source) > 0.005
+    lever_m = np.linalg.norm(c) / np.sqrt(3)
+    plain, levered = error_m(fused(offset, 0.0)), error_m(fused(offset, lever_m))
+    assert plain > error_m(T_features) and levered < error_m(T_features) / 2
+    assert levered < 0.002 and plain > 3 * levered
+    aligned = gicp.register(cloud(b, 0.0), cloud(a, 0.0), T_a_b)
+    assert error_m(fused(aligned, lever_m)) < 0.0015
 
 
 def test_refinement_beats_3d_ransac_on_kinect_noise():

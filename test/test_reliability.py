@@ -587,6 +587,8 @@ def _edit_arrays(edit):
      'map.json: frames[2] T_keyframe_cam: expected a 4x4 matrix'),
     (_edit_document(lambda d: _set(d, ('odometry', 'velocity'), np.diag([2, 2, 2, 1]).tolist())),
      'map.json: odometry.velocity: expected a rigid transform'),
+    (_edit_document(lambda d: _set(d, ('odometry', 'lever', 'normal'), (-np.eye(3)).tolist())),
+     'map.json: odometry.lever.normal: expected a symmetric positive definite 3x3 matrix'),
     (_edit_document(lambda d: _set(d, ('config', 'octree', 'resolution'), -1)),
      'map.json: octree.resolution must be >= 0.01, got -1'),
     (_edit_arrays(lambda a: a.update(k0_points=np.full_like(a['k0_points'], np.nan))),

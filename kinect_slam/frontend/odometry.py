@@ -26,7 +26,8 @@ import numpy as np
 from kinect_slam.config import Config
 from kinect_slam.frontend.features import FeatureExtractor, Features, Matcher
 from kinect_slam.frontend.ransac import RigidRansac
-from kinect_slam.frontend.registration import TOO_FEW_POINTS, Gicp, GicpCloud
+from kinect_slam.frontend.registration import (TOO_FEW_POINTS, Gicp, GicpCloud, LeverEstimate,
+                                               with_lever)
 from kinect_slam.frontend.reprojection import refine_pose, refine_pose_rolling
 from kinect_slam.geometry import (deskew_points, exp_so3, invert, log_so3, make_pose,
                                   orthonormalize, project, rotation_angle, row_times,
@@ -49,6 +50,7 @@ MAX_OMEGA = 2 * np.pi  # rad/s: a faster estimate is a failure of the refinement
 # an angular velocity is taken over at most this long (longer: the frames between were weak or
 # lost, and their motion is not known well enough to deskew with)
 MAX_VELOCITY_SPAN_S = 0.2
+
 
 @dataclass
 class _Candidate:
@@ -298,6 +300,8 @@ class Odometry:
         self.extractor = FeatureExtractor(config.features)
         self.matcher = Matcher(config.features, self.extractor.binary)
         self.ransac = RigidRansac(config.ransac)
+        # the depth geometry's offset from the colour camera (gicp.lever)
+        self.lever = LeverEstimate(config.gicp.lever_prior_m)
         self.gicp = Gicp(config.gicp) if config.gicp.enabled else None
         self.keyframes: list[Keyframe] = []
         self.reference: Keyframe | None = None  # the keyframe frames are tracked against
@@ -323,6 +327,22 @@ class Odometry:
         setting = self.config.odometry.keyframe_from_previous
         return not self.config.loop_closure.enabled if setting is None else setting
 
+    @property
+    def gicp_lever(self) -> bool:
+        """gicp.lever as it applies: its None is true for odometry alone."""
+        setting = self.config.gicp.lever
+        return not self.config.loop_closure.enabled if setting is None else setting
+
+    def _gicp_estimate(self, registration) -> _Estimate:
+        """A GICP registration as an estimate to fuse: its information weighted
+        (gicp.weight) and, with gicp.lever, its translation's uncertainty grown along the depth
+        geometry's offset measured so far."""
+        information = registration.information * self.config.gicp.weight
+        if self.gicp_lever:
+            information = with_lever(information, registration.T_target_source,
+                                     self.lever.lever_m)
+        return _Estimate(registration.T_target_source, information)
+
     def relocalize(self, keyframe: Keyframe, T_keyframe_cam: np.ndarray, stamp: float
                    ) -> np.ndarray:
         """Continue tracking against `keyframe` from a pose found by relocalization."""
@@ -346,6 +366,7 @@ class Odometry:
             'recent': [[stamp, T.tolist()] for stamp, T in self.recent],
             'last_stamp': self.last_stamp,
             'ransac_rng': self.ransac.rng.bit_generator.state,
+            'lever': self.lever.state(),
         }
 
     def restore(self, state: dict, keyframes: list[Keyframe]) -> None:
@@ -364,6 +385,9 @@ class Odometry:
         self.last_stamp = state['last_stamp']
         self._candidate = None  # (its images are not saved: the back-end could not take it)
         self.ransac.rng.bit_generator.state = state['ransac_rng']
+        self.lever = LeverEstimate(self.config.gicp.lever_prior_m)
+        if 'lever' in state:  # (maps saved before it have none)
+            self.lever.restore(state['lever'])
 
     def keyframes_moved(self) -> None:
         """Re-anchor the last pose after the back-end changed keyframe poses."""
@@ -525,7 +549,7 @@ class Odometry:
         result.gicp_rmse = gicp.inlier_rmse
         result.gicp_correction_m = gicp.correction_m
         result.gicp_correction_deg = gicp.correction_deg
-        gicp_estimate = _Estimate(gicp.T_target_source, gicp.information * cfg.gicp.weight)
+        gicp_estimate = self._gicp_estimate(gicp)
         if not cfg.odometry.verify:  # the old behaviour: features whenever GICP disagrees
             if not gicp.accepted:
                 result.reason = f'GICP rejected: {gicp.reason}'
@@ -544,11 +568,13 @@ class Odometry:
                                                      gicp_estimate.T,
                                                      gicp_estimate.information)), 'fused'
             if self._agree(chosen.T, init_T_keyframe_cam, limits='prior'):
+                if hypothesis == 'fused' and self.gicp_lever:  # two estimates that agree
+                    self.lever.add(feature.T, feature.information, gicp.T_target_source,
+                                   gicp.information * cfg.gicp.weight)
                 return self._judge(chosen, result, hypothesis)
         with _Timer(stages, 'arbiter'):
             arbiter = self.gicp.register(cloud, keyframe.cloud, init_T_keyframe_cam)
-        arbiter_estimate = _Estimate(arbiter.T_target_source,
-                                     arbiter.information * cfg.gicp.weight)
+        arbiter_estimate = self._gicp_estimate(arbiter)
         arbiter_fits = arbiter.fitness >= cfg.gicp.min_fitness
         # the geometry overrules the features only where it clearly fits better from the
         # independent start (on far, noisy depth two GICP runs may settle apart, neither wrong)

@@ -116,6 +116,67 @@ def _smallest_eigen(A: np.ndarray):
     return np.maximum(lam, 0.0), vec
 
 
+def with_lever(information: np.ndarray, T_target_source: np.ndarray, lever_m: float
+               ) -> np.ndarray:
+    """GICP's information (RegistrationResult.information: perturbation on the left, rotation
+    first) with the translation's covariance grown by lever_m^2 (R - I)(R - I)^T, R the
+    registration's rotation: the error of a depth geometry whose centre sits off the colour
+    camera's by lever_m per axis, in a direction not known (gicp.lever). The same as inverting,
+    adding and inverting back, without inverting a singular information."""
+    if lever_m <= 0:
+        return information
+    B = np.zeros((6, 3))
+    B[3:] = lever_m * (T_target_source[:3, :3] - np.eye(3))
+    IB = information @ B
+    # Woodbury: (C + B B^T)^-1 = C^-1 - C^-1 B (I + B^T C^-1 B)^-1 B^T C^-1, C^-1 = information
+    grown = information - IB @ np.linalg.solve(np.eye(3) + B.T @ IB, IB.T)
+    return 0.5 * (grown + grown.T)
+
+
+class LeverEstimate:
+    """The offset c (m, camera frame) of the depth geometry from the colour camera's centre,
+    measured from the frames that both the features and GICP registered: GICP's translation
+    differs from the features' by (R - I) c under the turn R (gicp.lever). Least squares over
+    those frames, each weighted by the inverse of the two estimates' translation covariances,
+    with a zero-mean prior of prior_m per axis, so that a few frames say little: the normal
+    equations are all it keeps (JSON-able, for a saved map)."""
+
+    def __init__(self, prior_m: float):
+        self.normal = np.eye(3) / prior_m ** 2
+        self.rhs = np.zeros(3)
+
+    @property
+    def offset_m(self) -> np.ndarray:
+        return np.linalg.solve(self.normal, self.rhs)
+
+    @property
+    def lever_m(self) -> float:
+        """The offset's size per axis, |c| / sqrt(3): with_lever's lever. Its direction, less
+        certain than its size and a single direction's uncertainty alone measured worse
+        (fr1/rpy: a gross step in the first frames, where the estimate still turns), is not
+        used."""
+        return float(np.linalg.norm(self.offset_m)) / np.sqrt(3.0)
+
+    def add(self, T_features: np.ndarray, information_features: np.ndarray,
+            T_gicp: np.ndarray, information_gicp: np.ndarray) -> None:
+        covariance = (np.linalg.pinv(information_features)[3:, 3:]
+                      + np.linalg.pinv(information_gicp)[3:, 3:])
+        try:
+            weight = np.linalg.inv(covariance)
+        except np.linalg.LinAlgError:
+            return
+        A = T_features[:3, :3] - np.eye(3)
+        self.normal += A.T @ weight @ A
+        self.rhs += A.T @ weight @ (T_features[:3, 3] - T_gicp[:3, 3])
+
+    def state(self) -> dict:
+        return {'normal': self.normal.tolist(), 'rhs': self.rhs.tolist()}
+
+    def restore(self, state: dict) -> None:
+        self.normal = np.asarray(state['normal'], dtype=np.float64).reshape(3, 3)
+        self.rhs = np.asarray(state['rhs'], dtype=np.float64).reshape(3)
+
+
 class Gicp:
     """GICP on image-grid-sampled clouds whose covariances come from the Kinect noise model."""
 

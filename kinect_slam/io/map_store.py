@@ -302,6 +302,13 @@ def check_document(document, file: Path) -> None:
         np.random.default_rng().bit_generator.state = rng
     except (TypeError, ValueError, KeyError, OverflowError):
         check.fail('odometry.ransac_rng', 'a PCG64 generator state', rng)
+    if 'lever' in odometry:  # gicp.lever's normal equations (maps saved before it have none)
+        lever = check.mapping(odometry['lever'], 'odometry.lever', ('normal', 'rhs'))
+        normal = check.matrix(lever['normal'], 'odometry.lever.normal', (3, 3))
+        check.matrix(lever['rhs'], 'odometry.lever.rhs', (3,))
+        if not (np.allclose(normal, normal.T) and np.linalg.eigvalsh(normal).min() > 0):
+            check.fail('odometry.lever.normal', 'a symmetric positive definite 3x3 matrix',
+                       lever['normal'])
     for index, entry in enumerate(check.sequence(document['frames'], 'frames')):
         where = f'frames[{index}]'
         if not isinstance(entry, list) or len(entry) != 3:
