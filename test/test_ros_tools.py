@@ -484,7 +484,9 @@ def test_wheel_odometry_owns_odom_to_base_slam_publishes_map_to_odom(executor,
                                                                        synthetic_frames):
     """odom_from_tf: a wheel odometry broadcasts odom -> base_link (here: the true motion seen
     from another odom origin D); rgbd_slam publishes only map -> odom = T_map_base T_odom_base^-1
-    at each frame's stamp (so D^-1), and a tf2 Buffer's map -> base_link equals its pose."""
+    at each frame's stamp (so D^-1), and a tf2 Buffer's map -> base_link equals its pose. The
+    true motion is what rgbd_slam's library makes of the frames offline (full SLAM, whose
+    tracking differs from rgbd_odometry's by GICP's lever: 1.1 mm on these frames)."""
     from sensor_msgs.msg import CameraInfo, Image
     from std_msgs.msg import Header
     from tf2_msgs.msg import TFMessage
@@ -495,7 +497,10 @@ def test_wheel_odometry_owns_odom_to_base_slam_publishes_map_to_odom(executor,
     from kinect_slam_ros.frames import OPTICAL_MOUNT, FrameTree, pose_from_xyz_quat
     from kinect_slam_ros.rgbd_slam import RgbdSlamNode
     from rclpy.parameter import Parameter
-    frames, expected = synthetic_frames
+    from kinect_slam.config import Config
+    from kinect_slam.pipeline import run
+    frames, _ = synthetic_frames
+    expected = run(frames, Config(), evaluate=False).slam.online_trajectory()
     tree = FrameTree(pose_from_xyz_quat(OPTICAL_MOUNT), child_is_base=True)
     D = make_pose(exp_so3([0.0, 0.0, 0.7]), [2.0, -1.0, 0.0])  # wheel odom origin in map
     slam = RgbdSlamNode(context=executor.ros_context, parameter_overrides=[
