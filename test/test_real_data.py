@@ -7,8 +7,8 @@ import pytest
 from kinect_slam.cli import main
 from kinect_slam.config import Config
 from kinect_slam.datasets import open_sequence
-from kinect_slam.evaluation import ate
-from kinect_slam.geometry import invert, rotation_angle
+from kinect_slam.evaluation import poses_at
+from kinect_slam.geometry import invert, make_pose, rotation_angle
 from kinect_slam.localization import Localizer
 from kinect_slam.pipeline import run
 from kinect_slam.slam import Slam
@@ -100,6 +100,18 @@ def test_bag_and_folder_give_the_same_trajectory(teddy_bag, teddy_folder):
         assert np.degrees(rotation_angle(error)) < 0.05
 
 
+def _pose_alignment(groundtruth, keyframes):
+    """The rigid T_gt_map that best maps the keyframes' poses, rotations included, onto the
+    motion capture's: the chordal mean of the rotations, then the mean offset. (ATE's
+    alignment fits positions alone; over 12 keyframes a metre apart its rotation was 1-3
+    degrees off, which every localized image then carried.)"""
+    truth, valid = poses_at(groundtruth, keyframes.stamps)
+    truth, poses = truth[valid], keyframes.poses[valid]
+    U, _, Vt = np.linalg.svd(np.einsum('nij,nkj->ik', truth[:, :3, :3], poses[:, :3, :3]))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return make_pose(R, np.mean(truth[:, :3, 3] - poses[:, :3, 3] @ R.T, axis=0))
+
+
 @pytest.mark.slow
 def test_localize_images_in_a_saved_map(tmp_path, teddy_folder):
     """Map from frames 0-99, colour images of frames 100-146 localized with PnP alone."""
@@ -107,7 +119,7 @@ def test_localize_images_in_a_saved_map(tmp_path, teddy_folder):
     run(sequence, config(data__max_frames=100), tmp_path)
     slam = Slam.load(tmp_path / 'map')
     groundtruth = sequence.groundtruth
-    T_gt_map = ate(groundtruth, slam.keyframe_trajectory()).T_gt_est
+    T_gt_map = _pose_alignment(groundtruth, slam.keyframe_trajectory())
     localizer = Localizer(slam)
     errors, not_localized = [], 0
     for frame in list(open_sequence(teddy_folder))[100:]:
@@ -124,8 +136,9 @@ def test_localize_images_in_a_saved_map(tmp_path, teddy_folder):
     # the local-map tracking (12 keyframes over frames 0-99), 19 before
     # it (13 keyframes); counting the reference's inliers alone for the keyframe rule gave 18 of
     # 47 but 4.6 cm instead of 3.7 cm ATE on fr1/rpy (2026-12-17)
+    # (median 1.8 cm and 1.5 degrees, 2026-12-24)
     assert len(errors) >= (len(errors) + not_localized) / 5
-    assert np.median(errors[:, 0]) <= 0.05 and np.median(errors[:, 1]) <= 2.0
+    assert np.median(errors[:, 0]) <= 0.03 and np.median(errors[:, 1]) <= 2.0
     assert errors[:, 0].max() <= 0.15  # every image is localized within 15 cm or refused
 
 
