@@ -3,7 +3,9 @@
 Publishes on rgb_topic (rgb8), depth_topic (32FC1 metres, or 16UC1 millimetres) and info_topic
 (CameraInfo), the defaults being those rgbd_odometry and rgbd_slam subscribe to, with frame_id
 camera_frame. Parameters:
-  source       TUM folder, .bag / ROS 2 bag, or synthetic[:loop|:repeated]
+  source       TUM folder, .bag / ROS 2 bag, or synthetic[:loop|:repeated|:shake] (shake
+               has a Kinect's rolling shutter, which a CameraInfo cannot name: track it with
+               data.readout_s:=0.0305)
   intrinsics   fx,fy,cx,cy[,k1,k2,p1,p2[,k3]] of a TUM folder or bag camera (the CLI's
                --intrinsics; empty: the source's, for a TUM folder the freiburg1/2/3
                calibration its name gives, fr1/fr2 with their lens distortion, which the
@@ -41,9 +43,9 @@ from rclpy.task import Future
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
-from kinect_slam.datasets import names_synthetic, open_configured
+from kinect_slam.datasets import (SYNTHETIC_KINDS, names_synthetic, open_configured,
+                                  synthetic_sequence)
 from kinect_slam.datasets.base import Sequence
-from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.errors import ConfigError, DataError
 from kinect_slam.pipeline import prefetch
 from kinect_slam.types import Intrinsics, RgbdFrame
@@ -56,8 +58,6 @@ from kinect_slam_ros.runner import run_node
 from kinect_slam_ros.tracker import DEFAULT_TOPICS
 
 NAME = 'rgbd_player'
-SYNTHETIC_KINDS = {'': {}, 'sweep': {}, 'loop': {'trajectory': 'loop'},
-                   'repeated': {'scene': 'repeated'}}
 
 
 class RgbdPlayerNode(Node):
@@ -101,7 +101,7 @@ class RgbdPlayerNode(Node):
     def _configure(self, sequence: Sequence | None) -> None:
         self.config = declare_config(self, sections=['data'])
         p = self._declare
-        source = p('source', 'synthetic', 'TUM folder, bag, or synthetic[:loop|:repeated]')
+        source = p('source', 'synthetic', 'TUM folder, bag, or synthetic[:loop|:repeated|:shake]')
         self.intrinsics = p('intrinsics', '', 'fx,fy,cx,cy[,k1,k2,p1,p2[,k3]] of a TUM folder '
                             'or bag camera (empty: the source\'s)')
         self.rate = positive('rate', p('rate', 1.0, 'speed factor (0: as fast as possible)'),
@@ -149,11 +149,13 @@ class RgbdPlayerNode(Node):
     def _open(self, source: str, synthetic: dict) -> Sequence:
         data = self.config.data
         if names_synthetic(source):
-            kind = source.partition(':')[2]
-            if kind not in SYNTHETIC_KINDS:
-                raise ConfigError(f'parameter source: unknown synthetic sequence {source!r} '
-                                  f'(synthetic, synthetic:loop, synthetic:repeated)')
-            return SyntheticSequence(**synthetic, **SYNTHETIC_KINDS[kind])
+            kind = source.partition(':')[2] or 'sweep'
+            if kind not in SYNTHETIC_KINDS:  # the kinds `kinect-slam run` knows
+                raise ConfigError(f'parameter source: unknown synthetic sequence {source!r} ('
+                                  + ', '.join(['synthetic'] + [f'synthetic:{other}' for other
+                                                               in SYNTHETIC_KINDS[1:]]) + ')')
+            return synthetic_sequence(kind, synthetic['num_frames'], synthetic['seed'],
+                                      synthetic['width'], synthetic['height'])
         intrinsics = None
         if self.intrinsics:
             try:

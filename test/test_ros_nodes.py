@@ -566,11 +566,22 @@ def test_invalid_parameter_stops_start_up(executor, overrides, message):
         make(RgbdOdometryNode, executor, parameter_overrides=params(**overrides))
 
 
+def test_the_player_offers_the_synthetic_kinds_of_the_command_line(executor):
+    """synthetic:shake as `kinect-slam run` makes it: the turn on the spot, with its readout."""
+    from kinect_slam.datasets import synthetic_sequence
+    player = make(RgbdPlayerNode, executor, parameter_overrides=params(
+        source='synthetic:shake', synthetic__frames=3, synthetic__width=160,
+        synthetic__height=120))
+    made = synthetic_sequence('shake', 3, 0, 160, 120)
+    np.testing.assert_array_equal(player.sequence.groundtruth.poses, made.groundtruth.poses)
+    assert player.sequence.intrinsics.readout_s == made.intrinsics.readout_s > 0
+
+
 def test_invalid_player_source(executor, tmp_path):
     from kinect_slam.errors import DataError
     with pytest.raises(DataError, match='no such file'):
         make(RgbdPlayerNode, executor, parameter_overrides=params(source=str(tmp_path / 'x')))
-    with pytest.raises(ConfigError, match='unknown synthetic'):
+    with pytest.raises(ConfigError, match='unknown synthetic .*synthetic:shake'):
         make(RgbdPlayerNode, executor, parameter_overrides=params(source='synthetic:spiral'))
     with pytest.raises(ConfigError, match='parameter intrinsics: expected fx,fy,cx,cy'):
         make(RgbdPlayerNode, executor, parameter_overrides=params(source=str(tmp_path),
