@@ -46,6 +46,10 @@ SPEC_KEYS = ('out', 'config', 'set', 'sequences', 'configurations', 'grid')
 MAX_GRID_POINTS = 10_000  # configurations a grid may make (each is a run per sequence)
 PATH_OPTIONS = ('intrinsics', 'rgb_topic', 'depth_topic', 'info_topic')
 SYNTHETIC_OPTIONS = ('frames', 'size', 'seed')
+# a synthetic sequence's poses are made when it opens (128 bytes a frame), its frames as they
+# are read: a million frames is 9 hours of a 30 Hz camera, 8192 pixels twice a Kinect's width
+MAX_SYNTHETIC_FRAMES = 1_000_000
+MAX_SYNTHETIC_SIDE = 8192
 TASK_FILE = 'batch.json'  # what the batch adds to a run folder: task, worker, wall time
 RUN_LOG = 'run.log'  # and the library's warnings during the run
 WORKER_TIMEOUT_S = 60.0  # for the first worker of an existing cluster to be there
@@ -261,11 +265,13 @@ def _synthetic_source(entry: dict, path: Path, key: str) -> list[SequenceSource]
                           f'(expected: {", ".join(SYNTHETIC_KINDS)})')
     frames, seed = entry.get('frames'), entry.get('seed', 0)
     if frames is not None and (isinstance(frames, bool) or not isinstance(frames, int)
-                               or frames < 2):
-        raise ConfigError(f'{_where(path, f"{key}.frames")}: expected an integer >= 2, '
-                          f'got {frames!r}')
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ConfigError(f'{_where(path, f"{key}.seed")}: expected an integer, got {seed!r}')
+                               or not 2 <= frames <= MAX_SYNTHETIC_FRAMES):
+        raise ConfigError(f'{_where(path, f"{key}.frames")}: expected an integer from 2 to '
+                          f'{MAX_SYNTHETIC_FRAMES}, got {frames!r}')
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        # (numpy's generators take no negative seed: the task would fail, not the SPEC)
+        raise ConfigError(f'{_where(path, f"{key}.seed")}: expected an integer >= 0, '
+                          f'got {seed!r}')
     width, height = _size(entry.get('size', '640x480'), path, f'{key}.size')
     length = len(synthetic_sequence(kind, frames, seed, width, height)) if frames is None \
         else frames
@@ -276,8 +282,10 @@ def _synthetic_source(entry: dict, path: Path, key: str) -> list[SequenceSource]
 
 def _size(value: Any, path: Path, key: str) -> tuple[int, int]:
     width, sep, height = str(value).partition('x')
-    if not (sep and width.isdigit() and height.isdigit() and int(width) > 0 and int(height) > 0):
-        raise ConfigError(f'{_where(path, key)}: expected WIDTHxHEIGHT in pixels, got {value!r}')
+    if not (sep and width.isdigit() and height.isdigit()
+            and 0 < int(width) <= MAX_SYNTHETIC_SIDE and 0 < int(height) <= MAX_SYNTHETIC_SIDE):
+        raise ConfigError(f'{_where(path, key)}: expected WIDTHxHEIGHT in pixels, each at most '
+                          f'{MAX_SYNTHETIC_SIDE}, got {value!r}')
     return int(width), int(height)
 
 

@@ -89,6 +89,13 @@ def test_paths_and_globs_resolve_from_the_spec_folder(tmp_path, small_synthetic_
     ({'sequences': [{'synthetic': 'sweep', 'size': '320'}]}, r'sequences\[0\].size: expected '
                                                              'WIDTHxHEIGHT'),
     ({'sequences': [{'synthetic': 'sweep', 'frames': 1}]}, r'sequences\[0\].frames'),
+    # these passed and failed in the task (a negative seed) or made the poses of 10^12 frames
+    ({'sequences': [{'synthetic': 'sweep', 'seed': -1}]},
+     r'sequences\[0\].seed: expected an integer >= 0, got -1'),
+    ({'sequences': [{'synthetic': 'sweep', 'frames': 10 ** 12}]},
+     r'sequences\[0\].frames: expected an integer from 2 to 1000000'),
+    ({'sequences': [{'synthetic': 'sweep', 'size': '100000x100000'}]},
+     r'sequences\[0\].size: expected WIDTHxHEIGHT in pixels, each at most 8192'),
     ({'sequences': [{'synthetic': 'sweep', 'rgb_topic': '/x'}]}, r'sequences\[0\].rgb_topic: '
                                                                  'unknown option'),
     ({'sequences': ['synthetic', 'synthetic:sweep']}, "two sequences are named"),
