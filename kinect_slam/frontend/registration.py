@@ -151,10 +151,9 @@ class LeverEstimate:
 
     @property
     def lever_m(self) -> float:
-        """The offset's size per axis, |c| / sqrt(3): with_lever's lever. Its direction, less
-        certain than its size and a single direction's uncertainty alone measured worse
-        (fr1/rpy: a gross step in the first frames, where the estimate still turns), is not
-        used."""
+        """The offset's size per axis, |c| / sqrt(3): with_lever's lever. Only the size is
+        used: the uncertainty along c alone measured worse (fr1/rpy: a gross step in the first
+        frames, while c still turns)."""
         return float(np.linalg.norm(self.offset_m)) / np.sqrt(3.0)
 
     def add(self, T_features: np.ndarray, information_features: np.ndarray,
