@@ -174,12 +174,7 @@ def test_the_lever_keeps_an_offset_depth_geometry_from_pulling_the_fused_pose():
     a, b = sequence.render(10), sequence.render(15)
     T_a_b = invert(sequence.groundtruth.poses[10]) @ sequence.groundtruth.poses[15]
     assert 6 < np.degrees(rotation_angle(T_a_b)) < 10 and np.linalg.norm(T_a_b[:3, 3]) < 0.003
-    config = FeaturesConfig()
-    extractor = FeatureExtractor(config)
-    fa, fb = extractor.extract(a), extractor.extract(b)
-    matches = Matcher(config, True).match(fb.descriptors, fa.descriptors)
-    ransac = RigidRansac(RansacConfig()).estimate(fb.points_cam[matches[:, 0]],
-                                                  fa.points_cam[matches[:, 1]])
+    fa, fb, matches, ransac = _orb_ransac(a, b)
     T_features, information = refine_matches(ransac.T_target_source, fb, fa,
                                              matches[ransac.inliers], a.intrinsics.K)
     gicp = Gicp(GicpConfig(max_iterations=30))
@@ -237,16 +232,22 @@ def test_refinement_beats_3d_ransac_on_kinect_noise():
     assert refined_errors[:, 0].mean() < 0.6 * ransac_errors[:, 0].mean()
 
 
-@pytest.fixture(scope='module')
-def matched(views):
-    """Real ORB matches of two synthetic views: (T_a_b from RANSAC, the refinement's inputs)."""
-    a, b, _ = views
+def _orb_ransac(a, b):
+    """ORB features of views a and b, b's matches into a and the 3D-3D RANSAC on them."""
     config = FeaturesConfig()
     extractor = FeatureExtractor(config)
     fa, fb = extractor.extract(a), extractor.extract(b)
     matches = Matcher(config, True).match(fb.descriptors, fa.descriptors)
     ransac = RigidRansac(RansacConfig()).estimate(fb.points_cam[matches[:, 0]],
                                                   fa.points_cam[matches[:, 1]])
+    return fa, fb, matches, ransac
+
+
+@pytest.fixture(scope='module')
+def matched(views):
+    """Real ORB matches of two synthetic views: (T_a_b from RANSAC, the refinement's inputs)."""
+    a, b, _ = views
+    fa, fb, matches, ransac = _orb_ransac(a, b)
     s, t = matches[ransac.inliers, 0], matches[ransac.inliers, 1]
     return ransac.T_target_source, (fb.points_cam[s], fb.uv[s], fa.points_cam[t], fa.uv[t],
                                     a.intrinsics.K), fb.level_scale[s], fa.level_scale[t]
