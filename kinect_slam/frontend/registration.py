@@ -158,11 +158,10 @@ class LeverEstimate:
 
     def add(self, T_features: np.ndarray, information_features: np.ndarray,
             T_gicp: np.ndarray, information_gicp: np.ndarray) -> None:
-        covariance = (np.linalg.pinv(information_features)[3:, 3:]
-                      + np.linalg.pinv(information_gicp)[3:, 3:])
         try:
-            weight = np.linalg.inv(covariance)
-        except np.linalg.LinAlgError:
+            weight = np.linalg.inv(np.linalg.inv(information_features)[3:, 3:]
+                                   + np.linalg.inv(information_gicp)[3:, 3:])
+        except np.linalg.LinAlgError:  # an estimate with a direction it does not measure
             return
         A = T_features[:3, :3] - np.eye(3)
         self.normal += A.T @ weight @ A
