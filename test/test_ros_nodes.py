@@ -572,9 +572,12 @@ def test_the_player_offers_the_synthetic_kinds_of_the_command_line(executor):
     player = make(RgbdPlayerNode, executor, parameter_overrides=params(
         source='synthetic:shake', synthetic__frames=3, synthetic__width=160,
         synthetic__height=120))
-    made = synthetic_sequence('shake', 3, 0, 160, 120)
-    np.testing.assert_array_equal(player.sequence.groundtruth.poses, made.groundtruth.poses)
-    assert player.sequence.intrinsics.readout_s == made.intrinsics.readout_s > 0
+    try:  # (its thread plays to whichever consumer appears: not to a later test's)
+        made = synthetic_sequence('shake', 3, 0, 160, 120)
+        np.testing.assert_array_equal(player.sequence.groundtruth.poses, made.groundtruth.poses)
+        assert player.sequence.intrinsics.readout_s == made.intrinsics.readout_s > 0
+    finally:
+        player.destroy_node()
 
 
 def test_invalid_player_source(executor, tmp_path):
