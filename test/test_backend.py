@@ -333,7 +333,6 @@ def test_relocalization_after_covered_camera_and_a_jump():
     assert errors[:, 0].max() < 0.05 and errors[:, 1].max() < 2.0
 
 
-@pytest.mark.slow
 def test_a_saved_map_keeps_the_depth_geometry_s_offset(tmp_path, loop_sequence):
     """Odometry alone measures the offset of the depth geometry on the way (gicp.lever); a
     map saved and loaded goes on from what was measured, not from the prior again."""
@@ -349,6 +348,7 @@ def test_a_saved_map_keeps_the_depth_geometry_s_offset(tmp_path, loop_sequence):
     np.testing.assert_array_equal(resumed.rhs, measured.rhs)
 
 
+@pytest.mark.slow
 def test_save_load_continue_equals_uninterrupted(tmp_path, loop_sequence):
     frames = [loop_sequence.render(i) for i in range(0, 300, 3)]  # faster motion, fewer frames
     whole = Slam(Config())
