@@ -589,6 +589,8 @@ def _edit_arrays(edit):
      'map.json: odometry.velocity: expected a rigid transform'),
     (_edit_document(lambda d: _set(d, ('odometry', 'lever', 'normal'), (-np.eye(3)).tolist())),
      'map.json: odometry.lever.normal: expected a symmetric positive definite 3x3 matrix'),
+    (_edit_document(lambda d: _set(d, ('version',), '3')),  # read "version 3 is not supported"
+     "map.json: map format version '3' is not supported"),
     (_edit_document(lambda d: _set(d, ('config', 'octree', 'resolution'), -1)),
      'map.json: octree.resolution must be >= 0.01, got -1'),
     (_edit_arrays(lambda a: a.update(k0_points=np.full_like(a['k0_points'], np.nan))),

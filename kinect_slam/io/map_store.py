@@ -130,8 +130,9 @@ def read_document(path: str | Path) -> tuple[Path, dict]:
     if not isinstance(document, dict) or document.get('format') != FORMAT:
         raise DataError(f'{document_path}: not a kinect_slam map')
     if document.get('version') not in READABLE_VERSIONS:
-        raise DataError(f'{document_path}: map format version {document.get("version")} is not '
-                        f'supported (this build reads versions '
+        # (repr: a version written as text, "3", would read as the 3 it is not)
+        raise DataError(f'{document_path}: map format version {document.get("version")!r} is '
+                        f'not supported (this build reads versions '
                         f'{", ".join(map(str, READABLE_VERSIONS))}; run again to save it)')
     return folder, document
 
