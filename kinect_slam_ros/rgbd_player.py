@@ -43,8 +43,8 @@ from rclpy.task import Future
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
-from kinect_slam.datasets import (SYNTHETIC_KINDS, names_synthetic, open_configured,
-                                  synthetic_sequence)
+from kinect_slam.datasets import (SYNTHETIC_KINDS, SYNTHETIC_SOURCES, names_synthetic,
+                                  open_configured, synthetic_sequence)
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.errors import ConfigError, DataError
 from kinect_slam.pipeline import prefetch
@@ -151,9 +151,8 @@ class RgbdPlayerNode(Node):
         if names_synthetic(source):
             kind = source.partition(':')[2] or 'sweep'
             if kind not in SYNTHETIC_KINDS:  # the kinds `kinect-slam run` knows
-                raise ConfigError(f'parameter source: unknown synthetic sequence {source!r} ('
-                                  + ', '.join(['synthetic'] + [f'synthetic:{other}' for other
-                                                               in SYNTHETIC_KINDS[1:]]) + ')')
+                raise ConfigError(f'parameter source: unknown synthetic sequence {source!r} '
+                                  f'({SYNTHETIC_SOURCES})')
             return synthetic_sequence(kind, synthetic['num_frames'], synthetic['seed'],
                                       synthetic['width'], synthetic['height'])
         intrinsics = None

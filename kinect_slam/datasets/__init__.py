@@ -18,6 +18,9 @@ def names_synthetic(source: str | Path) -> bool:
 
 
 SYNTHETIC_KINDS = ('sweep', 'loop', 'repeated', 'shake')
+# how a source names them ('synthetic' is the sweep), for messages
+SYNTHETIC_SOURCES = ', '.join(['synthetic']
+                              + [f'synthetic:{kind}' for kind in SYNTHETIC_KINDS[1:]])
 
 
 def synthetic_sequence(kind: str = 'sweep', frames: int | None = None, seed: int = 0,
@@ -32,8 +35,7 @@ def synthetic_sequence(kind: str = 'sweep', frames: int | None = None, seed: int
     from kinect_slam.datasets.synthetic import SyntheticSequence
     from kinect_slam.types import KINECT_READOUT_S
     if kind not in SYNTHETIC_KINDS:
-        raise DataError(f'synthetic:{kind}: unknown synthetic sequence (synthetic, '
-                        + ', '.join(f'synthetic:{other}' for other in SYNTHETIC_KINDS[1:]) + ')')
+        raise DataError(f'synthetic:{kind}: unknown synthetic sequence ({SYNTHETIC_SOURCES})')
     # the loop needs ~300 frames for handheld speeds (about 2 cm and 2 deg per frame)
     default_frames = {'loop': 300, 'shake': 150}.get(kind, 120)
     return SyntheticSequence(num_frames=default_frames if frames is None else frames, seed=seed,
@@ -76,7 +78,8 @@ def open_sequence(path: str | Path, *, max_diff: float = 0.02, depth_scale: floa
     raise DataError(f'{path}: not a TUM folder or a bag (.bag, .mcap, .db3 or a ROS 2 bag folder)')
 
 
-__all__ = ['SYNTHETIC_KINDS', 'Sequence', 'names_synthetic', 'open_sequence', 'synthetic_sequence']
+__all__ = ['SYNTHETIC_KINDS', 'SYNTHETIC_SOURCES', 'Sequence', 'names_synthetic', 'open_sequence',
+           'synthetic_sequence']
 
 
 def open_configured(path: str | Path, data, **kwargs) -> Sequence:

@@ -321,17 +321,19 @@ class Odometry:
     def keyframe(self) -> Keyframe | None:
         return self.reference
 
-    @property
-    def keyframe_from_previous(self) -> bool:
-        """odometry.keyframe_from_previous as it applies: its None is true for odometry alone."""
-        setting = self.config.odometry.keyframe_from_previous
+    def _odometry_alone(self, setting: bool | None) -> bool:
+        """A switch as it applies: its None is true for odometry alone (loop closure off)."""
         return not self.config.loop_closure.enabled if setting is None else setting
 
     @property
+    def keyframe_from_previous(self) -> bool:
+        """odometry.keyframe_from_previous as it applies."""
+        return self._odometry_alone(self.config.odometry.keyframe_from_previous)
+
+    @property
     def gicp_lever(self) -> bool:
-        """gicp.lever as it applies: its None is true for odometry alone."""
-        setting = self.config.gicp.lever
-        return not self.config.loop_closure.enabled if setting is None else setting
+        """gicp.lever as it applies."""
+        return self._odometry_alone(self.config.gicp.lever)
 
     def _gicp_estimate(self, registration) -> _Estimate:
         """A GICP registration as an estimate to fuse: its information weighted
