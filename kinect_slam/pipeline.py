@@ -186,6 +186,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     previous_limit = sequence.frame_limit
     if max_frames is not None:
         sequence.limit(max_frames)
+    reader_skips = len(sequence.skipped_frames)  # those before this run's have no row
     start = time.perf_counter()
     try:
         for frame, decode_ms, prepared in prefetch(sequence, should_stop=interrupts.stop_requested,
@@ -193,6 +194,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
             if (max_frames is not None  # a source that does not honour limit()
                     and slam.counters.frames + slam.counters.skipped >= max_frames):
                 break
+            reader_skips = _reader_skip_records(sequence, records, reader_skips, frame.index)
             result = slam.process(frame, prepared)
             stage_ms.setdefault('decode', []).append(decode_ms)
             if result is not None and result.keyframe_from_previous:
@@ -220,6 +222,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
                       slam.counters.frames)
     finally:
         sequence.limit(previous_limit)
+    _reader_skip_records(sequence, records, reader_skips)
     sequence.log_last_skip()
     interrupted = interrupted or interrupts.stop_requested()
     if interrupted:
@@ -281,6 +284,21 @@ def frame_record(frame: RgbdFrame, result: TrackingResult | None, slam: Slam,
     else:
         record = result.diagnostics()
     return {'frame': frame.index, **record, 'decode_ms': decode_ms}
+
+
+def _reader_skip_records(sequence: Sequence, records: list[dict], reported: int,
+                        before: int | None = None) -> int:
+    """Rows (status 'skipped', the reader's reason) for the frames the reader skipped, from
+    the `reported`-th of sequence.skipped_frames on, those before frame index `before` (None:
+    all; the reader runs ahead of tracking, so later ones wait for their place); returns how
+    many are reported then."""
+    skipped = sequence.skipped_frames
+    count = len(skipped)  # the reader thread may append more meanwhile: those come next time
+    while reported < count and (before is None or skipped[reported][0] < before):
+        index, stamp, message = skipped[reported]
+        records.append({'frame': index, 'stamp': stamp, 'status': 'skipped', 'cause': message})
+        reported += 1
+    return reported
 
 
 def mark_keyframe(records: list[dict], stamp: float) -> None:

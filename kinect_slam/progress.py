@@ -4,6 +4,8 @@ cause, with a count of the rest at the end.
 
 The library logs as usual (`logging.getLogger(__name__)`); the command line installs
 `configure_logging()`, whose handler writes through tqdm so that messages appear above the bar.
+tqdm is imported only when a bar is drawn (a terminal): the import is 35 ms of the start of
+every run otherwise.
 """
 from __future__ import annotations
 
@@ -13,8 +15,6 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import IO, Iterable, Iterator, TypeVar
-
-from tqdm import tqdm
 
 from kinect_slam.errors import quiet_libraries
 
@@ -46,6 +46,7 @@ class Progress:
         self._bar = None
         self._closed = False
         if enabled and _is_terminal(self.stream):
+            from tqdm import tqdm
             self._bar = tqdm(total=total, desc=description, unit=unit, file=self.stream,
                              dynamic_ncols=True, leave=True, smoothing=0.1)
 
@@ -98,7 +99,7 @@ class Progress:
         parts.append(f'{elapsed:.0f} s' + (' in all' if final else ' elapsed'))
         if not final and self.total and rate > 0 and self.count < self.total:
             parts.append(f'about {(self.total - self.count) / rate:.0f} s left')
-        tqdm.write(f'{self.description}: ' + ', '.join(parts), file=self.stream)
+        write_line(f'{self.description}: ' + ', '.join(parts), self.stream)
 
     def __enter__(self) -> 'Progress':
         return self
@@ -201,9 +202,20 @@ class WarningThrottle(logging.Filter):
                 f'not shown)' for cause in self.causes.values() if cause.count > cause.shown]
 
 
+def write_line(text: str, stream: IO[str]) -> None:
+    """text and a newline on stream: through tqdm.write once tqdm is loaded, which clears a
+    bar there and draws it again below; before that no bar exists to clear."""
+    loaded = sys.modules.get('tqdm')
+    if loaded is not None:
+        loaded.tqdm.write(text, file=stream)
+    else:
+        stream.write(text + '\n')
+
+
 class _TqdmHandler(logging.Handler):
-    """Writes through tqdm.write, which clears and redraws a bar on the same stream; without a
-    stream, to sys.stderr as it is at the time (so a replaced stderr is followed)."""
+    """Writes through write_line (tqdm.write once a bar was drawn: it clears and redraws the bar
+    on the same stream); without a stream, to sys.stderr as it is at the time (so a replaced
+    stderr is followed)."""
 
     def __init__(self, stream: IO[str] | None = None):
         super().__init__()
@@ -211,7 +223,7 @@ class _TqdmHandler(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
-            tqdm.write(self.format(record), file=self.stream or sys.stderr)
+            write_line(self.format(record), self.stream or sys.stderr)
         except Exception:  # as logging.StreamHandler does: a failed write must not end a run
             self.handleError(record)
 

@@ -374,6 +374,10 @@ def test_unreadable_frame_is_skipped(tmp_path):
     assert len(sequence.skipped) == 1
     assert RGB in sequence.skipped[0] and 'height*step' in sequence.skipped[0]
     np.testing.assert_array_equal(frames[1].rgb, expected['rgb'][2])
+    # its row in frames.csv: the pair's index and colour stamp, with the message
+    (index, stamp, message), = sequence.skipped_frames
+    assert (index, message) == (1, sequence.skipped[0])
+    assert frames[0].stamp < stamp < frames[1].stamp
 
 
 def test_ambiguous_colour_topics_need_a_choice(tmp_path):

@@ -8,6 +8,7 @@ real mounts (tmpfs, as root; skipped where mounting is not allowed).
 from __future__ import annotations
 
 import contextlib
+import csv
 import json
 import os
 import re
@@ -535,6 +536,17 @@ def test_max_frames_counts_the_source_frames_usable_or_not(tmp_path, small_synth
                  '--max-frames', '6']) == 0
     metrics = json.loads((out / 'metrics.json').read_text())
     assert (metrics['frames'], metrics['skipped_frames']) == (4, 2)
+    # frames.csv: a row for each frame read, the two the reader skipped in their place, named
+    with open(out / 'frames.csv') as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(row['frame']) for row in rows] == list(range(6))
+    stamps = [line.split()[0] for line in (folder / 'rgb.txt').read_text().splitlines()
+              if not line.startswith('#')]
+    assert [float(row['stamp']) for row in rows] == pytest.approx([float(s) for s in stamps[:6]])
+    assert [row['status'] for row in rows] == ['first', 'skipped', 'skipped', 'tracked',
+                                               'tracked', 'tracked']
+    for row, name in zip(rows[1:3], sorted((folder / 'rgb').iterdir())[1:3]):
+        assert name.name in row['cause'] and row['decode_ms'] == ''
 
 
 def test_a_skipped_all_zero_depth_frame_is_named_by_its_depth_file(

@@ -380,8 +380,9 @@ class BagSequence(Sequence):
                         yield frame
             for pair in sorted(set(ready) | set(parts)):  # only if the bag changed since opening
                 if pair in parts:
-                    self.skip(f'{self.path.name}@{self._rgb_stamps[self._pairs[pair][0]]:.6f}: '
-                              f'colour or depth message missing')
+                    stamp = float(self._rgb_stamps[self._pairs[pair][0]])
+                    self.skip(f'{self.path.name}@{stamp:.6f}: colour or depth message missing',
+                              pair, stamp)
                 elif ready[pair] is not None:
                     yield ready[pair]
 
@@ -415,5 +416,5 @@ class BagSequence(Sequence):
             return RgbdFrame(stamp, rgb, depth, self.intrinsics, index=pair, source=source,
                              depth_stamp=float(self._depth_stamps[j])).validate()
         except FrameError as error:
-            self.skip(f'{source}: {error}')
+            self.skip(f'{source}: {error}', pair, stamp)
             return None

@@ -26,6 +26,9 @@ class Sequence(abc.ABC):
 
     def __init__(self) -> None:
         self.skipped: list[str] = []
+        # (index, stamp, message) of each skipped frame the reader had got to: a row of
+        # frames.csv (lines of a list that cannot be parsed have no index and get none)
+        self.skipped_frames: list[tuple[int, float, str]] = []
 
     def limit(self, frames: int | None) -> 'Sequence':
         """Read only the source's first `frames` frames (colour/depth pairs, usable or not, as
@@ -45,9 +48,12 @@ class Sequence(abc.ABC):
     def __iter__(self) -> Iterator[RgbdFrame]:
         ...
 
-    def skip(self, message: str) -> None:
-        """Record one unusable frame (logged as errors.worth_logging says)."""
+    def skip(self, message: str, index: int | None = None, stamp: float | None = None) -> None:
+        """Record one unusable frame (logged as errors.worth_logging says); index and stamp:
+        the frame's, where the source knows them (its row in frames.csv)."""
         self.skipped.append(message)
+        if index is not None:
+            self.skipped_frames.append((index, stamp, message))
         count = len(self.skipped)
         if worth_logging(count):
             log.warning('skipping frame%s: %s', f' ({count} so far)' if count > 3 else '',

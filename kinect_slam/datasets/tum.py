@@ -149,7 +149,7 @@ class TumSequence(Sequence):
             try:
                 yield self.read(index, *pair)
             except FrameError as error:
-                self.skip(str(error))
+                self.skip(str(error), index, pair[0])
 
     def read(self, index: int, rgb_stamp: float, rgb_name: str, depth_stamp: float,
              depth_name: str) -> RgbdFrame:
