@@ -403,8 +403,9 @@ def _plane_points(rng, n, centre, u, v, extent):
 
 
 def test_the_floor_search_finds_the_nearest_points_a_k_d_tree_finds():
-    """floor._nearest (numpy, no scipy.spatial import in a run) against cKDTree: the same
-    neighbours in the same order, on a thin floor-like slab and with k beyond the points."""
+    """floor._nearest (OpenCV's float32 brute force, ordered in float64; no scipy.spatial
+    import in a run) against cKDTree: the same neighbours in the same order, on a thin
+    floor-like slab and with k beyond the points."""
     from kinect_slam.mapping.floor import _nearest
     rng = np.random.default_rng(4)
     for count, k in ((10000, 48), (2000, 48), (30, 48)):
