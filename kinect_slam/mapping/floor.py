@@ -88,12 +88,13 @@ def estimate_floor(points: np.ndarray, up: np.ndarray, cameras: np.ndarray | Non
 def _inliers_per_plane(points: np.ndarray, normals: np.ndarray, offsets: np.ndarray,
                        inlier_m: float) -> np.ndarray:
     """For each plane n . p + d = 0 (normals Mx3, offsets M), how many of the Nx3 points lie
-    within inlier_m of it. OpenCV's matrix product in float32 (millimetres at room scale):
-    numpy's products here (and _nearest's) started OpenBLAS's threads, which spin after the
-    call on the core the tracking's other threads need (teddy odometry with OpenCV's: 85.1 ->
-    90.5 fps, CPU 22.2 -> 20.8 ms a frame, median of 5 alternations, 2026-12-24)."""
-    distances = cv2.gemm(points.astype(np.float32), normals.astype(np.float32), 1.0, None,
-                         0.0, flags=cv2.GEMM_2_T)
+    within inlier_m of it: in float32 (millimetres at room scale) by einsum, which computes
+    the products itself. A matrix product (numpy's @, cv2.gemm) starts the threads of an
+    OpenBLAS (numpy's, OpenCV's own), which spin after the call on the core the tracking's
+    other threads need: with numpy's products here and in _nearest, teddy odometry ran at
+    86.0 fps against 91.4 with these, CPU 21.7 against 20.0 ms a frame (median of 5
+    alternations, 2026-12-24; cv2.gemm here: 20.8 ms)."""
+    distances = np.einsum('ij,kj->ik', points.astype(np.float32), normals.astype(np.float32))
     return (np.abs(distances + offsets.astype(np.float32)) < inlier_m).sum(axis=0)
 
 
