@@ -87,10 +87,12 @@ class RunFolder:
 
     @classmethod
     def read(cls, path: str | Path, grid: bool = True,
-             map_document: dict | None = None) -> 'RunFolder':
+             map_document: dict | None = None, map_json: bool = True) -> 'RunFolder':
         """DataError naming the folder when it holds no trajectory.tum. grid: read map.yaml +
         map.pgm too (else read_grid() reads them later, once they are written). map_document:
-        map/map.json's content as the run that writes it gave it (the folder's is not read)."""
+        map/map.json's content as the run that writes it gave it (the folder's is not read).
+        map_json: read the folder's map/map.json (the pose graph of the report's loop figure),
+        when map_document is not given."""
         path = Path(path)
         if not (path / 'trajectory.tum').is_file():
             raise DataError(f'{path}: not a run folder (no trajectory.tum)')
@@ -104,7 +106,7 @@ class RunFolder:
                 setattr(run, attribute, read_tum_trajectory(path / name))
         if map_document is not None:
             run.map_document = map_document
-        elif (path / 'map' / 'map.json').is_file():  # checked as a map load checks it
+        elif map_json and (path / 'map' / 'map.json').is_file():  # checked as a map load does
             from kinect_slam.io import map_store
             folder, run.map_document = map_store.read_document(path / 'map')
             map_store.check_document(run.map_document, folder / map_store.DOCUMENT)
@@ -649,7 +651,8 @@ def compare_runs(folders: list[str | Path], png: str | Path) -> Comparison:
     when both are there, else taken from metrics.json) and the comparison plot into png.
     A warning when the runs are not all of one sequence."""
     from kinect_slam.plotting import plot_comparison, save_png
-    runs = [RunFolder.read(folder) for folder in folders]
+    # the trajectories, metrics and ground truth only: a damaged map file is no reason not to
+    runs = [RunFolder.read(folder, grid=False, map_json=False) for folder in folders]
     names = _short_names([run.path for run in runs])
     sequences = sorted({str(run.metrics.get('sequence', '?')) for run in runs})
     if len(sequences) > 1:

@@ -295,6 +295,20 @@ def test_compare_tables_and_plots_runs_as_evo_measures_them(small_run, sequence_
     assert f"{rows[1]['ate_rmse_m']:.4f}" in table[3]
 
 
+def test_compare_reads_no_map_file(small_run, tmp_path, capsys):
+    """compare needs the trajectories and metrics: a damaged map.yaml or map/map.json of a run
+    does not stop it (a report of that folder still says which file is at fault)."""
+    other = shutil.copytree(small_run, tmp_path / 'damaged')
+    (other / 'map.yaml').write_text('image: [unclosed\n')
+    (other / 'map' / 'map.json').write_text('{"keyframes": ')
+    png = tmp_path / 'c.png'
+    assert main(['compare', str(small_run), str(other), '--png', str(png), '--json']) == 0
+    first, second = json.loads(capsys.readouterr().out)
+    assert first['ate_rmse_m'] == pytest.approx(second['ate_rmse_m']) and png.is_file()
+    assert main(['report', str(other)]) == 1
+    assert 'map/map.json: unreadable map' in capsys.readouterr().err
+
+
 def test_compare_warns_about_runs_of_different_sequences(small_run, tmp_path, capsys):
     other = shutil.copytree(small_run, tmp_path / 'other')
     metrics = json.loads((other / 'metrics.json').read_text())
