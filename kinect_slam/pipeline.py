@@ -186,7 +186,9 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     previous_limit = sequence.frame_limit
     if max_frames is not None:
         sequence.limit(max_frames)
-    reader_skips = len(sequence.skipped_frames)  # those before this run's have no row
+    reader_skips = _ReaderSkips(sequence)
+    last_index = None  # of the last frame given to tracking
+    read_to_the_end = False
     start = time.perf_counter()
     try:
         for frame, decode_ms, prepared in prefetch(sequence, should_stop=interrupts.stop_requested,
@@ -194,7 +196,8 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
             if (max_frames is not None  # a source that does not honour limit()
                     and slam.counters.frames + slam.counters.skipped >= max_frames):
                 break
-            reader_skips = _reader_skip_records(sequence, records, reader_skips, frame.index)
+            reader_skips.add_rows(records, frame.index)
+            last_index = frame.index
             result = slam.process(frame, prepared)
             stage_ms.setdefault('decode', []).append(decode_ms)
             if result is not None and result.keyframe_from_previous:
@@ -210,6 +213,8 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
                 observer.on_frame(frame, result, slam)
             if interrupts.stop_requested():
                 break
+        else:  # prefetch ends early, too, when a stop is requested
+            read_to_the_end = not interrupts.stop_requested()
     except KeyboardInterrupt:
         interrupted = True
     except KinectSlamError as failure:
@@ -222,7 +227,10 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
                       slam.counters.frames)
     finally:
         sequence.limit(previous_limit)
-    _reader_skip_records(sequence, records, reader_skips)
+    # the reader's skips after the last frame tracked: rows when the reader got to the end,
+    # not when the run stopped early (those it had read ahead tracking never reached)
+    reader_skips.add_rows(records, None if read_to_the_end else (
+        -1 if last_index is None else last_index + 1))
     sequence.log_last_skip()
     interrupted = interrupted or interrupts.stop_requested()
     if interrupted:
@@ -286,19 +294,30 @@ def frame_record(frame: RgbdFrame, result: TrackingResult | None, slam: Slam,
     return {'frame': frame.index, **record, 'decode_ms': decode_ms}
 
 
-def _reader_skip_records(sequence: Sequence, records: list[dict], reported: int,
-                        before: int | None = None) -> int:
-    """Rows (status 'skipped', the reader's reason) for the frames the reader skipped, from
-    the `reported`-th of sequence.skipped_frames on, those before frame index `before` (None:
-    all; the reader runs ahead of tracking, so later ones wait for their place); returns how
-    many are reported then."""
-    skipped = sequence.skipped_frames
-    count = len(skipped)  # the reader thread may append more meanwhile: those come next time
-    while reported < count and (before is None or skipped[reported][0] < before):
-        index, stamp, message = skipped[reported]
-        records.append({'frame': index, 'stamp': stamp, 'status': 'skipped', 'cause': message})
-        reported += 1
-    return reported
+class _ReaderSkips:
+    """frames.csv rows (status 'skipped', the reader's reason) for the frames the reader
+    skipped (sequence.skipped_frames, from those of this run on), each put in its place: the
+    reader runs ahead of tracking, and a bag's reader may record a pair's skip after a later
+    pair's (when its last message comes later in the bag). When frame N reaches tracking,
+    every skip of a frame before N is recorded."""
+
+    def __init__(self, sequence: Sequence):
+        self.sequence = sequence
+        self.seen = len(sequence.skipped_frames)  # those of an earlier run have no row here
+        self.pending: list[tuple[int, float, str]] = []
+
+    def add_rows(self, records: list[dict], before: int | None = None) -> None:
+        """Append the rows of the skipped frames before frame index `before` (None: all)."""
+        skipped = self.sequence.skipped_frames
+        count = len(skipped)  # the reader thread may append more meanwhile: those come later
+        self.pending += skipped[self.seen:count]
+        self.seen = count
+        due = sorted(entry for entry in self.pending if before is None or entry[0] < before)
+        self.pending = self.pending[:0] if before is None else [
+            entry for entry in self.pending if entry[0] >= before]
+        for index, stamp, message in due:
+            records.append({'frame': index, 'stamp': stamp, 'status': 'skipped',
+                            'cause': message})
 
 
 def mark_keyframe(records: list[dict], stamp: float) -> None:

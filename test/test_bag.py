@@ -1,6 +1,7 @@
 """Message converters and BagSequence: synthetic bags in every format, then the real TUM bag."""
 from __future__ import annotations
 
+import csv
 import dataclasses
 import threading
 from pathlib import Path
@@ -458,6 +459,26 @@ def test_a_bag_of_compressed_and_compressed_depth_topics(tmp_path, kind, colour_
         np.testing.assert_array_equal(frame.rgb, rgb)
         np.testing.assert_array_equal(frame.depth_m, depth_m)
         assert frame.stamp == pytest.approx(stamp, abs=1e-9)
+
+
+def test_frames_csv_has_the_skipped_pairs_in_frame_order(tmp_path):
+    """Pairs 3 and 5 unreadable, and pair 3's depth recorded after pair 6's colour: the reader
+    skips pair 5 first (both its messages came), yet frames.csv rows go 0-7 in order."""
+    from kinect_slam.pipeline import run
+    messages = Messages(ros1=True)
+    records, _ = scene(messages, frames=8, with_tf=False)
+    for pair in (3, 5):  # each pair's records: colour, depth and their CameraInfos
+        records[4 * pair][3].data = records[4 * pair][3].data[:-WIDTH * 3]
+    topic, msgtype, record_ns, msg = records[4 * 3 + 1]
+    records[4 * 3 + 1] = (topic, msgtype, record_ns + 4 * FRAME_NS, msg)
+    sequence = BagSequence(write_bag(tmp_path / 'late', 'ros1', messages, records))
+    run(sequence, Config().apply_overrides(['mapping.enabled=false']), tmp_path / 'run',
+        evaluate=False)
+    assert [index for index, _, _ in sequence.skipped_frames] == [5, 3]
+    with open(tmp_path / 'run' / 'frames.csv') as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(row['frame']) for row in rows] == list(range(8))
+    assert [row['frame'] for row in rows if row['status'] == 'skipped'] == ['3', '5']
 
 
 def test_an_undecodable_first_compressed_message_is_a_skipped_frame(tmp_path):

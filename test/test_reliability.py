@@ -549,6 +549,39 @@ def test_max_frames_counts_the_source_frames_usable_or_not(tmp_path, small_synth
         assert name.name in row['cause'] and row['decode_ms'] == ''
 
 
+def test_frames_csv_ends_at_the_last_frame_tracked_when_a_run_stops(
+        tmp_path, small_synthetic_folder):
+    """Ctrl-C while frame 10 is tracked, the reader ahead of it past the unreadable frames 13
+    and 14: frames.csv ends with frame 10 (no rows for frames tracking never got to)."""
+    from kinect_slam.config import Config
+    from kinect_slam.datasets.tum import TumSequence
+    from kinect_slam.pipeline import run
+    from kinect_slam.types import Intrinsics
+    folder = Path(shutil.copytree(small_synthetic_folder, tmp_path / 'seq'))
+    for path in sorted((folder / 'rgb').iterdir())[13:15]:
+        path.write_bytes(b'not a png')
+    sequence = TumSequence(folder, intrinsics=Intrinsics.parse(SMALL_INTRINSICS))
+
+    class StopAtTen:
+        def on_frame(self, frame, result, slam):
+            if frame.index == 10:
+                deadline = time.monotonic() + 30.0
+                while len(sequence.skipped_frames) < 2 and time.monotonic() < deadline:
+                    time.sleep(0.01)  # the reader reads ahead of tracking
+                assert len(sequence.skipped_frames) == 2
+                raise KeyboardInterrupt
+
+        def on_finish(self, result):
+            pass
+    result = run(sequence, Config().apply_overrides(['mapping.enabled=false']),
+                 tmp_path / 'out', observers=[StopAtTen()])
+    assert result.interrupted
+    with open(tmp_path / 'out' / 'frames.csv') as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(row['frame']) for row in rows] == list(range(11))
+    assert 'skipped' not in {row['status'] for row in rows}
+
+
 def test_a_skipped_all_zero_depth_frame_is_named_by_its_depth_file(
         tmp_path, small_synthetic_folder):
     from kinect_slam.datasets.tum import TumSequence
