@@ -128,6 +128,7 @@ class RunProgress:
                  enabled: bool = True):
         self.progress = Progress(total, name or 'frames', 'frame', interval_s, enabled=enabled)
         self.statuses: Counter[str] = Counter()
+        self.reader_skipped = 0  # frames the source's reader skipped so far (frame indices)
 
     def on_frame(self, frame, result, slam) -> None:
         self.statuses['skipped' if result is None else str(result.status)] += 1
@@ -136,11 +137,22 @@ class RunProgress:
                   'loops': counters.loop_closures}
         if self.statuses['weak']:
             fields['weak'] = self.statuses['weak']
-        if counters.skipped:
-            fields['skipped'] = counters.skipped
-        self.progress.update(1, **fields)
+        # a source's frame index counts the frames its reader skipped before this one too
+        read = max(self.progress.count + 1, frame.index + 1 if isinstance(frame.index, int)
+                   else 0)
+        self.reader_skipped = read - sum(self.statuses.values())
+        if counters.skipped + self.reader_skipped:
+            fields['skipped'] = counters.skipped + self.reader_skipped
+        self.progress.update(read - self.progress.count, **fields)
 
     def on_finish(self, result) -> None:
+        """The last line; a run that read its source to the end counts every frame of it,
+        those the reader skipped after the last one tracked too."""
+        if (result is not None and not result.interrupted and not result.error
+                and self.progress.total and self.progress.count < self.progress.total):
+            self.progress.update(self.progress.total - self.progress.count,
+                                 **dict(self.progress.fields,
+                                        skipped=result.metrics.get('skipped_frames', 0)))
         self.progress.close(failed=result is None)  # None: the run failed before a frame
 
 

@@ -204,6 +204,10 @@ def test_the_summary_counts_what_the_library_sampled_itself(small_synthetic_fold
         'kinect-slam: 12 warnings like "skipping frame (12 in all): ') \
         and summary[0].endswith('(9 not shown)'), err
     assert json.loads((tmp_path / 'out' / 'metrics.json').read_text())['skipped_frames'] == 12
+    # the progress counts the source's frames, those its reader skipped too
+    last = [line for line in err if line.startswith('half: ')][-1]
+    assert re.match(r'half: 20/20 frames, [\d.]+ frames/s, lost \d+, keyframes \d+, loops 0, '
+                    r'skipped 12, \d+ s in all$', last), last
 
 
 def test_synth_and_localize_over_several_images_show_progress(tmp_path, small_synthetic_folder,
