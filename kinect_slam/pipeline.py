@@ -312,7 +312,8 @@ class _ReaderSkips:
         count = len(skipped)  # the reader thread may append more meanwhile: those come later
         self.pending += skipped[self.seen:count]
         self.seen = count
-        due = sorted(entry for entry in self.pending if before is None or entry[0] < before)
+        due = sorted((entry for entry in self.pending if before is None or entry[0] < before),
+                     key=lambda entry: entry[0])
         self.pending = self.pending[:0] if before is None else [
             entry for entry in self.pending if entry[0] >= before]
         for index, stamp, message in due:

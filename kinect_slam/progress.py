@@ -128,7 +128,6 @@ class RunProgress:
                  enabled: bool = True):
         self.progress = Progress(total, name or 'frames', 'frame', interval_s, enabled=enabled)
         self.statuses: Counter[str] = Counter()
-        self.reader_skipped = 0  # frames the source's reader skipped so far (frame indices)
 
     def on_frame(self, frame, result, slam) -> None:
         self.statuses['skipped' if result is None else str(result.status)] += 1
@@ -140,9 +139,11 @@ class RunProgress:
         # a source's frame index counts the frames its reader skipped before this one too
         read = max(self.progress.count + 1, frame.index + 1 if isinstance(frame.index, int)
                    else 0)
-        self.reader_skipped = read - sum(self.statuses.values())
-        if counters.skipped + self.reader_skipped:
-            fields['skipped'] = counters.skipped + self.reader_skipped
+        if self.progress.total:  # a source of our readers numbers its frames from 0
+            read = max(self.progress.count + 1, min(read, self.progress.total))
+        skipped = counters.skipped + max(0, read - sum(self.statuses.values()))
+        if skipped:
+            fields['skipped'] = skipped
         self.progress.update(read - self.progress.count, **fields)
 
     def on_finish(self, result) -> None:
