@@ -50,8 +50,8 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
              prepare: Callable[[RgbdFrame], object] | None = None) -> Iterator[tuple]:
     """Yield (frame, decode ms) while a background thread reads ahead; with `prepare`,
     (frame, decode ms, prepare(frame)), prepare() called on a second thread while the first
-    reads the next frame (None for a frame that fails RgbdFrame.validate or on which prepare
-    raised: the consumer then finds out itself, as without it).
+    reads the next frame (None for a frame on which prepare raised, as Slam.preparer's does on
+    a frame RgbdFrame.validate refuses: the consumer then finds out itself, as without it).
 
     Image decoding (libdeflate, OpenCV) and ORB release the GIL, so on two cores they overlap
     with each other and with tracking (teddy odometry, A/B x4 in one process, 2026-12-24:
@@ -131,7 +131,7 @@ def prefetch(frames: Iterable[RgbdFrame], depth: int = 4,
 
 def _prepared(frame: RgbdFrame, prepare: Callable[[RgbdFrame], object]):
     try:
-        return prepare(frame.validate())
+        return prepare(frame)
     except Exception:  # a bad frame: Slam.process says what is wrong with it
         return None
 

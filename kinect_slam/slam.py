@@ -130,9 +130,18 @@ class Slam:
         return self.odometry.keyframes
 
     def preparer(self) -> Callable[[RgbdFrame], PreparedFrame]:
-        """A function for another thread: a frame's keypoints found ahead of process()
-        (Odometry.preparer; pipeline.run calls it on its second reader thread)."""
-        return self.odometry.preparer()
+        """A function for another thread: a frame checked (RgbdFrame.validate, FrameError when
+        it is unusable) and its keypoints found, ahead of process() (Odometry.preparer;
+        pipeline.run calls it on its second reader thread). process() then checks only what
+        depends on the frames before (its stamp): the depth's minimum and maximum over the
+        image were 0.3-0.4 ms of the tracking thread a frame."""
+        prepare = self.odometry.preparer()
+
+        def checked(frame: RgbdFrame) -> PreparedFrame:
+            prepared = prepare(frame.validate())
+            prepared.validated = frame
+            return prepared
+        return checked
 
     def process(self, frame: RgbdFrame, prepared: PreparedFrame | None = None
                 ) -> TrackingResult | None:
@@ -142,7 +151,8 @@ class Slam:
         try:
             if not isinstance(frame, RgbdFrame):
                 raise FrameError(f'expected an RgbdFrame, got {type(frame).__name__}')
-            frame.validate()
+            if prepared is None or prepared.validated is not frame:
+                frame.validate()
             if self._stamps and frame.stamp <= self._stamps[-1]:
                 raise FrameError(f'{frame.source or f"frame {frame.index}"}: timestamp '
                                  f'{frame.stamp:.6f} is not after the previous '

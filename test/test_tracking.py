@@ -16,6 +16,7 @@ import pytest
 from kinect_slam.config import Config
 from kinect_slam.datasets.base import Sequence
 from kinect_slam.datasets.synthetic import SyntheticSequence
+from kinect_slam.errors import FrameError
 from kinect_slam.evaluation import ate, gross_steps, poses_at, step_errors
 from kinect_slam.frontend.features import FeatureExtractor
 from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle, translation_norm
@@ -338,8 +339,8 @@ def test_keypoints_found_ahead_on_the_reader_track_as_found_inline(tmp_path, swe
                                                                     monkeypatch):
     """pipeline.run finds each frame's keypoints on its reader thread (Slam.preparer) while the
     caller tracks the frame before: the poses, statuses and keyframes are those of each frame's
-    keypoints found inline, and a frame that cannot be used (no valid depth) is prepared as
-    None and skipped, as before."""
+    keypoints found inline, and a frame that cannot be used (no valid depth) is refused by the
+    preparer (the reader hands on None) and skipped, as before."""
     sequence, frames = sweep
     given = list(frames[:25])
     given[12] = dataclasses.replace(frames[12], depth_m=np.zeros_like(frames[12].depth_m),
@@ -356,8 +357,9 @@ def test_keypoints_found_ahead_on_the_reader_track_as_found_inline(tmp_path, swe
         prepare = real(slam)
 
         def wrapped(frame):
+            result = prepare(frame)  # FrameError for a frame that cannot be used
             prepared.append(frame.index)
-            return prepare(frame)
+            return result
         return wrapped
 
     def run_once(preparer, folder):
@@ -372,6 +374,22 @@ def test_keypoints_found_ahead_on_the_reader_track_as_found_inline(tmp_path, swe
     assert [r.get('keyframe') for r in ahead.frames] == [r.get('keyframe') for r in inline.frames]
     np.testing.assert_array_equal(ahead.slam.trajectory().poses, inline.slam.trajectory().poses)
     assert ahead.metrics['ate_rmse_m'] < 0.01
+
+
+def test_process_checks_a_frame_its_preparer_did_not_check(sweep):
+    """Slam.preparer checks the frame it prepares, so process() does not check it again; any
+    other frame given with that preparation is checked (and an unusable one skipped)."""
+    _, frames = sweep
+    slam = Slam(Config().apply_overrides(ODOMETRY_ONLY))
+    prepare = slam.preparer()
+    first = prepare(frames[0])
+    assert first.validated is frames[0]
+    assert slam.process(frames[0], first).status == TrackingStatus.FIRST
+    bad = dataclasses.replace(frames[1], depth_m=np.zeros_like(frames[1].depth_m), _gray=None)
+    assert slam.process(bad, prepare(frames[1])) is None
+    assert slam.counters.skipped == 1 and 'no valid pixel' in slam.counters.skip_reasons[-1]
+    with pytest.raises(FrameError, match='no valid pixel'):
+        prepare(bad)
 
 
 @pytest.fixture(scope='module')

@@ -222,10 +222,13 @@ class _Rolling:
 class PreparedFrame:
     """The part of a frame's tracking that needs nothing but its image, computed ahead on
     another thread (Odometry.preparer): the detector's keypoints and descriptors
-    (FeatureExtractor.detect) and its ms (counted in the stage 'features')."""
+    (FeatureExtractor.detect) and its ms (counted in the stage 'features'). validated: the
+    frame, when the preparer checked it (RgbdFrame.validate; Slam.preparer's do), so that
+    Slam.process need not check it again."""
 
     detected: tuple[np.ndarray, np.ndarray, np.ndarray]
     detect_ms: float
+    validated: RgbdFrame | None = None
 
 
 class _Timer:
