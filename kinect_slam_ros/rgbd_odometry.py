@@ -6,7 +6,8 @@ Subscribes (sensor-data QoS, or reliable with `reliable:=true`):
 Publishes: odom (nav_msgs/Odometry, frame odom_frame -> child base_frame or the camera frame,
   pose covariance from the registration), path (nav_msgs/Path of the last path_max_poses poses),
   TF odom -> child when tf2_ros is installed (publish_odom_tf), /diagnostics (one
-  diagnostic_msgs/DiagnosticStatus per frame: the tracking diagnostics).
+  diagnostic_msgs/DiagnosticStatus per frame: the tracking diagnostics, and depth_offset_m,
+  the depth geometry's offset from the colour camera as GICP's lever measures it so far).
 The camera mounting (base_frame -> camera frame) comes from TF when it is there by the first
   frame (mount_from_tf), else from base_to_camera. Colour and depth may come compressed
   (image_transport:=compressed, depth_transport:=compressedDepth).

@@ -353,6 +353,10 @@ class RgbdTrackerNode(Node):
                 self._last_stamp = frame.stamp
                 self.on_result(frame, result, rgb_msg.header)
                 record = result.diagnostics()
+                odometry = self.slam.odometry
+                if odometry.gicp_lever:  # the estimate so far, as metrics.json has it offline
+                    record['depth_offset_m'] = ' '.join(
+                        f'{value:.4f}' for value in odometry.lever.offset_m)
                 status = str(record.get('status', ''))
                 self.publish_diagnostics_of(
                     rgb_msg.header, DIAGNOSTIC_LEVELS.get(status, DiagnosticStatus.WARN),

@@ -730,11 +730,16 @@ def test_tracking_diagnostics_one_status_per_frame(executor, good_frames):
     assert [a.header.stamp for a in arrays[:len(received)]] == [m.header.stamp for m in received]
     offline = Slam(odometry_config())
     # the same frames offline: the same keys per frame (stage keys such as backend_ms, a
-    # keyframe's back-end, only where the stage ran)
-    expected = [list(offline.process(frame).diagnostics()) for frame in good_frames]
-    for status, keys in zip(statuses[:len(good_frames)], expected):
+    # keyframe's back-end, only where the stage ran), then the depth offset measured so far
+    expected, offsets = [], []
+    for frame in good_frames:
+        expected.append(list(offline.process(frame).diagnostics()) + ['depth_offset_m'])
+        offsets.append([float(value) for value in offline.odometry.lever.offset_m])
+    for status, keys, offset in zip(statuses[:len(good_frames)], expected, offsets):
         values = {v.key: v.value for v in status.values}
         assert list(values) == keys, values
+        assert [float(v) for v in values['depth_offset_m'].split()] == pytest.approx(
+            offset, abs=6e-5)
         assert status.name == '/rgbd_odometry: tracking' and status.hardware_id == 'cam'
     assert 'backend_ms' in expected[0] and 'matching_ms' in expected[1]
     first, second = ({v.key: v.value for v in s.values} for s in statuses[:2])
