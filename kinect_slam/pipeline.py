@@ -314,7 +314,7 @@ class _ReaderSkips:
         self.seen = count
         due = sorted((entry for entry in self.pending if before is None or entry[0] < before),
                      key=lambda entry: entry[0])
-        self.pending = self.pending[:0] if before is None else [
+        self.pending = [] if before is None else [
             entry for entry in self.pending if entry[0] >= before]
         for index, stamp, message in due:
             records.append({'frame': index, 'stamp': stamp, 'status': 'skipped',

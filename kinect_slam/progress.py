@@ -137,10 +137,10 @@ class RunProgress:
         if self.statuses['weak']:
             fields['weak'] = self.statuses['weak']
         # a source's frame index counts the frames its reader skipped before this one too
-        read = max(self.progress.count + 1, frame.index + 1 if isinstance(frame.index, int)
-                   else 0)
+        read = frame.index + 1 if isinstance(frame.index, int) else 0
         if self.progress.total:  # a source of our readers numbers its frames from 0
-            read = max(self.progress.count + 1, min(read, self.progress.total))
+            read = min(read, self.progress.total)
+        read = max(read, self.progress.count + 1)
         skipped = counters.skipped + max(0, read - sum(self.statuses.values()))
         if skipped:
             fields['skipped'] = skipped
