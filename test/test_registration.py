@@ -10,7 +10,8 @@ from kinect_slam.frontend.ransac import RigidRansac
 from kinect_slam.frontend.odometry import fuse
 from kinect_slam.frontend.registration import Gicp, GicpCloud, LeverEstimate, with_lever
 from kinect_slam.frontend.reprojection import refine_matches, refine_pose
-from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle
+from kinect_slam.geometry import (deskew_points, exp_so3, invert, make_pose, rotation_angle,
+                                row_times)
 
 
 @pytest.fixture(scope='module')
@@ -341,6 +342,49 @@ def test_the_native_gicp_cloud_equals_numpy_s():
     # a float64 image is numpy's (the helper reads float32, as frames hold depth)
     wide = gicp.make_cloud(depth.astype(np.float64), K)
     assert len(wide.points) == len(numpy.points)
+
+
+def test_the_native_deskew_equals_numpy_s(monkeypatch):
+    """The helper's rolling-shutter correction is geometry.deskew_points: a GICP cloud (rows
+    from the points' projections, normals made unit again, covariances turned) and feature
+    points (rows given), on a camera turning fast; the inputs are left as they were."""
+    from kinect_slam.frontend import gicp_native
+    native = gicp_native.helper()
+    rng = np.random.default_rng(4)
+    points = rng.uniform([-1.5, -1.2, 0.6], [1.5, 1.2, 4.0], (500, 3))
+    normals = rng.normal(size=(500, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    A = rng.normal(size=(500, 3, 3)) * 0.01
+    covariances = A @ A.transpose(0, 2, 1)
+    omega, fy, cy, height, readout = np.radians([40.0, -150.0, 60.0]), 517.3, 255.3, 480, 0.033
+    before = [a.copy() for a in (points, normals, covariances)]
+    times = row_times(fy * points[:, 1] / points[:, 2] + cy, height, readout)
+    want = list(deskew_points(points, times, omega, None, normals, covariances))
+    want[1] = want[1] / np.linalg.norm(want[1], axis=1, keepdims=True)
+    got = native.deskew(points, None, fy, cy, height, readout, omega, normals, covariances)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_allclose(got[1], want[1], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got[2], want[2], rtol=0, atol=1e-12 * np.abs(want[2]).max())
+    assert np.abs(got[0] - points).max() > 0.01  # it moved them
+    for array, copy in zip((points, normals, covariances), before):
+        np.testing.assert_array_equal(array, copy)
+    rows = rng.uniform(0, height, 500)  # feature points: their keypoints' rows
+    moved, none, nothing = native.deskew(points, rows, fy, cy, height, readout, omega)
+    assert none is None and nothing is None
+    np.testing.assert_array_equal(
+        moved, deskew_points(points, row_times(rows, height, readout), omega))
+    # the tracking's deskew: the helper's where it is built, numpy's without it, the same
+    from kinect_slam.frontend import odometry
+    from kinect_slam.types import Intrinsics
+    intrinsics = Intrinsics(517.3, fy, 318.6, cy, 640, height)
+    cloud = GicpCloud(points, normals, covariances)
+    _, fast = odometry.deskew(None, cloud, intrinsics, readout, omega)
+    monkeypatch.setattr(gicp_native, 'helper', lambda: None)
+    _, slow = odometry.deskew(None, cloud, intrinsics, readout, omega)
+    np.testing.assert_array_equal(fast.points, slow.points)
+    np.testing.assert_allclose(fast.normals, slow.normals, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(fast.covariances, slow.covariances, rtol=0,
+                               atol=1e-12 * np.abs(slow.covariances).max())
 
 
 def test_the_native_matcher_finds_opencv_s_matches():

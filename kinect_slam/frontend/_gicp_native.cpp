@@ -178,7 +178,7 @@ struct KsGicpRequest {
   int32_t iterations;  // out: steps taken
 };
 
-int ks_gicp_abi() { return 2; }
+int ks_gicp_abi() { return 3; }
 
 // The GICP cloud of a depth image: what registration.Gicp.make_cloud computes with numpy (that
 // function is the reference; a test holds the two together). Grid cells every `step` pixels
@@ -316,6 +316,45 @@ int ks_gicp_cloud(KsCloudRequest* req) {
   }
   req->count = out;
   return 0;
+}
+
+// A rolling-shutter frame's points moved to the middle row's time: what geometry.deskew_points
+// computes with numpy (the reference; a test holds the two together), to first order in the
+// turn within the readout, for a camera turning at omega (rad/s, body frame). Row r is read
+// (r + 0.5 - height / 2) * readout_s / height after the middle row; a point's row is rows[i]
+// (a keypoint's image row) or, when rows is null, that of its projection, fy y / z + cy. With
+// a = t omega: P + a x P; a normal N + a x N, made unit again; a covariance C + WC + (WC)^T
+// with W = [a]x (each sum in numpy's order), all in place. normals and covariances may be null.
+void ks_deskew(double* points, double* normals, double* covariances, int64_t count,
+               const double* rows, double fy, double cy, double height, double readout_s,
+               const double omega[3]) {
+  const double per_row = readout_s / height;
+  for (int64_t i = 0; i < count; ++i) {
+    double* p = points + 3 * i;
+    const double row = rows ? rows[i] : fy * p[1] / p[2] + cy;
+    const double t = (row + 0.5 - height / 2.0) * per_row;
+    const double a[3] = {t * omega[0], t * omega[1], t * omega[2]};
+    const double ap[3] = {a[1] * p[2] - a[2] * p[1], a[2] * p[0] - a[0] * p[2],
+                          a[0] * p[1] - a[1] * p[0]};
+    for (int k = 0; k < 3; ++k) p[k] += ap[k];
+    if (normals) {
+      double* n = normals + 3 * i;
+      const double m[3] = {n[0] + (a[1] * n[2] - a[2] * n[1]), n[1] + (a[2] * n[0] - a[0] * n[2]),
+                           n[2] + (a[0] * n[1] - a[1] * n[0])};
+      const double length = std::sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
+      for (int k = 0; k < 3; ++k) n[k] = m[k] / length;
+    }
+    if (covariances) {
+      double* C = covariances + 9 * i;
+      const double W[9] = {0.0, -a[2], a[1], a[2], 0.0, -a[0], -a[1], a[0], 0.0};
+      double WC[9];
+      for (int u = 0; u < 3; ++u)
+        for (int v = 0; v < 3; ++v)
+          WC[3 * u + v] = W[3 * u] * C[v] + W[3 * u + 1] * C[3 + v] + W[3 * u + 2] * C[6 + v];
+      for (int u = 0; u < 3; ++u)
+        for (int v = 0; v < 3; ++v) C[3 * u + v] = C[3 * u + v] + WC[3 * u + v] + WC[3 * v + u];
+    }
+  }
 }
 
 // 0: done; 1: out of memory.

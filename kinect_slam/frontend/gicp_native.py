@@ -1,11 +1,12 @@
 """The native GICP `_gicp_native.cpp`, through ctypes: open3d's Generalized-ICP with given
 covariances and a Tukey kernel (see the C++ file for what it computes), without open3d, and the
-GICP cloud of a depth image (what registration.Gicp.make_cloud computes with numpy).
+GICP cloud of a depth image (what registration.Gicp.make_cloud computes with numpy), and the
+rolling-shutter correction of a cloud or of feature points (geometry.deskew_points).
 
 setup.py builds it as an optional extension next to this module (a C++ compiler at install
 time). `helper()` loads it on first use and checks it on a cloud with a known motion; when it
 is not built or fails the check it says why once and returns None, and registration.Gicp uses
-open3d's GICP, which computes the same registration.
+open3d's GICP, which computes the same registration (odometry.deskew, numpy).
 """
 from __future__ import annotations
 
@@ -15,10 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from kinect_slam.geometry import deskew_points, row_times
 from kinect_slam.native import HelperUnavailable, helper_path, load_helper, loaded_once
 
 LIBRARY = '_gicp_native'
-ABI = 2  # ks_gicp_abi() of a build whose interface matches this module
+ABI = 3  # ks_gicp_abi() of a build whose interface matches this module
 MAX_POINTS = 2 ** 31 // 9 - 1  # the helper indexes covariances with int32 arithmetic
 
 
@@ -68,6 +70,38 @@ class NativeGicp:
         self._cloud = library.ks_gicp_cloud
         self._cloud.restype = ctypes.c_int
         self._cloud.argtypes = [ctypes.POINTER(_CloudRequest)]
+        self._deskew = library.ks_deskew
+        self._deskew.restype = None
+        self._deskew.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                                 ctypes.c_int64, ctypes.c_void_p, ctypes.c_double,
+                                 ctypes.c_double, ctypes.c_double, ctypes.c_double,
+                                 ctypes.c_double * 3]
+
+    def deskew(self, points: np.ndarray, rows: np.ndarray | None, fy: float, cy: float,
+               height: int, readout_s: float, omega: np.ndarray,
+               normals: np.ndarray | None = None, covariances: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """geometry.deskew_points of Nx3 points with their row times (geometry.row_times of
+        `rows`, or of the points' projected rows fy y / z + cy when rows is None), and the
+        normals (made unit again) and covariances turned with them: new arrays, the inputs
+        left as they are (about 20 times faster than numpy for a GICP cloud)."""
+        moved = np.array(points, dtype=np.float64, order='C')
+        turned = None if normals is None else np.array(normals, dtype=np.float64, order='C')
+        covs = None if covariances is None else np.array(covariances, dtype=np.float64,
+                                                            order='C')
+        count = len(moved)
+        if moved.shape != (count, 3) or (turned is not None and turned.shape != (count, 3)) \
+                or (covs is not None and covs.shape != (count, 3, 3)):
+            raise ValueError('deskew: points and normals must be Nx3, covariances Nx3x3')
+        row_values = None if rows is None else np.ascontiguousarray(rows, dtype=np.float64)
+        if row_values is not None and row_values.shape != (count,):
+            raise ValueError('deskew: one row per point')
+        self._deskew(moved.ctypes.data, None if turned is None else turned.ctypes.data,
+                     None if covs is None else covs.ctypes.data, count,
+                     None if row_values is None else row_values.ctypes.data, float(fy),
+                     float(cy), float(height), float(readout_s),
+                     (ctypes.c_double * 3)(*np.asarray(omega, dtype=np.float64)))
+        return moved, turned, covs
 
     def cloud(self, depth_m: np.ndarray, K: np.ndarray, step: int, sample: int, window: int,
               min_depth: float, max_depth: float, tan_max: float, cos_max: float,
@@ -157,3 +191,15 @@ def _check(native: NativeGicp) -> None:
     result = native.register(source, cov, target, cov, np.eye(4), 0.1, 0.0, 30, 1e-9, 1e-9)
     if not np.allclose(result.transformation, T, atol=1e-6) or result.fitness < 0.99:
         raise HelperUnavailable('it did not find a known motion (check failed)')
+    # the rolling-shutter correction against numpy's (geometry.deskew_points)
+    omega, normals = np.array([0.9, -1.7, 0.6]), rng.normal(size=(len(target), 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    covariances = cov + rng.uniform(-2e-5, 2e-5, cov.shape)
+    fy, cy, height, readout = 525.0, 239.5, 480, 0.03
+    times = row_times(fy * target[:, 1] / target[:, 2] + cy, height, readout)
+    want = deskew_points(target, times, omega, None, normals, covariances)
+    want[1][:] /= np.linalg.norm(want[1], axis=1, keepdims=True)
+    got = native.deskew(target, None, fy, cy, height, readout, omega, normals, covariances)
+    if not all(np.allclose(g, w, rtol=1e-12, atol=1e-15) for g, w in zip(got, want)):
+        raise HelperUnavailable('its rolling-shutter correction differs from numpy\'s '
+                                '(check failed)')

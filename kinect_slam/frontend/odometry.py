@@ -24,6 +24,7 @@ from typing import Callable
 import numpy as np
 
 from kinect_slam.config import Config
+from kinect_slam.frontend import gicp_native
 from kinect_slam.frontend.features import FeatureExtractor, Features, Matcher
 from kinect_slam.frontend.ransac import RigidRansac
 from kinect_slam.frontend.registration import (TOO_FEW_POINTS, Gicp, GicpCloud, LeverEstimate,
@@ -264,18 +265,28 @@ def deskew(features: Features | None, cloud: GicpCloud | None, intrinsics: Intri
     the readout; the features' pixels with them (the pinhole image at that time). The inputs
     are left as they are."""
     K, height = intrinsics.K, intrinsics.height
+    native = gicp_native.helper()  # the same in C++: a cloud in 0.02 ms instead of 0.3
     if features is not None and len(features):
-        points = deskew_points(features.points_cam,
-                               row_times(features.uv[:, 1], height, readout_s), omega)
+        if native is not None:
+            points = native.deskew(features.points_cam, features.uv[:, 1], K[1, 1], K[1, 2],
+                                   height, readout_s, omega)[0]
+        else:
+            points = deskew_points(features.points_cam,
+                                   row_times(features.uv[:, 1], height, readout_s), omega)
         features = replace(features, points_cam=points, uv=project(points, K))
     if cloud is not None and len(cloud.points):
         # normals and covariances turn with the points (leaving them as they were measured
         # worse on fr1/rpy: 2.05 -> 2.29 cm full SLAM, 3.23 -> 3.70 cm odometry, seeds 0-3)
-        rows = K[1, 1] * cloud.points[:, 1] / cloud.points[:, 2] + K[1, 2]
-        points, normals, covariances = deskew_points(
-            cloud.points, row_times(rows, height, readout_s), omega, None,
-            cloud.normals, cloud.covariances)
-        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        if native is not None:
+            points, normals, covariances = native.deskew(
+                cloud.points, None, K[1, 1], K[1, 2], height, readout_s, omega,
+                cloud.normals, cloud.covariances)
+        else:
+            rows = K[1, 1] * cloud.points[:, 1] / cloud.points[:, 2] + K[1, 2]
+            points, normals, covariances = deskew_points(
+                cloud.points, row_times(rows, height, readout_s), omega, None,
+                cloud.normals, cloud.covariances)
+            normals /= np.linalg.norm(normals, axis=1, keepdims=True)
         cloud = GicpCloud(points, normals, covariances)
     return features, cloud
 
