@@ -232,6 +232,7 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     reader_skips.add_rows(records, None if read_to_the_end else (
         -1 if last_index is None else last_index + 1))
     sequence.log_last_skip()
+    reader_reasons = reader_skips.reasons()
     interrupted = interrupted or interrupts.stop_requested()
     if interrupted:
         log.warning('interrupted: writing the %d frames processed so far', slam.counters.frames)
@@ -243,10 +244,11 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
         error = error or f'final optimization failed: {_one_line(failure)}'
         log.exception('final optimization failed; writing the results as they are')
     elapsed = time.perf_counter() - start
-    metrics = _metrics(sequence, slam, stage_ms, frame_ms, elapsed, evaluate, records)
+    metrics = _metrics(sequence, slam, stage_ms, frame_ms, elapsed, evaluate, records,
+                       reader_reasons)
     metrics['interrupted'] = interrupted
     if error is None and not interrupted and slam.counters.frames == 0:
-        error = no_usable_frame(sequence, slam)
+        error = no_usable_frame(sequence, slam, reader_reasons)
     if error:
         metrics['error'] = error
     if out is not None:
@@ -272,10 +274,11 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     return outcome
 
 
-def no_usable_frame(sequence: Sequence, slam: Slam) -> str:
-    """The error of a run in which every frame was skipped: the counts and the first reason."""
-    reasons = list(sequence.skipped) + list(slam.counters.skip_reasons)
-    read, rejected = len(sequence.skipped), slam.counters.skipped
+def no_usable_frame(sequence: Sequence, slam: Slam, reader_reasons: list[str]) -> str:
+    """The error of a run in which every frame was skipped: the counts and the first reason
+    (reader_reasons: the reader's skips of the run, _ReaderSkips.reasons())."""
+    reasons = reader_reasons + list(slam.counters.skip_reasons)
+    read, rejected = len(reader_reasons), slam.counters.skipped
     first = f'; first: {reasons[0]}' if reasons else ''
     return (f'no usable frame in {display(sequence.name or "the sequence")}: {read + rejected} '
             f'frames skipped ({read} by the reader, {rejected} by tracking){first}')
@@ -299,12 +302,22 @@ class _ReaderSkips:
     skipped (sequence.skipped_frames, from those of this run on), each put in its place: the
     reader runs ahead of tracking, and a bag's reader may record a pair's skip after a later
     pair's (when its last message comes later in the bag). When frame N reaches tracking,
-    every skip of a frame before N is recorded."""
+    every skip of a frame before N is recorded. reasons(): what metrics.json counts, the
+    same skips."""
 
     def __init__(self, sequence: Sequence):
         self.sequence = sequence
         self.seen = len(sequence.skipped_frames)  # those of an earlier run have no row here
+        self.first = len(sequence.skipped)  # this run's first skip (those without an index too)
         self.pending: list[tuple[int, float, str]] = []
+
+    def reasons(self) -> list[str]:
+        """The reader's skips of this run, in its order, but those of frames it had read ahead
+        of a stop (still pending after the last add_rows: tracking never got to them)."""
+        reasons = list(self.sequence.skipped[self.first:])
+        for _, _, message in self.pending:  # its last occurrence: those read ahead came last
+            del reasons[max(i for i, reason in enumerate(reasons) if reason == message)]
+        return reasons
 
     def add_rows(self, records: list[dict], before: int | None = None) -> None:
         """Append the rows of the skipped frames before frame index `before` (None: all)."""
@@ -364,19 +377,18 @@ TRUSTED = (TrackingStatus.FIRST, TrackingStatus.TRACKED, TrackingStatus.RECOVERE
 
 
 def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]],
-             frame_ms: list[float], elapsed: float, evaluate: bool, records: list[dict]
-             ) -> dict:
+             frame_ms: list[float], elapsed: float, evaluate: bool, records: list[dict],
+             reader_reasons: list[str]) -> dict:
     """metrics.json. stage_ms: each stage's median over the frames it ran on (the arbiter, the
     keyframes' back-end and relocalization run on some only); tracking_ms and
     tracking_ms_p95: the median and 95th percentile of each frame's stages together (what a
     live camera's frame period must hold, keyframes with their back-end included)."""
     counters = slam.counters
-    skipped = len(sequence.skipped) + counters.skipped
     metrics = {
         'sequence': sequence.name,
         'frames': counters.frames,
-        'skipped_frames': skipped,
-        'skip_reasons': list(sequence.skipped) + list(counters.skip_reasons),
+        'skipped_frames': len(reader_reasons) + counters.skipped,
+        'skip_reasons': reader_reasons + list(counters.skip_reasons),
         **slam.metrics(),
         'fps': counters.frames / elapsed if elapsed > 0 else 0.0,
         'elapsed_s': elapsed,

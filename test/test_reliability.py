@@ -552,7 +552,8 @@ def test_max_frames_counts_the_source_frames_usable_or_not(tmp_path, small_synth
 def test_frames_csv_ends_at_the_last_frame_tracked_when_a_run_stops(
         tmp_path, small_synthetic_folder):
     """Ctrl-C while frame 10 is tracked, the reader ahead of it past the unreadable frames 13
-    and 14: frames.csv ends with frame 10 (no rows for frames tracking never got to)."""
+    and 14: frames.csv ends with frame 10 (no rows for frames tracking never got to), and
+    metrics.json does not count those skips either."""
     from kinect_slam.config import Config
     from kinect_slam.datasets.tum import TumSequence
     from kinect_slam.pipeline import run
@@ -580,6 +581,9 @@ def test_frames_csv_ends_at_the_last_frame_tracked_when_a_run_stops(
         rows = list(csv.DictReader(handle))
     assert [int(row['frame']) for row in rows] == list(range(11))
     assert 'skipped' not in {row['status'] for row in rows}
+    metrics = json.loads((tmp_path / 'out' / 'metrics.json').read_text())
+    assert metrics['skipped_frames'] == 0 and metrics['skip_reasons'] == []
+    assert len(sequence.skipped) == 2  # the reader did skip them
 
 
 def test_a_skipped_all_zero_depth_frame_is_named_by_its_depth_file(
