@@ -265,7 +265,7 @@ def deskew(features: Features | None, cloud: GicpCloud | None, intrinsics: Intri
     the readout; the features' pixels with them (the pinhole image at that time). The inputs
     are left as they are."""
     K, height = intrinsics.K, intrinsics.height
-    native = gicp_native.helper()  # the same in C++: a cloud in 0.02 ms instead of 0.3
+    native = gicp_native.helper()  # the same in C++: a cloud in 0.04 ms instead of 0.23
     if features is not None and len(features):
         if native is not None:
             points = native.deskew(features.points_cam, features.uv[:, 1], K[1, 1], K[1, 2],
