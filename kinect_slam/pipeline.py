@@ -303,26 +303,34 @@ class _ReaderSkips:
     reader runs ahead of tracking, and a bag's reader may record a pair's skip after a later
     pair's (when its last message comes later in the bag). When frame N reaches tracking,
     every skip of a frame before N is recorded. reasons(): what metrics.json counts, the
-    same skips."""
+    same skips, with those the source recorded on opening."""
 
     def __init__(self, sequence: Sequence):
         self.sequence = sequence
+        if sequence.opening_skips is None:  # the first run: the skips so far are the opening's
+            sequence.opening_skips = len(sequence.skipped)
         self.seen = len(sequence.skipped_frames)  # those of an earlier run have no row here
-        self.first = len(sequence.skipped)  # this run's first skip (those without an index too)
+        self.first = self.last = len(sequence.skipped)  # this run's skips: [first, last)
         self.pending: list[tuple[int, float, str]] = []
 
     def reasons(self) -> list[str]:
-        """The reader's skips of this run, in its order, but those of frames it had read ahead
-        of a stop (still pending after the last add_rows: tracking never got to them)."""
-        reasons = list(self.sequence.skipped[self.first:])
+        """The skips the source recorded on opening, then the reader's of this run up to the
+        last add_rows, but those of frames it had read ahead of a stop (still pending then:
+        tracking never got to them)."""
+        skipped = self.sequence.skipped
+        reasons = skipped[:self.sequence.opening_skips] + skipped[self.first:self.last]
         for _, _, message in self.pending:  # its last occurrence: those read ahead came last
-            del reasons[max(i for i, reason in enumerate(reasons) if reason == message)]
+            found = [i for i, reason in enumerate(reasons) if reason == message]
+            if found:
+                del reasons[found[-1]]
         return reasons
 
     def add_rows(self, records: list[dict], before: int | None = None) -> None:
         """Append the rows of the skipped frames before frame index `before` (None: all)."""
         skipped = self.sequence.skipped_frames
         count = len(skipped)  # the reader thread may append more meanwhile: those come later
+        # skip() appends the message before the row, so these hold every message of the rows
+        self.last = len(self.sequence.skipped)
         self.pending += skipped[self.seen:count]
         self.seen = count
         due = sorted((entry for entry in self.pending if before is None or entry[0] < before),

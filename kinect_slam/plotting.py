@@ -29,6 +29,12 @@ DPI = 100  # 640x640 pixels
 # matplotlib widens an axis whose data has no extent (a run of one frame) itself, and says so
 SINGULAR_LIMITS = 'Attempting to set identical'
 AXIS_NAMES = 'xyz'
+# one PNG filter (each row less the row above) instead of libpng's choice among all five per
+# row: the eight figures of a teddy run 188 -> 76 ms, the files within 6 % of the size; OpenCV
+# before 4.11 (a distribution's python3-opencv) has no such parameter and encodes as before
+PNG_PARAMETERS = [cv2.IMWRITE_PNG_COMPRESSION, 3] + (
+    [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP] if hasattr(cv2, 'IMWRITE_PNG_FILTER')
+    else [])
 
 
 def plane_axes(positions: np.ndarray) -> tuple[int, int]:
@@ -467,10 +473,7 @@ def png_bytes(figure: Figure, dpi: float | None = None) -> bytes:
     with _quiet_singular_limits():
         canvas.draw()
     rgb = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)
-    # one PNG filter (each row less the row above) instead of libpng's choice among all five
-    # per row: the eight figures of a teddy run 188 -> 76 ms, the files within 6 % of the size
-    ok, encoded = cv2.imencode('.png', rgb, [cv2.IMWRITE_PNG_COMPRESSION, 3,
-                                             cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP])
+    ok, encoded = cv2.imencode('.png', rgb, PNG_PARAMETERS)
     if not ok:
         raise KinectSlamError(f'cannot encode a {rgb.shape[1]}x{rgb.shape[0]} figure as PNG')
     return encoded.tobytes()

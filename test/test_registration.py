@@ -350,6 +350,7 @@ def test_the_native_deskew_equals_numpy_s(monkeypatch):
     points (rows given), on a camera turning fast; the inputs are left as they were."""
     from kinect_slam.frontend import gicp_native
     native = gicp_native.helper()
+    assert native is not None, 'run ./run.sh setup (needs g++)'
     rng = np.random.default_rng(4)
     points = rng.uniform([-1.5, -1.2, 0.6], [1.5, 1.2, 4.0], (500, 3))
     normals = rng.normal(size=(500, 3))
@@ -362,7 +363,8 @@ def test_the_native_deskew_equals_numpy_s(monkeypatch):
     want = list(deskew_points(points, times, omega, None, normals, covariances))
     want[1] = want[1] / np.linalg.norm(want[1], axis=1, keepdims=True)
     got = native.deskew(points, None, fy, cy, height, readout, omega, normals, covariances)
-    np.testing.assert_array_equal(got[0], want[0])
+    # the same to the bit where the compiler fuses no multiply-adds (x86-64's baseline)
+    np.testing.assert_allclose(got[0], want[0], rtol=0, atol=1e-15)
     np.testing.assert_allclose(got[1], want[1], rtol=0, atol=1e-15)
     np.testing.assert_allclose(got[2], want[2], rtol=0, atol=1e-12 * np.abs(want[2]).max())
     assert np.abs(got[0] - points).max() > 0.01  # it moved them
@@ -371,17 +373,26 @@ def test_the_native_deskew_equals_numpy_s(monkeypatch):
     rows = rng.uniform(0, height, 500)  # feature points: their keypoints' rows
     moved, none, nothing = native.deskew(points, rows, fy, cy, height, readout, omega)
     assert none is None and nothing is None
-    np.testing.assert_array_equal(
-        moved, deskew_points(points, row_times(rows, height, readout), omega))
-    # the tracking's deskew: the helper's where it is built, numpy's without it, the same
+    np.testing.assert_allclose(
+        moved, deskew_points(points, row_times(rows, height, readout), omega), rtol=0,
+        atol=1e-15)
+    with pytest.raises(ValueError):
+        native.deskew(points, None, fy, cy, height, readout, omega[:2])
+    # the tracking's deskew, features and cloud: the helper's where it is built, numpy's
+    # without it, the same
     from kinect_slam.frontend import odometry
-    from kinect_slam.types import Intrinsics
-    intrinsics = Intrinsics(517.3, fy, 318.6, cy, 640, height)
+    frame = SyntheticSequence(num_frames=2, width=640, height=480, seed=3).render(1)
+    features = FeatureExtractor(FeaturesConfig()).extract(frame)
+    assert len(features) > 100
+    intrinsics = frame.intrinsics
     cloud = GicpCloud(points, normals, covariances)
-    _, fast = odometry.deskew(None, cloud, intrinsics, readout, omega)
+    quick, fast = odometry.deskew(features, cloud, intrinsics, readout, omega)
     monkeypatch.setattr(gicp_native, 'helper', lambda: None)
-    _, slow = odometry.deskew(None, cloud, intrinsics, readout, omega)
-    np.testing.assert_array_equal(fast.points, slow.points)
+    plain, slow = odometry.deskew(features, cloud, intrinsics, readout, omega)
+    np.testing.assert_allclose(quick.points_cam, plain.points_cam, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(quick.uv, plain.uv, rtol=0, atol=1e-9)
+    assert np.abs(quick.uv - features.uv).max() > 1.0  # it moved the keypoints
+    np.testing.assert_allclose(fast.points, slow.points, rtol=0, atol=1e-15)
     np.testing.assert_allclose(fast.normals, slow.normals, rtol=0, atol=1e-15)
     np.testing.assert_allclose(fast.covariances, slow.covariances, rtol=0,
                                atol=1e-12 * np.abs(slow.covariances).max())

@@ -586,6 +586,32 @@ def test_frames_csv_ends_at_the_last_frame_tracked_when_a_run_stops(
     assert len(sequence.skipped) == 2  # the reader did skip them
 
 
+def test_metrics_count_the_skips_of_opening_in_every_run(tmp_path, small_synthetic_folder):
+    """A row rgb.txt repeats is dropped when the folder is opened: metrics.json counts it in
+    each run of that Sequence, with the skips of the run's own frames (the unreadable frame
+    3), and a second run does not count the first one's skips again."""
+    from kinect_slam.config import Config
+    from kinect_slam.datasets.tum import TumSequence
+    from kinect_slam.pipeline import run
+    from kinect_slam.types import Intrinsics
+    folder = Path(shutil.copytree(small_synthetic_folder, tmp_path / 'seq'))
+    lines = (folder / 'rgb.txt').read_text().splitlines(keepends=True)
+    rows = [n for n, line in enumerate(lines) if line.strip() and not line.startswith('#')]
+    lines.insert(rows[5] + 1, lines[rows[5]])  # frame 5's row again
+    (folder / 'rgb.txt').write_text(''.join(lines))
+    sorted((folder / 'rgb').iterdir())[3].write_bytes(b'not a png')
+    sequence = TumSequence(folder, intrinsics=Intrinsics.parse(SMALL_INTRINSICS))
+    config = Config().apply_overrides(['mapping.enabled=false', 'loop_closure.enabled=false',
+                                       'data.max_frames=8'])
+    for n in (1, 2):
+        metrics = run(sequence, config, tmp_path / f'out{n}').metrics
+        assert metrics['skipped_frames'] == 2, metrics['skip_reasons']
+        dropped, unreadable = metrics['skip_reasons']
+        assert 'seen before, row dropped' in dropped and 'rgb.txt' in dropped
+        assert sorted((folder / 'rgb').iterdir())[3].name in unreadable
+    assert len(sequence.skipped) == 3  # the opening's, and frame 3 in each run
+
+
 def test_a_skipped_all_zero_depth_frame_is_named_by_its_depth_file(
         tmp_path, small_synthetic_folder):
     from kinect_slam.datasets.tum import TumSequence

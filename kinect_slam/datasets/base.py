@@ -29,6 +29,10 @@ class Sequence(abc.ABC):
         # (index, stamp, message) of each skipped frame the reader had got to: a row of
         # frames.csv (lines of a list that cannot be parsed have no index and get none)
         self.skipped_frames: list[tuple[int, float, str]] = []
+        # how many of `skipped` the source recorded on opening (rows of its lists it dropped,
+        # messages it found unreadable): frames no run reads, so every run counts them. Set
+        # when the first run starts (pipeline); None before.
+        self.opening_skips: int | None = None
 
     def limit(self, frames: int | None) -> 'Sequence':
         """Read only the source's first `frames` frames (colour/depth pairs, usable or not, as

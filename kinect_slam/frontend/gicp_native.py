@@ -100,7 +100,7 @@ class NativeGicp:
                      None if covs is None else covs.ctypes.data, count,
                      None if row_values is None else row_values.ctypes.data, float(fy),
                      float(cy), float(height), float(readout_s),
-                     (ctypes.c_double * 3)(*np.asarray(omega, dtype=np.float64)))
+                     (ctypes.c_double * 3)(*np.asarray(omega, dtype=np.float64).reshape(3)))
         return moved, turned, covs
 
     def cloud(self, depth_m: np.ndarray, K: np.ndarray, step: int, sample: int, window: int,
@@ -169,7 +169,8 @@ def _load() -> NativeGicp:
     return native
 
 
-helper = loaded_once(_load, "GICP: native helper unavailable (%s); using open3d's GICP")
+helper = loaded_once(_load, "GICP: native helper unavailable (%s); using open3d's GICP "
+                            "(and numpy's deskewing)")
 
 
 def _check(native: NativeGicp) -> None:
