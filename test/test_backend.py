@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary
-from kinect_slam.backend.pose_graph import LOOP, PoseGraph, left_to_right_information
+from kinect_slam.backend.pose_graph import (LOOP, ODOMETRY, WINDOW, Edge, LocalWindow, PoseGraph,
+                                            left_to_right_information, sound)
 from kinect_slam.config import Config
 from kinect_slam.datasets.synthetic import SyntheticSequence
 from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle
@@ -214,6 +215,33 @@ def test_slightly_indefinite_information_is_made_solvable():
     graph.add_edge(0, 39, invert(truth[0]) @ truth[39], information, LOOP)
     graph.update()
     assert all(np.all(np.isfinite(pose)) for pose in graph.poses.values())
+
+
+def test_a_grossly_indefinite_information_is_held_as_a_weak_edge(caplog):
+    """An information far from positive semi-definite (no rounding does that: a covariance
+    inverted where it was near singular) is no measurement: the window holds its edge weak
+    instead of following its positive part. Keyframes 0-3 along x, 10 cm apart; the tracking
+    edge 2-3 says 20 cm too far with such an information, the window edge 1-3 the truth."""
+    truth = [make_pose(np.eye(3), [0.1 * k, 0.0, 0.0]) for k in range(4)]
+    strong = np.eye(6) * 1e6
+    broken = np.diag([1e6, 1e6, 1e6, 1e9, -1e11, 1e9])
+    wrong = make_pose(np.eye(3), [0.3, 0.0, 0.0])  # 2 -> 3, 20 cm too far
+    window = LocalWindow(size=4)
+    for k in range(3):
+        edges = [] if k == 0 else [Edge(k - 1, k, invert(truth[k - 1]) @ truth[k], strong,
+                                        ODOMETRY)]
+        window.add(k, truth[k], edges)
+    with caplog.at_level('WARNING', logger='kinect_slam.backend.pose_graph'):
+        poses = window.add(3, truth[3], [Edge(2, 3, wrong, broken, ODOMETRY),
+                                         Edge(1, 3, invert(truth[1]) @ truth[3], strong,
+                                              WINDOW)])
+    assert np.linalg.norm(poses[3][:3, 3] - truth[3][:3, 3]) < 0.005
+    assert any('not positive semi-definite' in r.getMessage() for r in caplog.records)
+    # rounding's few negative parts are the edge's own; a sound edge is the same object
+    edge = Edge(0, 1, truth[1], np.diag([1e6] * 5 + [-1e-3]), ODOMETRY)
+    assert sound(edge) is edge
+    np.testing.assert_array_equal(sound(Edge(0, 1, truth[1], broken, LOOP)).information,
+                                  np.eye(6))
 
 
 def test_place_index_ranks_the_same_place_first():

@@ -19,6 +19,8 @@ log = logging.getLogger(__name__)
 
 ODOMETRY, LOOP, WINDOW = 'odometry', 'loop', 'window'
 ROBUST = (LOOP, WINDOW)  # verified registrations between non-consecutive keyframes
+# an information's most negative eigenvalue beyond this share of its largest is no rounding
+INDEFINITE = 1e-8
 
 
 def anchor(key: int, T_world_keyframe: np.ndarray) -> gtsam.PriorFactorPose3:
@@ -48,6 +50,22 @@ class Edge:
         return cls(values['i'], values['j'], np.asarray(values['T_i_j'], dtype=np.float64),
                    np.asarray(values['information'], dtype=np.float64), values['kind'],
                    values['active'])
+
+
+def sound(edge: Edge) -> Edge:
+    """The edge, or a copy holding a weak information (1 m and 1 rad) where its own is grossly
+    indefinite. Rounding leaves an information a little off positive semi-definite (between_
+    factor projects it back); far off, it is broken (a covariance inverted where it was near
+    singular), and its positive part is no measurement either. Kept, such an edge pulls the
+    graph along whatever its positive part says: an odometry window solved on one ran a metre
+    away (README, Tracking on hard data). Weak, it keeps the graph connected, as
+    Slam._tracking_information does with a non-finite one."""
+    values = np.linalg.eigvalsh(0.5 * (edge.information + edge.information.T))
+    if values[0] >= -INDEFINITE * max(values[-1], 0.0):
+        return edge
+    log.warning('edge %d-%d (%s): information not positive semi-definite (eigenvalues %.3g to '
+                '%.3g): a weak one is used', edge.i, edge.j, edge.kind, values[0], values[-1])
+    return Edge(edge.i, edge.j, edge.T_i_j, np.eye(6), edge.kind, edge.active)
 
 
 def left_to_right_information(T: np.ndarray, information_left: np.ndarray) -> np.ndarray:
@@ -100,6 +118,7 @@ class PoseGraph:
         """Add a copy of `edge` (add_edge); returns the copy the graph holds."""
         if not (np.all(np.isfinite(edge.T_i_j)) and np.all(np.isfinite(edge.information))):
             raise ValueError(f'edge {edge.i}-{edge.j}: non-finite transform or information')
+        edge = sound(edge)
         edge = Edge(edge.i, edge.j, edge.T_i_j.copy(), edge.information.copy(), edge.kind,
                     edge.active)
         self.edges.append(edge)
@@ -248,7 +267,8 @@ class LocalWindow:
         self.poses[key] = np.array(T_world_keyframe, dtype=np.float64)
         while len(self.poses) > self.size:
             del self.poses[min(self.poses)]
-        self.edges = [e for e in self.edges + edges if e.i in self.poses and e.j in self.poses]
+        self.edges = [e for e in self.edges + [sound(edge) for edge in edges]
+                      if e.i in self.poses and e.j in self.poses]
         if len(self.poses) < 3 or not any(e.kind == WINDOW for e in self.edges):
             return dict(self.poses)  # a chain of tracking edges alone has nothing to correct
         start = time.perf_counter()
