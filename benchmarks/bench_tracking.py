@@ -9,7 +9,8 @@ each with today's defaults ('new') and with the earlier tracking ('old': feature
 GICP disagrees, keypoints not undistorted, matching into the reference keyframe only, no
 window, a 1-sigma loop kernel, loop edges that GICP may correct by up to 5 cm / 3 degrees, the
 rows of a rolling shutter taken for one instant, a frame with few inliers made the keyframe
-even where the frame before tracked better, GICP fused without its lever).
+even where the frame before tracked better, GICP fused without its lever, no bundle
+adjustment at the end).
 Prints one markdown table: ATE RMSE of the final trajectory and of the poses as they were
 published frame by frame (before the window and loop closures moved them: what a robot got),
 RPE over 1 s, gross steps (per-frame motion wrong by more than 3 cm or 3 degrees against the
@@ -46,7 +47,8 @@ DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'
 OLD = ['odometry.verify=false', 'features.undistort=false', 'odometry.local_keyframes=1',
        'window.enabled=false', 'loop_closure.cauchy_scale=1.0',
        'loop_closure.max_gicp_correction_m=0.05', 'loop_closure.max_gicp_correction_deg=3.0',
-       'data.readout_s=0', 'odometry.keyframe_from_previous=false', 'gicp.lever=false']
+       'data.readout_s=0', 'odometry.keyframe_from_previous=false', 'gicp.lever=false',
+       'bundle.enabled=false']
 MODES = {'odometry': ['loop_closure.enabled=false'], 'full': []}
 
 

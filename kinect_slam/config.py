@@ -335,6 +335,23 @@ class WindowConfig:
 
 
 @dataclass
+class BundleConfig:
+    """The bundle adjustment at the end of a run whose pose graph has loops
+    (kinect_slam/backend/bundle.py): the keyframe poses and the points their features share,
+    solved with the pose graph's edges, each kind of measurement weighted by the noise it shows
+    (variance components). On fr1/rpy full SLAM 2.05 -> 1.6 cm (seeds 0-3)."""
+
+    enabled: bool = True
+    # a feature match between two keyframes an edge joins makes them share a point where the
+    # optimized poses agree with it this well
+    max_distance_m: float = setting(0.04, above(0))
+    max_reprojection_px: float = setting(8.0, above(0))
+    huber: float = setting(1.345, above(0))  # kernel width, in whitened residuals
+    # solutions at most: the weights are measured again after each (they settle in 3-6)
+    rounds: int = setting(6, at_least(1))
+
+
+@dataclass
 class RelocalizationConfig:
     """Recovery after tracking is lost: the frame is verified against the keyframe database."""
 
@@ -439,6 +456,7 @@ class Config:
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     loop_closure: LoopClosureConfig = field(default_factory=LoopClosureConfig)
     window: WindowConfig = field(default_factory=WindowConfig)
+    bundle: BundleConfig = field(default_factory=BundleConfig)
     relocalization: RelocalizationConfig = field(default_factory=RelocalizationConfig)
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)

@@ -100,6 +100,7 @@ class Slam:
         self.last_result: TrackingResult | None = None
         self._last_frame: RgbdFrame | None = None  # (odometry.keyframe_from_previous)
         self.graph = self.loop_closer = None
+        self.bundle: dict | None = None  # what the final bundle adjustment did (finish)
         if self.config.loop_closure.enabled:
             from kinect_slam.backend.pose_graph import PoseGraph  # gtsam: only when needed
             cfg = self.config.loop_closure
@@ -407,6 +408,9 @@ class Slam:
             self.counters.loop_closures -= loops_removed
             self.counters.window_edges_removed += len(removed) - loops_removed
             self._sync_keyframes()
+            if self.config.bundle.enabled and any(edge.kind == LOOP and edge.active
+                                                  for edge in self.graph.edges):
+                self._bundle_adjust()
             self.counters.optimization_ms += (time.perf_counter() - start) * 1e3
             moved = bool(self.counters.loop_closures or self.counters.window_edges or removed)
         if self._levels_floor():
@@ -418,6 +422,30 @@ class Slam:
                 return  # that rebuilt the map at the final poses
         if moved and self.mapper is not None:
             self.mapper.follow(self.keyframes, wait=True)
+
+    def _bundle_adjust(self) -> None:
+        """The keyframes adjusted with the points they share (backend/bundle.py), after the
+        pose graph's solution; the graph (and iSAM2) then holds the adjusted poses. Only with
+        loops: on a chain the GICP-fused edges are better than the sparse points."""
+        from kinect_slam.backend.bundle import bundle_adjust  # gtsam
+        cfg = self.config.bundle
+        keyframes = {keyframe.id: keyframe for keyframe in self.keyframes
+                     if keyframe.id in self.graph.poses}
+        try:
+            result = bundle_adjust(keyframes, self.graph.edges, self.odometry.matcher,
+                                   cfg.max_distance_m, cfg.max_reprojection_px, cfg.huber,
+                                   cfg.rounds, self.graph.information_scale)
+        except RuntimeError as error:  # GTSAM: e.g. an indeterminate linear system
+            log.warning('bundle adjustment failed (%s): the pose graph\'s poses are kept',
+                        first_line(error))
+            return
+        if result is None:
+            return
+        self.graph.poses.update(result.poses)
+        self.graph.rebuild()
+        self._sync_keyframes()
+        self.bundle = {'points': result.points, 'observations': result.observations,
+                       'rounds': result.rounds, 'weights': result.weights, 'ms': result.ms}
 
     # --- relocalization ----------------------------------------------------------------
     def _relocalize(self, frame: RgbdFrame, result: TrackingResult) -> None:
@@ -604,6 +632,8 @@ class Slam:
                                               drift=closer.rejected_drift,
                                               inconsistent=closer.rejected_inconsistent,
                                               removed_after_optimization=counters.loops_rejected)
+        if self.bundle is not None:
+            metrics['bundle_adjustment'] = self.bundle
         if self.graph is not None and self.graph.update_ms:
             metrics['isam2_update_ms_median'] = float(np.median(self.graph.update_ms))
         if self.mapper is not None:

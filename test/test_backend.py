@@ -4,14 +4,19 @@ import dataclasses
 import numpy as np
 import pytest
 
+from kinect_slam.backend.bundle import bundle_adjust
 from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary
 from kinect_slam.backend.pose_graph import (LOOP, ODOMETRY, WINDOW, Edge, LocalWindow, PoseGraph,
                                             left_to_right_information, sound)
 from kinect_slam.config import Config
 from kinect_slam.datasets.synthetic import SyntheticSequence
+from kinect_slam.frontend.features import Features, Matcher
+from kinect_slam.frontend.odometry import Keyframe
+from kinect_slam.frontend.ransac import kinect_depth_sigma
 from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle
 from kinect_slam.pipeline import run
 from kinect_slam.slam import Slam
+from kinect_slam.types import Intrinsics
 
 
 def test_left_to_right_information_matches_numerical_jacobian():
@@ -217,6 +222,75 @@ def test_slightly_indefinite_information_is_made_solvable():
     assert all(np.all(np.isfinite(pose)) for pose in graph.poses.values())
 
 
+def arc_of_keyframes(depth_noise: float, edge_noise: float, seed: int = 0):
+    """Ten keyframes on a quarter circle of 2 m radius around 500 points in a 1.2 m cube,
+    each looking at its centre: their features measured in K's pinhole image (1 px of noise,
+    as the model says at level_scale 1) and depth (depth_noise times the Kinect model's
+    sigma); every point has one descriptor of its own. Edges: consecutive keyframes, and a
+    loop from the last to the first, each relative pose off by edge_noise (metres and radians,
+    per axis) where its information claims a tenth of that. Returns (truth, keyframes placed
+    by the pose graph, its edges)."""
+    rng = np.random.default_rng(seed)
+    intrinsics = Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
+    points = rng.uniform(-0.6, 0.6, size=(500, 3))
+    descriptors = rng.integers(0, 256, size=(500, 32), dtype=np.uint8)
+    truth = []
+    for angle in np.radians(np.linspace(0, 90, 10)):
+        centre = np.array([np.sin(angle), 0.0, -np.cos(angle)]) * 2.0
+        z = -centre / np.linalg.norm(centre)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        truth.append(make_pose(np.column_stack((x, np.cross(z, x), z)), centre))
+    keyframes = []
+    for key, T in enumerate(truth):
+        p_cam = (points - T[:3, 3]) @ T[:3, :3]
+        uv = p_cam[:, :2] / p_cam[:, 2:] * 525.0 + [319.5, 239.5] + rng.normal(0, 1.0, (500, 2))
+        seen = np.all((uv > 0) & (uv < [640, 480]), axis=1)
+        depth = p_cam[:, 2] + rng.normal(size=500) * depth_noise * kinect_depth_sigma(p_cam[:, 2])
+        measured = np.column_stack(((uv - [319.5, 239.5]) / 525.0 * depth[:, None], depth))
+        features = Features(uv[seen], descriptors[seen], measured[seen], True, np.ones(seen.sum()))
+        keyframes.append(Keyframe(key, key, float(key), T.copy(), features, None, intrinsics))
+    graph = PoseGraph()
+    graph.add_keyframe(0, truth[0])
+    information = np.diag([1.0 / (0.1 * edge_noise) ** 2] * 6)
+    estimate = truth[0]
+    for i, j in [(k, k + 1) for k in range(9)] + [(0, 9)]:
+        noise = make_pose(exp_so3(rng.normal(0, edge_noise, 3)), rng.normal(0, edge_noise, 3))
+        T_i_j = invert(truth[i]) @ truth[j] @ noise
+        if j == i + 1:
+            estimate = estimate @ T_i_j
+            graph.add_keyframe(j, estimate)
+        graph.add_edge(i, j, T_i_j, information, LOOP if j != i + 1 else ODOMETRY)
+    graph.optimize_batch(max_chi2=np.inf)  # the loop is as true as the rest
+    for keyframe in keyframes:
+        keyframe.T_world_cam = graph.poses[keyframe.id]
+    return truth, {keyframe.id: keyframe for keyframe in keyframes}, graph.edges
+
+
+def test_bundle_adjustment_recovers_what_the_edges_got_wrong_and_weighs_the_depth():
+    """Against the exact poses: the keyframes of a pose graph whose edges are off by 5 mm /
+    0.3 degrees per axis (up to 2.7 cm after its solution) move to within 4 mm; the depth,
+    3x noisier than the Kinect model says, gets about a ninth of its weight, and edges ten
+    times worse than their information claims about a hundredth."""
+    truth, keyframes, edges = arc_of_keyframes(depth_noise=3.0, edge_noise=0.005)
+    before = [np.linalg.norm(keyframes[k].T_world_cam[:3, 3] - truth[k][:3, 3]) for k in keyframes]
+    result = bundle_adjust(keyframes, edges, Matcher(Config().features, True))
+    after = [np.linalg.norm(result.poses[k][:3, 3] - truth[k][:3, 3]) for k in keyframes]
+    angles = [np.degrees(rotation_angle(invert(truth[k]) @ result.poses[k])) for k in keyframes]
+    assert max(before) > 0.02
+    assert max(after) < 0.004 and max(angles) < 0.1
+    assert result.points > 500 and result.observations > 4000
+    assert 1 / 9 / 1.5 < result.weights['range'] < 1 / 9 * 1.5
+    assert 1 / 100 / 3 < result.weights['edge'] < 1 / 100 * 3
+
+
+def test_bundle_adjustment_needs_a_point_seen_twice():
+    _, keyframes, edges = arc_of_keyframes(depth_noise=1.0, edge_noise=0.001)
+    for key, keyframe in keyframes.items():  # no descriptor is shared any more
+        keyframe.features = dataclasses.replace(keyframe.features, descriptors=np.full_like(
+            keyframe.features.descriptors, key))
+    assert bundle_adjust(keyframes, edges, Matcher(Config().features, True)) is None
+
+
 def test_a_grossly_indefinite_information_is_held_as_a_weak_edge(caplog):
     """An information far from positive semi-definite (no rounding does that: a covariance
     inverted where it was near singular) is no measurement: the window holds its edge weak
@@ -320,6 +394,12 @@ def test_loop_closure_halves_the_error_on_a_loop(loop_sequence):
                for m in with_loops.slam.loop_closer.accepted)
     errors = loop_errors(with_loops.slam, loop_sequence.groundtruth)
     assert errors[:, 0].max() < 0.05 and errors[:, 1].max() < 2.0
+    # the final bundle adjustment ran, and made the trajectory better, not worse
+    adjusted = with_loops.metrics['bundle_adjustment']
+    assert adjusted['points'] > 1000 and adjusted['rounds'] >= 2
+    pose_graph_only = run(loop_sequence, Config().apply_overrides(['bundle.enabled=false']))
+    assert 'bundle_adjustment' not in pose_graph_only.metrics
+    assert with_loops.metrics['ate_rmse_m'] < 0.9 * pose_graph_only.metrics['ate_rmse_m']
 
 
 @pytest.mark.slow

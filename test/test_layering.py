@@ -38,7 +38,7 @@ ALLOWED = {
 }
 # Third-party packages only these modules may import.
 CONFINED = {
-    'gtsam': {'kinect_slam.backend.pose_graph'},
+    'gtsam': {'kinect_slam.backend.pose_graph', 'kinect_slam.backend.bundle'},
     'pyoctomap': {'kinect_slam.mapping.octree', 'kinect_slam.mapping.octree_native'},
     'distributed': {'kinect_slam.batch'},  # the optional `batch` extra
     'dask': {'kinect_slam.batch'},
@@ -160,7 +160,8 @@ def test_no_import_cycle():
      ['kinect_slam.frontend.odometry:1 imports kinect_slam.backend.pose_graph (frontend may not '
       'import backend)']),
     ({'kinect_slam.mapping.mapper': 'def f():\n    import gtsam\n    import rclpy'},
-     ["kinect_slam.mapping.mapper:2 imports gtsam (only ['kinect_slam.backend.pose_graph'] may)",
+     ["kinect_slam.mapping.mapper:2 imports gtsam (only ['kinect_slam.backend.bundle', "
+      "'kinect_slam.backend.pose_graph'] may)",
       'kinect_slam.mapping.mapper:3 imports rclpy (the library must run without ROS)']),
     ({'kinect_slam.mapping': '', 'kinect_slam.mapping.dense': '',
       'kinect_slam.frontend.features': 'from kinect_slam.mapping import dense'},

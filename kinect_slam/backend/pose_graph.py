@@ -2,7 +2,7 @@
 
 One Pose3 per keyframe (T_world_keyframe); odometry edges are BetweenFactorPose3 with Gaussian
 noise from the registration's information; loop edges get a Cauchy robust model on top; a tight
-prior holds the first keyframe. This is the only module that imports gtsam.
+prior holds the first keyframe. Only this module and backend/bundle.py import gtsam.
 """
 from __future__ import annotations
 

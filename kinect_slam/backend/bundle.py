@@ -1,0 +1,281 @@
+"""Bundle adjustment of the keyframes at the end of a run whose pose graph has loops: the
+keyframe poses and the 3D points their features share, solved together with the pose graph's
+edges in GTSAM, each of the three kinds of measurement weighted by the noise it shows.
+
+Why: the pose graph's edges are registrations, each summarised by one relative pose and an
+information that treats its residuals as independent. On fast, blurred motion they are off by
+1.5 cm (odometry edges) and 1.7 cm (loops) RMS against the motion capture, and loop closures
+can only trade one edge's error against another's. The keypoints the registrations were made
+of carry more: a point seen from several keyframes ties all of them at once.
+
+The problem, for keyframes k and points l:
+- every observation of l in k gives a bearing (its pinhole pixel, noise `level_scale` pixels:
+  GenericProjectionFactorCal3_S2) and a range (the distance its depth gives, noise the Kinect's
+  axial sigma, `frontend.ransac.kinect_depth_sigma`, along the ray: RangeFactor3D), both under
+  a Huber kernel;
+- the pose graph's active edges as they are (Gaussian, their information);
+- the first keyframe held where it is.
+
+Points are the features matched between the keyframes an edge joins (the tracking edges,
+window edges and loops), kept where the optimized poses agree with the match (3D distance and
+reprojection), chained into tracks (union-find); a track that holds two features of one
+keyframe is dropped.
+
+How much each kind is worth is not known beforehand: the Kinect's depth is worse than its
+noise model where the depth and colour cameras are not registered exactly, and the edges'
+informations are overconfident by a factor that depends on the data. Variance component
+estimation (Foerstner 1979) measures it: after each solution, each kind's weight is divided by
+its mean squared whitened residual per degree of freedom (bearings 2 per observation less 2 per
+point, ranges 1 less 1, edges 6 each), and the problem is solved again until the weights
+settle. On fr1/rpy (seeds 0-3) they settled at ranges 1/35 and edges 1/80 of the bearings'
+(relative to their models); on the synthetic loop at 1/9 and 1/55.
+
+Only with loops: on a chain of keyframes the edges' GICP-fused estimates are better than what
+the sparse features alone say, and there is nothing to redistribute (teddy 0-149: 0.44 ->
+0.50 cm).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from kinect_slam.backend.pose_graph import Edge, anchor, between_factor
+from kinect_slam.frontend.features import Matcher
+from kinect_slam.frontend.odometry import Keyframe
+from kinect_slam.frontend.ransac import kinect_depth_sigma
+from kinect_slam.geometry import invert
+
+log = logging.getLogger(__name__)
+
+BEARING, RANGE, EDGE = 'bearing', 'range', 'edge'
+SETTLED = 0.1  # the weights have settled when the kinds' variance factors agree this well
+SIGMA_STEP = 1.02  # range sigmas are rounded to powers of this (1 % at most)
+
+
+@dataclass
+class Observations:
+    """Each observation: its keyframe, point index, pinhole pixel, range (m), the sigmas of
+    both (pixels, metres; the range's on a grid of SIGMA_STEP, so that observations share
+    noise models) and its camera (fx, fy, cx, cy); `points` the tracks' first world
+    positions."""
+
+    keyframe: np.ndarray
+    point: np.ndarray
+    uv: np.ndarray
+    range_m: np.ndarray
+    sigma_px: np.ndarray
+    sigma_m: np.ndarray
+    K: np.ndarray
+    points: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.keyframe)
+
+
+@dataclass
+class BundleResult:
+    """The adjusted keyframe poses (T_world_keyframe) and what the adjustment did: the weights
+    each kind settled at (relative to its noise model; bearings 1), rounds solved, ms."""
+
+    poses: dict[int, np.ndarray]
+    points: int
+    observations: int
+    weights: dict[str, float] = field(default_factory=dict)
+    rounds: int = 0
+    ms: float = 0.0
+
+
+def associate(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Matcher,
+              max_distance_m: float, max_reprojection_px: float) -> Observations:
+    """The points the keyframes joined by `edges` share (module docstring)."""
+    pairs = sorted({(min(e.i, e.j), max(e.i, e.j)) for e in edges if e.active
+                    and _usable(keyframes.get(e.i)) and _usable(keyframes.get(e.j))})
+    parent: dict[tuple[int, int], tuple[int, int]] = {}
+
+    def root(node):
+        while parent.setdefault(node, node) != node:
+            parent[node] = parent[parent[node]]
+            node = parent[node]
+        return node
+
+    for i, j in pairs:
+        first, second = keyframes[i], keyframes[j]
+        matches = matcher.match(second.features.descriptors, first.features.descriptors)
+        if not len(matches):
+            continue
+        T_i_j = invert(first.T_world_cam) @ second.T_world_cam
+        in_i = second.features.points_cam[matches[:, 0]] @ T_i_j[:3, :3].T + T_i_j[:3, 3]
+        measured = first.features.points_cam[matches[:, 1]]
+        K = first.intrinsics.K
+        reprojection = np.linalg.norm(_project(in_i, K) - _project(measured, K), axis=1)
+        agree = ((np.linalg.norm(in_i - measured, axis=1) < max_distance_m)
+                 & (reprojection < max_reprojection_px) & (in_i[:, 2] > 0))
+        for q, t in matches[agree]:
+            a, b = root((j, int(q))), root((i, int(t)))
+            if a != b:
+                parent[a] = b
+    tracks: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for node in list(parent):
+        tracks.setdefault(root(node), []).append(node)
+    rows, points = [], []  # rows: (keyframe, point, feature index)
+    for members in tracks.values():
+        seen = [key for key, _ in members]
+        if len(set(seen)) != len(seen):  # two features of one keyframe: a wrong match in it
+            continue
+        world = [keyframes[key].T_world_cam[:3, :3] @ keyframes[key].features.points_cam[n]
+                 + keyframes[key].T_world_cam[:3, 3] for key, n in members]
+        points.append(np.mean(world, axis=0))
+        rows += [(key, len(points) - 1, n) for key, n in members]
+    keyframe, point, index = (np.array(column, dtype=int).reshape(-1) for column in
+                              (zip(*rows) if rows else ((), (), ())))
+    p_cam, uv, scale = np.ones((len(rows), 3)), np.zeros((len(rows), 2)), np.ones(len(rows))
+    camera = np.ones((len(rows), 4))
+    for key in np.unique(keyframe):
+        where = keyframe == key
+        features, i = keyframes[key].features, keyframes[key].intrinsics
+        p_cam[where] = features.points_cam[index[where]]
+        uv[where] = _project(p_cam[where], i.K)
+        camera[where] = (i.fx, i.fy, i.cx, i.cy)
+        if features.level_scale is not None:
+            scale[where] = features.level_scale[index[where]]
+    range_m = np.linalg.norm(p_cam, axis=1)
+    sigma_m = kinect_depth_sigma(p_cam[:, 2]) * range_m / p_cam[:, 2]
+    sigma_m = SIGMA_STEP ** np.round(np.log(sigma_m) / np.log(SIGMA_STEP))
+    return Observations(keyframe, point, uv, range_m, scale, sigma_m, camera,
+                        np.array(points).reshape(-1, 3))
+
+
+def bundle_adjust(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Matcher,
+                  max_distance_m: float = 0.04, max_reprojection_px: float = 8.0,
+                  huber: float = 1.345, rounds: int = 6, information_scale: float = 1.0
+                  ) -> BundleResult | None:
+    """The keyframes' poses adjusted with the points they share and the pose graph's `edges`
+    (module docstring); None when no point is seen twice. `keyframes` without features (released
+    by odometry.keep_keyframes) are held by their edges alone. rounds: solutions at most
+    (variance components re-estimated after each); information_scale: the edges' first
+    weight."""
+    start = time.perf_counter()
+    edges = [edge for edge in edges if edge.active and edge.i in keyframes and edge.j in keyframes]
+    observations = associate(keyframes, edges, matcher, max_distance_m, max_reprojection_px)
+    if not len(observations):
+        return None
+    calibrations = {key: gtsam.Cal3_S2(*_pinhole(keyframe)) for key, keyframe in keyframes.items()
+                    if _usable(keyframe)}
+    values = gtsam.Values()
+    for key, keyframe in keyframes.items():
+        values.insert(key, gtsam.Pose3(keyframe.T_world_cam))
+    for n, point in enumerate(observations.points):
+        values.insert(gtsam.symbol('l', n), gtsam.Point3(*point))
+    weights = {BEARING: 1.0, RANGE: 1.0, EDGE: information_scale}
+    free = {BEARING: 2 * (len(observations) - len(observations.points)),
+            RANGE: len(observations) - len(observations.points), EDGE: 6 * len(edges)}
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(30)
+    params.setRelativeErrorTol(1e-3)  # the weights move more than the last 0.1 % would
+    first = min(keyframes)
+    solved = 0
+    for solved in range(1, rounds + 1):
+        graph, edge_factors = _problem(edges, observations, calibrations, huber, weights)
+        graph.add(anchor(first, keyframes[first].T_world_cam))
+        values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        squares = _squares(values, observations, huber, weights)
+        squares[EDGE] = sum(2.0 * graph.at(n).error(values) for n in edge_factors)
+        variance = {kind: squares[kind] / free[kind] for kind in squares
+                    if free[kind] > 0 and squares[kind] > 0}
+        if BEARING not in variance:  # every point fits its bearings exactly: nothing to weigh
+            break
+        # only the ratios matter: the weights settle when the kinds' factors agree
+        change = max(abs(v / variance[BEARING] - 1.0) for v in variance.values())
+        log.debug('bundle adjustment, round %d: variance factors %s', solved,
+                  ', '.join(f'{kind} {v:.3g}' for kind, v in variance.items()))
+        for kind, v in variance.items():
+            weights[kind] /= v
+        weights = {kind: w / weights[BEARING] for kind, w in weights.items()}
+        if change < SETTLED:
+            break
+    poses = {key: values.atPose3(key).matrix() for key in keyframes}
+    result = BundleResult(poses, len(observations.points), len(observations), weights, solved,
+                          (time.perf_counter() - start) * 1e3)
+    log.info('bundle adjustment: %d keyframes, %d points, %d observations, %d rounds, '
+             'weights ranges %.3g edges %.3g, %.0f ms', len(keyframes), result.points,
+             result.observations, solved, weights[RANGE], weights[EDGE], result.ms)
+    return result
+
+
+def _problem(edges: list[Edge], observations: Observations, calibrations: dict, huber: float,
+             weights: dict[str, float]) -> tuple[gtsam.NonlinearFactorGraph, list[int]]:
+    """The factor graph of one round, and the indices of the edges' factors. Observations of
+    one sigma share a noise model (sigmas are on a grid: associate)."""
+    graph = gtsam.NonlinearFactorGraph()
+    kernel = gtsam.noiseModel.mEstimator.Huber.Create(huber)
+    models: dict[tuple[int, float], gtsam.noiseModel.Base] = {}
+
+    def model(dimension: int, sigma: float):
+        if (dimension, sigma) not in models:
+            models[dimension, sigma] = gtsam.noiseModel.Robust.Create(
+                kernel, gtsam.noiseModel.Isotropic.Sigma(dimension, sigma))
+        return models[dimension, sigma]
+
+    bearing_scale = 1.0 / np.sqrt(weights[BEARING])
+    range_scale = 1.0 / np.sqrt(weights[RANGE])
+    for key, n, (u, v), range_m, sigma_px, sigma_m in zip(
+            observations.keyframe.tolist(), observations.point.tolist(),
+            observations.uv.tolist(), observations.range_m.tolist(),
+            observations.sigma_px.tolist(), observations.sigma_m.tolist()):
+        point = gtsam.symbol('l', n)
+        graph.add(gtsam.GenericProjectionFactorCal3_S2(
+            gtsam.Point2(u, v), model(2, sigma_px * bearing_scale), key, point,
+            calibrations[key]))
+        graph.add(gtsam.RangeFactor3D(key, point, range_m, model(1, sigma_m * range_scale)))
+    edge_factors = []
+    for edge in edges:
+        edge_factors.append(graph.size())
+        graph.add(between_factor(edge, 1.0, weights[EDGE], robust=False))
+    return graph, edge_factors
+
+
+def _squares(values: gtsam.Values, observations: Observations, huber: float,
+             weights: dict[str, float]) -> dict[str, float]:
+    """Each observation kind's sum of squared whitened residuals at `values`, under the Huber
+    kernel as GTSAM counts it (twice its error), with the weights of the round."""
+    points = np.array([values.atPoint3(gtsam.symbol('l', n))
+                       for n in range(len(observations.points))]).reshape(-1, 3)
+    p_cam = np.empty((len(observations), 3))
+    for key in np.unique(observations.keyframe):
+        where = observations.keyframe == key
+        pose = values.atPose3(int(key))
+        R, t = pose.rotation().matrix(), pose.translation()
+        p_cam[where] = (points[observations.point[where]] - t) @ R
+    in_front = p_cam[:, 2] > 1e-6  # GTSAM's projection gives behind-camera points no error
+    K = observations.K
+    uv = np.column_stack((K[:, 0] * p_cam[:, 0] / np.where(in_front, p_cam[:, 2], 1) + K[:, 2],
+                          K[:, 1] * p_cam[:, 1] / np.where(in_front, p_cam[:, 2], 1) + K[:, 3]))
+    bearing = (np.linalg.norm(uv - observations.uv, axis=1)
+               * np.sqrt(weights[BEARING]) / observations.sigma_px)[in_front]
+    range_ = (np.abs(np.linalg.norm(p_cam, axis=1) - observations.range_m)
+              * np.sqrt(weights[RANGE]) / observations.sigma_m)
+
+    def huber_squares(whitened: np.ndarray) -> float:
+        return float(np.sum(np.where(whitened <= huber, whitened ** 2,
+                                     2.0 * huber * whitened - huber ** 2)))
+
+    return {BEARING: huber_squares(bearing), RANGE: huber_squares(range_)}
+
+
+def _usable(keyframe: Keyframe | None) -> bool:
+    return (keyframe is not None and keyframe.features is not None
+            and keyframe.intrinsics is not None and len(keyframe.features) > 0)
+
+
+def _pinhole(keyframe: Keyframe) -> tuple[float, float, float, float, float]:
+    i = keyframe.intrinsics
+    return i.fx, i.fy, 0.0, i.cx, i.cy
+
+
+def _project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    return np.column_stack((K[0, 0] * points[:, 0] / points[:, 2] + K[0, 2],
+                            K[1, 1] * points[:, 1] / points[:, 2] + K[1, 2]))
