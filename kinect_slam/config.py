@@ -233,9 +233,11 @@ class OdometryConfig:
     # frames were 1.57 cm off, median, against 0.42 cm for the frames that became no keyframe):
     # the frame before, when it tracked better against the same keyframe, becomes the keyframe
     # instead and the frame is tracked again against it. false: the frame itself. None: true
-    # for odometry alone (loop_closure off, as in rgbd_odometry), false with loop closure,
-    # where it measured worse (README: Tracking on hard data)
-    keyframe_from_previous: bool | None = None
+    # for odometry alone (loop_closure off), false with loop closure. On with loop closure
+    # too since the bundle adjustment: fr1/rpy full SLAM no gross step in any seed (0.75 a
+    # seed without), 1.58 -> 1.60 cm, the synthetic loop 0.62 -> 0.52 cm (README: Tracking on
+    # hard data)
+    keyframe_from_previous: bool | None = True
     constant_velocity: bool = True
     # larger jumps are treated as tracking failures
     max_translation_per_frame_m: float = setting(0.3, above(0))

@@ -273,7 +273,7 @@ def test_a_frame_with_few_inliers_leaves_the_keyframe_to_the_frame_before(tmp_pa
                              'odometry.keyframe_rotation_deg=90',
                              'odometry.keyframe_translation_m=5']
     slam, results = _track(frames, rules)
-    assert slam.odometry.keyframe_from_previous  # the default for odometry alone
+    assert slam.odometry.keyframe_from_previous  # the default
     late = [i for i, result in enumerate(results) if result.keyframe_from_previous]
     assert len(late) >= 5
     by_frame = {keyframe.frame_index: keyframe for keyframe in slam.keyframes}
