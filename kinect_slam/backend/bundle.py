@@ -27,8 +27,8 @@ informations are overconfident by a factor that depends on the data. Variance co
 estimation (Foerstner 1979) measures it: after each solution, each kind's weight is divided by
 its mean squared whitened residual per degree of freedom (bearings 2 per observation less 2 per
 point, ranges 1 less 1, edges 6 each), and the problem is solved again until the weights
-settle. On fr1/rpy (seeds 0-3) they settled at ranges 1/35 and edges 1/80 of the bearings'
-(relative to their models); on the synthetic loop at 1/9 and 1/55.
+settle. On fr1/rpy (seeds 0-3) they settled at ranges 1/22 and edges 1/86 of the bearings'
+(relative to their models); on the synthetic loop at 1/8 and 1/57.
 
 Only with loops: on a chain of keyframes the edges' GICP-fused estimates are better than what
 the sparse features alone say, and there is nothing to redistribute (teddy 0-149: 0.44 ->
@@ -47,7 +47,7 @@ from kinect_slam.backend.pose_graph import Edge, anchor, between_factor
 from kinect_slam.frontend.features import Matcher
 from kinect_slam.frontend.odometry import Keyframe
 from kinect_slam.frontend.ransac import kinect_depth_sigma
-from kinect_slam.geometry import invert
+from kinect_slam.geometry import invert, project
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +111,7 @@ def associate(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Matche
         in_i = second.features.points_cam[matches[:, 0]] @ T_i_j[:3, :3].T + T_i_j[:3, 3]
         measured = first.features.points_cam[matches[:, 1]]
         K = first.intrinsics.K
-        reprojection = np.linalg.norm(_project(in_i, K) - _project(measured, K), axis=1)
+        reprojection = np.linalg.norm(project(in_i, K) - project(measured, K), axis=1)
         agree = ((np.linalg.norm(in_i - measured, axis=1) < max_distance_m)
                  & (reprojection < max_reprojection_px) & (in_i[:, 2] > 0))
         for q, t in matches[agree]:
@@ -138,7 +138,7 @@ def associate(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Matche
         where = keyframe == key
         features, i = keyframes[key].features, keyframes[key].intrinsics
         p_cam[where] = features.points_cam[index[where]]
-        uv[where] = _project(p_cam[where], i.K)
+        uv[where] = project(p_cam[where], i.K)
         camera[where] = (i.fx, i.fy, i.cx, i.cy)
         if features.level_scale is not None:
             scale[where] = features.level_scale[index[where]]
@@ -250,7 +250,7 @@ def _squares(values: gtsam.Values, observations: Observations, huber: float,
         pose = values.atPose3(int(key))
         R, t = pose.rotation().matrix(), pose.translation()
         p_cam[where] = (points[observations.point[where]] - t) @ R
-    in_front = p_cam[:, 2] > 1e-6  # GTSAM's projection gives behind-camera points no error
+    in_front = p_cam[:, 2] > 1e-6  # one behind its camera is left out (GTSAM: a constant)
     K = observations.K
     uv = np.column_stack((K[:, 0] * p_cam[:, 0] / np.where(in_front, p_cam[:, 2], 1) + K[:, 2],
                           K[:, 1] * p_cam[:, 1] / np.where(in_front, p_cam[:, 2], 1) + K[:, 3]))
@@ -274,8 +274,3 @@ def _usable(keyframe: Keyframe | None) -> bool:
 def _pinhole(keyframe: Keyframe) -> tuple[float, float, float, float, float]:
     i = keyframe.intrinsics
     return i.fx, i.fy, 0.0, i.cx, i.cy
-
-
-def _project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
-    return np.column_stack((K[0, 0] * points[:, 0] / points[:, 2] + K[0, 2],
-                            K[1, 1] * points[:, 1] / points[:, 2] + K[1, 2]))
