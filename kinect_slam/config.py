@@ -349,7 +349,7 @@ class BundleConfig:
     max_distance_m: float = setting(0.04, above(0))
     max_reprojection_px: float = setting(8.0, above(0))
     huber: float = setting(1.345, above(0))  # kernel width, in whitened residuals
-    # solutions at most: the weights are measured again after each (they settle in 3-6)
+    # solutions at most: the weights are measured again after each (they settle in 3-4)
     rounds: int = setting(6, at_least(1))
 
 

@@ -235,9 +235,10 @@ def run(sequence: Sequence, config: Config, out_dir: str | Path | None = None,
     reader_reasons = reader_skips.reasons()
     interrupted = interrupted or interrupts.stop_requested()
     if interrupted:
-        log.warning('interrupted: writing the %d frames processed so far', slam.counters.frames)
+        log.warning('interrupted: writing the %d frames processed so far (no bundle '
+                    'adjustment)', slam.counters.frames)
     try:
-        slam.finish()
+        slam.finish(bundle_adjust=not interrupted)  # a stopped run is not kept waiting
     except KeyboardInterrupt:
         interrupted = True
     except Exception as failure:  # the trajectory so far is still written

@@ -393,9 +393,11 @@ class Slam:
                 keyframe.T_world_cam = self.graph.poses[keyframe.id]
         self.odometry.keyframes_moved()
 
-    def finish(self) -> None:
-        """Final batch optimization (loop edges that still disagree are removed); then the map
-        frame is levelled on the floor if that has not happened while mapping."""
+    def finish(self, bundle_adjust: bool = True) -> None:
+        """Final batch optimization (loop edges that still disagree are removed) and, with
+        loops, the bundle adjustment (bundle.enabled and bundle_adjust: seconds, which a
+        stopped run is not kept waiting for); then the map frame is levelled on the floor if
+        that has not happened while mapping."""
         moved = self.local_window is not None and self.counters.window_edges > 0
         if self.graph is not None and len(self.graph) >= 2:
             from kinect_slam.backend.pose_graph import LOOP  # gtsam
@@ -408,8 +410,8 @@ class Slam:
             self.counters.loop_closures -= loops_removed
             self.counters.window_edges_removed += len(removed) - loops_removed
             self._sync_keyframes()
-            if self.config.bundle.enabled and any(edge.kind == LOOP and edge.active
-                                                  for edge in self.graph.edges):
+            if bundle_adjust and self.config.bundle.enabled and any(
+                    edge.kind == LOOP and edge.active for edge in self.graph.edges):
                 self._bundle_adjust()
             self.counters.optimization_ms += (time.perf_counter() - start) * 1e3
             moved = bool(self.counters.loop_closures or self.counters.window_edges or removed)

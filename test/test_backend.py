@@ -403,6 +403,23 @@ def test_loop_closure_halves_the_error_on_a_loop(loop_sequence):
 
 
 @pytest.mark.slow
+def test_a_stopped_run_is_not_kept_waiting_for_the_bundle_adjustment(loop_sequence):
+    """Ctrl-C on the last frame, after the loops: the pose graph's final solution is written,
+    without the seconds of the bundle adjustment."""
+    class StopAtTheEnd:
+        def on_frame(self, frame, result, slam):
+            if frame.index == len(loop_sequence) - 1:
+                raise KeyboardInterrupt
+
+        def on_finish(self, result):
+            pass
+    stopped = run(loop_sequence, Config().apply_overrides(['mapping.enabled=false']),
+                  observers=[StopAtTheEnd()])
+    assert stopped.interrupted and stopped.metrics['loop_closures_accepted'] >= 1
+    assert 'bundle_adjustment' not in stopped.metrics
+
+
+@pytest.mark.slow
 def test_no_false_loop_on_repeated_textures():
     """The same texture patch on all four walls, seen on a loop around the room: every accepted
     loop edge agrees with ground truth (the repeated patches must not close loops)."""
