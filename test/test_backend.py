@@ -1,5 +1,7 @@
 """Back-end: pose graph, place recognition, loop closure, relocalization, map save/load."""
 import dataclasses
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -456,6 +458,60 @@ def test_relocalization_after_covered_camera_and_a_jump():
     assert 'recovered' in statuses[95:97] and slam.counters.recovered >= 1
     errors = np.array(errors)
     assert errors[:, 0].max() < 0.05 and errors[:, 1].max() < 2.0
+
+
+def vocabulary_swaps(slam: Slam, frames) -> list[int]:
+    """Process `frames`; the keyframe counts at which the place vocabulary in use changed."""
+    index = slam.loop_closer.index
+    swaps, vocabulary = [], None if index is None else index.vocabulary
+    for frame in frames:
+        slam.process(frame)
+        index = slam.loop_closer.index
+        if index is not None and index.vocabulary is not vocabulary:
+            vocabulary = index.vocabulary
+            swaps.append(len(slam.keyframes))
+    return swaps
+
+
+@pytest.mark.slow
+def test_the_vocabulary_trains_beside_the_tracking_and_takes_over_on_time(
+        tmp_path, loop_sequence, monkeypatch):
+    """The place vocabulary is trained on a thread and takes over TRAINING_LAG keyframes after
+    its training began, however long the training took: a slow machine finds the same loops.
+    A map saved while a training is under way trains it again when loaded, for the same
+    keyframe."""
+    from kinect_slam.backend.loop_closure import TRAINING_LAG
+    frames = [loop_sequence.render(i) for i in range(0, 300, 3)]
+    fast = Slam(Config())
+    fast_swaps = vocabulary_swaps(fast, frames)
+    trained_on = Config().loop_closure.vocabulary_min_keyframes
+    assert fast_swaps[:3] == [n + TRAINING_LAG for n in (trained_on, 2 * trained_on,
+                                                          4 * trained_on)]
+    train, threads = Vocabulary.train, []
+
+    def slow_train(*args, **kwargs):
+        threads.append(threading.current_thread().name)
+        time.sleep(0.5)  # several frames' tracking
+        return train(*args, **kwargs)
+    monkeypatch.setattr(Vocabulary, 'train', slow_train)
+    slow = Slam(Config())
+    assert vocabulary_swaps(slow, frames) == fast_swaps
+    assert threads and all(name == 'kinect_slam-vocabulary' for name in threads)
+    np.testing.assert_array_equal(slow.trajectory().poses, fast.trajectory().poses)
+    assert slow.counters.loop_closures == fast.counters.loop_closures > 0
+
+    first = Slam(Config())
+    count = 0
+    while first.state().document['loop_closure']['vocabulary_training_on'] is None:
+        first.process(frames[count])
+        count += 1
+    first.save(tmp_path / 'map')
+    resumed = Slam.load(tmp_path / 'map')
+    swaps = vocabulary_swaps(resumed, frames[count:])
+    assert swaps == [n for n in fast_swaps if n > len(first.keyframes)]
+    for T_a, T_b in zip(fast.trajectory().poses, resumed.trajectory().poses):
+        error = invert(T_a) @ T_b  # the restored graph is solved afresh: see below
+        assert np.linalg.norm(error[:3, 3]) < 0.002
 
 
 def test_a_saved_map_keeps_the_depth_geometry_s_offset(tmp_path, loop_sequence):

@@ -689,6 +689,10 @@ def _edit_arrays(edit):
      'within 1e+09 m)'),
     (lambda folder: ((folder / 'keyframes.npz').unlink(), os.mkfifo(folder / 'keyframes.npz')),
      'keyframes.npz: not a regular file'),  # np.load waited for ever
+    (_edit_document(lambda d: _set(d, ('loop_closure',), {
+        'loops': [], 'pending_loops': [], 'vocabulary_trained_on': 0,
+        'vocabulary_training_on': 999})),
+     'map.json: loop_closure.vocabulary_training_on: expected 1 to '),  # beyond the keyframes
 ])
 def test_a_damaged_map_is_refused_in_one_line(tmp_path, small_run, small_synthetic_folder,
                                               capfd, damage, message):

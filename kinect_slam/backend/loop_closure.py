@@ -11,6 +11,8 @@ the whole map, a missed one costs only drift, so every gate leans towards reject
 from __future__ import annotations
 
 import logging
+import threading
+from concurrent.futures import Future
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +25,11 @@ from kinect_slam.frontend.reprojection import refine_matches
 from kinect_slam.geometry import invert, rotation_angle, translation_norm, within
 
 log = logging.getLogger(__name__)
+
+# keyframes after the start of a vocabulary's training at which it replaces the one before
+# (LoopCloser.add_keyframe): a teddy keyframe comes every 0.1 s, a training of 10-20 keyframes'
+# descriptors takes 0.1-0.3 s on the core the tracking leaves
+TRAINING_LAG = 3
 
 
 @dataclass
@@ -136,7 +143,8 @@ class LoopCloser:
                                          max_gicp_correction=(cfg.max_gicp_correction_m,
                                                               cfg.max_gicp_correction_deg))
         self.index: PlaceIndex | None = None
-        self._trained_on = 0
+        self._trained_on = 0  # keyframes the index's vocabulary was trained on
+        self._training: tuple[int, Future] | None = None  # (keyframes, the training under way)
         self._pending: list[Match] = []  # verified hypotheses waiting for a consistent second
         self.accepted: list[Match] = []
         self.rejected_inconsistent = 0
@@ -144,15 +152,18 @@ class LoopCloser:
 
     # --- state -------------------------------------------------------------------------
     def state(self) -> dict:
-        """Accepted and pending loops and the place vocabulary: JSON-able but for the
-        vocabulary's `words` array ('vocabulary' is None before one is trained)."""
+        """Accepted and pending loops and the place vocabulary in use: JSON-able but for the
+        vocabulary's `words` array ('vocabulary' is None before one is trained), and the
+        keyframes a training under way began with (a restored map trains it again and uses
+        it from the same keyframe on)."""
         vocabulary = None
         if self.index is not None:
             vocabulary = {'words': self.index.vocabulary.words,
                           'binary': self.index.vocabulary.binary}
         return {'loops': [m.to_dict() for m in self.accepted],
                 'pending_loops': [m.to_dict() for m in self._pending],
-                'vocabulary_trained_on': self._trained_on, 'vocabulary': vocabulary}
+                'vocabulary_trained_on': self._trained_on, 'vocabulary': vocabulary,
+                'vocabulary_training_on': None if self._training is None else self._training[0]}
 
     def restore(self, state: dict) -> None:
         """Continue from state(); the keyframes are the odometry's (restored first)."""
@@ -164,24 +175,47 @@ class LoopCloser:
             self.index = PlaceIndex(Vocabulary(vocabulary['words'], bool(vocabulary['binary'])))
             for keyframe in self.odometry.keyframes:
                 self.index.add(keyframe.id, keyframe.features.descriptors)
+        training_on = state.get('vocabulary_training_on')  # maps saved before 2026-12-25: none
+        if training_on is not None:
+            self._train(self.odometry.keyframes[:training_on])
 
     # --- place recognition -------------------------------------------------------------
     def add_keyframe(self, keyframe: Keyframe) -> None:
+        """Index the new keyframe. The vocabulary is (re)trained while the map is small and
+        doubling, on a thread: the keyframes in between are indexed and queried with the
+        vocabulary before it (none before the first), and the new one takes over exactly
+        TRAINING_LAG keyframes after its training began, waiting for it if it is not done. So
+        the tracking does not stall for the training (0.1-0.3 s) and a run's loops do not
+        depend on how fast the machine trained."""
         keyframes = self.odometry.keyframes
         cfg = self.config
-        # (re)train while the map is small and doubling; afterwards the vocabulary stays fixed
-        if len(keyframes) >= cfg.vocabulary_min_keyframes and (
+        indexed = False
+        if self._training is not None and len(keyframes) >= self._training[0] + TRAINING_LAG:
+            trained_on, training = self._training
+            self._training = None
+            try:
+                vocabulary = training.result()
+            except Exception as failure:  # a library below; the vocabulary before is kept
+                log.warning('place vocabulary not trained (%s): the one before is kept',
+                            failure)
+            else:
+                self.index = PlaceIndex(vocabulary)
+                for k in keyframes:
+                    self.index.add(k.id, k.features.descriptors)
+                self._trained_on, indexed = trained_on, True
+        if self.index is not None and not indexed:
+            self.index.add(keyframe.id, keyframe.features.descriptors)
+        if self._training is None and len(keyframes) >= cfg.vocabulary_min_keyframes and (
                 self.index is None or (len(keyframes) >= 2 * self._trained_on
                                        and self._trained_on < 64)):
-            descriptors = np.concatenate([k.features.descriptors for k in keyframes])
-            vocabulary = Vocabulary.train(descriptors, cfg.vocabulary_size,
-                                          self.odometry.extractor.binary)
-            self.index = PlaceIndex(vocabulary)
-            for k in keyframes:
-                self.index.add(k.id, k.features.descriptors)
-            self._trained_on = len(keyframes)
-        elif self.index is not None:
-            self.index.add(keyframe.id, keyframe.features.descriptors)
+            self._train(keyframes)
+
+    def _train(self, keyframes: list[Keyframe]) -> None:
+        """A vocabulary of these keyframes' descriptors, trained on a thread (add_keyframe)."""
+        descriptors = np.concatenate([k.features.descriptors for k in keyframes])
+        self._training = (len(keyframes), _on_thread(
+            Vocabulary.train, descriptors, self.config.vocabulary_size,
+            self.odometry.extractor.binary))
 
     def candidates(self, keyframe: Keyframe, T_world_query: np.ndarray,
                    poses: dict[int, np.ndarray], exclude_recent: int | None = None) -> list[int]:
@@ -270,3 +304,16 @@ class LoopCloser:
                 return other
         self.rejected_inconsistent += 1
         return None
+
+
+def _on_thread(call, *args) -> Future:
+    """call(*args) on a daemon thread (the native matcher and numpy release the GIL)."""
+    future: Future = Future()
+
+    def work():
+        try:
+            future.set_result(call(*args))
+        except BaseException as failure:  # raised by future.result()
+            future.set_exception(failure)
+    threading.Thread(target=work, name='kinect_slam-vocabulary', daemon=True).start()
+    return future

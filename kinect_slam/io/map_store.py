@@ -346,6 +346,11 @@ def check_document(document, file: Path) -> None:
         check.mapping(loop_closure, 'loop_closure',
                       ('loops', 'pending_loops', 'vocabulary_trained_on'))
         check.integer(loop_closure['vocabulary_trained_on'], 'loop_closure.vocabulary_trained_on')
+        training_on = loop_closure.get('vocabulary_training_on')  # optional: since 2026-12-25
+        if training_on is not None and not 1 <= check.integer(
+                training_on, 'loop_closure.vocabulary_training_on') <= ids:
+            check.fail('loop_closure.vocabulary_training_on', f'1 to {ids} (keyframes)',
+                       training_on)
         for name in ('loops', 'pending_loops'):
             for index, loop in enumerate(check.sequence(loop_closure[name],
                                                         f'loop_closure.{name}')):
