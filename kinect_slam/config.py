@@ -340,8 +340,9 @@ class WindowConfig:
 class BundleConfig:
     """The bundle adjustment at the end of a run whose pose graph has loops
     (kinect_slam/backend/bundle.py): the keyframe poses and the points their features share,
-    solved with the pose graph's edges, each kind of measurement weighted by the noise it shows
-    (variance components). On fr1/rpy full SLAM 2.05 -> 1.6 cm (seeds 0-3)."""
+    solved with the pose graph's edges, each kind of measurement (and each keyframe's bearings)
+    weighted by the noise it shows (variance components). On fr1/rpy full SLAM 2.05 -> 1.50 cm
+    (seeds 0-3)."""
 
     enabled: bool = True
     # a feature match between two keyframes an edge joins makes them share a point where the
@@ -349,8 +350,9 @@ class BundleConfig:
     max_distance_m: float = setting(0.04, above(0))
     max_reprojection_px: float = setting(8.0, above(0))
     huber: float = setting(1.345, above(0))  # kernel width, in whitened residuals
-    # solutions at most: the weights are measured again after each (they settle in 3-4)
-    rounds: int = setting(6, at_least(1))
+    # solutions at most: the weights are measured again after each (on fr1/rpy the keyframes'
+    # settle in 9-10, the kinds' in 3-4)
+    rounds: int = setting(12, at_least(1))
 
 
 @dataclass

@@ -446,8 +446,15 @@ class Slam:
         self.graph.poses.update(result.poses)
         self.graph.rebuild()
         self._sync_keyframes()
+        keyframe_weights = sorted(result.keyframe_weights.items(), key=lambda item: item[1])
         self.bundle = {'points': result.points, 'observations': result.observations,
-                       'rounds': result.rounds, 'weights': result.weights, 'ms': result.ms}
+                       'rounds': result.rounds, 'weights': result.weights, 'ms': result.ms,
+                       # how far each keyframe's bearings were trusted: the median, and the
+                       # least trusted keyframes (blurred ones), by id
+                       'keyframe_weight_median': float(np.median(
+                           [weight for _, weight in keyframe_weights])),
+                       'least_weighted_keyframes': {key: round(weight, 3) for key, weight
+                                                    in keyframe_weights[:5]}}
 
     # --- relocalization ----------------------------------------------------------------
     def _relocalize(self, frame: RgbdFrame, result: TrackingResult) -> None:

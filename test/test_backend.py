@@ -224,14 +224,16 @@ def test_slightly_indefinite_information_is_made_solvable():
     assert all(np.all(np.isfinite(pose)) for pose in graph.poses.values())
 
 
-def arc_of_keyframes(depth_noise: float, edge_noise: float, seed: int = 0):
+def arc_of_keyframes(depth_noise: float, edge_noise: float, seed: int = 0,
+                     blurred: dict[int, float] | None = None, track: int | None = None):
     """Ten keyframes on a quarter circle of 2 m radius around 500 points in a 1.2 m cube,
     each looking at its centre: their features measured in K's pinhole image (1 px of noise,
-    as the model says at level_scale 1) and depth (depth_noise times the Kinect model's
-    sigma); every point has one descriptor of its own. Edges: consecutive keyframes, and a
-    loop from the last to the first, each relative pose off by edge_noise (metres and radians,
-    per axis) where its information claims a tenth of that. Returns (truth, keyframes placed
-    by the pose graph, its edges)."""
+    as the model says at level_scale 1; `blurred`: keyframe -> pixels instead) and depth
+    (depth_noise times the Kinect model's sigma); every point has one descriptor of its own
+    and, with `track`, is seen by that many consecutive keyframes only. Edges: consecutive
+    keyframes, and a loop from the last to the first, each relative pose off by edge_noise
+    (metres and radians, per axis) where its information claims a tenth of that. Returns
+    (truth, keyframes placed by the pose graph, its edges)."""
     rng = np.random.default_rng(seed)
     intrinsics = Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
     points = rng.uniform(-0.6, 0.6, size=(500, 3))
@@ -245,8 +247,12 @@ def arc_of_keyframes(depth_noise: float, edge_noise: float, seed: int = 0):
     keyframes = []
     for key, T in enumerate(truth):
         p_cam = (points - T[:3, 3]) @ T[:3, :3]
-        uv = p_cam[:, :2] / p_cam[:, 2:] * 525.0 + [319.5, 239.5] + rng.normal(0, 1.0, (500, 2))
+        uv = (p_cam[:, :2] / p_cam[:, 2:] * 525.0 + [319.5, 239.5]
+              + rng.normal(0, (blurred or {}).get(key, 1.0), (500, 2)))
         seen = np.all((uv > 0) & (uv < [640, 480]), axis=1)
+        if track is not None:  # point i is first seen by keyframe i % (10 - track + 1)
+            first = np.arange(500) % (10 - track + 1)
+            seen &= (first <= key) & (key < first + track)
         depth = p_cam[:, 2] + rng.normal(size=500) * depth_noise * kinect_depth_sigma(p_cam[:, 2])
         measured = np.column_stack(((uv - [319.5, 239.5]) / 525.0 * depth[:, None], depth))
         features = Features(uv[seen], descriptors[seen], measured[seen], True, np.ones(seen.sum()))
@@ -283,6 +289,37 @@ def test_bundle_adjustment_recovers_what_the_edges_got_wrong_and_weighs_the_dept
     assert result.points > 500 and result.observations > 4000
     assert 1 / 9 / 1.5 < result.weights['range'] < 1 / 9 * 1.5
     assert 1 / 100 / 3 < result.weights['edge'] < 1 / 100 * 3
+
+
+def test_bundle_adjustment_trusts_blurred_keyframes_less(monkeypatch):
+    """Keyframes 3 and 6 have keypoints 4 px off where the model says 1 (motion blur), and
+    every point is seen by three keyframes in a row, so each blurred one spoils the points its
+    neighbours rely on. Their bearings end with about 1/16 of the others' weight, and over six
+    scenes the keyframes come out closer to the truth than when every keyframe's bearings
+    count as their model says."""
+    from kinect_slam.backend import bundle
+    blurred = {3: 4.0, 6: 4.0}
+    scenes = [arc_of_keyframes(1.0, 0.005, seed, blurred, track=3) for seed in range(6)]
+
+    def errors(weights: tuple[float, float]) -> tuple[float, float]:
+        """Mean over the scenes of the keyframes' RMS position (m) and rotation (degrees)
+        errors, the keyframes' bearings weighed within `weights`."""
+        monkeypatch.setattr(bundle, 'KEYFRAME_WEIGHTS', weights)
+        positions, rotations = [], []
+        for truth, keyframes, edges in scenes:
+            result = bundle_adjust(keyframes, edges, Matcher(Config().features, True))
+            if weights == (1.0, 1.0):
+                assert set(result.keyframe_weights.values()) == {1.0}
+            else:
+                for key, weight in result.keyframe_weights.items():
+                    assert (1 / 16 / 2 < weight < 1 / 16 * 2) if key in blurred else weight > 0.4
+            positions.append(np.sqrt(np.mean([np.sum((result.poses[k][:3, 3] - truth[k][:3, 3])
+                                                     ** 2) for k in keyframes])))
+            rotations.append(np.sqrt(np.mean([np.degrees(rotation_angle(
+                invert(truth[k]) @ result.poses[k])) ** 2 for k in keyframes])))
+        return float(np.mean(positions)), float(np.mean(rotations))
+    weighed, alike = errors(bundle.KEYFRAME_WEIGHTS), errors((1.0, 1.0))
+    assert weighed[0] < 0.92 * alike[0] and weighed[1] < 0.85 * alike[1]
 
 
 def test_bundle_adjustment_needs_a_point_seen_twice():

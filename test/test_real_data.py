@@ -88,15 +88,16 @@ def test_fr1_rpy_odometry_accepts_no_gross_step(rpy_folder):
 @pytest.mark.slow
 def test_fr1_rpy_full_slam_accepts_no_gross_step(rpy_folder):
     """Full SLAM on the hard sequence: no frame-to-frame step wrong by more than 3 cm or 3
-    degrees against the motion capture, and the ATE within 1.7 cm (1.60, RANSAC seeds 0-3
-    1.59-1.61, 2026-12-24; the pose graph alone 2.05, and its step into frame 53 3.0-3.5 cm
-    in half the seeds). It takes the bundle adjustment and keyframes from the frame before."""
+    degrees against the motion capture, and the ATE within 1.6 cm (1.50, RANSAC seeds 0-3
+    1.49-1.52, 2026-12-25; without weighing each keyframe's bearings 1.60; the pose graph alone
+    2.05, and its step into frame 53 3.0-3.5 cm in half the seeds). It takes the bundle
+    adjustment and keyframes from the frame before."""
     metrics = run(open_sequence(rpy_folder), config()).metrics
     assert metrics['frames'] == 200 and metrics['lost_frames'] == 0
     assert metrics['loop_closures_accepted'] >= 20
     assert metrics['bundle_adjustment']['points'] > 1000
     assert metrics['gross_steps'] == 0
-    assert metrics['ate_rmse_m'] <= 0.017
+    assert metrics['ate_rmse_m'] <= 0.016
 
 
 def test_bag_and_folder_give_the_same_trajectory(teddy_bag, teddy_folder):

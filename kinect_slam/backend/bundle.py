@@ -30,6 +30,19 @@ point, ranges 1 less 1, edges 6 each), and the problem is solved again until the
 settle. On fr1/rpy (seeds 0-3) they settled at ranges 1/22 and edges 1/86 of the bearings'
 (relative to their models); on the synthetic loop at 1/8 and 1/57.
 
+The bearings are also weighed keyframe by keyframe: a keyframe taken in motion blur or through
+a fast rolling shutter has keypoints worse than their pyramid level says, and weighing them as
+the sharp ones pulls every keyframe they share points with. Each keyframe's bearings get the
+same treatment within their kind (its share of the degrees of freedom in proportion to its
+observations), their weight kept within KEYFRAME_WEIGHTS of the kind's: never above the noise
+model (a keyframe whose points few others see looks better than it is), never so low that it
+leaves the problem. The rounds go on until these settle too, 9-12 on fr1/rpy (weights 0.05-1,
+median 0.6; ATE 1.60 -> 1.50 cm over seeds 0-3, the adjustment 1.3 -> 2.1-3.0 s) and 3 on the
+synthetic loop, whose keyframes are all alike (0.73-1, the same ATE). The shares are a shortcut:
+each bearing's own redundancy (two less its leverage on its point) gets to about the same
+weights and ATE, but in 27 rounds (fr1/rpy seeds 0-1, 1.50 and 1.53 cm; after 5 rounds, where
+its changes fall below SETTLED, 1.54-1.57).
+
 Only with loops: on a chain of keyframes the edges' GICP-fused estimates are better than what
 the sparse features alone say, and there is nothing to redistribute (teddy 0-149: 0.44 ->
 0.50 cm).
@@ -52,8 +65,12 @@ from kinect_slam.geometry import invert, project
 log = logging.getLogger(__name__)
 
 BEARING, RANGE, EDGE = 'bearing', 'range', 'edge'
-SETTLED = 0.1  # the weights have settled when the kinds' variance factors agree this well
+SETTLED = 0.1  # the weights have settled when the kinds' variance factors agree this well and
+# no keyframe's weight moved by more
 SIGMA_STEP = 1.02  # range sigmas are rounded to powers of this (1 % at most)
+# a keyframe's bearings count with a weight in this range relative to their kind's: none is
+# better than its keypoints' pyramid level says, a blurred one keeps a little say
+KEYFRAME_WEIGHTS = (0.05, 1.0)
 
 
 @dataclass
@@ -79,12 +96,14 @@ class Observations:
 @dataclass
 class BundleResult:
     """The adjusted keyframe poses (T_world_keyframe) and what the adjustment did: the weights
-    each kind settled at (relative to its noise model; bearings 1), rounds solved, ms."""
+    each kind settled at (relative to its noise model; bearings 1), each keyframe's bearings'
+    within their kind's (by keyframe id, of those with observations), rounds solved, ms."""
 
     poses: dict[int, np.ndarray]
     points: int
     observations: int
     weights: dict[str, float] = field(default_factory=dict)
+    keyframe_weights: dict[int, float] = field(default_factory=dict)
     rounds: int = 0
     ms: float = 0.0
 
@@ -173,16 +192,21 @@ def bundle_adjust(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Ma
     weights = {BEARING: 1.0, RANGE: 1.0, EDGE: information_scale}
     free = {BEARING: 2 * (len(observations) - len(observations.points)),
             RANGE: len(observations) - len(observations.points), EDGE: 6 * len(edges)}
+    # each keyframe's bearings: its weight within the kind's, and its share of their freedom
+    keyed = np.unique(observations.keyframe)
+    keyframe_weight = np.ones(keyed[-1] + 1)
+    share = np.bincount(observations.keyframe, minlength=len(keyframe_weight)) / len(observations)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(30)
     params.setRelativeErrorTol(1e-3)  # the weights move more than the last 0.1 % would
     first = min(keyframes)
     solved = 0
     for solved in range(1, rounds + 1):
-        graph, edge_factors = _problem(edges, observations, calibrations, huber, weights)
+        graph, edge_factors = _problem(edges, observations, calibrations, huber, weights,
+                                       keyframe_weight)
         graph.add(anchor(first, keyframes[first].T_world_cam))
         values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        squares = _squares(values, observations, huber, weights)
+        squares, bearings = _squares(values, observations, huber, weights, keyframe_weight)
         squares[EDGE] = sum(2.0 * graph.at(n).error(values) for n in edge_factors)
         variance = {kind: squares[kind] / free[kind] for kind in squares
                     if free[kind] > 0 and squares[kind] > 0}
@@ -190,26 +214,39 @@ def bundle_adjust(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Ma
             break
         # only the ratios matter: the weights settle when the kinds' factors agree
         change = max(abs(v / variance[BEARING] - 1.0) for v in variance.values())
-        log.debug('bundle adjustment, round %d: variance factors %s', solved,
-                  ', '.join(f'{kind} {v:.3g}' for kind, v in variance.items()))
+        # each keyframe's bearings against their kind's (keyframes without any keep theirs)
+        by_keyframe = np.bincount(observations.keyframe, bearings, len(keyframe_weight))
+        ratio = np.divide(by_keyframe / squares[BEARING], share, out=np.ones_like(share),
+                          where=share > 0)
+        updated = np.clip(keyframe_weight / np.maximum(ratio, 1e-12), *KEYFRAME_WEIGHTS)
+        change = max(change, float(np.max(np.abs(updated[keyed] / keyframe_weight[keyed] - 1))))
+        keyframe_weight = updated
+        log.debug('bundle adjustment, round %d: variance factors %s; keyframe weights %.2g-%.2g',
+                  solved, ', '.join(f'{kind} {v:.3g}' for kind, v in variance.items()),
+                  keyframe_weight[keyed].min(), keyframe_weight[keyed].max())
         for kind, v in variance.items():
             weights[kind] /= v
         weights = {kind: w / weights[BEARING] for kind, w in weights.items()}
         if change < SETTLED:
             break
     poses = {key: values.atPose3(key).matrix() for key in keyframes}
-    result = BundleResult(poses, len(observations.points), len(observations), weights, solved,
+    result = BundleResult(poses, len(observations.points), len(observations), weights,
+                          {int(key): float(keyframe_weight[key]) for key in keyed}, solved,
                           (time.perf_counter() - start) * 1e3)
     log.info('bundle adjustment: %d keyframes, %d points, %d observations, %d rounds, '
-             'weights ranges %.3g edges %.3g, %.0f ms', len(keyframes), result.points,
-             result.observations, solved, weights[RANGE], weights[EDGE], result.ms)
+             'weights ranges %.3g edges %.3g, keyframes\' bearings %.2g-%.2g, %.0f ms',
+             len(keyframes), result.points, result.observations, solved, weights[RANGE],
+             weights[EDGE], keyframe_weight[keyed].min(), keyframe_weight[keyed].max(),
+             result.ms)
     return result
 
 
 def _problem(edges: list[Edge], observations: Observations, calibrations: dict, huber: float,
-             weights: dict[str, float]) -> tuple[gtsam.NonlinearFactorGraph, list[int]]:
+             weights: dict[str, float], keyframe_weight: np.ndarray
+             ) -> tuple[gtsam.NonlinearFactorGraph, list[int]]:
     """The factor graph of one round, and the indices of the edges' factors. Observations of
-    one sigma share a noise model (sigmas are on a grid: associate)."""
+    one sigma share a noise model (range sigmas are on a grid: associate; bearing sigmas are
+    the keypoints' level scales, a few, over their keyframe's weight)."""
     graph = gtsam.NonlinearFactorGraph()
     kernel = gtsam.noiseModel.mEstimator.Huber.Create(huber)
     models: dict[tuple[int, float], gtsam.noiseModel.Base] = {}
@@ -220,15 +257,16 @@ def _problem(edges: list[Edge], observations: Observations, calibrations: dict, 
                 kernel, gtsam.noiseModel.Isotropic.Sigma(dimension, sigma))
         return models[dimension, sigma]
 
-    bearing_scale = 1.0 / np.sqrt(weights[BEARING])
+    bearing_sigma = observations.sigma_px / np.sqrt(weights[BEARING]
+                                                    * keyframe_weight[observations.keyframe])
     range_scale = 1.0 / np.sqrt(weights[RANGE])
     for key, n, (u, v), range_m, sigma_px, sigma_m in zip(
             observations.keyframe.tolist(), observations.point.tolist(),
             observations.uv.tolist(), observations.range_m.tolist(),
-            observations.sigma_px.tolist(), observations.sigma_m.tolist()):
+            bearing_sigma.tolist(), observations.sigma_m.tolist()):
         point = gtsam.symbol('l', n)
         graph.add(gtsam.GenericProjectionFactorCal3_S2(
-            gtsam.Point2(u, v), model(2, sigma_px * bearing_scale), key, point,
+            gtsam.Point2(u, v), model(2, sigma_px), key, point,
             calibrations[key]))
         graph.add(gtsam.RangeFactor3D(key, point, range_m, model(1, sigma_m * range_scale)))
     edge_factors = []
@@ -239,9 +277,11 @@ def _problem(edges: list[Edge], observations: Observations, calibrations: dict, 
 
 
 def _squares(values: gtsam.Values, observations: Observations, huber: float,
-             weights: dict[str, float]) -> dict[str, float]:
+             weights: dict[str, float], keyframe_weight: np.ndarray
+             ) -> tuple[dict[str, float], np.ndarray]:
     """Each observation kind's sum of squared whitened residuals at `values`, under the Huber
-    kernel as GTSAM counts it (twice its error), with the weights of the round."""
+    kernel as GTSAM counts it (twice its error), with the weights of the round; and each
+    bearing's (0 for a point behind its camera: GTSAM counts it as a constant)."""
     points = np.array([values.atPoint3(gtsam.symbol('l', n))
                        for n in range(len(observations.points))]).reshape(-1, 3)
     p_cam = np.empty((len(observations), 3))
@@ -250,20 +290,21 @@ def _squares(values: gtsam.Values, observations: Observations, huber: float,
         pose = values.atPose3(int(key))
         R, t = pose.rotation().matrix(), pose.translation()
         p_cam[where] = (points[observations.point[where]] - t) @ R
-    in_front = p_cam[:, 2] > 1e-6  # one behind its camera is left out (GTSAM: a constant)
+    in_front = p_cam[:, 2] > 1e-6
     K = observations.K
     uv = np.column_stack((K[:, 0] * p_cam[:, 0] / np.where(in_front, p_cam[:, 2], 1) + K[:, 2],
                           K[:, 1] * p_cam[:, 1] / np.where(in_front, p_cam[:, 2], 1) + K[:, 3]))
-    bearing = (np.linalg.norm(uv - observations.uv, axis=1)
-               * np.sqrt(weights[BEARING]) / observations.sigma_px)[in_front]
+    bearing = (np.linalg.norm(uv - observations.uv, axis=1) / observations.sigma_px
+               * np.sqrt(weights[BEARING] * keyframe_weight[observations.keyframe]))
     range_ = (np.abs(np.linalg.norm(p_cam, axis=1) - observations.range_m)
               * np.sqrt(weights[RANGE]) / observations.sigma_m)
 
-    def huber_squares(whitened: np.ndarray) -> float:
-        return float(np.sum(np.where(whitened <= huber, whitened ** 2,
-                                     2.0 * huber * whitened - huber ** 2)))
+    def huber_squares(whitened: np.ndarray) -> np.ndarray:
+        return np.where(whitened <= huber, whitened ** 2, 2.0 * huber * whitened - huber ** 2)
 
-    return {BEARING: huber_squares(bearing), RANGE: huber_squares(range_)}
+    bearings = np.where(in_front, huber_squares(bearing), 0.0)
+    return {BEARING: float(np.sum(bearings)),
+            RANGE: float(np.sum(huber_squares(range_)))}, bearings
 
 
 def _usable(keyframe: Keyframe | None) -> bool:
