@@ -351,7 +351,7 @@ class BundleConfig:
     max_reprojection_px: float = setting(8.0, above(0))
     huber: float = setting(1.345, above(0))  # kernel width, in whitened residuals
     # solutions at most: the weights are measured again after each (on fr1/rpy the keyframes'
-    # settle in 9-10, the kinds' in 3-4)
+    # settle in 9-12, the kinds' in 3-4)
     rounds: int = setting(12, at_least(1))
 
 
