@@ -440,6 +440,40 @@ def test_the_native_matcher_finds_opencv_s_matches():
     np.testing.assert_array_equal(helper.nearest(everything, words), expected)
 
 
+def test_the_eight_row_scan_finds_what_the_scalar_scan_finds():
+    """AVX-512's eight-train-rows-at-a-time scan against the row-at-a-time one: the same
+    matches, distances and nearest rows, to the index among equal distances, for train sets
+    of every size around whole blocks of eight, few distinct descriptors (ties everywhere) and
+    many, and the ratio and mutual tests on and off. Skips where the CPU has no vector
+    popcount (the helper then scans a row at a time)."""
+    from kinect_slam.frontend import match_native
+    helper = match_native.helper()
+    assert helper is not None
+    if not helper.vector(True):
+        pytest.skip('this CPU has no AVX-512 vector popcount: the scalar scan is the only one')
+    rng = np.random.default_rng(11)
+    try:
+        for m in (1, 2, 7, 8, 9, 15, 16, 17, 63, 300):
+            for distinct in (3, 1000):  # 3: rows of a few patterns only, equal distances
+                patterns = rng.integers(0, 256, (distinct, 32), dtype=np.uint8)
+                train = patterns[rng.integers(0, distinct, m)]
+                query = patterns[rng.integers(0, distinct, 40)] ^ (
+                    rng.integers(0, 256, (40, 32), dtype=np.uint8)
+                    & rng.integers(0, 256, (40, 32), dtype=np.uint8) & 0x21)
+                found = []
+                for vector in (True, False):
+                    assert helper.vector(vector) == vector
+                    found.append([helper.nearest(query, train)] + [
+                        part for ratio, mutual in ((0.8, True), (0.95, False), (1.0, True))
+                        for part in helper.match(query, train, ratio, mutual)])
+                for eight, one in zip(*found):
+                    np.testing.assert_array_equal(eight, one)
+                np.testing.assert_array_equal(
+                    found[0][0], np.argmin(match_native.hamming_distances(query, train), axis=1))
+    finally:
+        helper.vector(True)
+
+
 def test_without_the_matching_helper_opencv_matches(monkeypatch, caplog, views):
     """A helper built from another interface version is refused with one warning; OpenCV
     matches, to the same result. Float descriptors (SIFT, SURF) never reach the helper."""

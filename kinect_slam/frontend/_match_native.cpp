@@ -17,11 +17,26 @@
 // Matches come out in query order with their distance. Rows are `bytes` long, a multiple of 8
 // (ORB's 32); the distance is the popcount of the XOR, 64 bits at a time. It runs on one thread
 // (ctypes releases the GIL).
+//
+// For 32-byte rows on a CPU with AVX-512's vector popcount (VPOPCNTDQ: Intel since Ice Lake,
+// AMD since Zen 4) the scan takes eight train rows at once (ScanAll8): the train rows are laid
+// out word by word in blocks of eight, each lane keeps its own nearest, second and index (and
+// each train row its nearest query), and the lanes are merged by the same rules, so it finds
+// what the scalar scan finds, to the index among equal distances. ks_match_vector chooses
+// between the two (the tests compare them).
 #include <cstdint>
 #include <cstring>
 #include <limits>
 #include <new>
 #include <vector>
+
+#if defined(__GNUC__) && defined(__x86_64__)
+#include <immintrin.h>
+#define KS_VECTOR 1
+#define KS_AVX512 __attribute__((target("avx512f,avx512vl,avx512vpopcntdq")))
+#else
+#define KS_VECTOR 0
+#endif
 
 namespace {
 
@@ -95,6 +110,124 @@ void ScanAll(const uint8_t* query_bytes, int64_t n, const uint8_t* train_bytes, 
   }
 }
 
+#if KS_VECTOR
+bool g_vector = false;  // ks_match_vector: the eight-row scan, where the CPU has it
+
+// The n x m scan of 32-byte rows, eight train rows at a time (see the top of this file); the
+// same outputs as ScanAll.
+template <bool kColumns>
+KS_AVX512 void ScanAll8(const uint8_t* query_bytes, int64_t n, const uint8_t* train_bytes,
+                        int64_t m, std::vector<int32_t>* best, std::vector<int32_t>* second,
+                        std::vector<int32_t>* best_index, std::vector<int32_t>* column_best,
+                        std::vector<int32_t>* column_index) {
+  const int64_t blocks = (m + 7) / 8;
+  // block b, word k, lane l: word k of train row 8b + l (rows past m are zero and masked)
+  std::vector<uint64_t> train(blocks * 32, 0);
+  for (int64_t j = 0; j < m; ++j) {
+    uint64_t row[4];
+    std::memcpy(row, train_bytes + j * 32, 32);
+    for (int k = 0; k < 4; ++k) train[(j / 8) * 32 + k * 8 + j % 8] = row[k];
+  }
+  const int32_t kFar = std::numeric_limits<int32_t>::max();
+  best->assign(n, 0);
+  second->assign(n, 0);
+  best_index->assign(n, -1);
+  // per train row: its nearest query's distance and index (padded to whole blocks)
+  std::vector<int64_t> columns_best(kColumns ? blocks * 8 : 0, kFar);
+  std::vector<int64_t> columns_index(kColumns ? blocks * 8 : 0, -1);
+  const __m512i lanes = _mm512_set_epi64(7, 6, 5, 4, 3, 2, 1, 0);
+  const __m512i far = _mm512_set1_epi64(kFar);
+  for (int64_t i = 0; i < n; ++i) {
+    uint64_t q[4];
+    std::memcpy(q, query_bytes + i * 32, 32);
+    const __m512i q0 = _mm512_set1_epi64(static_cast<long long>(q[0]));
+    const __m512i q1 = _mm512_set1_epi64(static_cast<long long>(q[1]));
+    const __m512i q2 = _mm512_set1_epi64(static_cast<long long>(q[2]));
+    const __m512i q3 = _mm512_set1_epi64(static_cast<long long>(q[3]));
+    const __m512i row = _mm512_set1_epi64(i);
+    __m512i d1 = far, d2 = far, j1 = _mm512_set1_epi64(-1);
+    for (int64_t b = 0; b < blocks; ++b) {
+      const uint64_t* t = train.data() + b * 32;
+      __m512i d = _mm512_popcnt_epi64(_mm512_xor_si512(q0, _mm512_loadu_si512(t)));
+      d = _mm512_add_epi64(d, _mm512_popcnt_epi64(_mm512_xor_si512(q1, _mm512_loadu_si512(t + 8))));
+      d = _mm512_add_epi64(d,
+                           _mm512_popcnt_epi64(_mm512_xor_si512(q2, _mm512_loadu_si512(t + 16))));
+      d = _mm512_add_epi64(d,
+                           _mm512_popcnt_epi64(_mm512_xor_si512(q3, _mm512_loadu_si512(t + 24))));
+      const int64_t valid = m - b * 8;
+      if (valid < 8) {
+        d = _mm512_mask_blend_epi64(static_cast<__mmask8>((1u << valid) - 1), far, d);
+      }
+      // a lane's rows come in increasing order: a strictly nearer one takes the index
+      const __mmask8 nearer = _mm512_cmplt_epi64_mask(d, d1);
+      d2 = _mm512_min_epi64(d2, _mm512_max_epi64(d, d1));
+      d1 = _mm512_min_epi64(d, d1);
+      j1 = _mm512_mask_blend_epi64(nearer, j1,
+                                   _mm512_add_epi64(lanes, _mm512_set1_epi64(b * 8)));
+      if (kColumns) {
+        int64_t* cb = columns_best.data() + b * 8;
+        int64_t* ci = columns_index.data() + b * 8;
+        const __m512i column = _mm512_loadu_si512(cb);
+        const __mmask8 taken = _mm512_cmplt_epi64_mask(d, column);
+        _mm512_storeu_si512(cb, _mm512_mask_blend_epi64(taken, column, d));
+        _mm512_mask_storeu_epi64(ci, taken, row);
+      }
+    }
+    // merge the lanes: the nearest is the lowest index among the lanes' equal nearest ones,
+    // the second the smaller of that lane's second and every other lane's nearest
+    int64_t lane_d1[8], lane_d2[8], lane_j1[8];
+    _mm512_storeu_si512(lane_d1, d1);
+    _mm512_storeu_si512(lane_d2, d2);
+    _mm512_storeu_si512(lane_j1, j1);
+    int chosen = -1;
+    for (int l = 0; l < 8; ++l) {
+      if (lane_j1[l] < 0) continue;
+      if (chosen < 0 || lane_d1[l] < lane_d1[chosen] ||
+          (lane_d1[l] == lane_d1[chosen] && lane_j1[l] < lane_j1[chosen])) chosen = l;
+    }
+    int64_t nearest = kFar, runner_up = kFar, index = -1;
+    if (chosen >= 0) {
+      nearest = lane_d1[chosen];
+      index = lane_j1[chosen];
+      runner_up = lane_d2[chosen];
+      for (int l = 0; l < 8; ++l) {
+        if (l != chosen && lane_d1[l] < runner_up) runner_up = lane_d1[l];
+      }
+    }
+    (*best)[i] = static_cast<int32_t>(nearest);
+    (*second)[i] = static_cast<int32_t>(runner_up);
+    (*best_index)[i] = static_cast<int32_t>(index);
+  }
+  if (kColumns) {
+    column_best->assign(columns_best.begin(), columns_best.begin() + m);
+    column_index->assign(columns_index.begin(), columns_index.begin() + m);
+  }
+}
+
+bool VectorSupported() {
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
+         __builtin_cpu_supports("avx512vpopcntdq");
+}
+#endif
+
+// ScanAll8 where it applies and is chosen, else ScanAll.
+template <bool kColumns>
+void Scan(const uint8_t* query_bytes, int64_t n, const uint8_t* train_bytes, int64_t m,
+          int64_t bytes, std::vector<int32_t>* best, std::vector<int32_t>* second,
+          std::vector<int32_t>* best_index, std::vector<int32_t>* column_best,
+          std::vector<int32_t>* column_index) {
+#if KS_VECTOR
+  if (g_vector && bytes == 32) {
+    ScanAll8<kColumns>(query_bytes, n, train_bytes, m, best, second, best_index, column_best,
+                       column_index);
+    return;
+  }
+#endif
+  ScanAll<kColumns>(query_bytes, n, train_bytes, m, bytes, best, second, best_index,
+                    column_best, column_index);
+}
+
 // Row counts the int32 indices hold, and whole 64-bit words per row.
 bool Valid(int64_t n, int64_t m, int64_t bytes) {
   return bytes > 0 && bytes % 8 == 0 && n >= 0 && m >= 0 &&
@@ -105,7 +238,20 @@ bool Valid(int64_t n, int64_t m, int64_t bytes) {
 
 extern "C" {
 
-int ks_match_abi() { return 1; }
+int ks_match_abi() { return 2; }
+
+// enable: 1 to scan eight 32-byte rows at a time where this CPU can (AVX-512 VPOPCNTDQ), 0 for
+// the scalar scan; returns 1 when the eight-row scan is now in use. Set once, before matching
+// starts (the helper's load does, then the tests).
+int ks_match_vector(int enable) {
+#if KS_VECTOR
+  g_vector = enable && VectorSupported();
+  return g_vector ? 1 : 0;
+#else
+  (void)enable;
+  return 0;
+#endif
+}
 
 // 1 when this CPU has the popcnt instruction the scan is compiled for.
 int ks_match_supported() {
@@ -128,8 +274,8 @@ int64_t ks_match_hamming(const uint8_t* query_bytes, int64_t n, const uint8_t* t
   if (n < 1 || m < 2) return 0;
   try {
     std::vector<int32_t> best, second, best_index, column_best, column_index;
-    ScanAll<true>(query_bytes, n, train_bytes, m, bytes, &best, &second, &best_index,
-                  &column_best, &column_index);
+    Scan<true>(query_bytes, n, train_bytes, m, bytes, &best, &second, &best_index,
+               &column_best, &column_index);
     int64_t count = 0;
     for (int64_t i = 0; i < n; ++i) {
       if (!(static_cast<double>(best[i]) < ratio * static_cast<double>(second[i]))) continue;
@@ -154,8 +300,8 @@ int ks_match_nearest(const uint8_t* query_bytes, int64_t n, const uint8_t* train
   if (m < 1) return -3;
   try {
     std::vector<int32_t> best, second, best_index;
-    ScanAll<false>(query_bytes, n, train_bytes, m, bytes, &best, &second, &best_index, nullptr,
-                   nullptr);
+    Scan<false>(query_bytes, n, train_bytes, m, bytes, &best, &second, &best_index, nullptr,
+                nullptr);
     for (int64_t i = 0; i < n; ++i) out_index[i] = best_index[i];
     return 0;
   } catch (const std::bad_alloc&) {
