@@ -547,7 +547,7 @@ def test_the_vocabulary_trains_beside_the_tracking_and_takes_over_on_time(
     swaps = vocabulary_swaps(resumed, frames[count:])
     assert swaps == [n for n in fast_swaps if n > len(first.keyframes)]
     for T_a, T_b in zip(fast.trajectory().poses, resumed.trajectory().poses):
-        error = invert(T_a) @ T_b  # the restored graph is solved afresh: see below
+        error = invert(T_a) @ T_b  # solved afresh: test_save_load_continue_equals_uninterrupted
         assert np.linalg.norm(error[:3, 3]) < 0.002
 
 
