@@ -16,7 +16,10 @@ published frame by frame (before the window and loop closures moved them: what a
 RPE over 1 s, gross steps (per-frame motion wrong by more than 3 cm or 3 degrees against the
 ground truth) and of them those tracking accepted (from one tracked frame to the next tracked
 one, weak and lost frames left out), lost and weak frames, keyframes, loops, fps and the CPU
-time of the run (all threads: steadier than fps on a shared machine).
+time of the run (all threads: steadier than fps on a shared machine). Below it, for each
+sequence and mode, new against old run by run: old and new alternate seed by seed, and each new
+run's fps and CPU are taken over those of the old run just before it (median of the seeds), so
+a change in the machine's load between blocks of runs does not decide the comparison.
 
 `--seeds N` runs each row with the RANSAC seeds 0..N-1 and shows each figure as the mean, with
 the smallest and largest in brackets. On fr1/rpy a change in the third decimal of one frame's
@@ -31,6 +34,7 @@ import argparse
 import datetime
 import os
 import platform
+import statistics
 import time
 from pathlib import Path
 
@@ -109,11 +113,14 @@ def main() -> None:
           'RPE [deg/s] | gross steps | of them tracked | lost | weak | keyframes | loops | fps | '
           'CPU [s] |')
     print('|---' * 15 + '|')
+    pairs = []
     for name, opener in found.items():
         for mode, overrides in MODES.items():
-            for tracking, extra in (('old', OLD), ('new', [])):
-                runs = []
-                for seed in range(args.seeds):
+            # old and new alternate seed by seed, so a change in the machine's load between
+            # them (these machines are shared) falls on both: fps is compared run by run
+            runs: dict[str, list[dict]] = {'old': [], 'new': []}
+            for seed in range(args.seeds):
+                for tracking, extra in (('old', OLD), ('new', [])):
                     config = Config().apply_overrides(['mapping.enabled=false', *overrides,
                                                        *extra, *args.set,
                                                        f'ransac.seed={seed}'])
@@ -122,19 +129,40 @@ def main() -> None:
                     cpu = time.process_time()
                     metrics = run(sequence, config, observers=[progress]).metrics
                     metrics['cpu_s'] = time.process_time() - cpu
-                    runs.append(metrics)
+                    runs[tracking].append(metrics)
+            for tracking in ('old', 'new'):
+                print(row(name, mode, tracking, runs[tracking]), flush=True)
+            pairs.append((name, mode, runs['old'], runs['new']))
+    print()
+    print('new against old, run by run (each seed\'s new run over the old run just before it): '
+          'fps and CPU change, median (smallest to largest)')
+    for name, mode, old, new in pairs:
+        print(f'- {name}, {mode}: fps {ratios(new, old, "fps")}, CPU {ratios(new, old, "cpu_s")}')
 
-                def column(key: str, fmt: str, scale: float = 1.0) -> str:
-                    return spread([metrics.get(key) for metrics in runs], fmt, scale)
-                print(f"| {name} | {mode} | {tracking} | {column('ate_rmse_m', '.2f', 100)} | "
-                      f"{column('online_ate_rmse_m', '.2f', 100)} | "
-                      f"{column('rpe_trans_rmse_m_per_s', '.2f', 100)} | "
-                      f"{column('rpe_rot_rmse_deg_per_s', '.2f')} | "
-                      f"{column('gross_steps', '.3g')} | {column('gross_steps_tracked', '.3g')} | "
-                      f"{column('lost_frames', '.3g')} | {column('weak_frames', '.3g')} | "
-                      f"{column('keyframes', '.3g')} | "
-                      f"{column('loop_closures_accepted', '.3g')} | "
-                      f"{column('fps', '.1f')} | {column('cpu_s', '.1f')} |", flush=True)
+
+def row(name: str, mode: str, tracking: str, runs: list[dict]) -> str:
+    """One table row: each figure over the seeds' runs (spread)."""
+    def column(key: str, fmt: str, scale: float = 1.0) -> str:
+        return spread([metrics.get(key) for metrics in runs], fmt, scale)
+    return (f"| {name} | {mode} | {tracking} | {column('ate_rmse_m', '.2f', 100)} | "
+            f"{column('online_ate_rmse_m', '.2f', 100)} | "
+            f"{column('rpe_trans_rmse_m_per_s', '.2f', 100)} | "
+            f"{column('rpe_rot_rmse_deg_per_s', '.2f')} | "
+            f"{column('gross_steps', '.3g')} | {column('gross_steps_tracked', '.3g')} | "
+            f"{column('lost_frames', '.3g')} | {column('weak_frames', '.3g')} | "
+            f"{column('keyframes', '.3g')} | "
+            f"{column('loop_closures_accepted', '.3g')} | "
+            f"{column('fps', '.1f')} | {column('cpu_s', '.1f')} |")
+
+
+def ratios(new: list[dict], old: list[dict], key: str) -> str:
+    """new / old of `key`, pair by pair: the median (smallest-largest), as a percentage change."""
+    values = sorted(n[key] / o[key] - 1.0 for n, o in zip(new, old) if o.get(key))
+    if not values:
+        return '-'
+    median = statistics.median(values)
+    return (f'{100 * median:+.1f} %' if len(values) == 1 else
+            f'{100 * median:+.1f} % ({100 * values[0]:+.1f} to {100 * values[-1]:+.1f} %)')
 
 
 if __name__ == '__main__':
