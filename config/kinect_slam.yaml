@@ -22,6 +22,7 @@
     depth_transport: raw       # or compressedDepth (depth_topic/compressedDepth)
     map_period: 1.0
     map_dir: kinect_slam_map
+    save_on_shutdown: false    # true: save into map_dir when stopped, after the final optimization
     publish_octomap: true
     octomap_period: 2.0
     data:

@@ -101,6 +101,7 @@ class Slam:
         self._last_frame: RgbdFrame | None = None  # (odometry.keyframe_from_previous)
         self.graph = self.loop_closer = None
         self.bundle: dict | None = None  # what the final bundle adjustment did (finish)
+        self.finished = False  # finish() ran after the last frame processed
         if self.config.loop_closure.enabled:
             from kinect_slam.backend.pose_graph import PoseGraph  # gtsam: only when needed
             cfg = self.config.loop_closure
@@ -149,6 +150,7 @@ class Slam:
         """Track one frame. An unusable frame (see RgbdFrame.validate, or a stamp not after
         the previous frame's) is skipped (warning, counted) and None returned. prepared: the
         frame's preparer() result, computed on another thread (else computed here)."""
+        self.finished = False
         try:
             if not isinstance(frame, RgbdFrame):
                 raise FrameError(f'expected an RgbdFrame, got {type(frame).__name__}')
@@ -421,9 +423,11 @@ class Slam:
             self.mapper.wait()  # a levelling under way is in place (or failed) first
             lower_by_m = None if self.mapper.floor is None else 0.1
             if self.mapper.level_to_floor(self.keyframes, wait=True, lower_by_m=lower_by_m):
+                self.finished = True
                 return  # that rebuilt the map at the final poses
         if moved and self.mapper is not None:
             self.mapper.follow(self.keyframes, wait=True)
+        self.finished = True
 
     def _bundle_adjust(self) -> None:
         """The keyframes adjusted with the points they share (backend/bundle.py), after the
@@ -629,6 +633,7 @@ class Slam:
             'loop_closures_rejected': counters.loops_rejected,
             'window_edges': counters.window_edges - counters.window_edges_removed,
             'optimization_ms': counters.optimization_ms,
+            'finished': self.finished,
         }
         if self.odometry.gicp_lever:  # the depth geometry's offset GICP was fused with
             metrics['depth_offset_m'] = self.odometry.lever.offset_m.tolist()

@@ -22,7 +22,8 @@ def share_path(*parts: str) -> PathJoinSubstitution:
 
 
 def node_arguments(use_sim_time: str = 'false') -> list[DeclareLaunchArgument]:
-    """namespace, params_file, use_sim_time (default `use_sim_time`) and the camera topics."""
+    """namespace, params_file, use_sim_time (default `use_sim_time`), shutdown_timeout and the
+    camera topics."""
     return [
         DeclareLaunchArgument('namespace', default_value='',
                               description='namespace of the nodes and their topics'),
@@ -33,6 +34,11 @@ def node_arguments(use_sim_time: str = 'false') -> list[DeclareLaunchArgument]:
         DeclareLaunchArgument('use_sim_time', default_value=use_sim_time,
                               description='follow /clock (a bag or rgbd_player with '
                                           'publish_clock:=true)'),
+        DeclareLaunchArgument('shutdown_timeout', default_value='60.0',
+                              description='seconds the tracking node gets to stop before '
+                                          'launch sends SIGTERM (rgbd_slam with '
+                                          'save_on_shutdown: the final optimization and the '
+                                          'saves)'),
         *[DeclareLaunchArgument(name, default_value=topic, description=f'{name.split("_")[0]} '
                                 f'topic (image_transport base name for compressed input)')
           for name, topic in DEFAULT_TOPICS.items()],
@@ -48,10 +54,13 @@ def rviz_arguments() -> list[DeclareLaunchArgument]:
 
 def tracking_node(executable: str, **parameters) -> Node:
     """rgbd_odometry or rgbd_slam with the arguments of node_arguments(); `parameters` are set
-    after the params file, so they win over it."""
+    after the params file, so they win over it. It gets shutdown_timeout seconds between
+    launch's SIGINT and its SIGTERM (launch's default, 5 s, is shorter than a final
+    optimization)."""
     topics = {name: LaunchConfiguration(name) for name in DEFAULT_TOPICS}
     return Node(package=PACKAGE, executable=executable, name=executable,
                 namespace=LaunchConfiguration('namespace'), output='screen', emulate_tty=True,
+                sigterm_timeout=LaunchConfiguration('shutdown_timeout'),
                 parameters=[LaunchConfiguration('params_file'),
                             {'use_sim_time': LaunchConfiguration('use_sim_time'), **topics,
                              **parameters}])

@@ -16,6 +16,8 @@ Publishes:
   published, computed at each frame's stamp.
 Services (std_srvs/Trigger): ~/save writes the map into map_dir; ~/reset starts from scratch.
 Both run on a thread of their own: the executor goes on while a map is written.
+With save_on_shutdown:=true the node saves the map on shutdown too, before and after the final
+optimization a `kinect-slam run` ends with (see after_tracking).
 ~/get_octomap (octomap_msgs/GetOctomap): the binary octomap of the map as it is.
 
 The tracking, back-end and map are the library's Slam: its Mapper keeps the octree in the node's
@@ -130,6 +132,10 @@ class RgbdSlamNode(RgbdTrackerNode):
         p = node_parameter
         self.map_frame = p(self, 'map_frame', 'map', 'frame of the corrected pose and the map')
         self.map_dir = p(self, 'map_dir', 'kinect_slam_map', 'folder ~/save writes the map into')
+        self.save_on_shutdown = p(
+            self, 'save_on_shutdown', False, 'on shutdown (Ctrl-C, SIGTERM) write the map into '
+            'map_dir, then run the final optimization `kinect-slam run` ends with (batch pose '
+            'graph; bundle adjustment with loops) and write it again')
         self.map_period = positive('map_period', p(
             self, 'map_period', 1.0, 'least seconds between map publications'), allow_zero=True)
         self.publish_markers = p(self, 'publish_markers', False, 'publish map_markers too')
@@ -332,13 +338,15 @@ class RgbdSlamNode(RgbdTrackerNode):
             metrics = {'sequence': f'{self.get_fully_qualified_name()} '
                                    f'({self.topics["rgb_topic"]})',
                        'frames': slam.counters.frames, **slam.metrics(), 'node': self.stats()}
-            write_results(folder, slam, slam.config, metrics)
+            problems = write_results(folder, slam, slam.config, metrics)
             frames = {'map_frame': self.map_frame, 'odom_frame': self.odom_frame,
                       'T_map_world': self.frames.T_base_cam.tolist(),
                       'note': 'map.bt and the grid are in map_frame; map/, trajectory.tum and '
                               'keyframes.tum in the library world frame (the first camera\'s '
                               'optical frame); T_map_world maps world into map_frame'}
             (folder / 'frames.yaml').write_text(yaml.safe_dump(frames, sort_keys=False))
+        if problems:  # the other files are written
+            raise DataError(f'{folder}: not every file was written: {"; ".join(problems)}')
         return folder
 
     async def _on_reset(self, request, response):
@@ -388,10 +396,37 @@ class RgbdSlamNode(RgbdTrackerNode):
         self._map_version = self.slam.mapper.version if self.slam.mapper is not None else 0
         self._map_published = 0.0
 
+    def after_tracking(self) -> None:
+        """save_on_shutdown: the map as it is, then the final optimization, then the map
+        again. The first save is there because a shutdown may not wait for the second: `ros2
+        launch` escalates to SIGTERM after its sigterm_timeout and a signal during the clean-up
+        ends the process at once (runner.py); each file is replaced atomically, so a folder
+        holds one save or the other."""
+        if not self.save_on_shutdown:
+            return
+        log = self.get_logger()
+        if not self.slam.keyframes:
+            log.info('save_on_shutdown: no keyframe yet, no map to save')
+            return
+        try:
+            folder = self.save_map(self.map_dir)
+            log.info(f'map saved to {folder}; the final optimization runs (seconds on a long '
+                     f'run; the map is saved again after it)')
+            start = time.monotonic()
+            with self._slam_lock:
+                self.slam.finish()
+            self.save_map(self.map_dir)
+            log.info(f'map saved to {folder} after the final optimization '
+                     f'({time.monotonic() - start:.1f} s)')
+        except (KinectSlamError, OSError) as error:
+            log.error(f'save_on_shutdown: cannot save the map: {error}')
+        except Exception as error:  # noqa: BLE001 - the node must still be destroyed
+            log.error(f'save_on_shutdown: {type(error).__name__}: {error}')
+
     def destroy_node(self) -> None:
         for thread in getattr(self, '_background', []):  # a map being written is finished
             thread.join()
-        super().destroy_node()
+        super().destroy_node()  # after_tracking: save_on_shutdown
 
 
 def main(args: list[str] | None = None) -> None:

@@ -505,5 +505,11 @@ class RgbdTrackerNode(Node):
             self.get_logger().info(
                 f'stopped: {stats["tracked"]} frames tracked, {stats["dropped"]} dropped, '
                 f'skipped {stats["skipped"] or "none"}')
+            self.after_tracking()
         _LibraryLogging.detach(self._log_handler)
         super().destroy_node()
+
+    def after_tracking(self) -> None:
+        """A subclass's last work on the library's state, from destroy_node: no frame is being
+        tracked any more (the queue has stopped) and the library still logs to the node's
+        logger; the node's publishers are still there."""

@@ -4,7 +4,8 @@
 lockstep: the player waits for each frame's odometry (as fast as the SLAM goes, nothing
 dropped); otherwise it plays at `rate` times real time. The player publishes /clock and the
 nodes follow it (use_sim_time), so timers and TF run on the recording's time at any rate.
-The launch ends when the player has played the sequence (exit_when_done).
+The launch ends when the player has played the sequence (exit_when_done); with
+save_on_shutdown:=true rgbd_slam then saves the map (map_dir) as `kinect-slam run` would.
 """
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, EmitEvent, RegisterEventHandler
@@ -29,6 +30,9 @@ def generate_launch_description() -> LaunchDescription:
                               description='seconds between finding the SLAM node and playing'),
         DeclareLaunchArgument('exit_when_done', default_value='true',
                               description='shut the launch down when the player is done'),
+        DeclareLaunchArgument('save_on_shutdown', default_value='false',
+                              description='rgbd_slam saves the map into its map_dir when the '
+                                          'launch ends, after the final optimization'),
     ]
     # rgbd_player's own defaults for the topics are the nodes' defaults; the arguments keep them
     # together when they are changed
@@ -51,5 +55,7 @@ def generate_launch_description() -> LaunchDescription:
     # distortion (TUM fr1/fr2), which the CLI applies too
     return LaunchDescription([
         *arguments, *node_arguments(use_sim_time='true'), *rviz_arguments(),
-        tracking_node('rgbd_slam', reliable=True, **{'data.camera_info_distortion': True}),
+        tracking_node('rgbd_slam', reliable=True,
+                      save_on_shutdown=LaunchConfiguration('save_on_shutdown'),
+                      **{'data.camera_info_distortion': True}),
         player, shutdown, rviz_node()])

@@ -174,6 +174,57 @@ def test_slam_latched_map_late_subscriber_and_save(executor, small_synthetic_fol
     _assert_localizes_a_published_frame(folder, small_synthetic_folder, capsys)
 
 
+def test_slam_saves_its_map_on_shutdown_after_the_final_optimization(
+        executor, small_synthetic_folder, tmp_path, capfd):
+    """save_on_shutdown: destroying the node (what Ctrl-C and SIGTERM lead to, runner.py)
+    writes the map into map_dir as it is, then runs the final optimization of `kinect-slam
+    run` and writes it again; the files hold the optimized map, on the ground truth."""
+    import json
+
+    from kinect_slam.datasets import open_sequence
+    from kinect_slam.evaluation import ate
+    from kinect_slam.io.trajectory import read_tum_trajectory
+    from kinect_slam.mapping.octree import OctreeMap
+    folder = tmp_path / 'map'
+    slam = make(RgbdSlamNode, executor, parameter_overrides=params(
+        map_dir=str(folder), reliable=True, save_on_shutdown=True))
+    ears, poses = listener(executor, Odometry, 'odom')
+    player = make(RgbdPlayerNode, executor, parameter_overrides=params(
+        source=str(small_synthetic_folder), intrinsics=SMALL_INTRINSICS, lockstep=True,
+        rate=0.0))
+    with running(executor, slam, ears, player):
+        play(executor, player)
+        assert spin_until(executor, lambda: len(poses) >= 20, 10)
+        assert not folder.exists() and not slam.slam.finished  # nothing saved before shutdown
+    log = capfd.readouterr().err
+    first, second = log.find(f'map saved to {folder}; the final optimization runs'), \
+        log.find(f'map saved to {folder} after the final optimization')
+    assert 0 <= first < second, log[-3000:]
+    assert slam.slam.finished
+    metrics = json.loads((folder / 'metrics.json').read_text())
+    assert metrics['finished'] is True and metrics['frames'] == 20
+    assert metrics['node']['processed'] == 20
+    assert not (folder / 'INCOMPLETE').exists()
+    # the second save: the keyframes as the final optimization left them
+    saved = read_tum_trajectory(folder / 'keyframes.tum')
+    final = slam.slam.keyframe_trajectory()
+    assert len(saved) == len(final) >= 2
+    np.testing.assert_allclose(saved.poses, final.poses, atol=1e-6)
+    groundtruth = open_sequence(small_synthetic_folder).groundtruth
+    assert ate(groundtruth, read_tum_trajectory(folder / 'trajectory.tum')).rmse < 0.02
+    assert len(OctreeMap.load(folder / 'map.bt').occupied_centers()) > 100
+
+
+def test_slam_save_on_shutdown_without_a_keyframe_says_so(executor, tmp_path, capfd):
+    folder = tmp_path / 'map'
+    slam = make(RgbdSlamNode, executor, parameter_overrides=params(
+        map_dir=str(folder), save_on_shutdown=True))
+    with running(executor, slam):
+        pass
+    assert 'save_on_shutdown: no keyframe yet, no map to save' in capfd.readouterr().err
+    assert not folder.exists()
+
+
 def _assert_localizes_a_published_frame(folder, sequence_folder, capsys, tolerance_m=0.05):
     """`kinect-slam localize MAP image.png --json` on a (non-keyframe) frame of the sequence:
     localized, at its ground-truth pose in the world frame (the first camera)."""

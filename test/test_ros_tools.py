@@ -6,6 +6,7 @@ Needs a sourced ROS 2 environment (/opt/ros/jazzy, or the underlay ./run.sh test
 ../shared/ros2 and sources); skipped without one. Every process runs in this test run's own DDS
 domain (ros_env).
 """
+import json
 import shutil
 import subprocess
 import xml.etree.ElementTree as ElementTree
@@ -317,6 +318,7 @@ def test_tum_replay_launch_equals_the_cli_tf_octomap_params(workspace, teddy_bag
                        'diagnostic_msgs/msg/DiagnosticArray'], tmp_path / 'echo.log', env)
     launch = RosProcess(['ros2', 'launch', PACKAGE, 'tum_replay.launch.py',
                          f'source:={teddy_bag}', 'lockstep:=true', 'exit_when_done:=false',
+                         'save_on_shutdown:=true',
                          'delay:=3.0'],  # this listener discovers rgbd_slam's topics meanwhile
                         tmp_path / 'launch.log', env)
     map_dir = tmp_path / 'kinect_slam_map'  # the params file's relative map_dir, in the cwd
@@ -345,7 +347,8 @@ def test_tum_replay_launch_equals_the_cli_tf_octomap_params(workspace, teddy_bag
         transforms = [tf_buffer.lookup_transform('map', 'base_link', pose.header.stamp)
                       for pose in poses]
         assert echo.wait(30) == 0, echo.text()
-        assert launch.stop() == 0, launch.text()[-3000:]
+        assert json.loads((map_dir / 'metrics.json').read_text())['finished'] is False
+        assert launch.stop() == 0, launch.text()[-3000:]  # Ctrl-C: save_on_shutdown
     finally:
         for process in (echo, launch):
             if process.running():
@@ -378,16 +381,26 @@ def test_tum_replay_launch_equals_the_cli_tf_octomap_params(workspace, teddy_bag
     assert _as_set(_decoded_octomap(served, tmp_path)) == saved_voxels
     assert len(saved_voxels) > 100
 
+    # on shutdown the node saved the map after the final optimization, as the CLI ends: the
+    # same keyframes, where they are after it
+    assert 'after the final optimization' in launch.text(), launch.text()[-3000:]
+    assert json.loads((map_dir / 'metrics.json').read_text())['finished'] is True
+    final = read_tum_trajectory(map_dir / 'keyframes.tum')
+    cli_keyframes = read_tum_trajectory(tmp_path / 'cli' / 'keyframes.tum')
+    np.testing.assert_allclose(final.stamps, cli_keyframes.stamps)
+    np.testing.assert_allclose(final.positions, cli_keyframes.positions, atol=0.005)
+
     _assert_params_round_trip(dump, env, tmp_path)
 
 
 def _assert_params_round_trip(dump: str, env, tmp_path: Path) -> None:
-    """The dump holds config/kinect_slam.yaml's values (tum_replay sets reliable and
-    use_sim_time itself); a node started with the dump as --params-file dumps the same."""
+    """The dump holds config/kinect_slam.yaml's values (tum_replay sets reliable,
+    use_sim_time and save_on_shutdown itself); a node started with the dump as --params-file
+    dumps the same."""
     dumped = yaml.safe_load(dump)['/rgbd_slam']['ros__parameters']
     package = yaml.safe_load((REPO / 'config' / 'kinect_slam.yaml').read_text())
     for key, value in _flat(package['/**/rgbd_slam']['ros__parameters']).items():
-        if key not in ('reliable', 'use_sim_time'):
+        if key not in ('reliable', 'use_sim_time', 'save_on_shutdown'):
             assert _flat(dumped)[key] == value, key
     assert _flat(dumped)['data.depth_scale'] is None  # dumped as null, read back as unset
     path = tmp_path / 'dump.yaml'
