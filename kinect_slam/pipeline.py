@@ -16,6 +16,7 @@ import queue
 import signal
 import threading
 import time
+from concurrent.futures import Future, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Protocol
@@ -37,6 +38,7 @@ from kinect_slam.io.trajectory import write_tum_trajectory
 from kinect_slam.native import display
 from kinect_slam.report_process import ReportProcess, ReportProcessError
 from kinect_slam.slam import Slam
+from kinect_slam.threads import on_thread
 from kinect_slam.types import RgbdFrame, TrackingStatus, Trajectory
 
 log = logging.getLogger(__name__)
@@ -493,7 +495,8 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
         def map_folder():  # written on a thread while the report starts and the map files
             state = slam.state()  # are written (savez_compressed's zlib releases the GIL)
             map_document.update(state.document)
-            return _Beside(lambda: map_store.save_map(out / MAP_FOLDER, state))
+            return on_thread(lambda: map_store.save_map(out / MAP_FOLDER, state),
+                             'kinect_slam-results')
         steps.append((f'{MAP_FOLDER}/', map_folder, True))
     written: set[str] = set()
     drawing = []  # the report process, once it was given the folder
@@ -531,7 +534,7 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
             problems.append(f'{name}: {_one_line(failure)}')
             log.exception('%s not written', name)
         else:
-            if not isinstance(outcome, _Beside):  # written once its thread is done
+            if not isinstance(outcome, Future):  # written once its thread is done
                 written.add(name.rstrip('/'))
             return outcome
         return None
@@ -542,11 +545,10 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
                 problems.append(f'{name}: not written (interrupted while writing)')
                 continue
             outcome = attempt(name, step)
-            if isinstance(outcome, _Beside):
+            if isinstance(outcome, Future):
                 beside.append((name, outcome))
     finally:  # a file of a thread is whole or removed before this returns (also on Ctrl-C)
-        for _, writing in beside:
-            writing.wait()
+        wait([writing for _, writing in beside])
     for name, writing in beside:
         attempt(name, writing.result)
     written.discard('report process')
@@ -605,32 +607,6 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
             map_store.remove_map(out / MAP_FOLDER)
         (out / INCOMPLETE).unlink()
     return problems
-
-
-class _Beside:
-    """A call run on a thread beside the steps after it; result() waits for it and raises
-    what it raised."""
-
-    def __init__(self, call: Callable[[], object]):
-        self._outcome, self._failure = None, None
-        self._thread = threading.Thread(target=self._run, args=(call,),
-                                        name='kinect_slam-results', daemon=True)
-        self._thread.start()
-
-    def _run(self, call: Callable[[], object]) -> None:
-        try:
-            self._outcome = call()
-        except BaseException as failure:  # raised again by result()
-            self._failure = failure
-
-    def wait(self) -> None:
-        self._thread.join()
-
-    def result(self) -> object:
-        self.wait()
-        if self._failure is not None:
-            raise self._failure
-        return self._outcome
 
 
 def groundtruth_window(groundtruth: Trajectory, trajectory: Trajectory,

@@ -11,7 +11,6 @@ the whole map, a missed one costs only drift, so every gate leans towards reject
 from __future__ import annotations
 
 import logging
-import threading
 from concurrent.futures import Future
 from dataclasses import dataclass
 
@@ -23,6 +22,7 @@ from kinect_slam.frontend.features import Features
 from kinect_slam.frontend.odometry import Keyframe, Odometry, fuse
 from kinect_slam.frontend.reprojection import refine_matches
 from kinect_slam.geometry import invert, rotation_angle, translation_norm, within
+from kinect_slam.threads import on_thread
 
 log = logging.getLogger(__name__)
 
@@ -213,9 +213,10 @@ class LoopCloser:
     def _train(self, keyframes: list[Keyframe]) -> None:
         """A vocabulary of these keyframes' descriptors, trained on a thread (add_keyframe)."""
         descriptors = np.concatenate([k.features.descriptors for k in keyframes])
-        self._training = (len(keyframes), _on_thread(
-            Vocabulary.train, descriptors, self.config.vocabulary_size,
-            self.odometry.extractor.binary))
+        size, binary = self.config.vocabulary_size, self.odometry.extractor.binary
+        # (the native matcher and numpy release the GIL)
+        self._training = (len(keyframes), on_thread(
+            lambda: Vocabulary.train(descriptors, size, binary), 'kinect_slam-vocabulary'))
 
     def candidates(self, keyframe: Keyframe, T_world_query: np.ndarray,
                    poses: dict[int, np.ndarray], exclude_recent: int | None = None) -> list[int]:
@@ -305,15 +306,3 @@ class LoopCloser:
         self.rejected_inconsistent += 1
         return None
 
-
-def _on_thread(call, *args) -> Future:
-    """call(*args) on a daemon thread (the native matcher and numpy release the GIL)."""
-    future: Future = Future()
-
-    def work():
-        try:
-            future.set_result(call(*args))
-        except BaseException as failure:  # raised by future.result()
-            future.set_exception(failure)
-    threading.Thread(target=work, name='kinect_slam-vocabulary', daemon=True).start()
-    return future
