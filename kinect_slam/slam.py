@@ -433,14 +433,19 @@ class Slam:
         """The keyframes adjusted with the points they share (backend/bundle.py), after the
         pose graph's solution; the graph (and iSAM2) then holds the adjusted poses. Only with
         loops: on a chain the GICP-fused edges are better than the sparse points."""
-        from kinect_slam.backend.bundle import bundle_adjust  # gtsam
+        from kinect_slam.backend.bundle import TooLarge, bundle_adjust  # gtsam
         cfg = self.config.bundle
         keyframes = {keyframe.id: keyframe for keyframe in self.keyframes
                      if keyframe.id in self.graph.poses}
         try:
             result = bundle_adjust(keyframes, self.graph.edges, self.odometry.matcher,
                                    cfg.max_distance_m, cfg.max_reprojection_px, cfg.huber,
-                                   cfg.rounds, self.graph.information_scale)
+                                   cfg.rounds, self.graph.information_scale,
+                                   cfg.max_observations)
+        except TooLarge as error:
+            log.warning('bundle adjustment skipped: %s; the pose graph\'s poses are kept', error)
+            self.bundle = {'skipped': str(error), 'observations': error.observations}
+            return
         except RuntimeError as error:  # GTSAM: e.g. an indeterminate linear system
             log.warning('bundle adjustment failed (%s): the pose graph\'s poses are kept',
                         first_line(error))

@@ -322,6 +322,21 @@ def test_bundle_adjustment_trusts_blurred_keyframes_less(monkeypatch):
     assert weighed[0] < 0.92 * alike[0] and weighed[1] < 0.85 * alike[1]
 
 
+def test_bundle_adjustment_larger_than_allowed_is_refused_before_solving():
+    from kinect_slam.backend.bundle import TooLarge
+    _, keyframes, edges = arc_of_keyframes(depth_noise=1.0, edge_noise=0.005)
+    before = {key: keyframe.T_world_cam.copy() for key, keyframe in keyframes.items()}
+    matcher = Matcher(Config().features, True)
+    observations = bundle_adjust(keyframes, edges, matcher, rounds=1).observations
+    assert bundle_adjust(keyframes, edges, matcher, rounds=1,
+                         max_observations=observations).observations == observations
+    with pytest.raises(TooLarge, match=f'{observations} observations, more than '
+                       f'bundle.max_observations \\({observations - 1}\\)'):
+        bundle_adjust(keyframes, edges, matcher, max_observations=observations - 1)
+    for key, keyframe in keyframes.items():  # bundle_adjust never moves them itself
+        np.testing.assert_array_equal(keyframe.T_world_cam, before[key])
+
+
 def test_bundle_adjustment_needs_a_point_seen_twice():
     _, keyframes, edges = arc_of_keyframes(depth_noise=1.0, edge_noise=0.001)
     for key, keyframe in keyframes.items():  # no descriptor is shared any more
@@ -439,6 +454,15 @@ def test_loop_closure_halves_the_error_on_a_loop(loop_sequence):
     pose_graph_only = run(loop_sequence, Config().apply_overrides(['bundle.enabled=false']))
     assert 'bundle_adjustment' not in pose_graph_only.metrics
     assert with_loops.metrics['ate_rmse_m'] < 0.9 * pose_graph_only.metrics['ate_rmse_m']
+    # a problem larger than allowed is not solved: the pose graph's poses stand, and it says so
+    capped = run(loop_sequence, Config().apply_overrides(
+        [f'bundle.max_observations={adjusted["observations"] - 1}']))
+    assert capped.metrics['bundle_adjustment'] == {
+        'skipped': f'{adjusted["observations"]} observations, more than '
+                   f'bundle.max_observations ({adjusted["observations"] - 1})',
+        'observations': adjusted['observations']}
+    assert capped.metrics['ate_rmse_m'] == pytest.approx(pose_graph_only.metrics['ate_rmse_m'],
+                                                         rel=0.05)
 
 
 @pytest.mark.slow

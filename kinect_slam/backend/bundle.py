@@ -57,6 +57,7 @@ import gtsam
 import numpy as np
 
 from kinect_slam.backend.pose_graph import Edge, anchor, between_factor
+from kinect_slam.errors import KinectSlamError
 from kinect_slam.frontend.features import Matcher
 from kinect_slam.frontend.odometry import Keyframe
 from kinect_slam.frontend.ransac import kinect_depth_sigma
@@ -168,20 +169,32 @@ def associate(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Matche
                         np.array(points).reshape(-1, 3))
 
 
+class TooLarge(KinectSlamError):
+    """The problem has more observations than bundle_adjust was allowed to solve."""
+
+    def __init__(self, observations: int, limit: int):
+        super().__init__(f'{observations} observations, more than bundle.max_observations '
+                         f'({limit})')
+        self.observations = observations
+
+
 def bundle_adjust(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Matcher,
                   max_distance_m: float = 0.04, max_reprojection_px: float = 8.0,
-                  huber: float = 1.345, rounds: int = 6, information_scale: float = 1.0
-                  ) -> BundleResult | None:
+                  huber: float = 1.345, rounds: int = 6, information_scale: float = 1.0,
+                  max_observations: int = 0) -> BundleResult | None:
     """The keyframes' poses adjusted with the points they share and the pose graph's `edges`
     (module docstring); None when no point is seen twice. `keyframes` without features (released
     by odometry.keep_keyframes) are held by their edges alone. rounds: solutions at most
     (variance components re-estimated after each); information_scale: the edges' first
-    weight."""
+    weight; max_observations: TooLarge is raised, before anything is solved, when there are
+    more (0: no limit)."""
     start = time.perf_counter()
     edges = [edge for edge in edges if edge.active and edge.i in keyframes and edge.j in keyframes]
     observations = associate(keyframes, edges, matcher, max_distance_m, max_reprojection_px)
     if not len(observations):
         return None
+    if max_observations and len(observations) > max_observations:
+        raise TooLarge(len(observations), max_observations)
     calibrations = {key: gtsam.Cal3_S2(*_pinhole(keyframe)) for key, keyframe in keyframes.items()
                     if _usable(keyframe)}
     values = gtsam.Values()
