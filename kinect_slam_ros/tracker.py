@@ -352,17 +352,21 @@ class RgbdTrackerNode(Node):
                     raise Skip(REJECTED, reasons[-1] if reasons else 'frame rejected')
                 self._last_stamp = frame.stamp
                 self.on_result(frame, result, rgb_msg.header)
-                record = result.diagnostics()
-                odometry = self.slam.odometry
-                if odometry.gicp_lever:  # the estimate so far, as metrics.json has it offline
-                    record['depth_offset_m'] = ' '.join(
-                        f'{value:.4f}' for value in odometry.lever.offset_m)
-                status = str(record.get('status', ''))
-                self.publish_diagnostics_of(
-                    rgb_msg.header, DIAGNOSTIC_LEVELS.get(status, DiagnosticStatus.WARN),
-                    status + (f': {record["cause"]}' if record.get('cause') else ''), record)
+                if self.diagnostics_pub is not None:
+                    self._publish_frame_diagnostics(rgb_msg.header, result)
         except Skip as skip:
             self.skip(skip.cause, str(skip), rgb_msg.header)
+
+    def _publish_frame_diagnostics(self, header: Header, result: TrackingResult) -> None:
+        record = result.diagnostics()
+        odometry = self.slam.odometry
+        if odometry.gicp_lever:  # the estimate so far, as metrics.json has it offline
+            record['depth_offset_m'] = ' '.join(f'{value:.4f}'
+                                                for value in odometry.lever.offset_m)
+        status = str(record.get('status', ''))
+        self.publish_diagnostics_of(
+            header, DIAGNOSTIC_LEVELS.get(status, DiagnosticStatus.WARN),
+            status + (f': {record["cause"]}' if record.get('cause') else ''), record)
 
     def _resolve_mount(self, header: Header) -> None:
         """The camera mounting from TF, once, before the first frame is tracked (the odom and
