@@ -64,11 +64,11 @@ def test_teddy_loop_closure_no_worse_and_no_false_loops(teddy_slam, teddy_odomet
 def test_fr1_rpy_odometry_accepts_no_gross_step(rpy_folder):
     """The hard sequence (fast rotation, blur, a rolling shutter), odometry alone as
     rgbd_odometry publishes it: no step wrong by more than 3 cm or 3 degrees accepted as
-    tracked, and the ATE within the issue's 2.5 cm (2.09 on 2026-12-24; RANSAC seeds 0-3
-    1.96-2.10). Each of the odometry's switches for this data is worth millimetres: without
-    GICP's lever (the uncertainty of its translation under a turn, from the depth geometry's
-    offset measured on the way) 2.66 cm, without keyframes from the frame before as well
-    3.22 cm."""
+    tracked, and the ATE within the issue's 2.5 cm (1.99 on 2026-12-25, RANSAC seeds 0-3
+    1.88-1.99, with the angular velocity's prior at 10 deg/s; at 17 deg/s 2.09, 1.96-2.10).
+    Each of the odometry's switches for this data is worth millimetres: without GICP's lever
+    (the uncertainty of its translation under a turn, from the depth geometry's offset measured
+    on the way) 2.84 cm, without keyframes from the frame before as well 3.14 cm."""
     metrics = run(open_sequence(rpy_folder), config(loop_closure__enabled=False)).metrics
     assert metrics['frames'] == 200 and metrics['lost_frames'] == 0
     assert metrics['gross_steps_tracked'] == 0 and metrics['weak_frames'] <= 2
@@ -88,16 +88,17 @@ def test_fr1_rpy_odometry_accepts_no_gross_step(rpy_folder):
 @pytest.mark.slow
 def test_fr1_rpy_full_slam_accepts_no_gross_step(rpy_folder):
     """Full SLAM on the hard sequence: no frame-to-frame step wrong by more than 3 cm or 3
-    degrees against the motion capture, and the ATE within 1.6 cm (1.50, RANSAC seeds 0-3
-    1.49-1.52, 2026-12-25; without weighing each keyframe's bearings 1.60; the pose graph alone
-    2.05, and its step into frame 53 3.0-3.5 cm in half the seeds). It takes the bundle
-    adjustment and keyframes from the frame before."""
+    degrees against the motion capture, and the ATE within the tracking issue's 1.5 cm (1.46,
+    RANSAC seeds 0-3 1.45-1.46, 2026-12-25, with the angular velocity's prior at 10 deg/s; at 17
+    1.49-1.52; without weighing each keyframe's bearings 1.60; the pose graph alone 2.05, and
+    its step into frame 53 3.0-3.5 cm in half the seeds). It takes the bundle adjustment and
+    keyframes from the frame before."""
     metrics = run(open_sequence(rpy_folder), config()).metrics
     assert metrics['frames'] == 200 and metrics['lost_frames'] == 0
     assert metrics['loop_closures_accepted'] >= 20
     assert metrics['bundle_adjustment']['points'] > 1000
     assert metrics['gross_steps'] == 0
-    assert metrics['ate_rmse_m'] <= 0.016
+    assert metrics['ate_rmse_m'] <= 0.015
 
 
 def test_bag_and_folder_give_the_same_trajectory(teddy_bag, teddy_folder):

@@ -8,11 +8,11 @@ velocity is estimated with its pose: the reprojection refinement (refine_pose_ro
 each row's time, starting from the step before's velocity as a prior; the matching and RANSAC
 use the features moved to the middle row's time with that prior, GICP and the keyframes the
 features and cloud moved with the refined velocity (deskew). The step before's velocity alone
-is 17 degrees a second off (median on fr1/rpy; 58 true): deskewing with it, or with the frame's
-own step, measured worse than not deskewing (README). The first keyframe, seen before any
-motion, is deskewed once the second frame is tracked. Rotation only: a handheld camera's
-translation over a readout (a few millimetres) is below what a frame's step measures (9 cm/s
-off), and estimating it too measured worse."""
+is 17 degrees a second off (median of the norm on fr1/rpy, 5-8 on each axis; 58 true):
+deskewing with it, or with the frame's own step, measured worse than not deskewing (README).
+The first keyframe, seen before any motion, is deskewed once the second frame is tracked.
+Rotation only: a handheld camera's translation over a readout (a few millimetres) is below
+what a frame's step measures (9 cm/s off), and estimating it too measured worse."""
 from __future__ import annotations
 
 import logging
@@ -44,9 +44,17 @@ OFF_THE_PRIOR = 'far from the motion prior'
 FEW_INLIERS = 'few feature inliers, no usable geometry'
 ESTIMATES_DISAGREE = 'features and GICP disagree'
 
-# The prior on a frame's angular velocity in the joint refinement: the step before's, with the
-# median of its error on fr1/rpy against the motion capture as its sigma (rad/s)
-OMEGA_PRIOR_SIGMA = np.radians(17.0)
+# The prior on a frame's angular velocity in the joint refinement: the step before's, with its
+# error on each axis as its sigma (rad/s). Against the motion capture that error is 5-8 deg/s
+# median on each axis on fr1/rpy and on teddy alike (a Gaussian's median |e| is 0.67 sigma:
+# sigma 10); 17 deg/s, the median of the error's norm, made the prior too weak. The features'
+# skew alone measures the velocity worse than the prior on every axis but the pan (per axis on
+# fr1/rpy 12-22 deg/s off with sigma 17, 11-14 with 10), so a tighter prior tracks better on
+# every sequence: 2026-12-25, seeds 0-3, fr1/rpy odometry 2.05 -> 1.93 cm, full SLAM 1.50 ->
+# 1.45, teddy 0.41 -> 0.41 / 0.42 -> 0.42, synthetic:shake's RPE 0.31 -> 0.23 deg/s. Tighter
+# still (5-7 deg/s) helped full SLAM more (1.31) but put one fr1/rpy odometry seed at 2.4 cm:
+# where the velocity changes within a step, the prior is off by much more than its median.
+OMEGA_PRIOR_SIGMA = np.radians(10.0)
 MAX_OMEGA = 2 * np.pi  # rad/s: a faster estimate is a failure of the refinement, not a motion
 # an angular velocity is taken over at most this long (longer: the frames between were weak or
 # lost, and their motion is not known well enough to deskew with)
