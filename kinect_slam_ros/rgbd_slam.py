@@ -400,8 +400,9 @@ class RgbdSlamNode(RgbdTrackerNode):
         """save_on_shutdown: the map as it is, then the final optimization, then the map
         again. The first save is there because a shutdown may not wait for the second: `ros2
         launch` escalates to SIGTERM after its sigterm_timeout and a signal during the clean-up
-        ends the process at once (runner.py); each file is replaced atomically, so a folder
-        holds one save or the other."""
+        ends the process at once (runner.py). Each file is replaced atomically (map/'s files
+        are written aside and renamed together, and a pair from two saves is refused on load),
+        and a folder whose second save was cut off keeps its INCOMPLETE file."""
         if not self.save_on_shutdown:
             return
         log = self.get_logger()
