@@ -267,7 +267,7 @@ def test_a_frame_with_few_inliers_leaves_the_keyframe_to_the_frame_before(tmp_pa
     frame that fires the rule leaves the keyframe to the frame before, at that frame's own
     tracked pose, and is tracked against it; the back-end, the trajectory and frames.csv take
     the frame before as the keyframe; the poses stay within 2 cm of the truth. Off, the frames
-    that fire the rule are the keyframes (fr1/rpy: README, Tracking on hard data)."""
+    that fire the rule are the keyframes (fr1/rpy: docs/measurements.md, Tracking on hard data)."""
     sequence, frames = sweep
     rules = ODOMETRY_ONLY + ['window.enabled=false', 'odometry.keyframe_min_inlier_ratio=0.5',
                              'odometry.keyframe_rotation_deg=90',

@@ -58,7 +58,7 @@ def sound(edge: Edge) -> Edge:
     factor projects it back); far off, it is broken (a covariance inverted where it was near
     singular), and its positive part is no measurement either. Kept, such an edge pulls the
     graph along whatever its positive part says: an odometry window solved on one ran a metre
-    away (README, Tracking on hard data). Weak, it keeps the graph connected, as
+    away (docs/measurements.md, Tracking on hard data). Weak, it keeps the graph connected, as
     Slam._tracking_information does with a non-finite one."""
     values = np.linalg.eigvalsh(0.5 * (edge.information + edge.information.T))
     if values[0] >= -INDEFINITE * max(values[-1], 0.0):
