@@ -437,10 +437,10 @@ MAP_FOLDER = 'map'
 INCOMPLETE = 'INCOMPLETE'
 
 
-def prepare_run_folder(out: str | Path) -> Path:
+def prepare_run_folder(out: str | Path, flag: str = '--out') -> Path:
     """Create the run folder and check results can be written there, before any work
-    (DataError in one line otherwise; files.prepare_output_folder)."""
-    return prepare_output_folder(out, RESULT_FILES, (MAP_FOLDER, 'report'))
+    (DataError in one line, naming it after `flag`, otherwise; files.prepare_output_folder)."""
+    return prepare_output_folder(out, RESULT_FILES, (MAP_FOLDER, 'report'), flag)
 
 
 def write_results(out: Path, slam: Slam, config: Config, metrics: dict,

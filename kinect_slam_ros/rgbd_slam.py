@@ -61,7 +61,7 @@ from kinect_slam.errors import ConfigError, DataError, KinectSlamError
 from kinect_slam.frontend.odometry import TrackingResult
 from kinect_slam.geometry import invert
 from kinect_slam.mapping.grid import UNKNOWN, OccupancyGrid2D
-from kinect_slam.pipeline import write_results
+from kinect_slam.pipeline import prepare_run_folder, write_results
 from kinect_slam.slam import Slam
 from kinect_slam.types import RgbdFrame
 from kinect_slam_ros.frames import OdometryChain
@@ -152,6 +152,11 @@ class RgbdSlamNode(RgbdTrackerNode):
         self.odom_tf_timeout = positive('odom_tf_timeout', p(
             self, 'odom_tf_timeout', 0.2, 'seconds a frame waits for odom -> base in TF '
             '(odom_from_tf)'), allow_zero=True)
+        if self.save_on_shutdown:  # told now, not when the robot stops after its mission
+            try:
+                prepare_run_folder(self.map_dir, flag='parameter map_dir')
+            except DataError as error:
+                raise ConfigError(f'save_on_shutdown: {error}') from None
         if self.odom_from_tf:
             if not self.base_frame:
                 raise ConfigError('parameter odom_from_tf needs a base_frame: TF\'s odometry '
@@ -335,6 +340,7 @@ class RgbdSlamNode(RgbdTrackerNode):
             slam = self.slam
             if not slam.keyframes:
                 raise DataError('no keyframe yet, nothing to save')
+            prepare_run_folder(folder, flag='map_dir')  # one line if it cannot be written
             metrics = {'sequence': f'{self.get_fully_qualified_name()} '
                                    f'({self.topics["rgb_topic"]})',
                        'frames': slam.counters.frames, **slam.metrics(), 'node': self.stats()}

@@ -111,16 +111,23 @@ def test_bag_lockstep_equals_offline(executor, teddy_bag):
     assert np.linalg.norm(expected.poses[-1][:3, 3]) > 0.1  # the camera did move
 
 
+def _slam_on_the_small_sequence(executor, folder, **slam_parameters):
+    """rgbd_slam (reliable, with slam_parameters), an odometry listener and a lockstep player
+    of the 20-frame synthetic folder: (slam, listener node, its messages, player)."""
+    slam = make(RgbdSlamNode, executor, parameter_overrides=params(
+        reliable=True, **slam_parameters))
+    ears, poses = listener(executor, Odometry, 'odom')
+    player = make(RgbdPlayerNode, executor, parameter_overrides=params(
+        source=str(folder), intrinsics=SMALL_INTRINSICS, lockstep=True, rate=0.0))
+    return slam, ears, poses, player
+
+
 def test_slam_latched_map_late_subscriber_and_save(executor, small_synthetic_folder, tmp_path,
                                                    capsys):
     """rgbd_slam publishes the library's map (in map_frame) latched; ~/save writes a map that
     `kinect-slam localize` localizes a frame of the sequence in; ~/reset clears it."""
-    slam = make(RgbdSlamNode, executor, parameter_overrides=params(
-        map_dir=str(tmp_path / 'map'), reliable=True, publish_markers=True))
-    ears, poses = listener(executor, Odometry, 'odom')
-    player = make(RgbdPlayerNode, executor, parameter_overrides=params(
-        source=str(small_synthetic_folder), intrinsics=SMALL_INTRINSICS, lockstep=True,
-        rate=0.0))
+    slam, ears, poses, player = _slam_on_the_small_sequence(
+        executor, small_synthetic_folder, map_dir=str(tmp_path / 'map'), publish_markers=True)
     with running(executor, slam, ears, player):
         play(executor, player)
         assert spin_until(executor, lambda: len(poses) >= 20, 10)
@@ -186,16 +193,13 @@ def test_slam_saves_its_map_on_shutdown_after_the_final_optimization(
     from kinect_slam.io.trajectory import read_tum_trajectory
     from kinect_slam.mapping.octree import OctreeMap
     folder = tmp_path / 'map'
-    slam = make(RgbdSlamNode, executor, parameter_overrides=params(
-        map_dir=str(folder), reliable=True, save_on_shutdown=True))
-    ears, poses = listener(executor, Odometry, 'odom')
-    player = make(RgbdPlayerNode, executor, parameter_overrides=params(
-        source=str(small_synthetic_folder), intrinsics=SMALL_INTRINSICS, lockstep=True,
-        rate=0.0))
+    slam, ears, poses, player = _slam_on_the_small_sequence(
+        executor, small_synthetic_folder, map_dir=str(folder), save_on_shutdown=True)
     with running(executor, slam, ears, player):
         play(executor, player)
         assert spin_until(executor, lambda: len(poses) >= 20, 10)
-        assert not folder.exists() and not slam.slam.finished  # nothing saved before shutdown
+        # map_dir made (and checked) at start-up, nothing saved before shutdown
+        assert folder.is_dir() and not any(folder.iterdir()) and not slam.slam.finished
     log = capfd.readouterr().err
     first, second = log.find(f'map saved to {folder}; the final optimization runs'), \
         log.find(f'map saved to {folder} after the final optimization')
@@ -215,6 +219,34 @@ def test_slam_saves_its_map_on_shutdown_after_the_final_optimization(
     assert len(OctreeMap.load(folder / 'map.bt').occupied_centers()) > 100
 
 
+def test_slam_save_on_shutdown_into_a_file_is_refused_at_start_up_and_at_shutdown(
+        executor, small_synthetic_folder, tmp_path, capfd):
+    """map_dir names a regular file: the node does not start (one line, as for any invalid
+    parameter); a map_dir that becomes a file while the node runs fails the save with one
+    error line naming it, nothing is raised out of destroy_node, the file is left as it was."""
+    blocker = tmp_path / 'not_a_folder'
+    blocker.write_text('a file where the map folder would go\n')
+    with pytest.raises(ConfigError, match=f'save_on_shutdown: parameter map_dir {blocker}: '
+                                          f'exists and is not a folder'):
+        make(RgbdSlamNode, executor, parameter_overrides=params(
+            map_dir=str(blocker), save_on_shutdown=True))
+    folder = tmp_path / 'map'
+    slam, ears, poses, player = _slam_on_the_small_sequence(
+        executor, small_synthetic_folder, map_dir=str(folder), save_on_shutdown=True)
+    assert folder.is_dir()  # made at start-up, where it was checked
+    with running(executor, slam, ears, player):
+        play(executor, player)
+        assert spin_until(executor, lambda: len(poses) >= 20, 10)
+        folder.rmdir()
+        folder.write_text('a file where the map folder would go\n')
+    errors = [line for line in capfd.readouterr().err.splitlines()
+              if 'save_on_shutdown' in line]
+    assert len(errors) == 1, errors
+    assert errors[0].endswith(f'save_on_shutdown: cannot save the map: map_dir {folder}: exists '
+                              f'and is not a folder'), errors
+    assert folder.read_text() == 'a file where the map folder would go\n'
+
+
 def test_slam_save_on_shutdown_without_a_keyframe_says_so(executor, tmp_path, capfd):
     folder = tmp_path / 'map'
     slam = make(RgbdSlamNode, executor, parameter_overrides=params(
@@ -222,7 +254,7 @@ def test_slam_save_on_shutdown_without_a_keyframe_says_so(executor, tmp_path, ca
     with running(executor, slam):
         pass
     assert 'save_on_shutdown: no keyframe yet, no map to save' in capfd.readouterr().err
-    assert not folder.exists()
+    assert not any(folder.iterdir())
 
 
 def _assert_localizes_a_published_frame(folder, sequence_folder, capsys, tolerance_m=0.05):
