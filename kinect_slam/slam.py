@@ -101,7 +101,9 @@ class Slam:
         self._last_frame: RgbdFrame | None = None  # (odometry.keyframe_from_previous)
         self.graph = self.loop_closer = None
         self.bundle: dict | None = None  # what the final bundle adjustment did (finish)
-        self.finished = False  # finish() ran after the last frame processed
+        # finish() ran after the last frame processed (its batch optimization; self.bundle
+        # says whether the bundle adjustment ran too)
+        self.finished = False
         if self.config.loop_closure.enabled:
             from kinect_slam.backend.pose_graph import PoseGraph  # gtsam: only when needed
             cfg = self.config.loop_closure
@@ -150,7 +152,6 @@ class Slam:
         """Track one frame. An unusable frame (see RgbdFrame.validate, or a stamp not after
         the previous frame's) is skipped (warning, counted) and None returned. prepared: the
         frame's preparer() result, computed on another thread (else computed here)."""
-        self.finished = False
         try:
             if not isinstance(frame, RgbdFrame):
                 raise FrameError(f'expected an RgbdFrame, got {type(frame).__name__}')
@@ -163,6 +164,7 @@ class Slam:
         except FrameError as error:
             self.skip(str(error))
             return None
+        self.finished = False  # a frame after the final optimization: the map goes on
         result = self.odometry.track(frame, prepared)
         if result.keyframe_from_previous:
             # the frame before became the keyframe: it goes to the back-end now, as a keyframe

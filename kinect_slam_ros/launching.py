@@ -34,7 +34,7 @@ def node_arguments(use_sim_time: str = 'false') -> list[DeclareLaunchArgument]:
         DeclareLaunchArgument('use_sim_time', default_value=use_sim_time,
                               description='follow /clock (a bag or rgbd_player with '
                                           'publish_clock:=true)'),
-        DeclareLaunchArgument('shutdown_timeout', default_value='60.0',
+        DeclareLaunchArgument('shutdown_timeout', default_value='120.0',
                               description='seconds the tracking node gets to stop before '
                                           'launch sends SIGTERM (rgbd_slam with '
                                           'save_on_shutdown: the final optimization and the '

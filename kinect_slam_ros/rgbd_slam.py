@@ -319,22 +319,27 @@ class RgbdSlamNode(RgbdTrackerNode):
     # ---- services (awaited on the executor, run on a thread of their own) ----------------
 
     async def _on_save(self, request, response):
+        """success: the map is saved; the message also names any file that was not."""
+        log = self.get_logger()
+        level = log.error
         try:
-            folder = await self._in_background(lambda: self.save_map(self.map_dir))
-            response.success, response.message = True, f'map saved to {folder}'
+            folder, problems = await self._in_background(lambda: self.save_map(self.map_dir))
+            response.success, response.message = True, f'map saved to {folder}' + (
+                f' (not written: {"; ".join(problems)})' if problems else '')
+            level = log.warning if problems else log.info
         except (KinectSlamError, OSError) as error:
             response.success, response.message = False, f'cannot save the map: {error}'
         except Exception as error:  # noqa: BLE001 - a failed save must not end the node
             response.success = False
             response.message = f'cannot save the map: {type(error).__name__}: {error}'
-        (self.get_logger().info if response.success else self.get_logger().error)(
-            response.message)
+        level(response.message)
         return response
 
-    def save_map(self, folder: str | Path) -> Path:
+    def save_map(self, folder: str | Path) -> tuple[Path, list[str]]:
         """Write the map into `folder` (created) as `kinect-slam run --out` does, plus
         frames.yaml; see the module docstring. Tracking waits meanwhile (its queue drops the
-        oldest pairs)."""
+        oldest pairs). Returns the folder and the files that could not be written (one line
+        each: write_results; the others are written); DataError when nothing can be."""
         folder = Path(folder)
         with self._slam_lock:
             slam = self.slam
@@ -351,9 +356,7 @@ class RgbdSlamNode(RgbdTrackerNode):
                               'keyframes.tum in the library world frame (the first camera\'s '
                               'optical frame); T_map_world maps world into map_frame'}
             (folder / 'frames.yaml').write_text(yaml.safe_dump(frames, sort_keys=False))
-        if problems:  # the other files are written
-            raise DataError(f'{folder}: not every file was written: {"; ".join(problems)}')
-        return folder
+        return folder, problems
 
     async def _on_reset(self, request, response):
         try:
@@ -405,26 +408,32 @@ class RgbdSlamNode(RgbdTrackerNode):
     def after_tracking(self) -> None:
         """save_on_shutdown: the map as it is, then the final optimization, then the map
         again. The first save is there because a shutdown may not wait for the second: `ros2
-        launch` escalates to SIGTERM after its sigterm_timeout and a signal during the clean-up
-        ends the process at once (runner.py). Each file is replaced atomically (map/'s files
-        are written aside and renamed together, and a pair from two saves is refused on load),
-        and a folder whose second save was cut off keeps its INCOMPLETE file."""
+        launch` escalates to SIGTERM after its sigterm_timeout, and a SIGTERM or a later
+        SIGINT during the clean-up ends the process at once (runner.py). Each file is replaced
+        atomically (map/'s files are written aside and renamed together, and a pair from two
+        saves is refused on load), and a folder whose save was cut off keeps its INCOMPLETE
+        file. A file that cannot be written is logged and the rest are still written; only a
+        save that can write nothing ends the sequence."""
         if not self.save_on_shutdown:
             return
         log = self.get_logger()
         if not self.slam.keyframes:
             log.info('save_on_shutdown: no keyframe yet, no map to save')
             return
+        def not_written(problems: list[str]) -> str:
+            return f' (not written: {"; ".join(problems)})' if problems else ''
         try:
-            folder = self.save_map(self.map_dir)
-            log.info(f'map saved to {folder}; the final optimization runs (seconds on a long '
-                     f'run; the map is saved again after it)')
+            folder, problems = self.save_map(self.map_dir)
+            (log.warning if problems else log.info)(
+                f'map saved to {folder}{not_written(problems)}; the final optimization runs '
+                f'(seconds on a long run; the map is saved again after it)')
             start = time.monotonic()
             with self._slam_lock:
                 self.slam.finish()
-            self.save_map(self.map_dir)
-            log.info(f'map saved to {folder} after the final optimization '
-                     f'({time.monotonic() - start:.1f} s)')
+            folder, problems = self.save_map(self.map_dir)
+            (log.warning if problems else log.info)(
+                f'map saved to {folder} after the final optimization '
+                f'({time.monotonic() - start:.1f} s){not_written(problems)}')
         except (KinectSlamError, OSError) as error:
             log.error(f'save_on_shutdown: cannot save the map: {error}')
         except Exception as error:  # noqa: BLE001 - the node must still be destroyed

@@ -504,16 +504,21 @@ class RgbdTrackerNode(Node):
 
     def destroy_node(self) -> None:
         if self.queue is not None:
-            self.queue.stop()
+            stopped = self.queue.stop()
             stats = self.stats()
             self.get_logger().info(
                 f'stopped: {stats["tracked"]} frames tracked, {stats["dropped"]} dropped, '
                 f'skipped {stats["skipped"] or "none"}')
-            self.after_tracking()
+            if stopped:
+                self.after_tracking()
+            else:  # it may still take a frame: nothing may build on the state it leaves
+                self.get_logger().warning('the tracking worker did not stop in time (a frame '
+                                          'still in progress): no work after the tracking')
         _LibraryLogging.detach(self._log_handler)
         super().destroy_node()
 
     def after_tracking(self) -> None:
-        """A subclass's last work on the library's state, from destroy_node: no frame is being
-        tracked any more (the queue has stopped) and the library still logs to the node's
-        logger; the node's publishers are still there."""
+        """A subclass's last work on the library's state, from destroy_node once the queue's
+        worker has ended (not called when it did not within the queue's stop timeout): no
+        frame is tracked any more, the library still logs to the node's logger, and the
+        node's publishers are still there."""

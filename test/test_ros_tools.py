@@ -348,7 +348,8 @@ def test_tum_replay_launch_equals_the_cli_tf_octomap_params(workspace, teddy_bag
                       for pose in poses]
         assert echo.wait(30) == 0, echo.text()
         assert json.loads((map_dir / 'metrics.json').read_text())['finished'] is False
-        assert launch.stop() == 0, launch.text()[-3000:]  # Ctrl-C: save_on_shutdown
+        # Ctrl-C: save_on_shutdown (two saves and the final optimization)
+        assert launch.stop(timeout=90) == 0, launch.text()[-3000:]
     finally:
         for process in (echo, launch):
             if process.running():
