@@ -215,8 +215,8 @@ class GicpConfig:
     # GICP registered (t_features - t_gicp = (R - I) c, least squares with a zero-mean prior
     # of lever_prior_m per axis) and adds (|c|^2 / 3) (R - I)(R - I)^T to GICP's translation
     # covariance before fusing the two. None: on for odometry alone (loop_closure off, as in
-    # rgbd_odometry), off with loop closure, where it measured worse (README: Tracking on
-    # hard data)
+    # rgbd_odometry), off with loop closure, where it measured worse (docs/measurements.md:
+    # Tracking on hard data)
     lever: bool | None = None
     lever_prior_m: float = setting(0.01, above(0))
 
@@ -235,8 +235,8 @@ class OdometryConfig:
     # instead and the frame is tracked again against it. false: the frame itself. None: true
     # for odometry alone (loop_closure off), false with loop closure. On with loop closure
     # too since the bundle adjustment: fr1/rpy full SLAM no gross step in any seed (0.75 a
-    # seed without), 1.58 -> 1.60 cm, the synthetic loop 0.62 -> 0.52 cm (README: Tracking on
-    # hard data)
+    # seed without), 1.58 -> 1.60 cm, the synthetic loop 0.62 -> 0.52 cm
+    # (docs/measurements.md: Tracking on hard data)
     keyframe_from_previous: bool | None = True
     constant_velocity: bool = True
     # larger jumps are treated as tracking failures

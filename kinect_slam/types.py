@@ -154,7 +154,8 @@ MAX_READOUT_S = 1.0  # a longer readout is a typo (a frame rate, or milliseconds
 # A Kinect v1 (and an Asus Xtion) colour camera is a rolling shutter read out at VGA timing: at
 # 30 Hz, 480 of the frame's 525 line times (the rest is vertical blanking), so the last row is
 # exposed 480 / 525 / 30 s = 30.5 ms after the first. Not fitted to any sequence: on fr1/rpy
-# the correction helps at 20-40 ms and a readout of the wrong sign wrecks the tracking (README).
+# the correction helps at 20-40 ms and a readout of the wrong sign wrecks the tracking
+# (docs/measurements.md).
 KINECT_READOUT_S = 480 / 525 / 30
 
 # Calibrations published with the TUM RGB-D benchmark (colour camera, ROS default for fr3), with

@@ -9,8 +9,9 @@ each row's time, starting from the step before's velocity as a prior; the matchi
 use the features moved to the middle row's time with that prior, GICP and the keyframes the
 features and cloud moved with the refined velocity (deskew). The step before's velocity alone
 is 17 degrees a second off (median of the norm on fr1/rpy, 5-8 on each axis; 58 true):
-deskewing with it, or with the frame's own step, measured worse than not deskewing (README).
-The first keyframe, seen before any motion, is deskewed once the second frame is tracked.
+deskewing with it, or with the frame's own step, measured worse than not deskewing
+(docs/measurements.md). The first keyframe, seen before any motion, is deskewed once the
+second frame is tracked.
 Rotation only: a handheld camera's translation over a readout (a few millimetres) is below
 what a frame's step measures (9 cm/s off), and estimating it too measured worse."""
 from __future__ import annotations
