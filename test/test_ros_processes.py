@@ -193,3 +193,37 @@ def test_best_effort_vga_images_cross_processes(ros2_run, tmp_path):
     assert f'played {frames} frames' in player_log.read_text()
     assert f'stopped: {frames} frames tracked, 0 dropped' in node_log.read_text(), \
         node_log.read_text()[-2000:]
+
+
+def test_sigterm_saves_the_map_with_save_on_shutdown(ros2_run, small_synthetic_folder, tmp_path):
+    """What `docker stop` or systemd does to a robot's node: SIGTERM to rgbd_slam with
+    save_on_shutdown after a lockstep replay. It exits 0 with the map saved twice, the second
+    time after the final optimization."""
+    import json
+    executable, env = ros2_run
+    map_dir, node_log, player_log = tmp_path / 'map', tmp_path / 'node.log', tmp_path / 'p.log'
+    with open(node_log, 'w') as node_out:
+        node = subprocess.Popen([executable('rgbd_slam'), '--ros-args', '-p', 'reliable:=true',
+                                 '-p', 'save_on_shutdown:=true', '-p', f'map_dir:={map_dir}'],
+                                env=env, stdout=node_out, stderr=subprocess.STDOUT)
+    try:
+        with open(player_log, 'w') as player_out:
+            player = subprocess.run(
+                [executable('rgbd_player'), '--ros-args', '-p',
+                 f'source:={small_synthetic_folder}', '-p', 'lockstep:=true', '-p', 'rate:=0.0',
+                 '-p', 'wait_for_subscribers:=60.0'],
+                env=env, stdout=player_out, stderr=subprocess.STDOUT, timeout=120)
+        assert player.returncode == 0, player_log.read_text()
+    finally:
+        node.send_signal(signal.SIGTERM)
+        node_rc = node.wait(60)
+    log = node_log.read_text()
+    assert node_rc == 0, log[-3000:]
+    assert 'played 20 frames' in player_log.read_text()
+    assert 'stopped: 20 frames tracked' in log, log[-3000:]
+    assert 0 <= log.find(f'map saved to {map_dir}; the final optimization runs') \
+        < log.find(f'map saved to {map_dir} after the final optimization'), log[-3000:]
+    metrics = json.loads((map_dir / 'metrics.json').read_text())
+    assert metrics['finished'] is True and metrics['frames'] == 20
+    assert not (map_dir / 'INCOMPLETE').exists()
+    assert (map_dir / 'map' / 'map.json').is_file() and (map_dir / 'map.bt').is_file()
