@@ -324,8 +324,8 @@ class RgbdSlamNode(RgbdTrackerNode):
         level = log.error
         try:
             folder, problems = await self._in_background(lambda: self.save_map(self.map_dir))
-            response.success, response.message = True, f'map saved to {folder}' + (
-                f' (not written: {"; ".join(problems)})' if problems else '')
+            response.success = True
+            response.message = f'map saved to {folder}{_not_written(problems)}'
             level = log.warning if problems else log.info
         except (KinectSlamError, OSError) as error:
             response.success, response.message = False, f'cannot save the map: {error}'
@@ -420,12 +420,10 @@ class RgbdSlamNode(RgbdTrackerNode):
         if not self.slam.keyframes:
             log.info('save_on_shutdown: no keyframe yet, no map to save')
             return
-        def not_written(problems: list[str]) -> str:
-            return f' (not written: {"; ".join(problems)})' if problems else ''
         try:
             folder, problems = self.save_map(self.map_dir)
             (log.warning if problems else log.info)(
-                f'map saved to {folder}{not_written(problems)}; the final optimization runs '
+                f'map saved to {folder}{_not_written(problems)}; the final optimization runs '
                 f'(seconds on a long run; the map is saved again after it)')
             start = time.monotonic()
             with self._slam_lock:
@@ -433,7 +431,7 @@ class RgbdSlamNode(RgbdTrackerNode):
             folder, problems = self.save_map(self.map_dir)
             (log.warning if problems else log.info)(
                 f'map saved to {folder} after the final optimization '
-                f'({time.monotonic() - start:.1f} s){not_written(problems)}')
+                f'({time.monotonic() - start:.1f} s){_not_written(problems)}')
         except (KinectSlamError, OSError) as error:
             log.error(f'save_on_shutdown: cannot save the map: {error}')
         except Exception as error:  # noqa: BLE001 - the node must still be destroyed
@@ -443,6 +441,11 @@ class RgbdSlamNode(RgbdTrackerNode):
         for thread in getattr(self, '_background', []):  # a map being written is finished
             thread.join()
         super().destroy_node()  # after_tracking: save_on_shutdown
+
+
+def _not_written(problems: list[str]) -> str:
+    """What a save's message adds for the files write_results could not write ('' for none)."""
+    return f' (not written: {"; ".join(problems)})' if problems else ''
 
 
 def main(args: list[str] | None = None) -> None:

@@ -40,7 +40,7 @@ class NativeMatcher:
 
     def vector(self, enable: bool) -> bool:
         """Scan eight 32-byte train rows at a time with AVX-512's vector popcount where the CPU
-        has it (the same results, about 4x faster), or one at a time; True when the eight-row
+        has it (the same results, about 5x faster), or one at a time; True when the eight-row
         scan is in use. The helper's load turns it on; tests compare the two."""
         return bool(self._vector(int(bool(enable))))
 
