@@ -97,7 +97,7 @@ setup(
     license='BSD-3-Clause',
     entry_points={
         'console_scripts': [
-            'kinect-slam = kinect_slam.__main__:main',
+            'kinect-slam = kinect_slam.__main__:program',
             'rgbd_odometry = kinect_slam_ros.rgbd_odometry:main',
             'rgbd_slam = kinect_slam_ros.rgbd_slam:main',
             'rgbd_player = kinect_slam_ros.rgbd_player:main',

@@ -1,6 +1,9 @@
 """`python -m kinect_slam` and the `kinect-slam` console script: the signal handlers first
 (kinect_slam/interrupts.py), then the command line, whose imports take a while."""
+import atexit
+import os
 import sys
+import threading
 
 from kinect_slam import interrupts
 
@@ -11,5 +14,32 @@ def main() -> int:
     return cli_main()
 
 
+def program() -> None:
+    """The program: main(), then the process ends (leave)."""
+    leave(main())
+
+
+def leave(code: int) -> None:
+    """End the process with `code` without the interpreter's teardown: by then every result is
+    written and closed, and freeing what a run holds (GTSAM's graphs, OpenCV, the modules one
+    by one) kept the shell waiting 0.19-0.25 s after a teddy run (2026-12-25). What of that
+    exit matters is done here: the atexit functions (logging's flush, temporary folders, a
+    viewer's recording, dask's clean-up) and stdout / stderr flushed. With a thread of the
+    command still running (not one of the daemons) the interpreter's own exit waits for it."""
+    others = [thread for thread in threading.enumerate()
+              if thread is not threading.main_thread() and not thread.daemon]
+    if others:
+        sys.exit(code)
+    try:
+        atexit._run_exitfuncs()
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):  # a closed pipe or terminal: nothing more to say
+                pass
+        os._exit(code if isinstance(code, int) else 0)
+
+
 if __name__ == '__main__':
-    sys.exit(main())
+    program()

@@ -183,11 +183,14 @@ def _grid_figure(grid: OccupancyGrid2D, width_in: float = 7.0) -> tuple[Figure, 
     """A figure of the grid (free white, unknown grey, occupied black, inflation by
     grid.robot_radius pink) in world metres, y up, each cell a square of pixels."""
     # 8-bit colours: matplotlib resamples them to the figure's pixels without normalising
-    # floats (a 1280x1250 picture: 0.43 -> 0.2 s)
-    rgb = np.full(grid.cells.shape + (3,), 153, dtype=np.uint8)
+    # floats (a 1280x1250 picture: 0.43 -> 0.2 s); with alpha, as RGBA, it does not copy the
+    # resampled picture once more into RGBA (teddy's first grid figure in a process, the
+    # report's case: 0.20 -> 0.13 s, the same pixels; 2026-12-25)
+    rgb = np.full(grid.cells.shape + (4,), 153, dtype=np.uint8)
     rgb[grid.cells == FREE] = 255
-    rgb[grid.inflated() & (grid.cells != OCCUPIED)] = (255, 191, 204)
-    rgb[grid.cells == OCCUPIED] = 0
+    rgb[grid.inflated() & (grid.cells != OCCUPIED)] = (255, 191, 204, 255)
+    rgb[grid.cells == OCCUPIED] = (0, 0, 0, 255)
+    rgb[..., 3] = 255
     # at least 2 inches high: a long, narrow grid still leaves room for its labels
     figure = Figure(figsize=(width_in, max(2.0, width_in * grid.shape[0]
                                           / max(grid.shape[1], 1) + 0.5)))

@@ -97,6 +97,35 @@ def test_python_m_entry_point(tmp_path):
     assert result.stderr.strip() == f'kinect-slam: error: {tmp_path / "x"}: no such file or folder'
 
 
+LEAVE = """
+import atexit, sys, threading, time
+from pathlib import Path
+from kinect_slam.__main__ import leave
+atexit.register(lambda: print('atexit ran', end=''))
+print('buffered ', end='')  # a pipe: held in the buffer until flushed
+print('on stderr', end='', file=sys.stderr)
+if len(sys.argv) > 1:  # a thread of the command still working: its file is written
+    threading.Thread(target=lambda: (time.sleep(0.3), Path(sys.argv[1]).write_text('done'))
+                     ).start()
+leave(3)
+"""
+
+
+def test_the_program_leaves_with_its_output_and_code(tmp_path):
+    """The console script ends without the interpreter's teardown: its code, stdout and
+    stderr flushed, the atexit functions run; a non-daemon thread still running is waited
+    for as the interpreter would."""
+    result = subprocess.run([sys.executable, '-c', LEAVE], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 3, result.stderr
+    assert result.stdout == 'buffered atexit ran' and result.stderr == 'on stderr'
+    marker = tmp_path / 'thread.txt'
+    result = subprocess.run([sys.executable, '-c', LEAVE, str(marker)], capture_output=True,
+                            text=True, timeout=60)
+    assert result.returncode == 3, result.stderr
+    assert result.stdout == 'buffered atexit ran' and marker.read_text() == 'done'
+
+
 def test_one_frame_run_says_its_summary_and_nothing_else(tmp_path):
     """`run synthetic --max-frames 1` (the start-up benchmark): every result and the report,
     and on stderr only the progress line and the table (no library warnings, e.g. matplotlib's
