@@ -9,10 +9,12 @@ compare figures taken under the same load (absolute figures on a shared 2-core m
 up to 1.5x between runs):
 
 - Open3D: `compute_rgbd_odometry` with the hybrid (photometric + geometric) term between
-  consecutive frames, on the first N frames (default 30: at about 0.5 s a pair the whole
-  sequence would dominate the benchmark). Its time counts the RGBDImage creation and the
-  odometry, not the file decoding (the frames are decoded beforehand): a ratio in Open3D's
-  favour.
+  consecutive frames of the first N frames (default 11: 10 pairs, about 4 s). Its time counts
+  the RGBDImage creation and the odometry, not the file decoding (the frames are decoded
+  beforehand): a ratio in Open3D's favour. It runs those same pairs again just before each
+  project run below, and each run is taken over the Open3D pass before it: the machine's load,
+  which moves both by a quarter within minutes, then moves them together. The ratios are the
+  median of the runs' ratios.
 - warm-up: full SLAM on the first 45 teddy frames (7 keyframes: a place vocabulary is
   trained), not counted: the process's one-time costs (lazy imports such as GTSAM's and
   scipy.sparse, the native helpers' load checks) would otherwise land in whichever run comes
@@ -21,16 +23,16 @@ up to 1.5x between runs):
 - odometry: `pipeline.run` with loop closure off (map on), decoding included (reader thread).
 - full SLAM: `pipeline.run` with the default configuration (loop closure and octree on).
   Each of the two runs `--repeats` times (default 3), alternating with the other; the table
-  shows the median run of each, and every run's fps is printed.
+  shows the median run of each, and every run's fps and ratio is printed.
 - bag vs folder: the default pipeline on the 40-frame bag against the same 40 frames read from
   the folder.
 - command line: `kinect-slam run` on teddy as a user runs it (imports, start-up, final
   optimization, every output), wall time against its tracking time (metrics.json elapsed_s:
-  the frame loop and the final optimization), the same with the optional `--mesh`, and
-  `kinect-slam run synthetic --max-frames 1`. Each command runs once untimed first, without
-  PYTHONDONTWRITEBYTECODE (these machines set it): the timed run finds its modules compiled
-  in __pycache__ as any run after the first does (pip compiles them on install; an editable
-  install or a colcon build on the first run).
+  the frame loop and the final optimization), the median of `--cli-repeats` runs (default 3),
+  the same with the optional `--mesh`, and `kinect-slam run synthetic --max-frames 1`. Each
+  command runs once untimed first, without PYTHONDONTWRITEBYTECODE (these machines set it):
+  the timed runs find their modules compiled in __pycache__ as any run after the first does
+  (pip compiles them on install; an editable install or a colcon build on the first run).
 - `--long 3000`: only full SLAM on a 3000-frame synthetic loop: frame times per tenth of the
   run (median, 95th percentile) and resident memory per keyframe.
 """
@@ -101,17 +103,18 @@ def median_run(taken: list[dict]) -> dict:
     return sorted(taken, key=lambda metrics: metrics['fps'])[(len(taken) - 1) // 2]
 
 
-def command_line(arguments: list[str]) -> tuple[float, float, dict | None]:
+def command_line(arguments: list[str], warm: bool = True) -> tuple[float, float, dict | None]:
     """Wall time and CPU time (s, user + system, the command and its children) of
     `kinect-slam run ARGUMENTS --out TMP -q`, and its metrics.json. On a shared machine the CPU
-    time moves less than the wall time."""
+    time moves less than the wall time. warm: run it once untimed first (the bytecode)."""
     executable = Path(sys.executable).with_name('kinect-slam')
     environment = {name: value for name, value in os.environ.items()
                    if name != 'PYTHONDONTWRITEBYTECODE'}
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / 'run'
         command = [str(executable), 'run', *arguments, '--out', str(out), '-q']
-        subprocess.run(command, capture_output=True, env=environment)  # the bytecode written
+        if warm:
+            subprocess.run(command, capture_output=True, env=environment)  # the bytecode
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         start = time.perf_counter()
         done = subprocess.run(command, capture_output=True, text=True, env=environment)
@@ -204,8 +207,11 @@ def stage_row(name: str, metrics: dict) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--open3d-frames', type=int, default=30,
-                        help='frames of teddy Open3D runs on (default 30)')
+    parser.add_argument('--open3d-frames', type=int, default=11,
+                        help='frames of teddy Open3D runs on before each project run '
+                        '(default 11: 10 pairs)')
+    parser.add_argument('--cli-repeats', type=int, default=3,
+                        help='timed `kinect-slam run` teddy runs (the median; default 3)')
     parser.add_argument('--skip-cli', action='store_true', help='no `kinect-slam run` timings')
     parser.add_argument('--repeats', type=int, default=3,
                         help='runs of odometry and of full SLAM, alternating; the table shows '
@@ -236,16 +242,25 @@ def main() -> int:
         frames.append(frame)
         if len(frames) >= args.open3d_frames:
             break
-    open3d = open3d_odometry(frames, args.open3d_frames)
-    del frames
+    passes = [open3d_odometry(frames, args.open3d_frames)]  # its one-time costs too
     warm_up = project_run(teddy, {}, max_frames=45)
     print(f'warm-up (full SLAM, 45 frames, the one-time costs included): {warm_up["fps"]:.1f} '
           f'fps')
     runs: dict[str, list[dict]] = {'odometry': [], 'full': []}
+    ratios: dict[str, list[float]] = {'odometry': [], 'full': []}
     for _ in range(args.repeats):  # alternating: a slow minute of the machine hits both
-        runs['odometry'].append(project_run(teddy, {'loop_closure.enabled': False}))
-        runs['full'].append(project_run(teddy, {}))
+        for name, overrides in (('odometry', {'loop_closure.enabled': False}), ('full', {})):
+            passes.append(open3d_odometry(frames, args.open3d_frames))  # just before the run
+            runs[name].append(project_run(teddy, overrides))
+            ratios[name].append(runs[name][-1]['fps'] / passes[-1]['fps'])
+    del frames
     odometry, full = (median_run(runs[name]) for name in ('odometry', 'full'))
+    ratio = {name: float(np.median(values)) for name, values in ratios.items()}
+    open3d = {'pairs': passes[0]['pairs'], 'passes': len(passes) - 1,
+              'successes': passes[-1]['successes'],
+              's_per_pair': float(np.median([p['s_per_pair'] for p in passes[1:]])),
+              'range': (min(p['s_per_pair'] for p in passes[1:]),
+                        max(p['s_per_pair'] for p in passes[1:]))}
     rows = [('odometry (no loop closure, map on)', odometry), ('full SLAM (default)', full)]
     bag = folder = None
     if teddy_bag.is_file():
@@ -259,7 +274,9 @@ def main() -> int:
 
     for name, taken in runs.items():
         print(f'{name} fps, {len(taken)} runs alternating (the row: the median run): '
-              + ' / '.join(f'{metrics["fps"]:.1f}' for metrics in taken))
+              + ' / '.join(f'{metrics["fps"]:.1f}' for metrics in taken)
+              + '; over the Open3D pass before each: '
+              + ' / '.join(f'{value:.1f}x' for value in ratios[name]))
     print('\nStage medians [ms] (decode: reader thread, overlapping tracking)\n')
     print('| run | frames | fps | ATE [cm] | ' + ' | '.join(STAGES) + ' |')
     print('|---' * (4 + len(STAGES)) + '|')
@@ -267,14 +284,16 @@ def main() -> int:
         print(stage_row(name, metrics))
 
     print(f'\nOpen3D RGB-D odometry (hybrid term), teddy frames 0-{open3d["pairs"]} '
-          f'({open3d["pairs"]} pairs, {open3d["successes"]} converged): '
-          f'{open3d["s_per_pair"]:.3f} s per pair, {open3d["fps"]:.2f} fps\n')
+          f'({open3d["pairs"]} pairs, {open3d["successes"]} converged), {open3d["passes"]} '
+          f'passes, one before each project run: {open3d["s_per_pair"]:.3f} s per pair '
+          f'(median; {open3d["range"][0]:.3f}-{open3d["range"][1]:.3f})\n')
     print('| measure | value | target |')
     print('|---|---|---|')
-    print(f"| odometry incl. decoding / Open3D | {odometry['fps'] / open3d['fps']:.1f}x "
-          f"({odometry['fps']:.1f} fps) | >= 30x |")
-    print(f"| full SLAM / Open3D | {full['fps'] / open3d['fps']:.1f}x ({full['fps']:.1f} fps) "
-          f"| >= 25x |")
+    print(f"| odometry incl. decoding / Open3D | {ratio['odometry']:.1f}x "
+          f"({odometry['fps']:.1f} fps; runs {min(ratios['odometry']):.1f}-"
+          f"{max(ratios['odometry']):.1f}x) | >= 30x |")
+    print(f"| full SLAM / Open3D | {ratio['full']:.1f}x ({full['fps']:.1f} fps; runs "
+          f"{min(ratios['full']):.1f}-{max(ratios['full']):.1f}x) | >= 25x |")
     if bag is not None:
         print(f"| bag fps / folder fps (same frames) | {bag['fps'] / folder['fps']:.2f} "
               f"({bag['fps']:.1f} / {folder['fps']:.1f}) | >= 0.80 |")
@@ -282,11 +301,14 @@ def main() -> int:
     if not args.skip_cli:
         for name, modules in RUN_IMPORTS.items():
             print(f'| imports: {name} | {import_seconds(modules):.2f} s | - |')
-        wall, cpu, metrics = command_line([str(teddy)])
+        timed = [command_line([str(teddy)], warm=n == 0) for n in range(args.cli_repeats)]
+        timed.sort(key=lambda run: run[0] / run[2]['elapsed_s'])
+        wall, cpu, metrics = timed[(len(timed) - 1) // 2]
         tracking = metrics['elapsed_s']
         print(f'| `kinect-slam run` teddy: wall / tracking time | {wall / tracking:.2f} '
-              f'({wall:.1f} s / {tracking:.1f} s, {metrics["frames"]} frames; CPU {cpu:.1f} s) '
-              f'| <= 1.3 |')
+              f'({wall:.1f} s / {tracking:.1f} s, {metrics["frames"]} frames; CPU {cpu:.1f} s; '
+              f'median of {len(timed)}: '
+              + ' / '.join(f'{w / m["elapsed_s"]:.2f}' for w, _, m in timed) + ') | <= 1.3 |')
         wall, cpu, _ = command_line([str(teddy), '--mesh'])
         print(f'| the same with `--mesh` (the optional Poisson mesh) | {wall / tracking:.2f} '
               f'({wall:.1f} s) | - |')
