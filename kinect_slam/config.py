@@ -353,11 +353,12 @@ class BundleConfig:
     # solutions at most: the weights are measured again after each (on fr1/rpy the keyframes'
     # settle in 9-12, the kinds' in 3-4)
     rounds: int = setting(12, at_least(1))
-    # a larger problem is not solved (0: no limit): the pose graph's poses are kept and
-    # metrics.json says so. The cost is about linear in the observations, with the rounds (on
-    # synthetic rings 0.85 s for 8600, 20 s for 211000): this bounds the solve at the end of a
-    # long run (and of rgbd_slam's save_on_shutdown) to about 50 s on the CI machine type; the
-    # matching that finds the observations comes before it
+    # a larger problem keeps the points seen most often, up to this many observations (0: no
+    # limit; metrics.json's bundle_adjustment has observations_found). The cost is about linear
+    # in the observations, with the rounds (on synthetic rings 0.85 s for 8600, 20 s for
+    # 211000): this bounds the solve at the end of a long run (and of rgbd_slam's
+    # save_on_shutdown) to about 50 s on the CI machine type; the matching that finds the
+    # observations comes before it
     max_observations: int = setting(500_000, at_least(0))
 
 

@@ -435,7 +435,7 @@ class Slam:
         """The keyframes adjusted with the points they share (backend/bundle.py), after the
         pose graph's solution; the graph (and iSAM2) then holds the adjusted poses. Only with
         loops: on a chain the GICP-fused edges are better than the sparse points."""
-        from kinect_slam.backend.bundle import TooLarge, bundle_adjust  # gtsam
+        from kinect_slam.backend.bundle import bundle_adjust  # gtsam
         cfg = self.config.bundle
         keyframes = {keyframe.id: keyframe for keyframe in self.keyframes
                      if keyframe.id in self.graph.poses}
@@ -444,10 +444,6 @@ class Slam:
                                    cfg.max_distance_m, cfg.max_reprojection_px, cfg.huber,
                                    cfg.rounds, self.graph.information_scale,
                                    cfg.max_observations)
-        except TooLarge as error:
-            log.warning('bundle adjustment skipped: %s; the pose graph\'s poses are kept', error)
-            self.bundle = {'skipped': str(error), 'observations': error.observations}
-            return
         except RuntimeError as error:  # GTSAM: e.g. an indeterminate linear system
             log.warning('bundle adjustment failed (%s): the pose graph\'s poses are kept',
                         first_line(error))
@@ -459,7 +455,9 @@ class Slam:
         self._sync_keyframes()
         keyframe_weights = sorted(result.keyframe_weights.items(), key=lambda item: item[1])
         self.bundle = {'points': result.points, 'observations': result.observations,
-                       'rounds': result.rounds, 'weights': result.weights, 'ms': result.ms,
+                       # more than `observations` when bundle.max_observations thinned them
+                       'observations_found': result.found, 'rounds': result.rounds,
+                       'weights': result.weights, 'ms': result.ms,
                        # how far each keyframe's bearings were trusted: the median, and the
                        # least trusted keyframes (blurred ones), by id
                        'keyframe_weight_median': float(np.median(

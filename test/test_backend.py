@@ -322,19 +322,42 @@ def test_bundle_adjustment_trusts_blurred_keyframes_less(monkeypatch):
     assert weighed[0] < 0.92 * alike[0] and weighed[1] < 0.85 * alike[1]
 
 
-def test_bundle_adjustment_larger_than_allowed_is_refused_before_solving():
-    from kinect_slam.backend.bundle import TooLarge
-    _, keyframes, edges = arc_of_keyframes(depth_noise=1.0, edge_noise=0.005)
+def test_bundle_adjustment_larger_than_allowed_keeps_the_points_seen_most_often():
+    """bundle.max_observations: the observations of the points that most keyframes see, as
+    many as fit, solved; against the exact poses still most of the full adjustment's gain."""
+    from kinect_slam.backend.bundle import associate, thin
+    truth, keyframes, edges = arc_of_keyframes(depth_noise=1.0, edge_noise=0.005)
     before = {key: keyframe.T_world_cam.copy() for key, keyframe in keyframes.items()}
     matcher = Matcher(Config().features, True)
-    observations = bundle_adjust(keyframes, edges, matcher, rounds=1).observations
+
+    def worst(result) -> float:  # the largest keyframe position error, m
+        return max(np.linalg.norm(result.poses[k][:3, 3] - truth[k][:3, 3]) for k in keyframes)
+    full = bundle_adjust(keyframes, edges, matcher)
+    found = full.observations
+    assert full.found == found
     assert bundle_adjust(keyframes, edges, matcher, rounds=1,
-                         max_observations=observations).observations == observations
-    with pytest.raises(TooLarge, match=f'{observations} observations, more than '
-                       f'bundle.max_observations \\({observations - 1}\\)'):
-        bundle_adjust(keyframes, edges, matcher, max_observations=observations - 1)
+                         max_observations=found).observations == found
+    capped = bundle_adjust(keyframes, edges, matcher, max_observations=found // 3)
+    assert found // 4 < capped.observations <= found // 3 and capped.found == found
+    assert capped.points < full.points
+    error_before = max(np.linalg.norm(before[k][:3, 3] - truth[k][:3, 3]) for k in keyframes)
+    assert error_before > 0.02 and worst(full) < 0.004 and worst(capped) < 0.006
     for key, keyframe in keyframes.items():  # bundle_adjust never moves them itself
         np.testing.assert_array_equal(keyframe.T_world_cam, before[key])
+    # thin() keeps whole points, each seen at least as often as any point it drops
+    observations = associate(keyframes, [e for e in edges if e.active], matcher, 0.04, 8.0)
+    kept = thin(observations, found // 3)
+    seen = np.bincount(observations.point)
+    rows = {(k, tuple(uv)) for k, uv in zip(kept.keyframe.tolist(), kept.uv.tolist())}
+    in_kept = np.array([(k, tuple(uv)) in rows for k, uv in zip(observations.keyframe.tolist(),
+                                                                observations.uv.tolist())])
+    ids = np.unique(observations.point[in_kept])  # the points kept, as associate() numbered
+    dropped = np.setdiff1d(np.arange(len(seen)), ids)
+    assert len(kept.points) == len(ids) == len(np.unique(kept.point))
+    assert len(kept) == seen[ids].sum()  # whole points
+    np.testing.assert_array_equal(kept.points, observations.points[ids])
+    assert seen[ids].min() >= seen[dropped].max()
+    assert thin(observations, found) is observations
 
 
 def test_bundle_adjustment_needs_a_point_seen_twice():
@@ -454,15 +477,15 @@ def test_loop_closure_halves_the_error_on_a_loop(loop_sequence):
     pose_graph_only = run(loop_sequence, Config().apply_overrides(['bundle.enabled=false']))
     assert 'bundle_adjustment' not in pose_graph_only.metrics
     assert with_loops.metrics['ate_rmse_m'] < 0.9 * pose_graph_only.metrics['ate_rmse_m']
-    # a problem larger than allowed is not solved: the pose graph's poses stand, and it says so
-    capped = run(loop_sequence, Config().apply_overrides(
-        [f'bundle.max_observations={adjusted["observations"] - 1}']))
-    assert capped.metrics['bundle_adjustment'] == {
-        'skipped': f'{adjusted["observations"]} observations, more than '
-                   f'bundle.max_observations ({adjusted["observations"] - 1})',
-        'observations': adjusted['observations']}
-    assert capped.metrics['ate_rmse_m'] == pytest.approx(pose_graph_only.metrics['ate_rmse_m'],
-                                                         rel=0.05)
+    # a problem larger than allowed keeps the points seen most often: still better than the
+    # pose graph alone, and metrics.json says how many it found
+    cap = adjusted['observations'] // 2
+    capped = run(loop_sequence, Config().apply_overrides([f'bundle.max_observations={cap}']))
+    thinned = capped.metrics['bundle_adjustment']
+    assert thinned['observations_found'] == adjusted['observations'] == \
+        adjusted['observations_found']
+    assert cap / 2 < thinned['observations'] <= cap
+    assert capped.metrics['ate_rmse_m'] < 0.95 * pose_graph_only.metrics['ate_rmse_m']
 
 
 @pytest.mark.slow

@@ -57,7 +57,6 @@ import gtsam
 import numpy as np
 
 from kinect_slam.backend.pose_graph import Edge, anchor, between_factor
-from kinect_slam.errors import KinectSlamError
 from kinect_slam.frontend.features import Matcher
 from kinect_slam.frontend.odometry import Keyframe
 from kinect_slam.frontend.ransac import kinect_depth_sigma
@@ -107,6 +106,7 @@ class BundleResult:
     keyframe_weights: dict[int, float] = field(default_factory=dict)
     rounds: int = 0
     ms: float = 0.0
+    found: int = 0  # observations associate() found: more than `observations` when thinned
 
 
 def associate(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Matcher,
@@ -169,13 +169,23 @@ def associate(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Matche
                         np.array(points).reshape(-1, 3))
 
 
-class TooLarge(KinectSlamError):
-    """The problem has more observations than bundle_adjust was allowed to solve."""
-
-    def __init__(self, observations: int, limit: int):
-        super().__init__(f'{observations} observations, more than bundle.max_observations '
-                         f'({limit})')
-        self.observations = observations
+def thin(observations: Observations, limit: int) -> Observations:
+    """The observations of the points seen most often, as many as fit in `limit` (all when they
+    do): a point seen by many keyframes ties them all at once, one seen twice ties a pair the
+    pose graph's edge already ties. Among points seen equally often the first found stay."""
+    if len(observations) <= limit:
+        return observations
+    seen = np.bincount(observations.point, minlength=len(observations.points))
+    order = np.argsort(-seen, kind='stable')
+    kept = order[np.cumsum(seen[order]) <= limit]
+    keep = np.zeros(len(seen), bool)
+    keep[kept] = True
+    renumbered = np.cumsum(keep) - 1
+    rows = keep[observations.point]
+    return Observations(observations.keyframe[rows], renumbered[observations.point[rows]],
+                        observations.uv[rows], observations.range_m[rows],
+                        observations.sigma_px[rows], observations.sigma_m[rows],
+                        observations.K[rows], observations.points[keep])
 
 
 def bundle_adjust(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Matcher,
@@ -186,15 +196,16 @@ def bundle_adjust(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Ma
     (module docstring); None when no point is seen twice. `keyframes` without features (released
     by odometry.keep_keyframes) are held by their edges alone. rounds: solutions at most
     (variance components re-estimated after each); information_scale: the edges' first
-    weight; max_observations: TooLarge is raised, before anything is solved, when there are
-    more (0: no limit)."""
+    weight; max_observations: when there are more, the points seen most often are kept, up to
+    that many observations (thin; 0: no limit): the solve's cost is about linear in them."""
     start = time.perf_counter()
     edges = [edge for edge in edges if edge.active and edge.i in keyframes and edge.j in keyframes]
     observations = associate(keyframes, edges, matcher, max_distance_m, max_reprojection_px)
+    found = len(observations)
+    if max_observations:
+        observations = thin(observations, max_observations)
     if not len(observations):
         return None
-    if max_observations and len(observations) > max_observations:
-        raise TooLarge(len(observations), max_observations)
     calibrations = {key: gtsam.Cal3_S2(*_pinhole(keyframe)) for key, keyframe in keyframes.items()
                     if _usable(keyframe)}
     values = gtsam.Values()
@@ -245,12 +256,13 @@ def bundle_adjust(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Ma
     poses = {key: values.atPose3(key).matrix() for key in keyframes}
     result = BundleResult(poses, len(observations.points), len(observations), weights,
                           {int(key): float(keyframe_weight[key]) for key in keyed}, solved,
-                          (time.perf_counter() - start) * 1e3)
-    log.info('bundle adjustment: %d keyframes, %d points, %d observations, %d rounds, '
+                          (time.perf_counter() - start) * 1e3, found)
+    log.info('bundle adjustment: %d keyframes, %d points, %d observations%s, %d rounds, '
              'weights ranges %.3g edges %.3g, keyframes\' bearings %.2g-%.2g, %.0f ms',
-             len(keyframes), result.points, result.observations, solved, weights[RANGE],
-             weights[EDGE], keyframe_weight[keyed].min(), keyframe_weight[keyed].max(),
-             result.ms)
+             len(keyframes), result.points, result.observations,
+             f' (of {found}: bundle.max_observations)' if found > result.observations else '',
+             solved, weights[RANGE], weights[EDGE], keyframe_weight[keyed].min(),
+             keyframe_weight[keyed].max(), result.ms)
     return result
 
 
