@@ -161,6 +161,11 @@ class _Child:
     def close(self) -> None:
         """At once when it owes nothing (idle or still importing), else after the work it was
         given, and in any case within a few seconds."""
+        self.release()
+        self.reap()
+
+    def release(self) -> None:
+        """close()'s first half: killed when it owes nothing, else told to end after its work."""
         process = self.process
         if process.poll() is None:
             if not self.pending:
@@ -175,6 +180,11 @@ class _Child:
                         self.wait_ready(time.monotonic() + 5.0)
                     except ReportProcessError:
                         pass
+
+    def reap(self) -> None:
+        """close()'s second half: waited for (ended after a few seconds), its pipes closed."""
+        process = self.process
+        if process.poll() is None:
             try:
                 process.wait(timeout=5.0)
             except subprocess.TimeoutExpired:
@@ -336,9 +346,17 @@ class ReportProcess:
 
     def close(self) -> None:
         """End the children: at once those that owe nothing, else after their work, and in
-        any case within a few seconds (the second first: it ends with the first)."""
+        any case within a few seconds (the second first: it ends with the first). When
+        neither owes anything (a run's end), both are killed before either is waited for: two
+        processes of matplotlib's size take 20-40 ms each to end, side by side on two cores."""
+        if any(child.pending for child in self._children):
+            for child in reversed(self._children):
+                child.close()
+            return
         for child in reversed(self._children):
-            child.close()
+            child.release()
+        for child in reversed(self._children):
+            child.reap()
 
     # ------------------------------------------------------------------------------ helpers
     def _take(self, answer: dict | None) -> None:
