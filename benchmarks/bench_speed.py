@@ -11,10 +11,10 @@ up to 1.5x between runs):
 - Open3D: `compute_rgbd_odometry` with the hybrid (photometric + geometric) term between
   consecutive frames of the first N frames (default 11: 10 pairs, about 4 s). Its time counts
   the RGBDImage creation and the odometry, not the file decoding (the frames are decoded
-  beforehand): a ratio in Open3D's favour. It runs those same pairs again just before each
-  project run below, and each run is taken over the Open3D pass before it: the machine's load,
-  which moves both by a quarter within minutes, then moves them together. The ratios are the
-  median of the runs' ratios.
+  beforehand): a ratio in Open3D's favour. It runs those same pairs just before each project
+  run below, each time in a process of its own (open3d_pass), and each run is taken over the
+  Open3D pass before it: the machine's load, which moves both by a quarter within minutes,
+  then moves them together. The ratios are the median of the runs' ratios.
 - warm-up: full SLAM on the first 45 teddy frames (7 keyframes: a place vocabulary is
   trained), not counted: the process's one-time costs (lazy imports such as GTSAM's and
   scipy.sparse, the native helpers' load checks) would otherwise land in whichever run comes
@@ -83,6 +83,17 @@ def open3d_odometry(frames: list, count: int) -> dict:
     pairs = max(1, min(count, len(frames)) - 1)
     return {'pairs': pairs, 's_per_pair': elapsed / pairs, 'fps': pairs / elapsed,
             'successes': successes}
+
+
+def open3d_pass(teddy: Path, count: int) -> dict:
+    """open3d_odometry on the first `count` frames of teddy in a process of its own (`--open3d
+    COUNT`), as a user runs Open3D: in this one, after the project's runs, its per-pair time
+    fell from 0.41 to 0.28-0.39 s (glibc's mmap threshold, raised by the runs' large frees,
+    spares it the page faults of its buffers: MALLOC_MMAP_THRESHOLD_=64 MiB did the same in a
+    fresh process; 2026-12-25)."""
+    done = subprocess.run([sys.executable, __file__, '--open3d', str(count), '--data',
+                           str(teddy.parent)], capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.splitlines()[-1])
 
 
 def project_run(data: str | Path, overrides: dict, max_frames: int | None = None) -> dict:
@@ -221,7 +232,20 @@ def main() -> int:
     parser.add_argument('--long', type=int, default=0, metavar='FRAMES',
                         help='only the flat-cost run: full SLAM on a synthetic loop of FRAMES '
                         'frames (issue 13 asks for 3000)')
+    parser.add_argument('--open3d', type=int, default=0, metavar='FRAMES',
+                        help='only one Open3D pass on the first FRAMES teddy frames, printed '
+                        'as JSON (what each pass of the benchmark runs in a process of its own)')
     args = parser.parse_args()
+    if args.open3d:
+        from kinect_slam.datasets import open_sequence
+        frames = []
+        for frame in open_sequence(args.data / 'rgbd_dataset_freiburg3_teddy_0-149'):
+            frames.append(frame)
+            if len(frames) >= args.open3d:
+                break
+        open3d_odometry(frames, 2)  # its one-time costs (a long sequence pays them once)
+        print(json.dumps(open3d_odometry(frames, args.open3d)))
+        return 0
     if args.long:
         long_run(args.long)
         return 0
@@ -237,12 +261,7 @@ def main() -> int:
           f'{time.strftime("%Y-%m-%d %H:%M")}; kinect_slam from '
           f'{Path(kinect_slam.__file__).parent}')
 
-    frames = []
-    for frame in open_sequence(teddy):
-        frames.append(frame)
-        if len(frames) >= args.open3d_frames:
-            break
-    passes = [open3d_odometry(frames, args.open3d_frames)]  # its one-time costs too
+    passes = []
     warm_up = project_run(teddy, {}, max_frames=45)
     print(f'warm-up (full SLAM, 45 frames, the one-time costs included): {warm_up["fps"]:.1f} '
           f'fps')
@@ -250,17 +269,16 @@ def main() -> int:
     ratios: dict[str, list[float]] = {'odometry': [], 'full': []}
     for _ in range(args.repeats):  # alternating: a slow minute of the machine hits both
         for name, overrides in (('odometry', {'loop_closure.enabled': False}), ('full', {})):
-            passes.append(open3d_odometry(frames, args.open3d_frames))  # just before the run
+            passes.append(open3d_pass(teddy, args.open3d_frames))  # just before the run
             runs[name].append(project_run(teddy, overrides))
             ratios[name].append(runs[name][-1]['fps'] / passes[-1]['fps'])
-    del frames
     odometry, full = (median_run(runs[name]) for name in ('odometry', 'full'))
     ratio = {name: float(np.median(values)) for name, values in ratios.items()}
-    open3d = {'pairs': passes[0]['pairs'], 'passes': len(passes) - 1,
+    open3d = {'pairs': passes[0]['pairs'], 'passes': len(passes),
               'successes': passes[-1]['successes'],
-              's_per_pair': float(np.median([p['s_per_pair'] for p in passes[1:]])),
-              'range': (min(p['s_per_pair'] for p in passes[1:]),
-                        max(p['s_per_pair'] for p in passes[1:]))}
+              's_per_pair': float(np.median([p['s_per_pair'] for p in passes])),
+              'range': (min(p['s_per_pair'] for p in passes),
+                        max(p['s_per_pair'] for p in passes))}
     rows = [('odometry (no loop closure, map on)', odometry), ('full SLAM (default)', full)]
     bag = folder = None
     if teddy_bag.is_file():
