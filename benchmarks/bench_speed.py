@@ -225,9 +225,9 @@ def main() -> int:
                         help='timed `kinect-slam run` teddy runs (the median; default 3)')
     parser.add_argument('--skip-cli', action='store_true', help='no `kinect-slam run` timings')
     parser.add_argument('--repeats', type=int, default=3,
-                        help='runs of odometry and of full SLAM, alternating; the table shows '
-                        "each one's median run (default 3: one 3-second run against Open3D's "
-                        '29 pairs over 17 s caught the machine\'s slow moments alone)')
+                        help='runs of odometry and of full SLAM, alternating, each after an '
+                        "Open3D pass; the table shows each one's median run and the median "
+                        'ratio (default 3)')
     parser.add_argument('--data', type=Path, default=DATA, help=f'data folder (default {DATA})')
     parser.add_argument('--long', type=int, default=0, metavar='FRAMES',
                         help='only the flat-cost run: full SLAM on a synthetic loop of FRAMES '

@@ -322,9 +322,10 @@ def test_bundle_adjustment_trusts_blurred_keyframes_less(monkeypatch):
     assert weighed[0] < 0.92 * alike[0] and weighed[1] < 0.85 * alike[1]
 
 
-def test_bundle_adjustment_larger_than_allowed_keeps_the_points_seen_most_often():
+def test_bundle_adjustment_larger_than_allowed_keeps_the_points_seen_most_often(caplog):
     """bundle.max_observations: the observations of the points that most keyframes see, as
-    many as fit, solved; against the exact poses still most of the full adjustment's gain."""
+    many as fit, solved; against the exact poses still most of the full adjustment's gain.
+    A cap below any point's observations leaves nothing to adjust, and says so."""
     from kinect_slam.backend.bundle import associate, thin
     truth, keyframes, edges = arc_of_keyframes(depth_noise=1.0, edge_noise=0.005)
     before = {key: keyframe.T_world_cam.copy() for key, keyframe in keyframes.items()}
@@ -358,6 +359,9 @@ def test_bundle_adjustment_larger_than_allowed_keeps_the_points_seen_most_often(
     np.testing.assert_array_equal(kept.points, observations.points[ids])
     assert seen[ids].min() >= seen[dropped].max()
     assert thin(observations, found) is observations
+    assert bundle_adjust(keyframes, edges, matcher, max_observations=1) is None
+    assert f'no point\'s observations fit in bundle.max_observations (1; {found} found)' \
+        in caplog.text
 
 
 def test_bundle_adjustment_needs_a_point_seen_twice():

@@ -98,12 +98,21 @@ def test_python_m_entry_point(tmp_path):
 
 
 LEAVE = """
-import atexit, sys, threading, time
+import atexit, ctypes, sys, threading, time
 from pathlib import Path
 from kinect_slam.__main__ import leave
-atexit.register(lambda: print('atexit ran', end=''))
+
+
+class Teardown:  # says so when the interpreter's teardown frees it
+    def __del__(self):
+        print(' teardown', end='', flush=True)
+
+
+kept = Teardown()
+atexit.register(lambda: print('atexit ran ', end=''))
 print('buffered ', end='')  # a pipe: held in the buffer until flushed
 print('on stderr', end='', file=sys.stderr)
+ctypes.CDLL(None).printf(b'native ')  # the C library's own buffer
 if len(sys.argv) > 1:  # a thread of the command still working: its file is written
     threading.Thread(target=lambda: (time.sleep(0.3), Path(sys.argv[1]).write_text('done'))
                      ).start()
@@ -111,19 +120,25 @@ leave(3)
 """
 
 
-def test_the_program_leaves_with_its_output_and_code(tmp_path):
-    """The console script ends without the interpreter's teardown: its code, stdout and
-    stderr flushed, the atexit functions run; a non-daemon thread still running is waited
-    for as the interpreter would."""
+def test_leave_ends_the_program_with_its_output_and_code(tmp_path):
+    """What the console script does after the command (kinect_slam.__main__.program): the
+    process ends with its code, stdout, stderr and the C library's buffer flushed and the
+    atexit functions run, but without the interpreter's teardown; a non-daemon thread still
+    running is waited for, as the interpreter would, teardown and all."""
+    import os
+    environment = {name: value for name, value in os.environ.items()
+                   if name != 'PYTHONUNBUFFERED'}  # set on these machines: nothing buffered
     result = subprocess.run([sys.executable, '-c', LEAVE], capture_output=True, text=True,
-                            timeout=60)
+                            timeout=60, env=environment)
     assert result.returncode == 3, result.stderr
-    assert result.stdout == 'buffered atexit ran' and result.stderr == 'on stderr'
+    assert sorted(result.stdout.split()) == ['atexit', 'buffered', 'native', 'ran']
+    assert result.stderr == 'on stderr'
     marker = tmp_path / 'thread.txt'
     result = subprocess.run([sys.executable, '-c', LEAVE, str(marker)], capture_output=True,
-                            text=True, timeout=60)
+                            text=True, timeout=60, env=environment)
     assert result.returncode == 3, result.stderr
-    assert result.stdout == 'buffered atexit ran' and marker.read_text() == 'done'
+    assert sorted(result.stdout.split()) == ['atexit', 'buffered', 'native', 'ran', 'teardown']
+    assert marker.read_text() == 'done'
 
 
 def test_one_frame_run_says_its_summary_and_nothing_else(tmp_path):

@@ -352,6 +352,15 @@ def _without_report(run_folder, copy):
     return copy
 
 
+def _running(pid: int) -> bool:
+    """Whether process `pid` runs (a zombie, or gone: no)."""
+    try:
+        with open(f'/proc/{pid}/stat') as stat:
+            return stat.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except FileNotFoundError:
+        return False
+
+
 @pytest.mark.parametrize('processes, handed', [(2, False), (1, False), (2, True)])
 def test_the_report_process_draws_what_this_process_draws(small_run, tmp_path, processes,
                                                           handed):
@@ -372,8 +381,9 @@ def test_the_report_process_draws_what_this_process_draws(small_run, tmp_path, p
         document = json.loads((there / 'map' / 'map.json').read_text())
         shutil.move(there / 'map', tmp_path / 'map')
     with ReportProcess.start(processes) as report:
-        assert len(report.pids) == processes
-        assert all(os.getpgid(pid) != os.getpgid(0) for pid in report.pids)
+        pids = report.pids
+        assert len(pids) == processes
+        assert all(os.getpgid(pid) != os.getpgid(0) for pid in pids)
         report.begin(there, trajectory_png=True, map_document=document)
         if handed:  # written once the children drew the figures of the run without it
             import time
@@ -384,6 +394,11 @@ def test_the_report_process_draws_what_this_process_draws(small_run, tmp_path, p
                 time.sleep(0.02)
             shutil.move(tmp_path / 'map', there / 'map')
         assert sorted(report.finish()) == ['report.html', 'trajectory.png']
+    import time
+    deadline = time.monotonic() + 5.0  # the context's close() killed both, neither owing
+    while any(_running(pid) for pid in pids) and time.monotonic() < deadline:  # anything
+        time.sleep(0.01)
+    assert not any(_running(pid) for pid in pids)
     plot_run_trajectory(here)  # first, as a run draws them: the page lists the files there
     write_report(here)
     page = (there / 'report.html').read_text()

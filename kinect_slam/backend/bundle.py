@@ -204,6 +204,9 @@ def bundle_adjust(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Ma
     found = len(observations)
     if max_observations:
         observations = thin(observations, max_observations)
+        if found and not len(observations):
+            log.warning('bundle adjustment skipped: no point\'s observations fit in '
+                        'bundle.max_observations (%d; %d found)', max_observations, found)
     if not len(observations):
         return None
     calibrations = {key: gtsam.Cal3_S2(*_pinhole(keyframe)) for key, keyframe in keyframes.items()
