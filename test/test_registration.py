@@ -76,6 +76,37 @@ def test_without_the_helper_gicp_is_open3d_s(monkeypatch, caplog, views):
 
 
 @pytest.mark.parametrize('robust_k', [3.0, 0.0], ids=['tukey', 'least-squares'])
+def test_the_native_information_is_numpy_s(views, robust_k):
+    """The registration's information and whitened distances from the helper equal numpy's
+    (information_sums, the reference) to rounding, at a converged and a perturbed pose."""
+    from kinect_slam.frontend import gicp_native
+    from kinect_slam.frontend.registration import information_sums
+    a, b, T_a_b = views
+    gicp = Gicp(GicpConfig(robust_k=robust_k))
+    target, source = (gicp.make_cloud(a.depth_m, a.intrinsics.K),
+                      gicp.make_cloud(b.depth_m, b.intrinsics.K))
+    result = gicp.register(source, target, T_a_b)
+    corr = gicp_native.helper().register(
+        source.points, source.covariances, target.points, target.covariances, T_a_b,
+        GicpConfig().max_correspondence_m, robust_k, 30).correspondence_set
+    assert len(corr) > 500
+    for T in (result.T_target_source, make_pose(exp_so3([0.01, 0.0, -0.01]), [0.02, 0, 0])
+              @ result.T_target_source):
+        H, z2 = gicp_native.helper().information(
+            source.points, source.normals, source.covariances, target.points, target.normals,
+            target.covariances, corr, T, robust_k)
+        H_numpy, z2_numpy = information_sums(source, target, corr, T, robust_k)
+        # d is a difference of nearby coordinates: its rounding differs in the last bits
+        np.testing.assert_allclose(z2, z2_numpy, rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(H, H_numpy, rtol=1e-9, atol=1e-12 * np.abs(H_numpy).max())
+        assert np.array_equal(H, H.T)
+    with pytest.raises(ValueError, match='outside its cloud'):
+        gicp_native.helper().information(
+            source.points, source.normals, source.covariances, target.points, target.normals,
+            target.covariances, corr + [0, len(target.points)], T_a_b, robust_k)
+
+
+@pytest.mark.parametrize('robust_k', [3.0, 0.0], ids=['tukey', 'least-squares'])
 def test_the_native_gicp_computes_open3d_s_registration(robust_k):
     """Same transform, fitness, RMSE, correspondences and information as open3d's GICP on
     noisy Kinect-model views, from good and poor initial guesses."""

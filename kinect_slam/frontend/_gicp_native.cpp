@@ -178,7 +178,7 @@ struct KsGicpRequest {
   int32_t iterations;  // out: steps taken
 };
 
-int ks_gicp_abi() { return 3; }
+int ks_gicp_abi() { return 4; }
 
 // The GICP cloud of a depth image: what registration.Gicp.make_cloud computes with numpy (that
 // function is the reference; a test holds the two together). Grid cells every `step` pixels
@@ -355,6 +355,47 @@ void ks_deskew(double* points, double* normals, double* covariances, int64_t cou
         for (int v = 0; v < 3; ++v) C[3 * u + v] = C[3 * u + v] + WC[3 * u + v] + WC[3 * v + u];
     }
   }
+}
+
+// The point-to-plane information of a registration at T (row-major T_target_source) over its
+// `count` correspondences (source index, target index): what registration.Gicp.information
+// computes with numpy (the reference; a test holds the two together). For each: q = R p_s + t,
+// d = (q - p_t) . n_t, var = n_t' C_t n_t + n_s' C_s n_s, z2 = d^2 / var (written out, for the
+// caller's median), the Tukey weight w = (1 - z2 / k^2)^2 within k^2 (1 without a kernel), and
+// H += (w / var) a a' with a = (q x n_t, n_t); H is row-major 6 x 6.
+void ks_gicp_information(const double* source_points, const double* source_normals,
+                         const double* source_covariances, const double* target_points,
+                         const double* target_normals, const double* target_covariances,
+                         const int64_t* correspondences, int64_t count, const double T[16],
+                         double tukey_k, double* z2_out, double H[36]) {
+  for (int k = 0; k < 36; ++k) H[k] = 0.0;
+  const double k2 = tukey_k * tukey_k;
+  for (int64_t c = 0; c < count; ++c) {
+    const int64_t i = correspondences[2 * c], j = correspondences[2 * c + 1];
+    const double* ps = source_points + 3 * i;
+    const double* pt = target_points + 3 * j;
+    const double* n = target_normals + 3 * j;
+    const double* ns = source_normals + 3 * i;
+    const double* Cs = source_covariances + 9 * i;
+    const double* Ct = target_covariances + 9 * j;
+    double q[3];
+    for (int r = 0; r < 3; ++r)
+      q[r] = ps[0] * T[4 * r] + ps[1] * T[4 * r + 1] + ps[2] * T[4 * r + 2] + T[4 * r + 3];
+    const double d = (q[0] - pt[0]) * n[0] + (q[1] - pt[1]) * n[1] + (q[2] - pt[2]) * n[2];
+    double var = 0.0;
+    for (int u = 0; u < 3; ++u)
+      for (int v = 0; v < 3; ++v) var += n[u] * Ct[3 * u + v] * n[v] + ns[u] * Cs[3 * u + v] * ns[v];
+    const double z2 = d * d / var;
+    z2_out[c] = z2;
+    const double w = k2 > 0 ? (z2 < k2 ? (1 - z2 / k2) * (1 - z2 / k2) : 0.0) : 1.0;
+    const double a[6] = {q[1] * n[2] - q[2] * n[1], q[2] * n[0] - q[0] * n[2],
+                         q[0] * n[1] - q[1] * n[0], n[0], n[1], n[2]};
+    const double scale = w / var;
+    for (int u = 0; u < 6; ++u)
+      for (int v = u; v < 6; ++v) H[6 * u + v] += scale * a[u] * a[v];
+  }
+  for (int u = 0; u < 6; ++u)
+    for (int v = 0; v < u; ++v) H[6 * u + v] = H[6 * v + u];
 }
 
 // 0: done; 1: out of memory.

@@ -1,7 +1,13 @@
 """The native GICP `_gicp_native.cpp`, through ctypes: open3d's Generalized-ICP with given
-covariances and a Tukey kernel (see the C++ file for what it computes), without open3d, and the
-GICP cloud of a depth image (what registration.Gicp.make_cloud computes with numpy), and the
+covariances and a Tukey kernel (see the C++ file for what it computes), without open3d, the
+GICP cloud of a depth image (what registration.Gicp.make_cloud computes with numpy), the
+registration's point-to-plane information (registration.information_sums), and the
 rolling-shutter correction of a cloud or of feature points (geometry.deskew_points).
+
+The information in numpy, a few dozen small array operations a registration holding the GIL,
+cost the tracking thread 1.4 ms a teddy frame beside the reader and keypoint threads; in C++:
+odometry 69 -> 80 fps, CPU 3.86 -> 3.35 s a run (teddy, medians of five alternations, the
+same ATE to 0.1 um; 2026-12-25).
 
 setup.py builds it as an optional extension next to this module (a C++ compiler at install
 time). `helper()` loads it on first use and checks it on a cloud with a known motion; when it
@@ -20,7 +26,7 @@ from kinect_slam.geometry import deskew_points, row_times
 from kinect_slam.native import HelperUnavailable, helper_path, load_helper, loaded_once
 
 LIBRARY = '_gicp_native'
-ABI = 3  # ks_gicp_abi() of a build whose interface matches this module
+ABI = 4  # ks_gicp_abi() of a build whose interface matches this module
 MAX_POINTS = 2 ** 31 // 9 - 1  # the helper indexes covariances with int32 arithmetic
 
 
@@ -76,6 +82,38 @@ class NativeGicp:
                                  ctypes.c_int64, ctypes.c_void_p, ctypes.c_double,
                                  ctypes.c_double, ctypes.c_double, ctypes.c_double,
                                  ctypes.c_double * 3]
+        self._information = library.ks_gicp_information
+        self._information.restype = None
+        self._information.argtypes = [ctypes.c_void_p] * 7 + [
+            ctypes.c_int64, ctypes.c_double * 16, ctypes.c_double, ctypes.c_void_p,
+            ctypes.c_void_p]
+
+    def information(self, source_points, source_normals, source_covariances, target_points,
+                    target_normals, target_covariances, correspondences: np.ndarray,
+                    T: np.ndarray, tukey_k: float) -> tuple[np.ndarray, np.ndarray]:
+        """(H 6x6, z2 K) of registration.Gicp.information's sums over the Kx2 correspondences
+        (source, target index) at T: 0.02 ms for 700 of them, against numpy's 0.3-0.5."""
+        source = [np.ascontiguousarray(a, dtype=np.float64) for a in
+                  (source_points, source_normals, source_covariances)]
+        target = [np.ascontiguousarray(a, dtype=np.float64) for a in
+                  (target_points, target_normals, target_covariances)]
+        pairs = np.ascontiguousarray(correspondences, dtype=np.int64)
+        count = len(pairs)
+        if pairs.shape != (count, 2):
+            raise ValueError('GICP information: correspondences must be Kx2')
+        for points, normals, covariances in (source, target):
+            size = len(points)
+            if points.shape != (size, 3) or normals.shape != (size, 3) or \
+                    covariances.shape != (size, 3, 3):
+                raise ValueError('GICP information: points and normals Nx3, covariances Nx3x3')
+        if count and (pairs.min() < 0 or pairs[:, 0].max() >= len(source[0])
+                      or pairs[:, 1].max() >= len(target[0])):
+            raise ValueError('GICP information: a correspondence outside its cloud')
+        H, z2 = np.empty((6, 6)), np.empty(count)
+        self._information(*(a.ctypes.data for a in source + target), pairs.ctypes.data, count,
+                          (ctypes.c_double * 16)(*np.asarray(T, dtype=np.float64).ravel()),
+                          float(tukey_k), z2.ctypes.data, H.ctypes.data)
+        return H, z2
 
     def deskew(self, points: np.ndarray, rows: np.ndarray | None, fy: float, cy: float,
                height: int, readout_s: float, omega: np.ndarray,

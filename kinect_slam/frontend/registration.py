@@ -334,24 +334,35 @@ class Gicp:
         """
         if len(corr) < 6:
             return np.zeros((6, 6)), np.inf
-        R, t = T[:3, :3], T[:3, 3]
-        ps = np.asarray(source.points)[corr[:, 0]]
-        Cs = np.asarray(source.covariances)[corr[:, 0]]
-        pt = np.asarray(target.points)[corr[:, 1]]
-        Ct = np.asarray(target.covariances)[corr[:, 1]]
-        n = np.asarray(target.normals)[corr[:, 1]]
-        ns = np.asarray(source.normals)[corr[:, 0]]
-        q = ps @ R.T + t
-        d = np.einsum('ni,ni->n', q - pt, n)
-        # each point's variance along its own normal: sensor noise and plane-fit residual only,
-        # not the in-plane sliding freedom (which normal noise would otherwise leak in)
-        var = np.einsum('ni,nij,nj->n', n, Ct, n) + np.einsum('ni,nij,nj->n', ns, Cs, ns)
-        z2 = d * d / var
+        if self._native is not None:  # the same sums in C++ (information_sums: the reference)
+            H, z2 = self._native.information(
+                source.points, source.normals, source.covariances, target.points,
+                target.normals, target.covariances, corr, T, self.config.robust_k)
+        else:
+            H, z2 = information_sums(source, target, corr, T, self.config.robust_k)
         # variance of unit weight of the point-to-plane distances (median-based, so that
         # mismatches do not inflate it): the noise model's overall level on this pair
-        sigma0_sq = float(np.median(z2) / 0.4549)
-        k2 = self.config.robust_k ** 2
-        w = np.where(z2 < k2, (1 - z2 / k2) ** 2, 0.0) if k2 > 0 else np.ones(len(d))
-        a = np.concatenate([np.cross(q, n), n], 1)
-        H = (a * (w / var)[:, None]).T @ a
-        return H, sigma0_sq
+        return H, float(np.median(z2) / 0.4549)
+
+
+def information_sums(source: GicpCloud, target: GicpCloud, corr: np.ndarray, T: np.ndarray,
+                     robust_k: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gicp.information's point-to-plane information H (6x6) over the Kx2 correspondences at T
+    and each one's squared whitened distance z2 (numpy; gicp_native computes the same)."""
+    R, t = T[:3, :3], T[:3, 3]
+    ps = np.asarray(source.points)[corr[:, 0]]
+    Cs = np.asarray(source.covariances)[corr[:, 0]]
+    pt = np.asarray(target.points)[corr[:, 1]]
+    Ct = np.asarray(target.covariances)[corr[:, 1]]
+    n = np.asarray(target.normals)[corr[:, 1]]
+    ns = np.asarray(source.normals)[corr[:, 0]]
+    q = ps @ R.T + t
+    d = np.einsum('ni,ni->n', q - pt, n)
+    # each point's variance along its own normal: sensor noise and plane-fit residual only,
+    # not the in-plane sliding freedom (which normal noise would otherwise leak in)
+    var = np.einsum('ni,nij,nj->n', n, Ct, n) + np.einsum('ni,nij,nj->n', ns, Cs, ns)
+    z2 = d * d / var
+    k2 = robust_k ** 2
+    w = np.where(z2 < k2, (1 - z2 / k2) ** 2, 0.0) if k2 > 0 else np.ones(len(d))
+    a = np.concatenate([np.cross(q, n), n], 1)
+    return (a * (w / var)[:, None]).T @ a, z2
