@@ -7,7 +7,7 @@ rolling-shutter correction of a cloud or of feature points (geometry.deskew_poin
 The information in numpy, a few dozen small array operations a registration holding the GIL,
 cost the tracking thread 1.4 ms a teddy frame beside the reader and keypoint threads; in C++:
 odometry 69 -> 80 fps, CPU 3.86 -> 3.35 s a run (teddy, medians of five alternations, the
-same ATE to 0.1 um; 2026-12-25).
+same ATE to 1 um; 2026-12-25).
 
 setup.py builds it as an optional extension next to this module (a C++ compiler at install
 time). `helper()` loads it on first use and checks it on a cloud with a known motion; when it
