@@ -384,7 +384,8 @@ void ks_gicp_information(const double* source_points, const double* source_norma
     const double d = (q[0] - pt[0]) * n[0] + (q[1] - pt[1]) * n[1] + (q[2] - pt[2]) * n[2];
     double var = 0.0;
     for (int u = 0; u < 3; ++u)
-      for (int v = 0; v < 3; ++v) var += n[u] * Ct[3 * u + v] * n[v] + ns[u] * Cs[3 * u + v] * ns[v];
+      for (int v = 0; v < 3; ++v)
+        var += n[u] * Ct[3 * u + v] * n[v] + ns[u] * Cs[3 * u + v] * ns[v];
     const double z2 = d * d / var;
     z2_out[c] = z2;
     const double w = k2 > 0 ? (z2 < k2 ? (1 - z2 / k2) * (1 - z2 / k2) : 0.0) : 1.0;
