@@ -92,7 +92,8 @@ class NativeGicp:
                     target_normals, target_covariances, correspondences: np.ndarray,
                     T: np.ndarray, tukey_k: float) -> tuple[np.ndarray, np.ndarray]:
         """(H 6x6, z2 K) of registration.Gicp.information's sums over the Kx2 correspondences
-        (source, target index) at T: 0.02 ms for 700 of them, against numpy's 0.3-0.5."""
+        (source, target index) at T: 0.06 ms for 1300 of them, the checks included, against
+        numpy's 0.30 (alone; numpy's took 0.55 ms median within a teddy run)."""
         source = [np.ascontiguousarray(a, dtype=np.float64) for a in
                   (source_points, source_normals, source_covariances)]
         target = [np.ascontiguousarray(a, dtype=np.float64) for a in
