@@ -54,15 +54,17 @@ python_packages() {
     # pip reports nothing when an optional helper fails to build: check that each loads
     if "$VENV/bin/python" -c 'from kinect_slam.mapping import octree_native as o, cloud_native as c
 from kinect_slam.frontend import gicp_native as g, refine_native as r, match_native as m
+from kinect_slam.frontend import ransac_native as s
 from kinect_slam.io import png_native as p
-assert o.helper() and c.helper() and g.helper() and r.helper() and m.helper() and p.helper()' \
+assert o.helper() and c.helper() and g.helper() and r.helper() and m.helper() and p.helper()
+assert s.helper()' \
       2>/dev/null; then
       echo "$want" > "$stamp"
     else
       echo "warning: the native helpers did not build (is g++ installed?); the octree falls" \
            "back to pyoctomap's slower insertion, the map cloud to numpy, GICP to open3d's, the" \
-           "refinement to numpy, the matching and PNG decoding to OpenCV's, and" \
-           "./run.sh tries again next time" >&2
+           "refinement and RANSAC's scoring to numpy, the matching and PNG decoding to" \
+           "OpenCV's, and ./run.sh tries again next time" >&2
     fi
   fi
 }

@@ -5,11 +5,12 @@ finds the console scripts that setup.cfg puts in lib/kinect_slam; the launch fil
 and RViz configuration under share/kinect_slam; for colcon also bin/kinect-slam, which a sourced
 workspace has on PATH (pip makes its own console scripts). Builds the native helpers
 (kinect_slam/mapping/_octree_native.cpp and _cloud_native.cpp,
-kinect_slam/frontend/_gicp_native.cpp, _refine_native.cpp and _match_native.cpp,
-kinect_slam/io/_png_native.cpp, loaded with ctypes) when a C++ compiler is there; without them
-the package still installs, the octree uses pyoctomap's own insertion, the map cloud numpy, GICP
-open3d's, the reprojection refinement numpy, the matching OpenCV's brute force and the PNG
-decoding OpenCV's (as it does where libdeflate.so.0 is missing).
+kinect_slam/frontend/_gicp_native.cpp, _refine_native.cpp, _ransac_native.cpp and
+_match_native.cpp, kinect_slam/io/_png_native.cpp, loaded with ctypes) when a C++ compiler is
+there; without them the package still installs, the octree uses pyoctomap's own insertion, the
+map cloud numpy, GICP open3d's, the reprojection refinement and RANSAC's scoring numpy, the
+matching OpenCV's brute force and the PNG decoding OpenCV's (as it does where libdeflate.so.0 is
+missing).
 """
 import sys
 from glob import glob
@@ -49,6 +50,10 @@ setup(
                  Extension('kinect_slam.frontend._refine_native',
                            ['kinect_slam/frontend/_refine_native.cpp'],
                            depends=['kinect_slam/frontend/_solve6.h'],
+                           language='c++', optional=True,
+                           extra_compile_args=['-O3', '-std=c++14']),
+                 Extension('kinect_slam.frontend._ransac_native',
+                           ['kinect_slam/frontend/_ransac_native.cpp'],
                            language='c++', optional=True,
                            extra_compile_args=['-O3', '-std=c++14']),
                  Extension('kinect_slam.frontend._match_native',

@@ -71,3 +71,69 @@ def test_ransac_adapts_iterations():
 
 def test_ransac_too_few_points():
     assert RigidRansac(RansacConfig()).estimate(np.zeros((2, 3)), np.zeros((2, 3))) is None
+
+
+@pytest.fixture(scope='module')
+def rpy_matches(rpy_folder):
+    """ORB matches (source points, target points) of fr1/rpy frame pairs 1 and 3 frames apart:
+    fast rotation and blur, so many outliers and matches near their thresholds."""
+    from itertools import islice
+
+    from kinect_slam.config import FeaturesConfig
+    from kinect_slam.datasets import open_sequence
+    from kinect_slam.frontend.features import FeatureExtractor, Matcher
+    config = FeaturesConfig()
+    extractor, matcher = FeatureExtractor(config), Matcher(config, True)
+    features = [extractor.extract(frame)
+                for frame in islice(open_sequence(rpy_folder), 0, 120, 6)]
+    pairs = []
+    for a, b in zip(features, features[1:]):
+        matches = matcher.match(b.descriptors, a.descriptors)
+        pairs.append((b.points_cam[matches[:, 0]], a.points_cam[matches[:, 1]]))
+    return pairs
+
+
+def test_the_native_counts_are_numpy_s_on_real_frames(rpy_matches):
+    """The helper's count of each RANSAC sample is numpy's (reference_counts) on real matches
+    but where rounding moves a match across its threshold: that happens for thin triangles,
+    whose fit rounding errors grow (on these pairs one sample in 4000, its count 6 against 7);
+    and the estimate with the helper is the one numpy's scoring gives."""
+    from kinect_slam.frontend import ransac_native
+    native = ransac_native.helper()
+    assert native is not None, 'the RANSAC helper is not built'
+    ransac, counts, reference = RigidRansac(RansacConfig()), [], []
+    for source, target in rpy_matches:
+        threshold_sq = ransac.thresholds(source, target) ** 2
+        for _ in range(4):
+            samples = ransac._samples(len(source), 64)
+            counts.append(native.counts(source, target, threshold_sq, samples))
+            reference.append(ransac_native.reference_counts(source, target, threshold_sq,
+                                                            samples, fit_umeyama))
+    counts, reference = np.concatenate(counts), np.concatenate(reference)
+    assert len(counts) >= 64 * 4 * 15 and reference.max() > 100
+    assert np.mean(counts != reference) < 0.002 and np.abs(counts - reference).max() <= 2
+    with_numpy = RigidRansac(RansacConfig(seed=3))
+    with_numpy.native = None
+    with_native = RigidRansac(RansacConfig(seed=3))
+    for source, target in rpy_matches:
+        a, b = with_native.estimate(source, target), with_numpy.estimate(source, target)
+        np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
+        np.testing.assert_array_equal(a.inliers, b.inliers)
+        assert a.iterations == b.iterations
+
+
+def test_the_native_counts_of_degenerate_samples_and_bad_indices():
+    """A sample of repeated or collinear points has no unique fit: its count is some count of
+    the matches, not a failure; an index outside the matches is refused."""
+    from kinect_slam.frontend import ransac_native
+    native = ransac_native.helper()
+    rng = np.random.default_rng(6)
+    T, source, target = scene(rng, 50)
+    source[:3] = [[0, 0, 1], [0, 0, 2], [0, 0, 3]]  # on a line
+    target[:3] = source[:3] @ T[:3, :3].T + T[:3, 3]
+    threshold_sq = np.full(50, 1e-4)
+    counts = native.counts(source, target, threshold_sq, np.array([[0, 1, 2], [4, 4, 4],
+                                                                   [5, 5, 6], [7, 8, 9]]))
+    assert np.all((counts >= 0) & (counts <= 50)) and counts[3] == 50
+    with pytest.raises(ValueError, match='outside the 50 matches'):
+        native.counts(source, target, threshold_sq, np.array([[0, 1, 50]]))

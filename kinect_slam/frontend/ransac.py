@@ -1,6 +1,7 @@
 """3D-3D RANSAC with a closed-form rigid fit (Umeyama's SVD or Horn's quaternion method).
 
-All fits are batched: a RANSAC round fits and scores many minimal samples at once.
+All fits are batched: a RANSAC round fits and scores many minimal samples at once, in the
+native helper (ransac_native) where it is built, otherwise with numpy.
 """
 from __future__ import annotations
 
@@ -100,6 +101,8 @@ class RigidRansac:
         self.config = config
         self.fit = FITS[config.method]
         self.rng = np.random.default_rng(config.seed)
+        from kinect_slam.frontend import ransac_native
+        self.native = ransac_native.helper()  # None: the rounds are scored with numpy
 
     def thresholds(self, source: np.ndarray, target: np.ndarray) -> np.ndarray:
         """Per-match inlier distance (m): the base threshold plus 3 sigma of depth noise."""
@@ -118,13 +121,22 @@ class RigidRansac:
         done = 0
         while done < min(needed, self.config.max_iterations):
             samples = self._samples(n, self.batch)
-            R, t = self.fit(source[samples], target[samples])
-            moved = source @ np.swapaxes(R, -1, -2) + t[:, None, :]  # every hypothesis
-            inliers = ((moved - target) ** 2).sum(-1) < threshold_sq
-            counts = inliers.sum(1)
+            if self.native is not None:  # counts only; the best sample is fitted again below
+                counts, inliers = self.native.counts(source, target, threshold_sq, samples), None
+            else:
+                R, t = self.fit(source[samples], target[samples])
+                moved = source @ np.swapaxes(R, -1, -2) + t[:, None, :]  # every hypothesis
+                inliers = ((moved - target) ** 2).sum(-1) < threshold_sq
+                counts = inliers.sum(1)
             k = int(np.argmax(counts))
             if counts[k] > best_count:
-                best_count, best_inliers = int(counts[k]), inliers[k]
+                if inliers is None:  # numpy's fit of the sample, its inliers as numpy's scoring
+                    R, t = self.fit(source[samples[k:k + 1]], target[samples[k:k + 1]])
+                    moved = source @ R[0].T + t[0]
+                    best = ((moved - target) ** 2).sum(-1) < threshold_sq
+                else:
+                    best = inliers[k]
+                best_count, best_inliers = int(best.sum()), best
                 needed = self._iterations_needed(best_count / n)
             done += self.batch
         if best_count < 3:
