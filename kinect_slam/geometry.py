@@ -58,17 +58,17 @@ def orthonormalize(R: np.ndarray) -> np.ndarray:
 
 
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix from (qx, qy, qz, qw); the quaternion is normalized first (scaled by its
-    largest component before: the norm of components near 1e300 would overflow to infinity and
-    the rotation come out as the identity)."""
+    """Rotation matrix from (qx, qy, qz, qw), or (..., 3, 3) from (..., 4); each quaternion is
+    normalized first (scaled by its largest component before: the norm of components near 1e300
+    would overflow to infinity and the rotation come out as the identity)."""
     q = np.asarray(q, dtype=float)
-    q = q / np.abs(q).max()
-    x, y, z, w = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    q = q / np.abs(q).max(axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
 
 
 def rotation_to_quat(R: np.ndarray) -> np.ndarray:

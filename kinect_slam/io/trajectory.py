@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 from typing import IO, Iterator, Union
 
@@ -14,7 +15,7 @@ import numpy as np
 
 from kinect_slam.errors import DataError
 from kinect_slam.files import require_regular_file, write_text_atomic
-from kinect_slam.geometry import pose_from_tum, pose_to_tum
+from kinect_slam.geometry import pose_to_tum, quat_to_rotation
 from kinect_slam.native import display
 from kinect_slam.types import Trajectory
 
@@ -54,19 +55,19 @@ def parse_tum_row(line: str, where: str) -> np.ndarray | None:
     tokens = text.replace(',', ' ').split()
     if len(tokens) != 8:
         raise DataError(f'{where}: expected 8 values, got {len(tokens)} ({TUM_COLUMNS})')
-    values = np.empty(8)
-    for k, token in enumerate(tokens):
+    values = []  # checked in Python: numpy's calls on 8 values cost more than the checks
+    for token in tokens:
         try:
-            values[k] = float(token)
+            values.append(float(token))
         except ValueError:
             raise DataError(f'{where}: {token!r} is not a number') from None
-    if not np.all(np.isfinite(values)):
+    if not all(map(math.isfinite, values)):
         raise DataError(f'{where}: non-finite value in {text!r}')
-    if np.abs(values[1:4]).max() > MAX_POSITION_M:  # arithmetic on it would overflow
+    if max(map(abs, values[1:4])) > MAX_POSITION_M:  # arithmetic on it would overflow
         raise DataError(f'{where}: position beyond {MAX_POSITION_M:g} m in {text[:80]!r}')
-    if np.abs(values[4:8]).max() < 1e-9:  # (not its norm: 1e300 components overflow it)
+    if max(map(abs, values[4:8])) < 1e-9:  # (not its norm: 1e300 components overflow it)
         raise DataError(f'{where}: quaternion (qx qy qz qw) has zero norm')
-    return values
+    return np.array(values)
 
 
 def read_tum_trajectory(path_or_file: PathOrFile) -> Trajectory:
@@ -91,7 +92,9 @@ def read_tum_trajectory(path_or_file: PathOrFile) -> Trajectory:
         log.warning('%s: dropped %d rows with a duplicate timestamp (first: %.6f)', name,
                     np.count_nonzero(~unique), table[~unique][0, 0])
         table = table[unique]
-    poses = np.array([pose_from_tum(row[1:]) for row in table]).reshape(-1, 4, 4)
+    poses = np.tile(np.eye(4), (len(table), 1, 1))
+    poses[:, :3, :3] = quat_to_rotation(table[:, 4:8])
+    poses[:, :3, 3] = table[:, 1:4]
     return Trajectory(table[:, 0], poses)
 
 
