@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import AutoLocator, MaxNLocator
 
 from kinect_slam.errors import KinectSlamError
 from kinect_slam.evaluation import ate, transform_trajectory
@@ -29,6 +30,11 @@ DPI = 100  # 640x640 pixels
 # matplotlib widens an axis whose data has no extent (a run of one frame) itself, and says so
 SINGULAR_LIMITS = 'Attempting to set identical'
 AXIS_NAMES = 'xyz'
+# major ticks an axis at most, less one (matplotlib's own choice: up to one per three label
+# heights, 9-10 on the report's axes); each tick is two lines and a label made and drawn at every
+# draw: teddy's seven report figures 513 -> 428 ms with 5 (median of six drawings in one
+# process, 2026-12-25), 488 with 6
+TICK_BINS = 5
 # one PNG filter (each row less the row above) instead of libpng's choice among all five per
 # row: the eight figures of a teddy run 188 -> 76 ms, the files within 6 % of the size; OpenCV
 # before 4.11 (a distribution's python3-opencv) has no such parameter and encodes as before
@@ -465,12 +471,22 @@ def _save(figure: Figure, target, dpi: float | None = None) -> None:
         Path(temporary).write_bytes(data)
 
 
+def fewer_ticks(figure: Figure) -> None:
+    """At most TICK_BINS + 1 major ticks on each axis whose ticks matplotlib places itself
+    (AutoLocator; an axis given other ticks keeps them), at the same round steps."""
+    for axes in figure.axes:
+        for axis in (getattr(axes, name, None) for name in ('xaxis', 'yaxis', 'zaxis')):
+            if axis is not None and type(axis.get_major_locator()) is AutoLocator:
+                axis.set_major_locator(MaxNLocator(nbins=TICK_BINS, steps=[1, 2, 2.5, 5, 10]))
+
+
 def png_bytes(figure: Figure, dpi: float | None = None) -> bytes:
     """The figure drawn once on its Agg canvas and encoded by OpenCV: the same pixels as
     Figure.savefig, in half its time (savefig draws the figure twice; a report's seven figures
     took 1.5 s that way, 0.85 s so)."""
     if dpi is not None:
         figure.set_dpi(dpi)
+    fewer_ticks(figure)
     canvas = figure.canvas if isinstance(figure.canvas, FigureCanvasAgg) \
         else FigureCanvasAgg(figure)
     with _quiet_singular_limits():

@@ -510,6 +510,37 @@ def test_every_label_of_the_report_figures_is_inside_its_picture(small_run):
             assert box.x1 <= width + 1 and box.y1 <= height + 1, (item.name, box)
 
 
+def test_the_report_figures_have_few_ticks_at_round_steps(small_run):
+    """plotting.fewer_ticks: at most TICK_BINS + 1 major ticks in view on each axis matplotlib
+    ticks itself, at least two, evenly spaced at round steps (1, 2, 2.5 or 5 times a power of
+    ten); an axis given its own ticks keeps them."""
+    from matplotlib.ticker import FixedLocator
+
+    from kinect_slam.plotting import TICK_BINS, fewer_ticks, png_bytes
+    run = RunFolder.read(small_run)
+    figures = build_figures(run)
+    fixed = figures[0].figure.axes[0].xaxis
+    fixed.set_major_locator(FixedLocator([0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07]))
+    axes_seen = 0
+    for item in figures:
+        fewer_ticks(item.figure)
+        png_bytes(item.figure)
+        for axes in item.figure.axes:
+            for axis in (getattr(axes, name, None) for name in ('xaxis', 'yaxis', 'zaxis')):
+                if axis is None or axis is fixed:
+                    continue
+                low, high = sorted(axis.get_view_interval())
+                ticks = [t for t in axis.get_majorticklocs() if low - 1e-12 <= t <= high + 1e-12]
+                assert 2 <= len(ticks) <= TICK_BINS + 1, (item.name, ticks)
+                step = np.diff(ticks)
+                assert np.allclose(step, step[0])
+                mantissa = step[0] / 10 ** np.floor(np.log10(step[0]))
+                assert np.isclose(mantissa, [1, 2, 2.5, 5, 10]).any(), (item.name, ticks)
+                axes_seen += 1
+    assert axes_seen >= 10
+    assert len(fixed.get_majorticklocs()) == 8
+
+
 def test_a_long_narrow_grid_is_drawn_without_cutting_its_labels(tmp_path):
     """Too flat for the fixed margins (a corridor of 20 x 1000 cells): laid out tightly."""
     from kinect_slam.mapping.grid import OccupancyGrid2D
