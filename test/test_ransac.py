@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from kinect_slam.config import RansacConfig
-from kinect_slam.frontend.ransac import RigidRansac, fit_horn, fit_umeyama
+from kinect_slam.frontend.ransac import RigidRansac, fit_horn, fit_umeyama, hypothesis_inliers
 from kinect_slam.geometry import exp_so3, invert, make_pose, rotation_angle
 
 
@@ -94,7 +94,7 @@ def rpy_matches(rpy_folder):
 
 
 def test_the_native_counts_are_numpy_s_on_real_frames(rpy_matches):
-    """The helper's count of each RANSAC sample is numpy's (reference_counts) on real matches
+    """The helper's count of each RANSAC sample is numpy's (hypothesis_inliers) on real matches
     but where rounding moves a match across its threshold: that happens for thin triangles,
     whose fit rounding errors grow (on these pairs one sample in 4000, its count 6 against 7);
     and the estimate with the helper is the one numpy's scoring gives."""
@@ -107,8 +107,8 @@ def test_the_native_counts_are_numpy_s_on_real_frames(rpy_matches):
         for _ in range(4):
             samples = ransac._samples(len(source), 64)
             counts.append(native.counts(source, target, threshold_sq, samples))
-            reference.append(ransac_native.reference_counts(source, target, threshold_sq,
-                                                            samples, fit_umeyama))
+            reference.append(hypothesis_inliers(source, target, threshold_sq, samples,
+                                                fit_umeyama).sum(1))
     counts, reference = np.concatenate(counts), np.concatenate(reference)
     assert len(counts) >= 64 * 4 * 15 and reference.max() > 100
     assert np.mean(counts != reference) < 0.002 and np.abs(counts - reference).max() <= 2

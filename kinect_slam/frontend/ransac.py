@@ -79,6 +79,16 @@ def fit_horn(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None 
 FITS = {'umeyama': fit_umeyama, 'horn': fit_horn}
 
 
+def hypothesis_inliers(source: np.ndarray, target: np.ndarray, threshold_sq: np.ndarray,
+                       samples: np.ndarray, fit=fit_umeyama) -> np.ndarray:
+    """m x n: which of the n matches the rigid fit of each of the m samples (rows of three
+    match indices) moves within threshold_sq of its target (numpy; ransac_native counts
+    them)."""
+    R, t = fit(source[samples], target[samples])
+    moved = source @ np.swapaxes(R, -1, -2) + t[:, None, :]  # every hypothesis
+    return ((moved - target) ** 2).sum(-1) < threshold_sq
+
+
 @dataclass
 class RansacResult:
     """T_target_source maps source points onto target points; inliers is a boolean mask."""
@@ -124,9 +134,7 @@ class RigidRansac:
             if self.native is not None:  # counts only; the best sample is fitted again below
                 counts, inliers = self.native.counts(source, target, threshold_sq, samples), None
             else:
-                R, t = self.fit(source[samples], target[samples])
-                moved = source @ np.swapaxes(R, -1, -2) + t[:, None, :]  # every hypothesis
-                inliers = ((moved - target) ** 2).sum(-1) < threshold_sq
+                inliers = hypothesis_inliers(source, target, threshold_sq, samples, self.fit)
                 counts = inliers.sum(1)
             k = int(np.argmax(counts))
             if counts[k] > best_count:

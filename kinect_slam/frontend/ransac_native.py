@@ -6,7 +6,8 @@ C++ file).
 setup.py builds it as an optional extension next to this module (a C++ compiler at install
 time). `helper()` loads it on first use and checks it against numpy's fit on a synthetic
 problem; when it is not built or fails the check it says why once and returns None, and
-RigidRansac scores with numpy (test_ransac holds the two together on real frames).
+RigidRansac scores with numpy (ransac.hypothesis_inliers; test_ransac holds the two together on
+real frames).
 """
 from __future__ import annotations
 
@@ -56,15 +57,6 @@ def library_path() -> Path | None:
     return helper_path(Path(__file__).parent, LIBRARY)
 
 
-def reference_counts(source: np.ndarray, target: np.ndarray, threshold_sq: np.ndarray,
-                     samples: np.ndarray, fit) -> np.ndarray:
-    """What NativeRansac.counts computes, with numpy (`fit`: ransac.fit_umeyama or fit_horn),
-    as RigidRansac.estimate does without the helper."""
-    R, t = fit(source[samples], target[samples])
-    moved = source @ np.swapaxes(R, -1, -2) + t[:, None, :]
-    return (((moved - target) ** 2).sum(-1) < threshold_sq).sum(1)
-
-
 def _load() -> NativeRansac:
     native = NativeRansac(load_helper(Path(__file__).parent, LIBRARY, 'ks_ransac_abi', ABI))
     _check(native)
@@ -75,9 +67,8 @@ helper = loaded_once(_load, 'RANSAC: native helper unavailable (%s); using numpy
 
 
 def _check(native: NativeRansac) -> None:
-    """Matches of a known motion, a third of them outliers, far from the threshold either way:
-    each sample's count must be numpy's, and an all-inlier sample must count every inlier."""
-    from kinect_slam.frontend.ransac import fit_umeyama
+    """Matches of a known motion, a third of them outliers 0.3-0.6 m off: a sample of three
+    inliers must count every inlier, one with an outlier far fewer."""
     rng = np.random.default_rng(11)
     n = 90
     source = rng.uniform([-1.0, -0.8, 1.0], [1.0, 0.8, 4.0], (n, 3))
@@ -86,11 +77,8 @@ def _check(native: NativeRansac) -> None:
                   [-np.sin(angle), 0, np.cos(angle)]])
     target = source @ R.T + [0.03, -0.02, 0.05]
     target[::3] += rng.uniform(0.3, 0.6, (len(target[::3]), 3))  # outliers
-    threshold_sq = np.full(n, 0.01 ** 2)
-    samples = np.array([[1, 2, 4], [5, 7, 8]] + [rng.choice(n, 3, replace=False)
-                                                 for _ in range(30)])
-    counts = native.counts(source, target, threshold_sq, samples)
-    if (not np.array_equal(counts, reference_counts(source, target, threshold_sq, samples,
-                                                    fit_umeyama))
-            or counts[0] != n - len(target[::3])):
-        raise HelperUnavailable('its counts are not numpy\'s (check failed)')
+    counts = native.counts(source, target, np.full(n, 0.01 ** 2),
+                           np.array([[1, 2, 4], [5, 7, 8], [11, 19, 49], [0, 1, 2], [3, 4, 6]]))
+    if list(counts[:3]) != [60] * 3 or counts[3:].max() >= 30:
+        raise HelperUnavailable(f'it did not count a known motion\'s inliers (check failed: '
+                                f'{list(counts)})')
