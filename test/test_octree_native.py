@@ -31,10 +31,27 @@ def insert_both(config: OctreeConfig, clouds) -> tuple[OctreeMap, OctreeMap, lis
     fast_rays, reference_rays = [], []
     for i, (points, origin) in enumerate(clouds):
         fast_rays.append(fast.insert(points, origin))
-        assert (fast.last_insert is not None) == (i > 0)  # an empty tree is left to OctoMap
+        assert fast.last_insert is not None  # by the helper, the first into the empty tree too
         reference_rays.append(reference.insert(points, origin))
         assert reference.last_insert is None
+        if i == 0:  # the path to the origin's voxel made first: the same tree
+            assert tree_bytes(fast) == tree_bytes(reference)
     return fast, reference, fast_rays, reference_rays
+
+
+def test_an_empty_tree_the_helper_declines_stays_empty():
+    """Into an empty tree: no finite point, or a point beyond the helper's 1e6 m, leaves the
+    tree as it was (the path the helper makes first is removed); OctoMap inserts what it can."""
+    import pyoctomap
+    helper = octree_native.helper()
+    for points in (np.full((3, 3), np.nan), np.array([[1e7, 0.0, 0.0], [0.5, 0.2, 1.0]])):
+        tree = pyoctomap.OcTree(0.05)
+        assert helper.insert(tree, points, np.zeros(3), 5.0) is None
+        assert tree.size() == 0 and not tree.getRoot()._get_ptr_addr()
+    fast, reference = OctreeMap(OctreeConfig()), OctreeMap(OctreeConfig(sorted_insert=False))
+    for octree_map in (fast, reference):
+        octree_map.insert(np.array([[1e7, 0.0, 0.0], [0.5, 0.2, 1.0]]), np.zeros(3))
+    assert fast.last_insert is None and tree_bytes(fast) == tree_bytes(reference)
 
 
 @pytest.fixture(scope='module')
@@ -161,10 +178,10 @@ def test_a_cloud_over_a_huge_box_is_left_to_octomap():
     clouds = [(near, np.zeros(3)), (np.concatenate([near, far]), np.array([0.1, 0, 0]))]
     fast = OctreeMap(config)
     reference = OctreeMap(dataclasses.replace(config, sorted_insert=False))
-    for points, origin in clouds:
+    for i, (points, origin) in enumerate(clouds):
         fast.insert(points, origin)
         reference.insert(points, origin)
-        assert fast.last_insert is None
+        assert (fast.last_insert is None) == (i == 1)  # the near cloud fits the bitmap
     assert tree_bytes(fast) == tree_bytes(reference)
 
 

@@ -173,7 +173,8 @@ class OctreeMap:
                                                           prefilter=self.config.prefilter)
         if stats is not None:
             return stats.rays, stats
-        # not built, or declined (an empty tree, or points over a huge box): OctoMap's insertion
+        # not built, or declined (a bounding box limit, a cloud over a huge box): OctoMap's
+        # insertion
         points = points[np.all(np.isfinite(points), axis=1)]
         if not len(points):
             return 0, None

@@ -127,15 +127,30 @@ class NativeHelper:
         The tree's inner nodes must be up to date, as any insertion without lazy_eval leaves
         them (OctreeMap.load refreshes a loaded tree's). Non-finite points are dropped.
         prefilter: keep one endpoint per voxel first, as OctreeMap._one_endpoint_per_voxel does.
-        None when the helper leaves this cloud to OctoMap (an empty tree, a tree with a bounding
-        box limit, points or rays spanning more than 2^28 voxels, coordinates beyond 1e6 m); the
-        tree is then unchanged. MemoryError when memory ran out, RuntimeError on another error
-        (both after the tree is made consistent again if it was touched).
+        None when the helper leaves this cloud to OctoMap (a tree with a bounding box limit,
+        points or rays spanning more than 2^28 voxels, coordinates beyond 1e6 m); the tree is
+        then unchanged. MemoryError when memory ran out, RuntimeError on another error (both
+        after the tree is made consistent again if it was touched).
+
+        An empty tree has no root for the helper to start from: the path to the origin's voxel
+        is made first (updateNode with a log-odds change of 0), the voxel every ray starts in,
+        which the cloud then updates once, as insertPointCloud updates a voxel it creates (the
+        same tree, test_octree_native). OctoMap's own insertion of a first cloud took 40-50 ms
+        with the GIL held, at each rebuild of a run's map (2026-12-25).
         """
-        root = tree.getRoot()._get_ptr_addr()
-        if not root or tree.bbxSet():
-            return None
         points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if tree.bbxSet():
+            return None
+        root = tree.getRoot()._get_ptr_addr()
+        was_empty = not root
+        if was_empty:
+            origin = np.asarray(origin, dtype=np.float64).reshape(3)
+            if not (np.all(np.isfinite(origin)) and np.isfinite(points).all(axis=1).any()):
+                return None  # no ray: OctoMap's insertion leaves it empty
+            tree.updateNode(origin, 0.0, False)
+            root = tree.getRoot()._get_ptr_addr()
+            if not root:  # the origin is outside the tree's keys
+                return None
         request = _Request(
             tree=tree._get_ptr_addr(), root=root, points=points.ctypes.data, count=len(points),
             prefilter=bool(prefilter),
@@ -146,6 +161,8 @@ class NativeHelper:
             clamp_max_log_odds=tree.getClampingThresMaxLog(), **self._functions)
         stats = _Stats()
         status = self._insert(ctypes.byref(request), ctypes.byref(stats))
+        if was_empty and (status == DECLINED or (status == DONE and not stats.rays)):
+            tree.clear()  # as it was: no node is left of the path made above
         if status == DECLINED:
             return None
         if status in (NO_MEMORY_MIDWAY, ERROR_MIDWAY):
@@ -188,11 +205,10 @@ def _check(native: NativeHelper, pyoctomap) -> None:
     resolution, max_range = 0.1, 2.0
     scans = _test_scans()
     reference, sorted_tree = pyoctomap.OcTree(resolution), pyoctomap.OcTree(resolution)
-    for tree in (reference, sorted_tree):
-        tree.insertPointCloud(*scans[0], max_range=max_range)
-    _check_layout(reference)
-    for points, origin in scans[1:]:
+    for number, (points, origin) in enumerate(scans):  # the first into the empty tree
         reference.insertPointCloud(points, origin, max_range=max_range)
+        if number == 0:
+            _check_layout(reference)
         if native.insert(sorted_tree, points, origin, max_range) is None:
             raise HelperUnavailable('the helper declined a test scan')
     if reference.write() != sorted_tree.write():
