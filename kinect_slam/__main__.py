@@ -1,5 +1,6 @@
 """`python -m kinect_slam` and the `kinect-slam` console script: the signal handlers first
-(kinect_slam/interrupts.py), then the command line, whose imports take a while."""
+(kinect_slam/interrupts.py), for `run` and `demo` the report processes (they import matplotlib
+on the other core meanwhile), then the command line, whose imports take a while."""
 import atexit
 import ctypes
 import os
@@ -11,6 +12,9 @@ from kinect_slam import interrupts
 
 def main() -> int:
     interrupts.install()
+    if sys.argv[1:2] in (['run'], ['demo']) and not {'-h', '--help'} & set(sys.argv):
+        from kinect_slam import report_process  # its processes import beside ours
+        report_process.start_early()
     from kinect_slam.cli import main as cli_main
     return cli_main()
 

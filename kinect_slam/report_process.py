@@ -36,6 +36,7 @@ ends, so the parent ends the second first.
 """
 from __future__ import annotations
 
+import atexit
 import ctypes
 import json
 import logging
@@ -67,6 +68,26 @@ ANSWER_TIMEOUT_S = 120.0  # a report of a long run draws in seconds; beyond this
 # runs ended 0.11 s later (median of 4 alternations, 2026-12-24, load 1)
 SHARES = (('trajectory_top', 'trajectory_side', 'grid'),
           ('errors', 'stage_times', 'loop_closures', 'map_3d'))
+
+
+_EARLY: list['ReportProcess'] = []  # started by start_early, not yet taken by start()
+
+
+def start_early() -> None:
+    """Start the report processes now, for the next ReportProcess.start() to take: the
+    console script does this for `run` and `demo` before it imports the command line (0.2 s of
+    one core while the other is idle), so that less of the children's imports overlaps the
+    frames. Processes no command took are closed when the program ends."""
+    if not _EARLY:
+        report = ReportProcess.start()
+        if report is not None:
+            _EARLY.append(report)
+            atexit.register(_close_unclaimed)
+
+
+def _close_unclaimed() -> None:
+    while _EARLY:
+        _EARLY.pop().close()
 
 
 class ReportProcessError(KinectSlamError):
@@ -268,7 +289,10 @@ class ReportProcess:
     def start(cls, processes: int = 2) -> 'ReportProcess | None':
         """The children started (they import while the caller goes on); None when none can
         be. processes: 1 or 2 (two draw the figures side by side: half the wait at the end of
-        a run; the second is forked by the first once it has imported, where there is fork)."""
+        a run; the second is forked by the first once it has imported, where there is fork).
+        Those of start_early, when there are (two of them), are taken instead."""
+        if _EARLY and processes == len(_EARLY[0]._children):
+            return _EARLY.pop()
         pipes = []  # the second's commands and answers
         if processes >= 2 and hasattr(os, 'fork'):
             try:
@@ -319,7 +343,8 @@ class ReportProcess:
         for index, (child, share) in enumerate(zip(self._children, shares)):
             child.send({'begin': folder, 'trajectory_png': trajectory_png and index == 0,
                         'figures': None if share is None else list(share),
-                        'map_document': map_document})
+                        'map_document': map_document,
+                        'level': logging.getLogger().getEffectiveLevel()})
 
     def finish(self, stop: Callable[[], bool] = lambda: False) -> list[str]:
         """Draw the rest and write report.html; returns the files written. ReportProcessError
@@ -422,6 +447,9 @@ def serve(commands, answers, level: int = logging.WARNING,
         try:
             command = json.loads(line)
             if 'begin' in command:  # the folder, read once
+                if 'level' in command:  # the run's (started early, the child had the default)
+                    root.setLevel(int(command['level']))
+                    quiet_libraries(int(command['level']))
                 drawing = ReportDrawing(Path(command['begin']), command.get('figures'),
                                         command.get('map_document'))
                 if command.get('trajectory_png'):
