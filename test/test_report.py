@@ -494,6 +494,35 @@ def test_the_report_process_ends_with_the_process_that_started_it():
     assert not any(alive(child) for child in children)
 
 
+def test_the_report_processes_started_early_are_the_run_s(tmp_path):
+    """`python -m kinect_slam run` starts its report processes before the command line's
+    imports (report_process.start_early), and the run takes them: they draw the report, at the
+    run's log level (started before -v was read, they get it with `begin`: the report's INFO
+    line reaches stderr). Processes no command took end when the program does."""
+    import sys
+    out = tmp_path / 'run'
+    done = subprocess.run([sys.executable, '-m', 'kinect_slam', 'run', 'synthetic',
+                           '--max-frames', '3', '--out', str(out), '-v'],
+                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert (out / 'report.html').is_file() and (out / 'report' / 'map_3d.png').is_file()
+    assert f'INFO: {out}: RPE: no pose pairs' in done.stderr  # a report process's record
+    code = ('import atexit\n'
+            'from kinect_slam import report_process\n'
+            'def alive(pid):\n'
+            '    try:\n'
+            '        return not open(f"/proc/{pid}/stat").read().split(") ")[1].startswith("Z")\n'
+            '    except FileNotFoundError:\n'
+            '        return False\n'
+            'atexit.register(lambda: print("alive at exit", *map(alive, pids)))\n'
+            'report_process.start_early()\n'
+            'pids = report_process._EARLY[0].pids\n'
+            'print("alive", *map(alive, pids))\n')
+    lines = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                           timeout=60).stdout.splitlines()
+    assert lines == ['alive True True', 'alive at exit False False']
+
+
 def test_every_label_of_the_report_figures_is_inside_its_picture(small_run):
     """The fixed margins (plotting.fixed_margins, instead of tight_layout) cut nothing off."""
     from kinect_slam.plotting import fixed_margins
