@@ -116,10 +116,12 @@ def hamming_distances(query: np.ndarray, train: np.ndarray) -> np.ndarray:
                                                                            dtype=np.int64)
 
 
-def reference_match(query: np.ndarray, train: np.ndarray, ratio: float, mutual: bool
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """The same matches from numpy's full distance matrix (small inputs: the check and tests)."""
-    distance = hamming_distances(query, train)
+def reference_match(query: np.ndarray, train: np.ndarray, ratio: float, mutual: bool,
+                    distance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The same matches from numpy's full distance matrix (small inputs: the check and tests;
+    distance: hamming_distances(query, train), when the caller has it)."""
+    if distance is None:
+        distance = hamming_distances(query, train)
     nearest = np.argmin(distance, axis=1)  # the first of equal distances, as OpenCV
     d1 = distance[np.arange(len(query)), nearest]
     d2 = np.partition(distance, 1, axis=1)[:, 1]
@@ -141,12 +143,13 @@ def _check(native: NativeMatcher) -> None:
                                                                             dtype=np.uint8)
     query[:25] = train[rng.choice(90, 25, replace=False)] ^ (flips & (flips >> 1) & 0x11)
     query[30:33] = query[0]  # equal queries: the mutual check keeps the first
+    distance = hamming_distances(query, train)  # once, not four times (1.5 ms each)
     for ratio, mutual in ((0.8, True), (0.8, False), (0.95, True)):
         found = native.match(query, train, ratio, mutual)
-        expected = reference_match(query, train, ratio, mutual)
+        expected = reference_match(query, train, ratio, mutual, distance)
         if (found[0].shape != expected[0].shape or not np.array_equal(found[0], expected[0])
                 or not np.array_equal(found[1], expected[1]) or not len(expected[0])):
             raise HelperUnavailable('its matches differ from numpy\'s (check failed)')
-    nearest = np.argmin(hamming_distances(query, train), axis=1)
+    nearest = np.argmin(distance, axis=1)
     if not np.array_equal(native.nearest(query, train), nearest):
         raise HelperUnavailable('its nearest rows differ from numpy\'s (check failed)')
