@@ -144,8 +144,9 @@ class RigidRansac:
                     best = ((moved - target) ** 2).sum(-1) < threshold_sq
                 else:
                     best = inliers[k]
-                if best.sum() > best_count:  # (numpy's count may be one lower: rounding)
-                    best_count, best_inliers = int(best.sum()), best
+                count = int(best.sum())
+                if count > best_count:  # (numpy's count may be one lower: rounding)
+                    best_count, best_inliers = count, best
                     needed = self._iterations_needed(best_count / n)
             done += self.batch
         if best_count < 3:

@@ -4,8 +4,8 @@ RigidRansac.estimate computes with numpy's batched SVD, in a fifth of its time o
 C++ file).
 
 setup.py builds it as an optional extension next to this module (a C++ compiler at install
-time). `helper()` loads it on first use and checks it against numpy's fit on a synthetic
-problem; when it is not built or fails the check it says why once and returns None, and
+time). `helper()` loads it on first use and checks it on a synthetic problem with a known
+motion; when it is not built or fails the check it says why once and returns None, and
 RigidRansac scores with numpy (ransac.hypothesis_inliers; test_ransac holds the two together on
 real frames).
 """
