@@ -12,7 +12,8 @@ from kinect_slam import interrupts
 
 def main() -> int:
     interrupts.install()
-    if sys.argv[1:2] in (['run'], ['demo']) and not {'-h', '--help'} & set(sys.argv):
+    command = next((word for word in sys.argv[1:] if not word.startswith('-')), None)
+    if command in ('run', 'demo') and not {'-h', '--help'} & set(sys.argv):
         from kinect_slam import report_process  # its processes import beside ours
         report_process.start_early()
     from kinect_slam.cli import main as cli_main

@@ -140,7 +140,9 @@ def _quiet_singular_limits() -> Iterator[None]:
 def save_png(figure: Figure, png: str | Path, tight: bool = False) -> Path:
     """Write `figure` as a PNG at DPI; the folder is created. Its axes get fixed margins
     (fixed_margins), or with `tight` matplotlib's tight layout, which measures every label
-    first: a third of the time of the report's figures."""
+    first: a third of the time of the report's figures. The ticks are thinned first
+    (fewer_ticks), so that a layout measures the labels drawn."""
+    fewer_ticks(figure)
     if tight:
         with _quiet_singular_limits():
             figure.tight_layout()
@@ -455,6 +457,7 @@ def plot_batch_results(png: str | Path, rows: list[dict], configurations: list[s
     figure.legend(handles, labels, loc='lower center', ncol=min(len(labels), 4) or 1,
                   fontsize='small')
     figure.suptitle(title, fontsize='medium')
+    fewer_ticks(figure)  # before the layout measures the labels
     figure.tight_layout(rect=(0, 0.04 + 0.03 * ((len(labels) + 3) // 4), 1, 0.95))
     png = Path(png)
     _save(figure, png, dpi=100)
@@ -473,7 +476,8 @@ def _save(figure: Figure, target, dpi: float | None = None) -> None:
 
 def fewer_ticks(figure: Figure) -> None:
     """At most TICK_BINS + 1 major ticks on each axis whose ticks matplotlib places itself
-    (AutoLocator; an axis given other ticks keeps them), at the same round steps."""
+    (AutoLocator; an axis given other ticks keeps them), at the same round steps. Before a
+    layout is computed (save_png does it first), since the labels may change."""
     for axes in figure.axes:
         for axis in (getattr(axes, name, None) for name in ('xaxis', 'yaxis', 'zaxis')):
             if axis is not None and type(axis.get_major_locator()) is AutoLocator:
@@ -481,9 +485,9 @@ def fewer_ticks(figure: Figure) -> None:
 
 
 def png_bytes(figure: Figure, dpi: float | None = None) -> bytes:
-    """The figure drawn once on its Agg canvas and encoded by OpenCV: the same pixels as
-    Figure.savefig, in half its time (savefig draws the figure twice; a report's seven figures
-    took 1.5 s that way, 0.85 s so)."""
+    """The figure drawn once on its Agg canvas, with fewer_ticks, and encoded by OpenCV: what
+    Figure.savefig writes, in half its time (savefig draws the figure twice; a report's seven
+    figures took 1.5 s that way, 0.85 s so)."""
     if dpi is not None:
         figure.set_dpi(dpi)
     fewer_ticks(figure)

@@ -291,8 +291,11 @@ class ReportProcess:
         be. processes: 1 or 2 (two draw the figures side by side: half the wait at the end of
         a run; the second is forked by the first once it has imported, where there is fork).
         Those of start_early, when there are (two of them), are taken instead."""
-        if _EARLY and processes == len(_EARLY[0]._children):
-            return _EARLY.pop()
+        if _EARLY:  # one of a different count is not kept waiting beside these
+            early = _EARLY.pop()
+            if processes == len(early._children):
+                return early
+            early.close()
         pipes = []  # the second's commands and answers
         if processes >= 2 and hasattr(os, 'fork'):
             try:

@@ -41,13 +41,22 @@ def insert_both(config: OctreeConfig, clouds) -> tuple[OctreeMap, OctreeMap, lis
 
 def test_an_empty_tree_the_helper_declines_stays_empty():
     """Into an empty tree: no finite point, or a point beyond the helper's 1e6 m, leaves the
-    tree as it was (the path the helper makes first is removed); OctoMap inserts what it can."""
+    tree as it was (the path the helper makes first is removed); OctoMap inserts what it can.
+    A cloud that updates no voxel (every ray within the origin's voxel; points beyond the
+    tree's keys) leaves it empty, as insertPointCloud does."""
     import pyoctomap
     helper = octree_native.helper()
     for points in (np.full((3, 3), np.nan), np.array([[1e7, 0.0, 0.0], [0.5, 0.2, 1.0]])):
         tree = pyoctomap.OcTree(0.05)
         assert helper.insert(tree, points, np.zeros(3), 5.0) is None
         assert tree.size() == 0 and not tree.getRoot()._get_ptr_addr()
+    origin = np.array([0.01, 0.01, 0.01])
+    for points, max_range in ((np.array([[0.5, 0.2, 1.0], [-1.0, 0.3, 2.0]]), 0.02),
+                              (np.array([[2000.0, 0.0, 0.0]]), -1.0)):
+        tree, reference = pyoctomap.OcTree(0.05), pyoctomap.OcTree(0.05)
+        assert helper.insert(tree, points, origin, max_range) is not None
+        reference.insertPointCloud(points, origin, max_range=max_range)
+        assert tree.size() == reference.size() == 0 and tree.write() == reference.write()
     fast, reference = OctreeMap(OctreeConfig()), OctreeMap(OctreeConfig(sorted_insert=False))
     for octree_map in (fast, reference):
         octree_map.insert(np.array([[1e7, 0.0, 0.0], [0.5, 0.2, 1.0]]), np.zeros(3))

@@ -34,14 +34,28 @@ def test_fits_batched_and_agree_under_noise():
     np.testing.assert_allclose(batch_R[1], R1, atol=1e-12)
 
 
+def ransac(config: RansacConfig, scoring: str) -> RigidRansac:
+    """A RigidRansac whose rounds are scored by the native helper or by numpy."""
+    made = RigidRansac(config)
+    if scoring == 'numpy':
+        made.native = None
+    else:
+        assert made.native is not None, 'the RANSAC helper is not built'
+    return made
+
+
+SCORING = pytest.mark.parametrize('scoring', ['native', 'numpy'])
+
+
+@SCORING
 @pytest.mark.parametrize('method', ['umeyama', 'horn'])
-def test_ransac_with_half_outliers(method):
+def test_ransac_with_half_outliers(method, scoring):
     rng = np.random.default_rng(2)
     T, source, target = scene(rng, 400)
     target = target + rng.normal(0, 0.003, target.shape)
     outliers = rng.permutation(400)[:200]
     target[outliers] = rng.uniform([-2, -1.5, 1], [2, 1.5, 4], (200, 3))
-    result = RigidRansac(RansacConfig(method=method, seed=5)).estimate(source, target)
+    result = ransac(RansacConfig(method=method, seed=5), scoring).estimate(source, target)
     error = invert(T) @ result.T_target_source
     assert np.linalg.norm(error[:3, 3]) < 0.005  # metres
     assert np.degrees(rotation_angle(error)) < 0.2
@@ -50,23 +64,46 @@ def test_ransac_with_half_outliers(method):
     assert result.inliers.sum() >= 195
 
 
-def test_ransac_is_seedable():
+@SCORING
+def test_ransac_is_seedable(scoring):
     rng = np.random.default_rng(3)
     _, source, target = scene(rng, 100)
     target[:60] = rng.uniform(-2, 2, (60, 3))
-    a = RigidRansac(RansacConfig(seed=7)).estimate(source, target)
-    b = RigidRansac(RansacConfig(seed=7)).estimate(source, target)
+    a = ransac(RansacConfig(seed=7), scoring).estimate(source, target)
+    b = ransac(RansacConfig(seed=7), scoring).estimate(source, target)
     np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
     assert a.iterations == b.iterations
 
 
-def test_ransac_adapts_iterations():
+@SCORING
+def test_ransac_adapts_iterations(scoring):
     rng = np.random.default_rng(4)
     _, source, target = scene(rng, 200)
-    clean = RigidRansac(RansacConfig()).estimate(source, target)
+    clean = ransac(RansacConfig(), scoring).estimate(source, target)
     target[:140] = rng.uniform(-2, 2, (140, 3))
-    noisy = RigidRansac(RansacConfig(max_iterations=2000)).estimate(source, target)
+    noisy = ransac(RansacConfig(max_iterations=2000), scoring).estimate(source, target)
     assert clean.iterations < noisy.iterations
+
+
+def test_the_native_counts_are_numpy_s_on_a_synthetic_scene():
+    """Without real data too: each sample's count is numpy's on noisy matches with 60 %
+    outliers, for Umeyama's and Horn's fits alike, and the estimates agree to the bit."""
+    rng = np.random.default_rng(8)
+    _, source, target = scene(rng, 300)
+    target = target + rng.normal(0, 0.004, target.shape)
+    target[:180] = rng.uniform([-2, -1.5, 1], [2, 1.5, 4], (180, 3))
+    with_native, with_numpy = ransac(RansacConfig(seed=2), 'native'), ransac(
+        RansacConfig(seed=2), 'numpy')
+    threshold_sq = with_native.thresholds(source, target) ** 2
+    samples = with_native._samples(len(source), 2000)
+    counts = with_native.native.counts(source, target, threshold_sq, samples)
+    for fit in (fit_umeyama, fit_horn):
+        reference = hypothesis_inliers(source, target, threshold_sq, samples, fit).sum(1)
+        assert np.mean(counts != reference) < 0.002 and np.abs(counts - reference).max() <= 2
+    assert counts.max() > 100
+    a, b = with_native.estimate(source, target), with_numpy.estimate(source, target)
+    np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
+    np.testing.assert_array_equal(a.inliers, b.inliers)
 
 
 def test_ransac_too_few_points():
@@ -124,7 +161,8 @@ def test_the_native_counts_are_numpy_s_on_real_frames(rpy_matches):
 
 def test_the_native_counts_of_degenerate_samples_and_bad_indices():
     """A sample of repeated or collinear points has no unique fit: its count is some count of
-    the matches, not a failure; an index outside the matches is refused."""
+    the matches, not a failure (a smoke test of that), beside an exact sample that counts every
+    match; an index outside the matches is refused."""
     from kinect_slam.frontend import ransac_native
     native = ransac_native.helper()
     rng = np.random.default_rng(6)

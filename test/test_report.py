@@ -507,14 +507,26 @@ def test_the_report_processes_started_early_are_the_run_s(tmp_path):
     assert done.returncode == 0, done.stderr
     assert (out / 'report.html').is_file() and (out / 'report' / 'map_3d.png').is_file()
     assert f'INFO: {out}: RPE: no pose pairs' in done.stderr  # a report process's record
-    code = ('import atexit\n'
+    from kinect_slam import report_process
+    report_process.start_early()
+    early = report_process._EARLY[0]
+    try:
+        assert report_process.ReportProcess.start() is early and not report_process._EARLY
+    finally:
+        early.close()
+    code = ('import atexit, time\n'
             'from kinect_slam import report_process\n'
             'def alive(pid):\n'
             '    try:\n'
             '        return not open(f"/proc/{pid}/stat").read().split(") ")[1].startswith("Z")\n'
             '    except FileNotFoundError:\n'
             '        return False\n'
-            'atexit.register(lambda: print("alive at exit", *map(alive, pids)))\n'
+            'def at_exit():  # after report_process\'s own, which was registered later\n'
+            '    deadline = time.monotonic() + 5\n'
+            '    while any(map(alive, pids)) and time.monotonic() < deadline:\n'
+            '        time.sleep(0.01)\n'
+            '    print("alive at exit", *map(alive, pids))\n'
+            'atexit.register(at_exit)\n'
             'report_process.start_early()\n'
             'pids = report_process._EARLY[0].pids\n'
             'print("alive", *map(alive, pids))\n')
@@ -525,10 +537,11 @@ def test_the_report_processes_started_early_are_the_run_s(tmp_path):
 
 def test_every_label_of_the_report_figures_is_inside_its_picture(small_run):
     """The fixed margins (plotting.fixed_margins, instead of tight_layout) cut nothing off."""
-    from kinect_slam.plotting import fixed_margins
+    from kinect_slam.plotting import fewer_ticks, fixed_margins
     run = RunFolder.read(small_run)
     for item in build_figures(run):
         figure = item.figure
+        fewer_ticks(figure)  # the ticks written (save_png)
         fixed_margins(figure)
         figure.canvas.draw()
         renderer = figure.canvas.get_renderer()
@@ -545,15 +558,14 @@ def test_the_report_figures_have_few_ticks_at_round_steps(small_run):
     ten); an axis given its own ticks keeps them."""
     from matplotlib.ticker import FixedLocator
 
-    from kinect_slam.plotting import TICK_BINS, fewer_ticks, png_bytes
+    from kinect_slam.plotting import TICK_BINS, png_bytes
     run = RunFolder.read(small_run)
     figures = build_figures(run)
     fixed = figures[0].figure.axes[0].xaxis
     fixed.set_major_locator(FixedLocator([0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07]))
     axes_seen = 0
     for item in figures:
-        fewer_ticks(item.figure)
-        png_bytes(item.figure)
+        png_bytes(item.figure)  # as the report writes them
         for axes in item.figure.axes:
             for axis in (getattr(axes, name, None) for name in ('xaxis', 'yaxis', 'zaxis')):
                 if axis is None or axis is fixed:

@@ -7,9 +7,10 @@
 // with numpy over a batch of 64 samples: a batched SVD and a batched matrix product, nearly all
 // of it numpy's per-call and per-matrix overhead (2026-12-25, a teddy odometry run: 169 calls
 // of estimate, 352 ms, median 1.3 ms). Here a round of 64 samples of 100-1000 matches takes
-// 60-160 us. Only the counts come back: estimate fits the best sample again with numpy, scores
-// it and refits on its inliers as before: the motion and the inliers it returns are numpy's
-// (teddy and fr1/rpy gave the same trajectory to the bit, full SLAM).
+// 60-160 us. Only the counts come back: estimate fits the sample they rank best again with
+// numpy, scores it and refits on its inliers as before: the motion and the inliers it returns
+// are numpy's fit of that sample (teddy and fr1/rpy gave the same trajectories to the bit,
+// odometry and full SLAM, two seeds; see below for where the counts can differ).
 //
 // The fit of a sample is the least-squares rotation of Horn's quaternion method (Horn 1987):
 // the top eigenvector of the symmetric 4x4 matrix N built from the cross-covariance of the

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kinect_slam.config import RansacConfig
+from kinect_slam.frontend import ransac_native
 from kinect_slam.geometry import make_pose
 
 
@@ -111,7 +112,6 @@ class RigidRansac:
         self.config = config
         self.fit = FITS[config.method]
         self.rng = np.random.default_rng(config.seed)
-        from kinect_slam.frontend import ransac_native
         self.native = ransac_native.helper()  # None: the rounds are scored with numpy
 
     def thresholds(self, source: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -138,12 +138,9 @@ class RigidRansac:
                 counts = inliers.sum(1)
             k = int(np.argmax(counts))
             if counts[k] > best_count:
-                if inliers is None:  # numpy's fit of the sample, its inliers as numpy's scoring
-                    R, t = self.fit(source[samples[k:k + 1]], target[samples[k:k + 1]])
-                    moved = source @ R[0].T + t[0]
-                    best = ((moved - target) ** 2).sum(-1) < threshold_sq
-                else:
-                    best = inliers[k]
+                best = (inliers[k] if inliers is not None else  # else numpy's, of the one
+                        hypothesis_inliers(source, target, threshold_sq, samples[k:k + 1],
+                                           self.fit)[0])
                 count = int(best.sum())
                 if count > best_count:  # (numpy's count may be one lower: rounding)
                     best_count, best_inliers = count, best

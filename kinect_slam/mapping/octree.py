@@ -173,8 +173,9 @@ class OctreeMap:
                                                           prefilter=self.config.prefilter)
         if stats is not None:
             return stats.rays, stats
-        # not built, or declined (a bounding box limit, a cloud over a huge box): OctoMap's
-        # insertion
+        # not built, or declined (a bounding box limit, a cloud over a huge box, coordinates
+        # beyond 1e6 m, into an empty tree no finite point or an origin outside its keys):
+        # OctoMap's insertion
         points = points[np.all(np.isfinite(points), axis=1)]
         if not len(points):
             return 0, None

@@ -134,8 +134,9 @@ class NativeHelper:
 
         An empty tree has no root for the helper to start from: the path to the origin's voxel
         is made first (updateNode with a log-odds change of 0), the voxel every ray starts in,
-        which the cloud then updates once, as insertPointCloud updates a voxel it creates (the
-        same tree, test_octree_native). OctoMap's own insertion of a first cloud took 40-50 ms
+        which a cloud that updates any voxel updates once, as insertPointCloud updates a voxel
+        it creates (the same tree, test_octree_native); when no voxel is updated the path is
+        removed again. OctoMap's own insertion of a first cloud took 40-50 ms
         with the GIL held, at each rebuild of a run's map (2026-12-25).
         """
         points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
@@ -161,8 +162,10 @@ class NativeHelper:
             clamp_max_log_odds=tree.getClampingThresMaxLog(), **self._functions)
         stats = _Stats()
         status = self._insert(ctypes.byref(request), ctypes.byref(stats))
-        if was_empty and (status == DECLINED or (status == DONE and not stats.rays)):
-            tree.clear()  # as it was: no node is left of the path made above
+        if was_empty and not (status == DONE and stats.free_voxels + stats.occupied_voxels):
+            # no voxel updated (rays within the origin's voxel, beyond the keys), declined or
+            # failed before touching it: the tree as it was, no node left of the path above
+            tree.clear()
         if status == DECLINED:
             return None
         if status in (NO_MEMORY_MIDWAY, ERROR_MIDWAY):
