@@ -38,13 +38,15 @@ def test_a_pipe_gets_a_line_every_few_seconds(tmp_path, small_synthetic_folder):
     out = tmp_path / 'run'
     result = subprocess.run(_command('run', small_synthetic_folder, '--out', out, '--intrinsics',
                                      SMALL_INTRINSICS, '--no-loop-closure',
-                                     '--progress-every', '0.2'),
+                                     '--progress-every', '0.05'),
                             capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert result.returncode == 0, result.stderr
     assert '\r' not in result.stderr and '|' not in result.stderr  # no bar in a pipe
     lines = [LINE.match(line) for line in result.stderr.splitlines()]
     counts = [int(match.group(1)) for match in lines if match]
-    assert len(counts) >= 2, result.stderr  # 20 frames take well over 0.4 s
+    # 20 frames take well over 0.1 s (0.39 s on the CI machine type, 2026-12-25: at 0.2 s
+    # between lines, one line)
+    assert len(counts) >= 2, result.stderr
     assert counts == sorted(set(counts)) and counts[0] < 20  # counting up, one line each
     final = result.stderr.strip().splitlines()[-1]
     keyframes = len(read_tum_trajectory(out / 'keyframes.tum'))
