@@ -75,7 +75,7 @@ def test_a_terminal_gets_a_bar_with_the_counts(tmp_path, small_synthetic_folder)
         deadline = time.monotonic() + 240
         while not done.exists() and time.monotonic() < deadline:
             screens.append(_capture(session))
-            time.sleep(0.1)
+            time.sleep(0.02)  # the 20 frames take 0.4 s here: the bar must be seen between
         time.sleep(0.3)
         final = _capture(session)
     finally:
