@@ -112,8 +112,9 @@ def test_ransac_too_few_points():
 
 @pytest.fixture(scope='module')
 def rpy_matches(rpy_folder):
-    """ORB matches (source points, target points) of fr1/rpy frame pairs 1 and 3 frames apart:
-    fast rotation and blur, so many outliers and matches near their thresholds."""
+    """ORB matches (source points, target points) of fr1/rpy frames 6 apart (every sixth of
+    the first 120): fast rotation and blur, so many outliers and matches near their
+    thresholds."""
     from itertools import islice
 
     from kinect_slam.config import FeaturesConfig
