@@ -47,6 +47,18 @@ def ransac(config: RansacConfig, scoring: str) -> RigidRansac:
 SCORING = pytest.mark.parametrize('scoring', ['native', 'numpy'])
 
 
+def assert_counts_agree(counts: np.ndarray, reference: np.ndarray) -> None:
+    """The helper's counts are numpy's but where rounding moves a match across its threshold:
+    for a few samples in a thousand, by a match or two."""
+    assert np.mean(counts != reference) < 0.002 and np.abs(counts - reference).max() <= 2
+
+
+def assert_same_estimate(a, b) -> None:
+    np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
+    np.testing.assert_array_equal(a.inliers, b.inliers)
+    assert a.iterations == b.iterations
+
+
 @SCORING
 @pytest.mark.parametrize('method', ['umeyama', 'horn'])
 def test_ransac_with_half_outliers(method, scoring):
@@ -98,12 +110,11 @@ def test_the_native_counts_are_numpy_s_on_a_synthetic_scene():
     samples = with_native._samples(len(source), 2000)
     counts = with_native.native.counts(source, target, threshold_sq, samples)
     for fit in (fit_umeyama, fit_horn):
-        reference = hypothesis_inliers(source, target, threshold_sq, samples, fit).sum(1)
-        assert np.mean(counts != reference) < 0.002 and np.abs(counts - reference).max() <= 2
+        assert_counts_agree(counts, hypothesis_inliers(source, target, threshold_sq, samples,
+                                                       fit).sum(1))
     assert counts.max() > 100
-    a, b = with_native.estimate(source, target), with_numpy.estimate(source, target)
-    np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
-    np.testing.assert_array_equal(a.inliers, b.inliers)
+    assert_same_estimate(with_native.estimate(source, target),
+                         with_numpy.estimate(source, target))
 
 
 def test_ransac_too_few_points():
@@ -139,25 +150,22 @@ def test_the_native_counts_are_numpy_s_on_real_frames(rpy_matches):
     from kinect_slam.frontend import ransac_native
     native = ransac_native.helper()
     assert native is not None, 'the RANSAC helper is not built'
-    ransac, counts, reference = RigidRansac(RansacConfig()), [], []
+    sampler, counts, reference = RigidRansac(RansacConfig()), [], []
     for source, target in rpy_matches:
-        threshold_sq = ransac.thresholds(source, target) ** 2
+        threshold_sq = sampler.thresholds(source, target) ** 2
         for _ in range(4):
-            samples = ransac._samples(len(source), 64)
+            samples = sampler._samples(len(source), 64)
             counts.append(native.counts(source, target, threshold_sq, samples))
             reference.append(hypothesis_inliers(source, target, threshold_sq, samples,
                                                 fit_umeyama).sum(1))
     counts, reference = np.concatenate(counts), np.concatenate(reference)
     assert len(counts) >= 64 * 4 * 15 and reference.max() > 100
-    assert np.mean(counts != reference) < 0.002 and np.abs(counts - reference).max() <= 2
-    with_numpy = RigidRansac(RansacConfig(seed=3))
-    with_numpy.native = None
-    with_native = RigidRansac(RansacConfig(seed=3))
+    assert_counts_agree(counts, reference)
+    with_native, with_numpy = (ransac(RansacConfig(seed=3), scoring)
+                               for scoring in ('native', 'numpy'))
     for source, target in rpy_matches:
-        a, b = with_native.estimate(source, target), with_numpy.estimate(source, target)
-        np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
-        np.testing.assert_array_equal(a.inliers, b.inliers)
-        assert a.iterations == b.iterations
+        assert_same_estimate(with_native.estimate(source, target),
+                             with_numpy.estimate(source, target))
 
 
 def test_the_native_counts_of_degenerate_samples_and_bad_indices():
