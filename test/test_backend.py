@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from kinect_slam.backend.bundle import bundle_adjust
-from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary
+from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary, word_sums
 from kinect_slam.backend.pose_graph import (LOOP, ODOMETRY, WINDOW, Edge, LocalWindow, PoseGraph,
                                             left_to_right_information, sound)
 from kinect_slam.config import Config
@@ -397,6 +397,53 @@ def test_a_grossly_indefinite_information_is_held_as_a_weak_edge(caplog):
     assert sound(edge) is edge
     np.testing.assert_array_equal(sound(Edge(0, 1, truth[1], broken, LOOP)).information,
                                   np.eye(6))
+
+
+def test_word_sums_add_each_word_s_members():
+    """Against adding row by row: float rows (summed in float64), an unused word, and the bit
+    counts of binary descriptors as training packs them, four 16-bit counters to a uint64, up
+    to the largest count a counter holds (65535: none carries into the next)."""
+    rng = np.random.default_rng(4)
+    labels = rng.integers(0, 6, 500)
+    labels[labels == 2] = 3  # word 2 has no member
+    counts = np.bincount(labels, minlength=6)
+    data = rng.normal(size=(500, 5)).astype(np.float32)
+    expected = np.zeros((6, 5))
+    for label, row in zip(labels, data):
+        expected[label] += row
+    np.testing.assert_allclose(word_sums(data, labels, counts), expected, rtol=1e-12)
+    assert not word_sums(data, labels, counts)[2].any()
+
+    bits = np.zeros((65535 + 3, 32), np.uint16)
+    bits[:65535] = 1  # word 0: 65535 members with every bit set
+    bits[65535:, 5] = 1  # word 1: three members with bit 5 set
+    labels = np.r_[np.zeros(65535, int), np.ones(3, int)]
+    sums = word_sums(bits.view(np.uint64), labels, np.bincount(labels)).view(np.uint16)
+    np.testing.assert_array_equal(sums[0], 65535)
+    np.testing.assert_array_equal(sums[1], np.eye(32, dtype=np.uint16)[5] * 3)
+
+
+def test_a_vocabulary_word_is_the_majority_of_its_members():
+    """After training, every word whose members it kept is the bitwise majority of the
+    descriptors nearest to it, or their mean for float descriptors (a k-means fixed point:
+    training converged on these well separated clusters)."""
+    rng = np.random.default_rng(5)
+    centres = rng.integers(0, 256, (8, 32), dtype=np.uint8)
+    flips = np.packbits(rng.random((800, 256)) < 0.1, axis=1)  # 10 % of the bits
+    descriptors = centres[np.arange(800) % 8] ^ flips
+    vocabulary = Vocabulary.train(descriptors, 8, binary=True, iterations=20)
+    labels = vocabulary.assign(descriptors)
+    for word in range(8):
+        members = np.unpackbits(descriptors[labels == word], axis=1)
+        majority = np.packbits(members.mean(axis=0) > 0.5)
+        np.testing.assert_array_equal(vocabulary.words[word], majority)
+    floats = rng.normal(size=(8, 16)).astype(np.float32) * 10
+    samples = floats[np.arange(800) % 8] + rng.normal(size=(800, 16)).astype(np.float32)
+    vocabulary = Vocabulary.train(samples, 8, binary=False, iterations=20)
+    labels = vocabulary.assign(samples)
+    for word in range(8):
+        np.testing.assert_allclose(vocabulary.words[word], samples[labels == word].mean(axis=0),
+                                   rtol=1e-5, atol=1e-5)
 
 
 def test_place_index_ranks_the_same_place_first():

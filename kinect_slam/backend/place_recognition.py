@@ -4,19 +4,21 @@ The vocabulary is trained on the fly from the map's own descriptors (k-means; bi
 descriptors by k-majority: bitwise majority of each cluster), so it needs no file and adapts to
 the scene. Keyframes become tf-idf weighted, L2-normalized word histograms; a query is
 one sparse matrix product against all of them, so retrieval stays cheap as the map grows.
+
+The sparse rows are numpy arrays (the words a keyframe has, their counts) and training's
+cluster sums a sort and np.add.reduceat, not scipy.sparse: importing it took 0.2 s of a run's
+CPU, holding the GIL beside the tracking (scipy's array API layer imports numpy.testing and
+numpy.f2py; teddy, 2026-12-25). The sums of ORB's bits are counts, the same in any order: the
+vocabulary and the scores are scipy's to the bit.
 """
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from kinect_slam.frontend import match_native
-
-if TYPE_CHECKING:  # scipy.sparse (0.2 s) is imported where the first vocabulary or index needs it
-    from scipy import sparse
 
 log = logging.getLogger(__name__)
 
@@ -46,15 +48,17 @@ class Vocabulary:
             descriptors = descriptors[rng.choice(len(descriptors), max_samples, replace=False)]
         size = min(size, len(descriptors))
         words = descriptors[rng.choice(len(descriptors), size, replace=False)].copy()
-        data = np.unpackbits(descriptors, axis=1).astype(np.float32) if binary else descriptors
-        from scipy import sparse
+        if binary:  # each bit's count in a 16-bit counter, four of them summed as one uint64
+            lane = np.uint16 if len(descriptors) < 2 ** 16 else np.uint32  # (it cannot carry)
+            data = np.unpackbits(descriptors, axis=1).astype(lane).view(np.uint64)
+        else:
+            data = descriptors
         for _ in range(iterations):
             labels = cls(words, binary).assign(descriptors)
             counts = np.bincount(labels, minlength=size)
-            membership = sparse.csr_matrix((np.ones(len(labels), np.float32),
-                                            (labels, np.arange(len(labels)))),
-                                           shape=(size, len(labels)))
-            sums = membership @ data
+            sums = word_sums(data, labels, counts)
+            if binary:
+                sums = sums.view(lane)
             used = counts > 0
             means = sums[used] / counts[used, None]
             if binary:
@@ -77,6 +81,19 @@ class Vocabulary:
         return np.array([m.trainIdx for m in self._matcher.match(descriptors, self.words)])
 
 
+def word_sums(data: np.ndarray, labels: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Row i: the sum of data's rows labelled i (counts: np.bincount(labels)); integers in
+    data's type, floats in float64."""
+    kind = np.float64 if data.dtype.kind == 'f' else data.dtype
+    sums = np.zeros((len(counts), data.shape[1]), dtype=kind)
+    used = np.flatnonzero(counts)
+    if len(used):
+        members = np.take(data, np.argsort(labels, kind='stable'), axis=0)
+        starts = np.concatenate(([0], np.cumsum(counts[used])[:-1]))
+        sums[used] = np.add.reduceat(members, starts, axis=0, dtype=kind)
+    return sums
+
+
 class PlaceIndex:
     """tf-idf BoW index of keyframes with cosine-similarity queries.
 
@@ -84,58 +101,69 @@ class PlaceIndex:
     the score is their dot product. The idf changes with every keyframe added, so instead of
     re-weighting every stored vector, a query takes two sparse matrix-vector products over the
     stacked raw counts: (C @ (idf^2 * q)) / (sqrt(C^2 @ idf^2) |q * idf|).
+
+    C is kept as its nonzero entries, keyframe by keyframe (compressed rows): the words, the
+    counts and each entry's row. A product with a vector is one gather and one np.bincount,
+    which adds each row's entries in their order as a CSR product does.
     """
 
     def __init__(self, vocabulary: Vocabulary):
         self.vocabulary = vocabulary
         self.keys: list[int] = []
-        self._pending: list[sparse.csr_matrix] = []  # raw word counts not stacked yet
-        self._counts: sparse.csr_matrix | None = None  # stacked raw counts, one row per key
-        self._squared: sparse.csr_matrix | None = None  # the same, squared
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []  # (words, counts) not stacked
+        self._words = np.zeros(0, dtype=np.intp)  # the stacked entries: word,
+        self._counts = np.zeros(0)  # its raw count,
+        self._rows = np.zeros(0, dtype=np.intp)  # and the row (index of the key) it is in
         self._document_frequency = np.zeros(len(vocabulary))
 
     def __len__(self) -> int:
         return len(self.keys)
 
-    def histogram(self, descriptors: np.ndarray) -> sparse.csr_matrix:
+    def histogram(self, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The words present among the descriptors (ascending) and their counts."""
         words = self.vocabulary.assign(descriptors)
         counts = np.bincount(words, minlength=len(self.vocabulary)).astype(np.float64)
-        from scipy import sparse
-        return sparse.csr_matrix(counts)
+        present = np.flatnonzero(counts)
+        return present, counts[present]
 
     def add(self, key: int, descriptors: np.ndarray) -> None:
-        counts = self.histogram(descriptors)
+        words, counts = self.histogram(descriptors)
         self.keys.append(key)
-        self._pending.append(counts)
-        self._document_frequency[counts.indices] += 1
+        self._pending.append((words, counts))
+        self._document_frequency[words] += 1
 
     def _idf(self) -> np.ndarray:
         return np.log((len(self.keys) + 1) / (self._document_frequency + 1))
 
-    def _stacked(self) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
+    def _stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._pending:
-            from scipy import sparse
-            rows = sparse.vstack(self._pending, format='csr')
-            squared = rows.multiply(rows).tocsr()
-            if self._counts is None:
-                self._counts, self._squared = rows, squared
-            else:
-                self._counts = sparse.vstack([self._counts, rows], format='csr')
-                self._squared = sparse.vstack([self._squared, squared], format='csr')
+            first = len(self.keys) - len(self._pending)
+            rows = [np.full(len(words), first + i, dtype=np.intp)
+                    for i, (words, _) in enumerate(self._pending)]
+            self._words = np.concatenate([self._words] + [w for w, _ in self._pending])
+            self._counts = np.concatenate([self._counts] + [c for _, c in self._pending])
+            self._rows = np.concatenate([self._rows] + rows)
             self._pending = []
-        return self._counts, self._squared
+        return self._words, self._counts, self._rows
+
+    def _product(self, values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """Each key's sum of values * weights[word] over its entries."""
+        return np.bincount(self._rows, values * weights[self._words], minlength=len(self.keys))
 
     def query(self, descriptors: np.ndarray, top_k: int = 5,
               exclude: set[int] | None = None) -> list[tuple[int, float]]:
         """(key, cosine score) of the best keyframes, best first."""
         if not self.keys:
             return []
-        counts, squared = self._stacked()
+        _, counts, _ = self._stacked()
         idf = self._idf()
-        query = self.histogram(descriptors).toarray().ravel() * idf
+        words, found = self.histogram(descriptors)
+        query = np.zeros(len(self.vocabulary))
+        query[words] = found
+        query *= idf
         query_norm = max(float(np.linalg.norm(query)), 1e-12)
-        norms = np.sqrt(squared @ (idf * idf))
-        scores = (counts @ (idf * query)) / (np.maximum(norms, 1e-12) * query_norm)
+        norms = np.sqrt(self._product(counts * counts, idf * idf))
+        scores = self._product(counts, idf * query) / (np.maximum(norms, 1e-12) * query_norm)
         order = np.argsort(-scores)
         exclude = exclude or set()
         return [(self.keys[i], float(scores[i])) for i in order
