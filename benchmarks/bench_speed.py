@@ -16,8 +16,8 @@ up to 1.5x between runs):
   Open3D pass before it: the machine's load, which moves both by a quarter within minutes,
   then moves them together. The ratios are the median of the runs' ratios.
 - warm-up: full SLAM on the first 45 teddy frames (7 keyframes: a place vocabulary is
-  trained), not counted: the process's one-time costs (lazy imports such as GTSAM's and
-  scipy.sparse, the native helpers' load checks) would otherwise land in whichever run comes
+  trained), not counted: the process's one-time costs (lazy imports such as GTSAM's, the
+  native helpers' load checks) would otherwise land in whichever run comes
   first. They are start-up, which the command-line rows measure; the runs below measure
   throughput.
 - odometry: `pipeline.run` with loop closure off (map on), decoding included (reader thread).

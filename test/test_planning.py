@@ -138,6 +138,28 @@ def test_grid_projects_the_band_of_a_box_obstacle(box_grid):
     assert grid.cells[tuple(grid.world_to_cell((-1.98, 0.0))[0])] == OCCUPIED
 
 
+@pytest.mark.parametrize('floor, ceiling', [(0.05, 1.0), (0.0, 0.04), (0.32, 0.38),
+                                            (0.35, 0.42), (-1.0, 9.0), (5.0, 6.0)])
+def test_the_band_s_columns_are_those_of_the_dense_voxel_grid(floor, ceiling):
+    """OctreeMap.band_columns projects the leaves themselves: the same columns as the band of
+    the dense voxel grid, whether the band cuts through pruned leaves (free air merges into
+    leaves of 2-16 voxels here), holds one layer, or misses the map (all unknown)."""
+    octree_map = scan_scene(ROOM, [BOX, SHELF, STEP], SENSORS, RES)
+    _, sizes, _ = octree_map.leaves()
+    assert len(np.unique(np.rint(sizes / RES))) >= 3  # leaves of several sizes
+    voxels = octree_map.voxel_grid()
+    bottoms = voxels.origin[2] + np.arange(voxels.state.shape[2]) * RES
+    band = voxels.state[:, :, (bottoms + RES > floor) & (bottoms < ceiling)]
+    expected = np.full(band.shape[:2], -1, dtype=np.int8)
+    expected[np.any(band == 0, axis=2)] = 0
+    expected[np.any(band == 1, axis=2)] = 1
+    states, origin = octree_map.band_columns(floor, ceiling)
+    np.testing.assert_array_equal(states, expected)
+    np.testing.assert_array_equal(origin, voxels.origin)
+    with pytest.raises(DataError, match='the map is empty'):
+        OctreeMap(OctreeConfig(resolution=RES)).band_columns(floor, ceiling)
+
+
 @pytest.mark.parametrize('radius', [0.0, 0.03, 0.1, 0.23])
 def test_inflation_blocks_exactly_the_cells_the_robot_disc_would_touch(radius):
     cells = np.zeros((31, 41), np.int8)

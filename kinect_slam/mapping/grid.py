@@ -57,17 +57,12 @@ class OccupancyGrid2D:
         if config.robot_height <= config.floor_clearance:
             raise PlanningError(f'grid: robot_height ({config.robot_height} m) must be above '
                                 f'floor_clearance ({config.floor_clearance} m)')
-        voxels = octree_map.voxel_grid()
-        resolution = voxels.resolution
-        k = np.arange(voxels.state.shape[2])
-        bottoms = voxels.origin[2] + k * resolution
-        in_band = (bottoms + resolution > config.floor_clearance) & (bottoms < config.robot_height)
-        band = voxels.state[:, :, in_band]
-        cells = np.full(band.shape[:2], UNKNOWN, dtype=np.int8)
-        cells[np.any(band == 0, axis=2)] = FREE
-        cells[np.any(band == 1, axis=2)] = OCCUPIED
+        states, origin = octree_map.band_columns(config.floor_clearance, config.robot_height)
+        cells = np.full(states.shape, UNKNOWN, dtype=np.int8)
+        cells[states == 0] = FREE  # the octree's FREE and OCCUPIED voxel states
+        cells[states == 1] = OCCUPIED
         # voxel arrays are indexed (x, y); grid rows are y
-        return cls(cells.T.copy(), resolution, voxels.origin[:2], config.robot_radius)
+        return cls(cells.T.copy(), octree_map.resolution, origin[:2], config.robot_radius)
 
     @property
     def shape(self) -> tuple[int, int]:

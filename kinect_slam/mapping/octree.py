@@ -309,6 +309,47 @@ class OctreeMap:
         return VoxelGrid(state, low * resolution, resolution)
 
     @_locked
+    def band_columns(self, floor: float, ceiling: float) -> tuple[np.ndarray, np.ndarray]:
+        """The voxel columns of voxel_grid() (the known space's (x, y), the same origin), each
+        the state of its voxels that overlap the band floor < z < ceiling: OCCUPIED if one is,
+        else FREE if one is, else UNKNOWN. Returns (states (nx, ny) int8, voxel_grid()'s world
+        origin (3,)); DataError on an empty map.
+
+        The leaves are projected one by one (a pruned leaf over its n x n columns) without the
+        dense grid: teddy's final map, 0.17 s in voxel_grid -> 0.02 s (2026-12-25)."""
+        centers, sizes, log_odds = self.leaves()
+        if not len(centers):
+            raise DataError('octree map: the map is empty, nothing to grid')
+        resolution = self.resolution
+        cells = np.maximum(np.rint(sizes / resolution).astype(int), 1)
+        # each leaf's lowest voxel index, as _leaf_voxels computes it
+        corners = np.empty((len(cells), 3), dtype=int)
+        for n in np.unique(cells):
+            pick = cells == n
+            corners[pick] = np.rint((centers[pick] - 0.5 * n * resolution) / resolution)
+        low, high = corners.min(axis=0), (corners + cells[:, None]).max(axis=0)
+        # the band's voxel layers, with voxel_grid's bottoms; a leaf counts if one of its
+        # layers [z, z + n) is in the band
+        bottoms = low[2] * resolution + np.arange(high[2] - low[2]) * resolution
+        layers = np.r_[0, np.cumsum((bottoms + resolution > floor) & (bottoms < ceiling))]
+        z = corners[:, 2] - low[2]
+        in_band = layers[z + cells] > layers[z]
+        occupied = log_odds >= self._tree.getOccupancyThresLog()
+        states = np.full((high[0] - low[0], high[1] - low[1]), UNKNOWN, dtype=np.int8)
+        for state in (FREE, OCCUPIED):  # occupied last: it wins over free
+            pick = in_band & (occupied == (state == OCCUPIED))
+            for n in np.unique(cells[pick]):
+                these = pick & (cells == n)
+                x, y = (corners[these, :2] - low[:2]).T
+                if n == 1:
+                    states[x, y] = state
+                else:
+                    steps = np.arange(n)
+                    states[(x[:, None, None] + steps[None, :, None]),
+                           (y[:, None, None] + steps[None, None, :])] = state
+        return states, low * resolution
+
+    @_locked
     def memory_bytes(self) -> int:
         """Memory of the tree's nodes, bytes (OctoMap's own estimate)."""
         return int(self._tree.memoryUsage())
