@@ -16,6 +16,7 @@ import numpy as np
 
 from kinect_slam.errors import DataError
 from kinect_slam.geometry import interpolate_pose, invert, make_pose, rotation_angle
+from kinect_slam.stats import median
 from kinect_slam.io.association import associate
 from kinect_slam.io.trajectory import read_tum_trajectory
 from kinect_slam.types import Trajectory
@@ -134,7 +135,7 @@ def associate_trajectories(groundtruth: Trajectory, estimate: Trajectory,
 
 def _stats(errors: np.ndarray) -> dict:
     return dict(rmse=float(np.sqrt(np.mean(errors ** 2))), mean=float(np.mean(errors)),
-                median=float(np.median(errors)), std=float(np.std(errors)),
+                median=median(errors), std=float(np.std(errors)),
                 min=float(np.min(errors)), max=float(np.max(errors)))
 
 
@@ -211,7 +212,7 @@ def rpe(groundtruth: Trajectory, estimate: Trajectory, delta: float = 1.0,
     target = index + delta
     i = np.arange(len(index))
     j = _nearest(index, target)
-    keep = (j > i) & (target <= index[-1] + 0.5 * np.median(np.diff(index)))
+    keep = (j > i) & (target <= index[-1] + 0.5 * median(np.diff(index)))
     gt_of = _nearest(gt_stamps, est_stamps)
     synced = np.abs(gt_stamps[gt_of] - est_stamps) < max_diff
     keep &= synced[i] & synced[j]

@@ -38,6 +38,7 @@ from kinect_slam.io.trajectory import write_tum_trajectory
 from kinect_slam.native import display
 from kinect_slam.report_process import ReportProcess, ReportProcessError
 from kinect_slam.slam import Slam
+from kinect_slam.stats import median, percentile
 from kinect_slam.threads import on_thread
 from kinect_slam.types import RgbdFrame, TrackingStatus, Trajectory
 
@@ -403,10 +404,10 @@ def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]],
         **slam.metrics(),
         'fps': counters.frames / elapsed if elapsed > 0 else 0.0,
         'elapsed_s': elapsed,
-        'stage_ms': {stage: float(np.median(values)) for stage, values in stage_ms.items()},
+        'stage_ms': {stage: median(values) for stage, values in stage_ms.items()},
     }
-    metrics['tracking_ms'] = float(np.median(frame_ms)) if frame_ms else 0.0
-    metrics['tracking_ms_p95'] = float(np.percentile(frame_ms, 95)) if frame_ms else 0.0
+    metrics['tracking_ms'] = median(frame_ms) if frame_ms else 0.0
+    metrics['tracking_ms_p95'] = percentile(frame_ms, 95) if frame_ms else 0.0
     if evaluate and sequence.groundtruth is not None and counters.frames >= 2:
         try:
             trajectory = slam.trajectory()

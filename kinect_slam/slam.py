@@ -26,6 +26,7 @@ from kinect_slam.frontend.odometry import Keyframe, Odometry, PreparedFrame, Tra
 from kinect_slam.io import map_store
 from kinect_slam.io.map_store import MapState
 from kinect_slam.geometry import interpolate_pose, invert
+from kinect_slam.stats import median
 from kinect_slam.types import RgbdFrame, TrackingStatus, Trajectory
 
 log = logging.getLogger(__name__)
@@ -460,8 +461,8 @@ class Slam:
                        'weights': result.weights, 'ms': result.ms,
                        # how far each keyframe's bearings were trusted: the median, and the
                        # least trusted keyframes (blurred ones), by id
-                       'keyframe_weight_median': float(np.median(
-                           [weight for _, weight in keyframe_weights])),
+                       'keyframe_weight_median': median(
+                           [weight for _, weight in keyframe_weights]),
                        'least_weighted_keyframes': {key: round(weight, 3) for key, weight
                                                     in keyframe_weights[:5]}}
 
@@ -654,7 +655,7 @@ class Slam:
         if self.bundle is not None:
             metrics['bundle_adjustment'] = self.bundle
         if self.graph is not None and self.graph.update_ms:
-            metrics['isam2_update_ms_median'] = float(np.median(self.graph.update_ms))
+            metrics['isam2_update_ms_median'] = median(self.graph.update_ms)
         if self.mapper is not None:
             metrics.update(self.mapper.metrics())
         return metrics

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LAYERS = {
     'kinect_slam.errors': 'core', 'kinect_slam.geometry': 'core', 'kinect_slam.types': 'core',
     'kinect_slam.config': 'core', 'kinect_slam.files': 'core', 'kinect_slam.native': 'core',
-    'kinect_slam.threads': 'core',
+    'kinect_slam.threads': 'core', 'kinect_slam.stats': 'core',
     'kinect_slam.io': 'io',
     'kinect_slam.frontend': 'frontend',
     'kinect_slam.backend': 'backend',

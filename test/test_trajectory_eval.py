@@ -1,12 +1,19 @@
-"""Trajectory files, TUM-benchmark metrics (ATE, RPE, association) and the trajectory plot."""
+"""Trajectory files, TUM-benchmark metrics (ATE, RPE, association), the trajectory plot, and the
+median and percentile behind the run's figures (stats)."""
 import io
 import json
 import logging
+import math
+import subprocess
+import sys
 import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from kinect_slam import stats
 from kinect_slam.errors import DataError
 from kinect_slam.evaluation import (aligned_estimate, align_umeyama, ate, evaluate, rpe,
                                     transform_trajectory)
@@ -299,3 +306,32 @@ def test_plane_axes_picks_largest_extents():
     assert plane_axes(np.c_[np.linspace(0, 3, 10), np.linspace(0, 1, 10), np.linspace(0, 1, 10)]) \
         == (0, 1)  # y and z equally large: unclear, use x/y
     assert plane_axes(np.zeros((1, 3))) == (0, 1)
+
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.integers(-40, 40), min_size=1, max_size=60),
+       st.sampled_from([np.float64, np.float32, np.int64, np.uint8]), st.floats(0.01, 100.0),
+       st.sampled_from([0.0, 5.0, 50.0, 95.0, 99.5, 100.0, 37.3]), st.booleans())
+def test_median_and_percentile_are_numpy_s(numbers, dtype, scale, q, with_nan):
+    """stats.median and stats.percentile give np.median's and np.percentile's numbers to the
+    bit (ties, even and odd counts, integers, float32), NaN when a value is NaN, as floats."""
+    values = (np.abs(numbers) if dtype is np.uint8 else np.array(numbers) * scale).astype(dtype)
+    if with_nan and values.dtype.kind == 'f':
+        values[len(values) // 2] = np.nan
+    got_median, got_percentile = stats.median(values), stats.percentile(values, q)
+    assert type(got_median) is float and type(got_percentile) is float
+    np.testing.assert_array_equal(got_median, np.median(values))
+    np.testing.assert_array_equal(got_percentile, np.percentile(values.astype(np.float64), q))
+
+
+def test_the_statistics_do_not_import_numpy_ma():
+    """The reason they exist: numpy's median imports numpy.ma (30-60 ms) on its first call."""
+    code = ('import sys; from kinect_slam import stats; stats.median([3.0, 1.0, 2.0, 7.0]); '
+            'stats.percentile([1.0, 5.0], 95); print("numpy.ma" in sys.modules)')
+    done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          check=True)
+    assert done.stdout.split() == ['False']
+    assert math.isnan(stats.median([])) and math.isnan(stats.median([1.0, np.nan, 2.0]))
+    with pytest.raises(IndexError):
+        stats.percentile([], 95)

@@ -51,6 +51,7 @@ import numpy as np
 
 from kinect_slam.config import GicpConfig
 from kinect_slam.frontend import gicp_native
+from kinect_slam.stats import median
 from kinect_slam.frontend.ransac import kinect_depth_sigma
 from kinect_slam.geometry import invert, rotation_angle
 
@@ -342,7 +343,7 @@ class Gicp:
             H, z2 = information_sums(source, target, corr, T, self.config.robust_k)
         # variance of unit weight of the point-to-plane distances (median-based, so that
         # mismatches do not inflate it): the noise model's overall level on this pair
-        return H, float(np.median(z2) / 0.4549)
+        return H, median(z2) / 0.4549
 
 
 def information_sums(source: GicpCloud, target: GicpCloud, corr: np.ndarray, T: np.ndarray,

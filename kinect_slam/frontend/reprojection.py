@@ -19,6 +19,7 @@ import numpy as np
 
 from kinect_slam.frontend import refine_native
 from kinect_slam.geometry import exp_so3, make_pose
+from kinect_slam.stats import median
 
 # Median of chi^2 with 2 degrees of freedom: a pixel residual's whitened squared norm.
 CHI2_2_MEDIAN = 1.3863
@@ -162,7 +163,7 @@ def _gauss_newton(T_target_source, points_source, uv_source, points_target, uv_t
         J_weighted = J_rows * np.repeat(weights, 2)[:, None]
         H = J_rows.T @ J_weighted
         g = J_weighted.T @ r.reshape(-1)
-        sigma0_sq = float(np.median((norm / pixel_sigma) ** 2) / CHI2_2_MEDIAN)
+        sigma0_sq = median((norm / pixel_sigma) ** 2) / CHI2_2_MEDIAN
         if rolling:  # the prior on omega
             H[6:, 6:] += omega_information * np.eye(3)
             g[6:] += omega_information * (w - prior)

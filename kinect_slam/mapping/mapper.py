@@ -24,6 +24,7 @@ from kinect_slam.mapping.dense import camera_cloud
 from kinect_slam.mapping.floor import estimate_floor, floor_map_frame, level_map_frame
 from kinect_slam.mapping.grid import OccupancyGrid2D
 from kinect_slam.mapping.octree import OctreeMap
+from kinect_slam.stats import median
 from kinect_slam.types import RgbdFrame
 
 log = logging.getLogger(__name__)
@@ -383,7 +384,7 @@ class Mapper:
 
     def metrics(self) -> dict:
         self.wait()
-        metrics = {'octree_insert_ms_median': float(np.median(self.insert_ms))
+        metrics = {'octree_insert_ms_median': median(self.insert_ms)
                    if self.insert_ms else None,
                    'octree_rebuilds': len(self.rebuild_ms),
                    'octree_rebuilds_skipped': self.rebuilds_skipped,

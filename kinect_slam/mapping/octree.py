@@ -324,7 +324,8 @@ class OctreeMap:
         cells = np.maximum(np.rint(sizes / resolution).astype(int), 1)
         # each leaf's lowest voxel index, as _leaf_voxels computes it
         corners = np.empty((len(cells), 3), dtype=int)
-        for n in np.unique(cells):
+        sizes_present = np.flatnonzero(np.bincount(cells))  # (np.unique imports numpy.ma)
+        for n in sizes_present:
             pick = cells == n
             corners[pick] = np.rint((centers[pick] - 0.5 * n * resolution) / resolution)
         low, high = corners.min(axis=0), (corners + cells[:, None]).max(axis=0)
@@ -338,8 +339,10 @@ class OctreeMap:
         states = np.full((high[0] - low[0], high[1] - low[1]), UNKNOWN, dtype=np.int8)
         for state in (FREE, OCCUPIED):  # occupied last: it wins over free
             pick = in_band & (occupied == (state == OCCUPIED))
-            for n in np.unique(cells[pick]):
+            for n in sizes_present:
                 these = pick & (cells == n)
+                if not these.any():
+                    continue
                 x, y = (corners[these, :2] - low[:2]).T
                 if n == 1:
                     states[x, y] = state

@@ -1,0 +1,48 @@
+"""The median and a percentile of an array, as numpy computes them, without numpy's functions.
+
+np.median and np.percentile import numpy.ma on their first call (`_median_nancheck`,
+`np.ma.isMaskedArray`): 30-60 ms, most of it the import's docstrings built with `inspect`,
+holding the GIL. In a run that landed on the tracking thread's first frame (GICP's noise level,
+the reprojection's) and again in the results' statistics. These use np.partition as numpy does
+and give its numbers to the bit (tested): the middle pair's mean, the linear percentile's
+interpolation, NaN when a value is NaN.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def median(values) -> float:
+    """np.median of the values (all of them, flattened), as a float."""
+    data = _data(values)
+    if not data.size:
+        return float('nan')  # np.median's, with its "Mean of empty slice" warning
+    half = data.size // 2
+    part = np.partition(data, (max(half - 1, 0), half, data.size - 1))
+    if np.isnan(part[-1]):
+        return float('nan')
+    return float(part[half] if data.size % 2 else (part[half - 1] + part[half]) / 2)
+
+
+def percentile(values, q: float) -> float:
+    """np.percentile of the values as float64 with its default, linear interpolation, as a
+    float."""
+    data = np.asarray(values, dtype=np.float64).ravel()
+    if not data.size:
+        raise IndexError('percentile of an empty array')  # as np.percentile raises
+    position = (data.size - 1) * np.true_divide(q, 100)
+    below = int(np.floor(position))
+    above = min(below + 1, data.size - 1)
+    part = np.partition(data, (below, above, data.size - 1))
+    if np.isnan(part[-1]):
+        return float('nan')
+    low, high = part[below], part[above]
+    fraction = position - below
+    step = high - low
+    # numpy's _lerp: from the nearer end, so that the result stays within [low, high]
+    return float(high - step * (1 - fraction) if fraction >= 0.5 else low + step * fraction)
+
+
+def _data(values) -> np.ndarray:
+    data = np.asarray(values).ravel()
+    return data if data.dtype.kind == 'f' else data.astype(np.float64)
