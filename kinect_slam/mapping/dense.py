@@ -97,13 +97,21 @@ def cloud_from_parts(parts: Iterable, voxel: float = 0.01) -> tuple[np.ndarray, 
     """The world cloud of (points_cam, colours, T_world_cam) parts (camera_cloud's, each with
     its keyframe's pose): each moved to its pose, the union voxel-downsampled (voxel <= 0:
     not). Nx3 float64 points and colours."""
-    points, colours = [np.zeros((0, 3))], [np.zeros((0, 3))]
+    parts = list(parts)
+    # one array each, the parts moved into it in place: a list of moved parts and their
+    # concatenation took twice the memory, fresh pages the kernel zeroes (fr1/rpy's 44
+    # keyframes, 1.3 M points: 0.19-0.51 -> 0.14-0.40 s in a fresh process, 2026-12-25)
+    total = sum(len(points_cam) for points_cam, _, _ in parts)
+    points, colours = np.empty((total, 3)), np.empty((total, 3))
+    start = 0
     for points_cam, colour, T_world_cam in parts:
         T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
-        points.append(np.asarray(points_cam, np.float64) @ T_world_cam[:3, :3].T
-                      + T_world_cam[:3, 3])
-        colours.append(np.asarray(colour, np.float64))
-    points, colours = np.concatenate(points), np.concatenate(colours)
+        end = start + len(points_cam)
+        np.matmul(np.asarray(points_cam, np.float64), T_world_cam[:3, :3].T,
+                  out=points[start:end])
+        points[start:end] += T_world_cam[:3, 3]
+        colours[start:end] = colour
+        start = end
     if voxel > 0 and len(points):
         points, colours = voxel_down_sample(points, colours, voxel)
     return points, colours
