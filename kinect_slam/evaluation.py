@@ -16,9 +16,9 @@ import numpy as np
 
 from kinect_slam.errors import DataError
 from kinect_slam.geometry import interpolate_pose, invert, make_pose, rotation_angle
-from kinect_slam.stats import median
 from kinect_slam.io.association import associate
 from kinect_slam.io.trajectory import read_tum_trajectory
+from kinect_slam.stats import median
 from kinect_slam.types import Trajectory
 
 log = logging.getLogger(__name__)

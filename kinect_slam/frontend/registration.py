@@ -51,9 +51,9 @@ import numpy as np
 
 from kinect_slam.config import GicpConfig
 from kinect_slam.frontend import gicp_native
-from kinect_slam.stats import median
 from kinect_slam.frontend.ransac import kinect_depth_sigma
 from kinect_slam.geometry import invert, rotation_angle
+from kinect_slam.stats import median
 
 log = logging.getLogger(__name__)
 
