@@ -16,7 +16,7 @@ def median(values) -> float:
     """np.median of the values (all of them, flattened), as a float."""
     data = _data(values)
     if not data.size:
-        return float('nan')  # np.median's, with its "Mean of empty slice" warning
+        return float('nan')  # np.median's value (which also warns: "Mean of empty slice")
     half = data.size // 2
     part = np.partition(data, (max(half - 1, 0), half, data.size - 1))
     if np.isnan(part[-1]):

@@ -316,7 +316,8 @@ class OctreeMap:
         origin (3,)); DataError on an empty map.
 
         The leaves are projected one by one (a pruned leaf over its n x n columns) without the
-        dense grid: teddy's final map, 0.17 s in voxel_grid -> 0.02 s (2026-12-25)."""
+        dense grid: teddy's final map 0.04 s (0.11-0.17 s at a run's end, beside the report)
+        -> 0.024 s (2026-12-25)."""
         centers, sizes, log_odds = self.leaves()
         if not len(centers):
             raise DataError('octree map: the map is empty, nothing to grid')
