@@ -4,8 +4,9 @@ np.median and np.percentile import numpy.ma on their first call (`_median_nanche
 `np.ma.isMaskedArray`): 30-60 ms, most of it the import's docstrings built with `inspect`,
 holding the GIL. In a run that landed on the tracking thread's first frame (GICP's noise level,
 the reprojection's) and again in the results' statistics. These use np.partition as numpy does
-and give its numbers to the bit (tested): the middle pair's mean, the linear percentile's
-interpolation, NaN when a value is NaN.
+and give its numbers to the bit (tested): the median of any real values (the middle pair's
+mean in their type), the linear percentile of float64 values (others are taken as float64;
+numpy interpolates float32 in float32), NaN when a value is NaN.
 """
 from __future__ import annotations
 
@@ -21,12 +22,15 @@ def median(values) -> float:
     part = np.partition(data, (max(half - 1, 0), half, data.size - 1))
     if np.isnan(part[-1]):
         return float('nan')
-    return float(part[half] if data.size % 2 else (part[half - 1] + part[half]) / 2)
+    # the middle one or two by np.mean, as np.median takes them (its sum turns -0.0 into 0.0)
+    return float(np.mean(part[half:half + 1] if data.size % 2 else part[half - 1:half + 1]))
 
 
 def percentile(values, q: float) -> float:
     """np.percentile of the values as float64 with its default, linear interpolation, as a
     float."""
+    if not 0 <= q <= 100:
+        raise ValueError('Percentiles must be in the range [0, 100]')  # numpy's words
     data = np.asarray(values, dtype=np.float64).ravel()
     if not data.size:
         raise IndexError('percentile of an empty array')  # as np.percentile raises

@@ -425,7 +425,7 @@ def test_word_sums_add_each_word_s_members():
     bits[:65535] = 1  # word 0: 65535 members with every bit set
     bits[65535:, 5] = 1  # word 1: three members with bit 5 set
     labels = np.r_[np.zeros(65535, int), np.ones(3, int)]
-    sums = word_sums(bits.view(np.uint64), labels, np.bincount(labels)).view(np.uint16)
+    sums = word_sums(bits.view(np.uint64), labels, np.bincount(labels), np.uint64).view(np.uint16)
     np.testing.assert_array_equal(sums[0], 65535)
     np.testing.assert_array_equal(sums[1], np.eye(32, dtype=np.uint16)[5] * 3)
 
@@ -444,6 +444,17 @@ def test_a_vocabulary_word_is_the_majority_of_its_members():
         members = np.unpackbits(descriptors[labels == word], axis=1)
         majority = np.packbits(members.mean(axis=0) > 0.5)
         np.testing.assert_array_equal(vocabulary.words[word], majority)
+    # the same words from a Fortran-ordered copy (unpacked bits keep its order)
+    again = Vocabulary.train(np.asfortranarray(descriptors), 8, binary=True, iterations=20)
+    np.testing.assert_array_equal(again.words, vocabulary.words)
+    # 65 536 descriptors: the bit counts need 32-bit counters (16-bit ones would wrap to 0)
+    ones = np.full((2 ** 16, 32), 255, np.uint8)
+    np.testing.assert_array_equal(Vocabulary.train(ones, 2, binary=True, iterations=1,
+                                                   max_samples=2 ** 16).words, 255)
+    # integer descriptors taken as numbers (binary=False) are averaged, not summed in uint8
+    small = np.full((300, 4), 200, np.uint8)
+    np.testing.assert_array_equal(Vocabulary.train(small, 1, binary=False, iterations=1).words,
+                                  200)
     floats = rng.normal(size=(8, 16)).astype(np.float32) * 10
     samples = floats[np.arange(800) % 8] + rng.normal(size=(800, 16)).astype(np.float32)
     vocabulary = Vocabulary.train(samples, 8, binary=False, iterations=20)

@@ -335,3 +335,9 @@ def test_the_statistics_do_not_import_numpy_ma():
     assert math.isnan(stats.median([])) and math.isnan(stats.median([1.0, np.nan, 2.0]))
     with pytest.raises(IndexError):
         stats.percentile([], 95)
+    # numpy's sum makes a median of negative zeros +0.0; a percentile outside 0-100 is refused
+    for zeros in ([-0.0], [-0.0, -0.0], [-0.0, 1.0, -0.0]):
+        assert math.copysign(1.0, stats.median(zeros)) == math.copysign(1.0, np.median(zeros))
+    for q in (-10, 150):
+        with pytest.raises(ValueError, match='Percentiles must be in the range'):
+            stats.percentile([1.0, 2.0, 3.0], q)

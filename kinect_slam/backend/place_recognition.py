@@ -50,13 +50,14 @@ class Vocabulary:
         words = descriptors[rng.choice(len(descriptors), size, replace=False)].copy()
         if binary:  # each bit's count in a 16-bit counter, four of them summed as one uint64
             lane = np.uint16 if len(descriptors) < 2 ** 16 else np.uint32  # (it cannot carry)
-            data = np.unpackbits(descriptors, axis=1).astype(lane).view(np.uint64)
+            data = np.ascontiguousarray(np.unpackbits(descriptors, axis=1), dtype=lane)
+            data, kind = data.view(np.uint64), np.uint64
         else:
-            data = descriptors
+            data, kind = descriptors, np.float64
         for _ in range(iterations):
             labels = cls(words, binary).assign(descriptors)
             counts = np.bincount(labels, minlength=size)
-            sums = word_sums(data, labels, counts)
+            sums = word_sums(data, labels, counts, kind)
             if binary:
                 sums = sums.view(lane)
             used = counts > 0
@@ -81,10 +82,9 @@ class Vocabulary:
         return np.array([m.trainIdx for m in self._matcher.match(descriptors, self.words)])
 
 
-def word_sums(data: np.ndarray, labels: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Row i: the sum of data's rows labelled i (counts: np.bincount(labels)); integers in
-    data's type, floats in float64."""
-    kind = np.float64 if data.dtype.kind == 'f' else data.dtype
+def word_sums(data: np.ndarray, labels: np.ndarray, counts: np.ndarray,
+              kind: type = np.float64) -> np.ndarray:
+    """Row i: the sum of data's rows labelled i (counts: np.bincount(labels)), in `kind`."""
     sums = np.zeros((len(counts), data.shape[1]), dtype=kind)
     used = np.flatnonzero(counts)
     if len(used):

@@ -220,7 +220,7 @@ class Matcher:
         if self.mutual and len(matches):
             # the best query of each matched train descriptor (only those: the ratio test left
             # about half of them)
-            matched = np.unique(matches[:, 1])
+            matched = np.flatnonzero(np.bincount(matches[:, 1]))  # np.unique's, no numpy.ma
             backward = self._matcher.match(train[matched], query)
             best_query_of_train = np.full(len(train), -1)
             for m in backward:

@@ -259,7 +259,7 @@ class OctreeMap:
         states = np.where(log_odds >= self._tree.getOccupancyThresLog(), OCCUPIED, FREE)
         cells = np.maximum(np.rint(sizes / resolution).astype(int), 1)
         indices, labels = [], []
-        for n in np.unique(cells):
+        for n in np.flatnonzero(np.bincount(cells)):  # (np.unique imports numpy.ma)
             pick = cells == n
             corner = np.rint((centers[pick] - 0.5 * n * resolution) / resolution).astype(int)
             offsets = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing='ij'), -1).reshape(-1, 3)
