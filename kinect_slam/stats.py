@@ -1,12 +1,14 @@
-"""The median and a percentile of an array, as numpy computes them, without numpy's functions.
+"""The median and a percentile of an array, as numpy computes them, and the distinct values of
+non-negative integers, as np.unique gives them, without numpy's functions.
 
-np.median and np.percentile import numpy.ma on their first call (`_median_nancheck`,
-`np.ma.isMaskedArray`): 30-60 ms, most of it the import's docstrings built with `inspect`,
-holding the GIL. In a run that landed on the tracking thread's first frame (GICP's noise level,
-the reprojection's) and again in the results' statistics. These use np.partition as numpy does
-and give its numbers to the bit (tested): the median of any real values (the middle pair's
-mean in their type), the linear percentile of float64 values (others are taken as float64;
-numpy interpolates float32 in float32), NaN when a value is NaN.
+np.median, np.percentile and np.unique import numpy.ma on their first call
+(`_median_nancheck`, `np.ma.isMaskedArray`, `np.ma.is_masked`): 30-60 ms, most of it the
+import's docstrings built with `inspect`, holding the GIL. In a run that landed on the tracking
+thread's first frame (GICP's noise level, the reprojection's) and again in the results'
+statistics. These use np.partition and np.bincount and give numpy's numbers to the bit
+(tested): the median of any real values (the middle pair's mean in their type), the linear
+percentile of float64 values (others are taken as float64; numpy interpolates float32 in
+float32), NaN when a value is NaN, np.unique's values of non-negative integers.
 """
 from __future__ import annotations
 
@@ -45,6 +47,11 @@ def percentile(values, q: float) -> float:
     step = high - low
     # numpy's _lerp: from the nearer end, so that the result stays within [low, high]
     return float(high - step * (1 - fraction) if fraction >= 0.5 else low + step * fraction)
+
+
+def distinct(ids: np.ndarray) -> np.ndarray:
+    """The distinct values of non-negative integers (ids, sizes), ascending: np.unique's."""
+    return np.flatnonzero(np.bincount(ids)) if len(ids) else np.zeros(0, dtype=np.intp)
 
 
 def _data(values) -> np.ndarray:

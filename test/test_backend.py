@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from kinect_slam.backend.bundle import bundle_adjust, present
+from kinect_slam.backend.bundle import bundle_adjust
 from kinect_slam.backend.place_recognition import PlaceIndex, Vocabulary, word_sums
 from kinect_slam.backend.pose_graph import (LOOP, ODOMETRY, WINDOW, Edge, LocalWindow, PoseGraph,
                                             left_to_right_information, sound)
@@ -397,13 +397,6 @@ def test_a_grossly_indefinite_information_is_held_as_a_weak_edge(caplog):
     assert sound(edge) is edge
     np.testing.assert_array_equal(sound(Edge(0, 1, truth[1], broken, LOOP)).information,
                                   np.eye(6))
-
-
-def test_present_ids_are_numpy_s_unique():
-    rng = np.random.default_rng(6)
-    for ids in (rng.integers(0, 50, 300), np.array([7]), np.zeros(0, dtype=int),
-                np.array([3, 3, 0, 12, 3])):
-        np.testing.assert_array_equal(present(ids), np.unique(ids))
 
 
 def test_word_sums_add_each_word_s_members():

@@ -325,10 +325,18 @@ def test_median_and_percentile_are_numpy_s(numbers, dtype, scale, q, with_nan):
     np.testing.assert_array_equal(got_percentile, np.percentile(values.astype(np.float64), q))
 
 
+def test_distinct_ids_are_numpy_s_unique():
+    rng = np.random.default_rng(6)
+    for ids in (rng.integers(0, 50, 300), np.array([7]), np.zeros(0, dtype=int),
+                np.array([3, 3, 0, 12, 3])):
+        np.testing.assert_array_equal(stats.distinct(ids), np.unique(ids))
+
+
 def test_the_statistics_do_not_import_numpy_ma():
     """The reason they exist: numpy's median imports numpy.ma (30-60 ms) on its first call."""
     code = ('import sys; from kinect_slam import stats; stats.median([3.0, 1.0, 2.0, 7.0]); '
-            'stats.percentile([1.0, 5.0], 95); print("numpy.ma" in sys.modules)')
+            'stats.percentile([1.0, 5.0], 95); stats.distinct([2, 0, 2]); '
+            'print("numpy.ma" in sys.modules)')
     done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                           check=True)
     assert done.stdout.split() == ['False']

@@ -61,6 +61,7 @@ from kinect_slam.frontend.features import Matcher
 from kinect_slam.frontend.odometry import Keyframe
 from kinect_slam.frontend.ransac import kinect_depth_sigma
 from kinect_slam.geometry import invert, project
+from kinect_slam.stats import distinct
 
 log = logging.getLogger(__name__)
 
@@ -109,12 +110,6 @@ class BundleResult:
     found: int = 0  # observations associate() found: more than `observations` when thinned
 
 
-def present(ids: np.ndarray) -> np.ndarray:
-    """The distinct keyframe ids among `ids`, ascending: np.unique's, without its first call
-    importing numpy.ma (30-60 ms; kinect_slam/stats.py)."""
-    return np.flatnonzero(np.bincount(ids)) if len(ids) else np.zeros(0, dtype=np.intp)
-
-
 def associate(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Matcher,
               max_distance_m: float, max_reprojection_px: float) -> Observations:
     """The points the keyframes joined by `edges` share (module docstring)."""
@@ -160,7 +155,7 @@ def associate(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Matche
                               (zip(*rows) if rows else ((), (), ())))
     p_cam, uv, scale = np.ones((len(rows), 3)), np.zeros((len(rows), 2)), np.ones(len(rows))
     camera = np.ones((len(rows), 4))
-    for key in present(keyframe):
+    for key in distinct(keyframe):
         where = keyframe == key
         features, i = keyframes[key].features, keyframes[key].intrinsics
         p_cam[where] = features.points_cam[index[where]]
@@ -226,7 +221,7 @@ def bundle_adjust(keyframes: dict[int, Keyframe], edges: list[Edge], matcher: Ma
     free = {BEARING: 2 * (len(observations) - len(observations.points)),
             RANGE: len(observations) - len(observations.points), EDGE: 6 * len(edges)}
     # each keyframe's bearings: its weight within the kind's, and its share of their freedom
-    keyed = present(observations.keyframe)
+    keyed = distinct(observations.keyframe)
     keyframe_weight = np.ones(keyed[-1] + 1)
     share = np.bincount(observations.keyframe, minlength=len(keyframe_weight)) / len(observations)
     params = gtsam.LevenbergMarquardtParams()
@@ -324,7 +319,7 @@ def _squares(values: gtsam.Values, observations: Observations, huber: float,
     points = np.array([values.atPoint3(gtsam.symbol('l', n))
                        for n in range(len(observations.points))]).reshape(-1, 3)
     p_cam = np.empty((len(observations), 3))
-    for key in present(observations.keyframe):
+    for key in distinct(observations.keyframe):
         where = observations.keyframe == key
         pose = values.atPose3(int(key))
         R, t = pose.rotation().matrix(), pose.translation()

@@ -21,6 +21,7 @@ from kinect_slam.config import FeaturesConfig
 from kinect_slam.frontend import match_native
 from kinect_slam.frontend.surf import Surf, create_surf
 from kinect_slam.geometry import backproject
+from kinect_slam.stats import distinct
 from kinect_slam.types import Intrinsics, RgbdFrame
 
 log = logging.getLogger(__name__)
@@ -220,7 +221,7 @@ class Matcher:
         if self.mutual and len(matches):
             # the best query of each matched train descriptor (only those: the ratio test left
             # about half of them)
-            matched = np.flatnonzero(np.bincount(matches[:, 1]))  # np.unique's, no numpy.ma
+            matched = distinct(matches[:, 1])
             backward = self._matcher.match(train[matched], query)
             best_query_of_train = np.full(len(train), -1)
             for m in backward:

@@ -39,6 +39,7 @@ from kinect_slam.files import atomic_output
 from kinect_slam.geometry import transform_points
 from kinect_slam.mapping import octree_native
 from kinect_slam.native import captured_stderr, display, native_path, noise_text
+from kinect_slam.stats import distinct
 
 log = logging.getLogger(__name__)
 
@@ -252,18 +253,28 @@ class OctreeMap:
         return self._leaf_cache
 
     @_locked
-    def _leaf_voxels(self) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 3) voxel indices of every known voxel (leaves expanded) and their (N,) states."""
+    def _leaf_blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every leaf as a cube of voxels: its lowest voxel index (N, 3), its edge in voxels
+        (N,), whether it is occupied (N,)."""
         centers, sizes, log_odds = self.leaves()
         resolution = self.resolution
-        states = np.where(log_odds >= self._tree.getOccupancyThresLog(), OCCUPIED, FREE)
         cells = np.maximum(np.rint(sizes / resolution).astype(int), 1)
-        indices, labels = [], []
-        for n in np.flatnonzero(np.bincount(cells)):  # (np.unique imports numpy.ma)
+        corners = np.empty((len(cells), 3), dtype=int)
+        for n in distinct(cells):
             pick = cells == n
-            corner = np.rint((centers[pick] - 0.5 * n * resolution) / resolution).astype(int)
+            corners[pick] = np.rint((centers[pick] - 0.5 * n * resolution) / resolution)
+        return corners, cells, log_odds >= self._tree.getOccupancyThresLog()
+
+    @_locked
+    def _leaf_voxels(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) voxel indices of every known voxel (leaves expanded) and their (N,) states."""
+        corners, cells, occupied = self._leaf_blocks()
+        states = np.where(occupied, OCCUPIED, FREE)
+        indices, labels = [], []
+        for n in distinct(cells):
+            pick = cells == n
             offsets = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing='ij'), -1).reshape(-1, 3)
-            indices.append((corner[:, None, :] + offsets[None]).reshape(-1, 3))
+            indices.append((corners[pick][:, None, :] + offsets[None]).reshape(-1, 3))
             labels.append(np.repeat(states[pick], len(offsets)))
         if not indices:
             return np.zeros((0, 3), int), np.zeros(0, np.int8)
@@ -318,17 +329,10 @@ class OctreeMap:
         The leaves are projected one by one (a pruned leaf over its n x n columns) without the
         dense grid: teddy's final map 0.04 s (0.11-0.17 s at a run's end, beside the report)
         -> 0.024 s (2026-12-25)."""
-        centers, sizes, log_odds = self.leaves()
-        if not len(centers):
+        corners, cells, occupied = self._leaf_blocks()
+        if not len(cells):
             raise DataError('octree map: the map is empty, nothing to grid')
         resolution = self.resolution
-        cells = np.maximum(np.rint(sizes / resolution).astype(int), 1)
-        # each leaf's lowest voxel index, as _leaf_voxels computes it
-        corners = np.empty((len(cells), 3), dtype=int)
-        sizes_present = np.flatnonzero(np.bincount(cells))  # (np.unique imports numpy.ma)
-        for n in sizes_present:
-            pick = cells == n
-            corners[pick] = np.rint((centers[pick] - 0.5 * n * resolution) / resolution)
         low, high = corners.min(axis=0), (corners + cells[:, None]).max(axis=0)
         # the band's voxel layers, with voxel_grid's bottoms; a leaf counts if one of its
         # layers [z, z + n) is in the band
@@ -336,14 +340,11 @@ class OctreeMap:
         layers = np.r_[0, np.cumsum((bottoms + resolution > floor) & (bottoms < ceiling))]
         z = corners[:, 2] - low[2]
         in_band = layers[z + cells] > layers[z]
-        occupied = log_odds >= self._tree.getOccupancyThresLog()
         states = np.full((high[0] - low[0], high[1] - low[1]), UNKNOWN, dtype=np.int8)
         for state in (FREE, OCCUPIED):  # occupied last: it wins over free
             pick = in_band & (occupied == (state == OCCUPIED))
-            for n in sizes_present:
+            for n in distinct(cells[pick]):
                 these = pick & (cells == n)
-                if not these.any():
-                    continue
                 x, y = (corners[these, :2] - low[:2]).T
                 if n == 1:
                     states[x, y] = state
