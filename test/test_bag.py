@@ -362,6 +362,160 @@ def test_a_damaged_compressed_chunk_costs_only_its_frames(tmp_path, caplog, when
     assert _chunk_threads() == []
 
 
+def test_a_frame_in_damaged_chunks_is_one_skip_in_its_place(tmp_path, caplog):
+    """Both messages of frame 2 in chunks that no longer decompress, found by the opening pass:
+    one skipped frame (not one per message), with its place and stamp among the frames (its
+    header stamp estimated from the record time) for frames.csv, and each chunk's warning
+    once, though both passes read it."""
+    messages = Messages(ros1=True)
+    records, expected = scene(messages, frames=6)
+    path = write_bag(tmp_path / 'scene', 'ros1-bz2', messages, records, chunk_bytes=1)
+    _damage_chunk_of(path, RGB, 2)
+    _damage_chunk_of(path, DEPTH, 2)
+    sequence = BagSequence(path)
+    assert len(sequence) == 6 and sequence.skipped == []
+    frames = list(sequence)
+    assert [f.index for f in frames] == [0, 1, 3, 4, 5]
+    assert len(sequence.skipped) == 1 and 'is damaged' in sequence.skipped[0]
+    [(index, stamp, _)] = sequence.skipped_frames
+    assert index == 2 and stamp == pytest.approx(expected['stamps'][2], abs=1e-6)
+    warnings = [r.getMessage() for r in caplog.records if 'in it skipped' in r.getMessage()]
+    assert len(warnings) == 2, warnings  # the two chunks, each once
+
+
+def _index_pos(whole: bytes) -> tuple[int, int]:
+    """Where the bag header's index_pos field is, and its value."""
+    at = whole.index(b'index_pos=') + len(b'index_pos=')
+    return at, int.from_bytes(whole[at:at + 8], 'little')
+
+
+def _without_index(whole: bytes) -> bytes:
+    """The bag as a killed `rosbag record` leaves it: its chunks, no index, index_pos 0."""
+    at, index_pos = _index_pos(whole)
+    return whole[:at] + bytes(8) + whole[at + 8:index_pos]
+
+
+@pytest.mark.parametrize('kind', ['ros1', 'ros1-bz2', 'ros1-lz4'])
+def test_a_bag_without_its_index_is_read_by_a_scan_of_its_chunks(tmp_path, caplog, kind,
+                                                                monkeypatch):
+    """A killed recording (index_pos 0) and a copy cut short (index_pos past the end): before,
+    rosbags refused both and nothing was read. Now every chunk that is there in full is: the
+    same frames, stamps, camera and tf ground truth as the whole bag's, one warning saying what
+    was lost; the scan (every chunk decompressed) is done once for both passes over the file."""
+    from kinect_slam.datasets import ros1_scan
+    messages = Messages(ros1=True)
+    records, expected = scene(messages, frames=6)
+    whole = write_bag(tmp_path / 'whole', kind, messages, records, chunk_bytes=1)
+    reference = BagSequence(whole)
+    frames = list(reference)
+    scans = []
+    original = ros1_scan.UnindexedReader._scan
+    monkeypatch.setattr(ros1_scan.UnindexedReader, '_scan',
+                        lambda reader, size: (scans.append(size), original(reader, size))[1])
+    killed = tmp_path / 'killed.bag'
+    killed.write_bytes(_without_index(whole.read_bytes()))
+    sequence = BagSequence(killed)
+    read = list(sequence)
+    assert len(scans) == 1  # the opening pass's scan, kept for playback
+    assert [f.stamp for f in read] == [f.stamp for f in frames] == expected['stamps']
+    for got, want in zip(read, frames):
+        np.testing.assert_array_equal(got.rgb, want.rgb)
+        np.testing.assert_array_equal(got.depth_m, want.depth_m)
+    assert sequence.intrinsics == reference.intrinsics
+    np.testing.assert_array_equal(sequence.groundtruth.poses, reference.groundtruth.poses)
+    said = [r.getMessage() for r in caplog.records if 'read by a scan' in r.getMessage()]
+    assert len(said) == 1 and 'it has no index (its recording did not end cleanly)' in said[0] \
+        and '(none lost)' in said[0], said
+    # cut inside the last colour image's chunk: the frames before it
+    data = whole.read_bytes()
+    with Reader1(whole) as reader:
+        connection = next(c for c in reader.connections if c.topic == RGB)
+        last = reader.chunks[reader.indexes[connection.id][-1].chunk_pos]
+    cut = tmp_path / 'cut.bag'
+    cut.write_bytes(data[:last.datapos + last.datasize // 2])
+    caplog.clear()
+    assert [f.stamp for f in BagSequence(cut)] == expected['stamps'][:5]
+    said = [r.getMessage() for r in caplog.records if 'read by a scan' in r.getMessage()]
+    assert len(said) == 1 and 'it is cut short: its index starts at byte' in said[0] \
+        and '1 lost, its last' in said[0], said
+
+
+def _scanned_frames(path: Path, expected: dict, caplog) -> tuple[list, list[str]]:
+    caplog.clear()
+    frames = list(BagSequence(path))
+    for frame in frames:
+        k = expected['stamps'].index(frame.stamp)
+        np.testing.assert_array_equal(frame.rgb, expected['rgb'][k])
+    return frames, [r.getMessage() for r in caplog.records if 'read by a scan' in r.getMessage()]
+
+
+def test_what_a_scan_of_a_bag_without_its_index_gets_past(tmp_path, caplog):
+    """A review's cases: a killed recording's tail of zeros (a power loss) ended the scan with
+    an error, a copy cut inside the index section was refused, and the messages of a
+    connection named only by the index were dropped."""
+    messages = Messages(ros1=True)
+    records, expected = scene(messages, frames=6)
+    whole = write_bag(tmp_path / 'whole', 'ros1-bz2', messages, records, chunk_bytes=1)
+    data = whole.read_bytes()
+    _, index_pos = _index_pos(data)
+    zeros = tmp_path / 'zeros.bag'
+    zeros.write_bytes(_without_index(data) + bytes(65536))
+    frames, said = _scanned_frames(zeros, expected, caplog)
+    assert len(frames) == 6 and len(said) == 1 and 'its last 65536 bytes unread' in said[0]
+    in_index = tmp_path / 'in_index.bag'  # cut inside the index: its connections are there
+    in_index.write_bytes(data[:index_pos + 300])
+    frames, said = _scanned_frames(in_index, expected, caplog)
+    assert len(frames) == 6 and len(said) == 1 \
+        and f'its index at byte {index_pos} cannot be read' in said[0], said
+    # the colour topic's first chunk lost: the index section still names the connection ...
+    _damage_chunk_of(whole, RGB, 0)
+    data = whole.read_bytes()
+    named = tmp_path / 'named.bag'
+    at, _ = _index_pos(data)
+    named.write_bytes(data[:at] + bytes(8) + data[at + 8:])
+    frames, said = _scanned_frames(named, expected, caplog)
+    assert [f.stamp for f in frames] == expected['stamps'][1:] and '1 lost' in said[0], said
+    # ... a killed recording has no index section: the topic's other messages are counted
+    killed = tmp_path / 'killed.bag'
+    killed.write_bytes(_without_index(data))
+    caplog.clear()
+    with pytest.raises(DataError, match='colour'):
+        BagSequence(killed)
+    said = [r.getMessage() for r in caplog.records if 'read by a scan' in r.getMessage()]
+    assert '1 lost, 5 messages of connections whose record was in those' in said[0], said
+
+
+def test_a_scanned_bag_damaged_after_opening_keeps_its_frames_in_place(tmp_path):
+    """Playback uses the opening pass's scan: a chunk that stops decompressing meanwhile is a
+    skipped frame in its place (a review found each later frame given the next one's colour
+    image when playback scanned the changed file again)."""
+    messages = Messages(ros1=True)
+    records, expected = scene(messages, frames=6)
+    whole = write_bag(tmp_path / 'whole', 'ros1-bz2', messages, records, chunk_bytes=1)
+    killed = tmp_path / 'killed.bag'
+    killed.write_bytes(_without_index(whole.read_bytes()))
+    sequence = BagSequence(killed)
+    _damage_chunk_of(whole, RGB, 2)  # the same bytes as killed.bag's chunk
+    killed.write_bytes(_without_index(whole.read_bytes()))
+    frames = list(sequence)
+    assert [f.index for f in frames] == [0, 1, 3, 4, 5]
+    for frame in frames:
+        np.testing.assert_array_equal(frame.rgb, expected['rgb'][frame.index])
+    assert [index for index, _, _ in sequence.skipped_frames] == [2]
+
+
+def test_a_bag_cut_before_its_first_chunk_is_one_line(tmp_path):
+    messages = Messages(ros1=True)
+    records, _ = scene(messages)
+    whole = write_bag(tmp_path / 'whole', 'ros1-bz2', messages, records).read_bytes()
+    cut = tmp_path / 'cut.bag'
+    cut.write_bytes(whole[:5000])
+    with pytest.raises(DataError, match=r'cut\.bag: cannot read the bag: it is cut short: its '
+                       r'index starts at byte \d+, past its end \(5000 bytes\), and no chunk '
+                       r'of it could be read; `rosbag reindex`'):
+        BagSequence(cut)
+
+
 def test_unreadable_frame_is_skipped(tmp_path):
     messages = Messages(ros1=True)
     records, expected = scene(messages, with_tf=False)
@@ -488,7 +642,9 @@ def test_an_undecodable_first_compressed_message_is_a_skipped_frame(tmp_path):
     frames = list(sequence)
     assert (sequence.intrinsics.width, sequence.intrinsics.height) == (WIDTH, HEIGHT)
     assert len(frames) == 3 and len(sequence.skipped) == 1
-    assert sequence.skipped[0].startswith(f'{RGB}/compressed: cannot decode the compressed')
+    # the frame is skipped in play, with its place among the frames (a frames.csv row)
+    assert [index for index, _, _ in sequence.skipped_frames] == [0]
+    assert f'{RGB}/compressed: cannot decode the compressed' in sequence.skipped[0]
     np.testing.assert_array_equal(frames[0].rgb, expected['rgb'][1])
 
 

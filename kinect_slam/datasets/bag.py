@@ -64,13 +64,81 @@ def _fallback_typestore():
     return get_typestore(Stores.LATEST)
 
 
+def _unindexed(path: Path, error: Exception) -> str | None:
+    """Why a ROS 1 bag that rosbags could not open (`error`) has no usable index (a recording
+    that did not end cleanly, a copy cut short), from its header; None when it is no ROS 1 bag
+    or its header cannot be read either."""
+    if not path.is_file():
+        return None
+    try:
+        with open(path, 'rb') as handle:
+            head = handle.read(4096 + 13)
+        size = path.stat().st_size
+    except OSError:
+        return None
+    if not head.startswith(b'#ROSBAG V2.0\n') or len(head) < 17:
+        return None
+    header_end = 17 + int.from_bytes(head[13:17], 'little')
+    fields, at = {}, 17
+    while at + 4 <= min(header_end, len(head)):
+        length = int.from_bytes(head[at:at + 4], 'little')
+        name, _, value = head[at + 4:at + 4 + length].partition(b'=')
+        fields[name] = value
+        at += 4 + length
+    if len(fields.get(b'index_pos', b'')) != 8:
+        return None
+    index_pos = int.from_bytes(fields[b'index_pos'], 'little')
+    if index_pos == 0:
+        return 'it has no index (its recording did not end cleanly)'
+    if index_pos >= size:
+        return (f'it is cut short: its index starts at byte {index_pos}, past its end '
+                f'({size} bytes)')
+    if b'encryptor' in fields and fields[b'encryptor']:
+        return None  # encrypted: rosbags says so
+    return f'its index at byte {index_pos} cannot be read ({error})'
+
+
+def _scanned(path: Path, why: str, kept: dict) -> AnyReader:
+    """An open AnyReader of a ROS 1 bag without a usable index, by a scan of its chunks
+    (ros1_scan.py): the scan in kept['scan'] when there is one (then quietly), else a new one
+    (kept there; what it read and lost is warned about). DataError when that fails too."""
+    hint = '`rosbag reindex` (ROS 1) rebuilds the index of what it holds'
+    try:
+        from kinect_slam.datasets.ros1_scan import UnindexedReader
+        reader = AnyReader([path], default_typestore=_fallback_typestore())
+        scanner = reader.readers[0] = UnindexedReader(path, kept.get('scan'))
+        reader.open()
+    except (ImportError, *_READ_ERRORS) as error:
+        raise DataError(f'{path}: cannot read the bag: {why}, and a scan of its chunks failed '
+                        f'({error}); {hint}') from None
+    scan = scanner.scan
+    if not scan.chunks_read:
+        reader.close()
+        raise DataError(f'{path}: cannot read the bag: {why}, and no chunk of it could be '
+                        f'read; {hint}')
+    if kept.get('scan') is None:
+        kept['scan'] = scan
+        lost = [f'{scan.chunks_lost} lost'] if scan.chunks_lost else []
+        lost += [f'{scan.messages_lost} messages of connections whose record was in those'
+                 ] if scan.messages_lost else []
+        lost += [f'its last {scan.lost_bytes} bytes unread'] if scan.lost_bytes else []
+        log.warning('%s: %s: read by a scan of its %d chunks (%s); %s', path.name, why,
+                    scan.chunks_read, ', '.join(lost) or 'none lost', hint)
+    return reader
+
+
 @contextlib.contextmanager
-def _open_bag(path: Path) -> Iterator[AnyReader]:
+def _open_bag(path: Path, kept: dict | None = None) -> Iterator[AnyReader]:
+    """An open AnyReader of `path`. A ROS 1 bag without a usable index is read by a scan of
+    its chunks, kept in `kept` for the next opening of the same bag (_scanned)."""
     try:
         reader = AnyReader([path], default_typestore=_fallback_typestore())
         reader.open()
     except _READ_ERRORS as error:
-        raise DataError(f'{path}: cannot read the bag ({error})') from None
+        why = _unindexed(path, error)
+        if why is None:
+            raise DataError(f'{path}: cannot read the bag ({error})') from None
+        reader = _scanned(path, why, {} if kept is None else kept)
     try:
         yield reader
     finally:
@@ -79,14 +147,14 @@ def _open_bag(path: Path) -> Iterator[AnyReader]:
 
 def _messages(reader: AnyReader, path: Path, connections, cache: ChunkCache | None = None,
               fill: bool = False) -> Iterator[tuple]:
-    """(connection, raw bytes, damage) in bag order. Compressed ROS 1 chunks are decompressed
-    ahead on other threads (ChunksAhead), or taken from `cache` (with fill: kept there); the
-    messages of one that does not decompress come with no data and `damage` saying why (else
-    it is ''). A bag that cannot be read on is a DataError naming it."""
+    """(connection, record time in ns, raw bytes, damage) in bag order. Compressed ROS 1
+    chunks are decompressed ahead on other threads (ChunksAhead), or taken from `cache` (with
+    fill: kept there); the messages of one that does not decompress come with no data and
+    `damage` saying why (else it is ''). A bag that cannot be read on is a DataError naming it."""
     try:
         with ChunksAhead(connections, cache=cache, fill=fill) as ahead:
             for connection, time_ns, raw in reader.messages(connections=connections):
-                yield connection, raw, ahead.damage(connection, time_ns)
+                yield connection, time_ns, raw, ahead.damage(connection, time_ns)
     except _READ_ERRORS as error:
         raise DataError(f'{path}: cannot read the bag ({error})') from None
 
@@ -96,7 +164,10 @@ class _ImageTopic:
     """What the light pass learns of one image topic, from its first readable message.
 
     stamps: header stamps (s) in bag order, NaN for an unreadable message; keys: the matching
-    (connection id, position among that connection's messages), which locate it again.
+    (connection id, position among that connection's messages), which locate it again;
+    received: the bag's record times (s), known for every message, its data read or not;
+    unreadable: why, by position, for the messages the pass could not read (the stamp NaN when
+    not even their header was read).
     """
 
     encoding: str | None = None  # a CompressedImage's `format`
@@ -107,7 +178,20 @@ class _ImageTopic:
     height: int = 0
     stamps: list[float] = field(default_factory=list)
     keys: list[tuple[int, int]] = field(default_factory=list)
-    unreadable: list[str] = field(default_factory=list)
+    received: list[float] = field(default_factory=list)
+    unreadable: dict[int, str] = field(default_factory=dict)
+
+    def header_stamps(self) -> np.ndarray:
+        """stamps, with the unreadable messages' estimated from their record time: less the
+        median delay (record time - header stamp) of the topic's readable messages. So a
+        frame whose messages cannot be read still has its place among the pairs, and is
+        skipped and counted once, as a frame, when the bag is played."""
+        stamps, received = np.array(self.stamps, float), np.array(self.received, float)
+        known = np.isfinite(stamps)
+        if known.any() and not known.all():
+            delay = float(np.median(received[known] - stamps[known]))
+            stamps[~known] = received[~known] - delay
+        return stamps
 
 
 class BagSequence(Sequence):
@@ -146,15 +230,14 @@ class BagSequence(Sequence):
         if not self.depth_scale > 0:
             raise DataError(f'--depth-scale must be positive, got {self.depth_scale}')
 
-        with _open_bag(self.path) as reader:
+        self._index_scan: dict = {}  # a bag without its index: its scan, for playback
+        with _open_bag(self.path, self._index_scan) as reader:
             topic_types = {c.topic: c.msgtype for c in reader.connections}
             self._check_topics(topic_types, rgb_topic, depth_topic, info_topic)
             images, infos, tf_edges = self._scan(reader, rgb_topic, depth_topic)
         self.rgb_topic = self._choose_image('colour', '--rgb-topic', rgb_topic, images)
         self.depth_topic = self._choose_image('depth', '--depth-topic', depth_topic, images)
         rgb, depth = images[self.rgb_topic], images[self.depth_topic]
-        for message in rgb.unreadable + depth.unreadable:
-            self.skip(message)
 
         if intrinsics is not None:
             self.info_topic = None
@@ -168,9 +251,14 @@ class BagSequence(Sequence):
                                 f'{self.intrinsics.height} but {self.rgb_topic} images are '
                                 f'{rgb.width}x{rgb.height}')
 
-        self._rgb_stamps, self._depth_stamps = np.array(rgb.stamps), np.array(depth.stamps)
+        self._rgb_stamps, self._depth_stamps = rgb.header_stamps(), depth.header_stamps()
         rgb_index, depth_index = associate(self._rgb_stamps, self._depth_stamps, max_diff)
         self._pairs = list(zip(rgb_index.tolist(), depth_index.tolist()))  # by colour stamp
+        # an unreadable message in no pair is a frame no run reads (in one: skipped in play)
+        for scan, paired in ((rgb, set(rgb_index.tolist())), (depth, set(depth_index.tolist()))):
+            for position, message in scan.unreadable.items():
+                if position not in paired:
+                    self.skip(message)
         if not self._pairs:
             raise DataError(f'{self.path}: no {self.rgb_topic} / {self.depth_topic} pair within '
                             f'{max_diff} s')
@@ -205,12 +293,13 @@ class BagSequence(Sequence):
                        or c.msgtype == CAMERA_INFO_TYPE or c.msgtype in TF_TYPES]
         images: dict[str, _ImageTopic] = {}
         infos, tf_edges, counts = {}, {}, {}
-        for connection, raw, damage in _messages(reader, self.path, connections,
-                                                 self._chunk_cache, fill=True):
+        for connection, time_ns, raw, damage in _messages(reader, self.path, connections,
+                                                          self._chunk_cache, fill=True):
             topic, msgtype = connection.topic, connection.msgtype
             if msgtype in IMAGE_TYPES:
                 scan = images.setdefault(topic, _ImageTopic())
                 scan.keys.append((connection.id, counts.setdefault(connection.id, 0)))
+                scan.received.append(time_ns * 1e-9)
                 counts[connection.id] += 1
             elif msgtype == CAMERA_INFO_TYPE and topic in infos:
                 continue
@@ -223,8 +312,8 @@ class BagSequence(Sequence):
             except AnyReaderError as error:
                 message = f'{self.path.name}: unreadable {topic} message ({error})'
                 if msgtype in IMAGE_TYPES:  # a skipped frame once the topic is chosen
+                    scan.unreadable[len(scan.stamps)] = message
                     scan.stamps.append(np.nan)
-                    scan.unreadable.append(message)
                 else:
                     log.warning('%s', message)
                 continue
@@ -235,9 +324,8 @@ class BagSequence(Sequence):
                     scan.width, scan.height = int(msg.width), int(msg.height)
                 scan.stamps.append(stamp_to_sec(msg.header.stamp))
             elif msgtype == COMPRESSED_TYPE:
-                if scan.encoding is None and not self._learn_compressed(scan, msg, topic):
-                    scan.stamps.append(np.nan)  # undecodable: the topic learns from the next
-                    continue
+                if scan.encoding is None:  # undecodable: its frame is skipped, the topic
+                    self._learn_compressed(scan, msg, topic)  # learns from the next
                 scan.stamps.append(stamp_to_sec(msg.header.stamp))
             elif msgtype == CAMERA_INFO_TYPE:
                 infos[topic] = msg
@@ -258,7 +346,7 @@ class BagSequence(Sequence):
             image = (compressed_depth_to_metres if kind == 'depth' else compressed_to_rgb)(
                 msg, topic)
         except FrameError as error:
-            scan.unreadable.append(str(error))
+            scan.unreadable[len(scan.stamps)] = str(error)
             return False
         scan.encoding, scan.kind, scan.frame_id = msg.format, kind, msg.header.frame_id
         scan.compressed = True
@@ -352,15 +440,15 @@ class BagSequence(Sequence):
         return None
 
     def __iter__(self) -> Iterator[RgbdFrame]:
-        with _open_bag(self.path) as reader:
+        with _open_bag(self.path, self._index_scan) as reader:
             connections = [c for c in reader.connections
                            if c.topic in (self.rgb_topic, self.depth_topic)]
             counts = {c.id: 0 for c in connections}
             parts: dict[int, dict] = {}  # pair -> {'rgb' | 'depth': array or error text}
             ready: dict[int, RgbdFrame | None] = {}  # complete pairs waiting for earlier ones
             next_pair, wanted = 0, len(self)
-            for connection, raw, damage in _messages(reader, self.path, connections,
-                                                     self._chunk_cache):
+            for connection, _, raw, damage in _messages(reader, self.path, connections,
+                                                        self._chunk_cache):
                 if next_pair >= wanted:  # the limit is reached: the rest of the bag is not read
                     break
                 pair = self._pair_of.get((connection.id, counts[connection.id]))

@@ -50,6 +50,7 @@ class ChunkCache:
     def __init__(self, max_bytes: int):
         self.max_bytes, self.bytes = max_bytes, 0
         self._chunks: dict[int, bytes] = {}
+        self._damaged: set[int] = set()  # chunks found damaged (said once, not every pass)
         self._file: tuple | None = None
         self._lock = threading.Lock()
 
@@ -61,8 +62,16 @@ class ChunkCache:
         with self._lock:
             if self._file != identity:
                 self._chunks.clear()
+                self._damaged.clear()
                 self.bytes = 0
             self._file = identity
+
+    def first_damage(self, chunk: int) -> bool:
+        """True the first time `chunk` of the bound file is found damaged."""
+        with self._lock:
+            first = chunk not in self._damaged
+            self._damaged.add(chunk)
+            return first
 
     def offer(self, chunk: int, data: bytes) -> None:
         with self._lock:
@@ -240,8 +249,9 @@ class _Plan:
                          for connection, index in self.reader.indexes.items()
                          for entry in index if entry.chunk_pos == chunk)
         why = f'chunk at byte {chunk} of the bag is damaged ({error})'
-        log.warning('%s: %s: %d message(s) in it skipped', self.reader.path.name, why,
-                    len(entries))
+        if self.cache is None or self.cache.first_damage(chunk):  # once, not every pass
+            log.warning('%s: %s: %d message(s) in it skipped', self.reader.path.name, why,
+                        len(entries))
         data = bytearray(entries[-1][0] + _RECORD_BYTES if entries else 0)
         for offset, connection, time_ns in entries:
             data[offset:offset + _RECORD_BYTES] = _empty_record(connection, time_ns)
