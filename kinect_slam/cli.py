@@ -17,6 +17,7 @@ import json
 import logging
 import math
 import os
+import re
 import signal
 import sys
 import warnings
@@ -26,6 +27,7 @@ from kinect_slam import interrupts
 from kinect_slam.config import Config, load_config
 from kinect_slam.datasets import open_configured
 from kinect_slam.errors import ConfigError, KinectSlamError
+from kinect_slam.files import check_output_file
 from kinect_slam.evaluation import evaluate_files
 from kinect_slam.geometry import pose_to_tum
 from kinect_slam.native import display
@@ -377,6 +379,24 @@ def print_localization(result, as_json: bool, image: Path | None = None) -> None
         print(f'{prefix}not localized: {result.reason}')
 
 
+# options whose value is a list of numbers, the first of which may be negative: argparse takes
+# `--goal -0.5,-1.5` for two options (only a plain number such as -0.5 passes as a value)
+NUMBER_LISTS = ('--start', '--goal', '--intrinsics')
+_NEGATIVE_LIST = re.compile(r'-(\d|\.\d)[^=\s]*,')
+
+
+def number_lists_joined(argv: list[str]) -> list[str]:
+    """`--goal -0.5,-1.5` as `--goal=-0.5,-1.5`, which argparse reads as the user meant."""
+    joined: list[str] = []
+    for token in argv:
+        if (joined and joined[-1] in NUMBER_LISTS and _NEGATIVE_LIST.match(token)
+                and '--' not in joined):
+            joined[-1] = f'{joined[-1]}={token}'
+        else:
+            joined.append(token)
+    return joined
+
+
 def _point(text: str, flag: str):
     try:
         values = [float(v) for v in text.split(',')]
@@ -395,15 +415,20 @@ def cmd_plan(args: argparse.Namespace) -> int:
     start, goal = _point(args.start, '--start'), _point(args.goal, '--goal')
     if len(start) != len(goal):
         raise ConfigError('--start and --goal must both be 2D (x,y) or both 3D (x,y,z)')
+    png = args.png or args.mapdir / 'plan.png'
+    if len(start) == 2:  # a 2D plan is drawn
+        check_output_file(png, '--png' if args.png else 'the picture')
     octree, config = load_run_map(args.mapdir, args.robot_radius)
     result, grid = plan(octree, start, goal, config, args.allow_unknown)
+    # the path first: a picture that fails loses nothing computed
+    closed = _printed([f'path length {result.length_m:.3f} m, {len(result.path_world)} '
+                       f'waypoints:'] + [' '.join(f'{v:.3f}' for v in point)
+                                         for point in result.path_world])
     if grid is not None:
-        png = args.png or args.mapdir / 'plan.png'
         plot_path(png, grid, result.path_world, start, goal)
-        print(f'picture: {png}')
-    print(f'path length {result.length_m:.3f} m, {len(result.path_world)} waypoints:')
-    for point in result.path_world:
-        print(' '.join(f'{v:.3f}' for v in point))
+        closed = closed or _printed([f'picture: {png}'])
+    if closed is not None:
+        raise closed
     return 0
 
 
@@ -510,13 +535,29 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from kinect_slam.report import compare_runs, format_comparison
-    comparison = compare_runs(args.runs, args.png)
-    if args.json:
-        print(json.dumps(comparison.rows, indent=2))
-    else:
-        print(format_comparison(comparison.rows))
-        print(f'plot: {args.png}')
+    check_output_file(args.png, '--png')
+    comparison = compare_runs(args.runs)
+    # the table first: it stays when the plot cannot be written
+    closed = _printed([json.dumps(comparison.rows, indent=2) if args.json
+                       else format_comparison(comparison.rows)])
+    comparison.plot(args.png)
+    if not args.json:
+        closed = closed or _printed([f'plot: {args.png}'])
+    if closed is not None:
+        raise closed
     return 0
+
+
+def _printed(lines: list[str]) -> BrokenPipeError | None:
+    """Print `lines` and flush them; the BrokenPipeError when stdout's reader has ended (for
+    the caller to raise once it has written its files)."""
+    try:
+        for line in lines:
+            print(line)
+        sys.stdout.flush()
+    except BrokenPipeError as closed:
+        return closed
+    return None
 
 
 COMMANDS = {'run': cmd_run, 'eval': cmd_eval, 'demo': cmd_demo, 'synth': cmd_synth,
@@ -541,6 +582,17 @@ def _print_error(text: str) -> None:
     print(f'kinect-slam: error: {text}', file=sys.stderr)
 
 
+def _stdout_to_null() -> None:
+    """Later writes and the final flush of stdout go nowhere (its pipe is closed)."""
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout is not a file (a test's capture)
+        pass
+    finally:
+        os.close(null)
+
+
 def one_line(message: object) -> str:
     """A message as one printable line: line breaks escaped, bytes of file names that are not
     UTF-8 shown as \\x escapes."""
@@ -551,15 +603,19 @@ def one_line(message: object) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Exit codes: 0 done; 1 bad input or a failure (one line on stderr); 2 a command line that
     cannot be parsed; 2 also `localize` without a pose; 128 + the signal after SIGINT (130),
-    SIGTERM (143) or SIGHUP (129)."""
+    SIGTERM (143) or SIGHUP (129), and 141 (SIGPIPE's) when stdout's reader has ended."""
     from kinect_slam.progress import configure_logging
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(number_lists_joined(
+        sys.argv[1:] if argv is None else list(argv)))
     throttle = configure_logging(args.quiet, args.verbose)
     _held_back[:] = [throttle] if throttle is not None and not args.quiet else []
     if not args.verbose:  # numpy's overflow notes would break the one line; inputs are checked
         warnings.filterwarnings('ignore', category=RuntimeWarning)
     try:
         return COMMANDS[args.command](args)
+    except BrokenPipeError:  # what reads stdout has ended (`| head`): no error line, as cat
+        _stdout_to_null()  # says none (a command's files are written: run's before it prints,
+        return 128 + signal.SIGPIPE  # plan's and compare's before they raise this)
     except KinectSlamError as error:
         _print_error(one_line(error))
         return 1

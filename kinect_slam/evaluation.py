@@ -18,6 +18,7 @@ from kinect_slam.errors import DataError
 from kinect_slam.geometry import interpolate_pose, invert, make_pose, rotation_angle
 from kinect_slam.io.association import associate
 from kinect_slam.io.trajectory import read_tum_trajectory
+from kinect_slam.native import display
 from kinect_slam.stats import median
 from kinect_slam.types import Trajectory
 
@@ -315,5 +316,12 @@ def evaluate(groundtruth: Trajectory, estimate: Trajectory, max_diff: float = 0.
 
 
 def evaluate_files(groundtruth: str | Path, estimate: str | Path, max_diff: float = 0.02) -> dict:
-    """evaluate() of two TUM trajectory files (DataError names a file that cannot be read)."""
-    return evaluate(read_tum_trajectory(groundtruth), read_tum_trajectory(estimate), max_diff)
+    """evaluate() of two TUM trajectory files (DataError names a file that cannot be read or
+    holds no pose)."""
+    trajectories = []
+    for path in (groundtruth, estimate):
+        trajectory = read_tum_trajectory(path)
+        if not len(trajectory):
+            raise DataError(f'{display(path)}: no poses (TUM lines: stamp tx ty tz qx qy qz qw)')
+        trajectories.append(trajectory)
+    return evaluate(*trajectories, max_diff)

@@ -55,12 +55,19 @@ def atomic_output(path: str | os.PathLike, native: bool = False) -> Iterator[str
     final = Path(path)
     temporary = temporary_name(final)
     _writing.add(str(temporary))
+    yielded = str(temporary)
     try:
-        if native:
-            with native_path(temporary) as alias:
-                yield alias
-        else:
-            yield str(temporary)
+        try:
+            if native:
+                with native_path(temporary) as yielded:
+                    yield yielded
+            else:
+                yield yielded
+        except OSError as error:  # the temporary cannot be made: name the file, not it
+            if error.filename is None or os.fsdecode(error.filename) not in (
+                    os.fsdecode(yielded), str(temporary)):
+                raise
+            raise OSError(error.errno, error.strerror, os.fspath(final)) from None
         try:
             os.replace(temporary, final)
         except OSError as error:  # e.g. a folder where the file goes: name the file, not the
@@ -82,6 +89,26 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     """Write `text` as UTF-8 (atomically). Characters that stand for bytes of a file name that
     is not UTF-8 are written as \\x escapes, so the file stays valid UTF-8."""
     return write_bytes_atomic(path, text.encode('utf-8', 'backslashreplace'))
+
+
+def check_output_file(path: str | os.PathLike, flag: str) -> Path:
+    """Make sure `path` can be written (its folder exists and takes a new file; it is not a
+    folder) before the work whose result it holds: DataError in one line naming it after
+    `flag` otherwise. Nothing is left behind."""
+    target = Path(path)
+    name = f'{flag} {display(target)}'
+    if target.is_dir():
+        raise DataError(f'{name}: is a folder')
+    folder = target.parent
+    if not folder.is_dir():
+        raise DataError(f'{name}: no folder {display(folder)}')
+    try:
+        probe = temporary_name(target)
+        probe.write_bytes(b'')
+        probe.unlink()
+    except OSError as error:
+        raise DataError(f'{name}: cannot be written ({error.strerror or error})') from None
+    return target
 
 
 def prepare_output_folder(folder: str | os.PathLike, files: Iterable[str] = (),

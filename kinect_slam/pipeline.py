@@ -8,6 +8,7 @@ every frame and the end of the run.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -432,6 +433,9 @@ def _metrics(sequence: Sequence, slam: Slam, stage_ms: dict[str, list[float]],
 RESULT_FILES = ('trajectory.tum', 'keyframes.tum', 'frames.csv', 'config.yaml', 'metrics.json',
                 'groundtruth.tum', 'map.bt', 'map.pgm', 'map.yaml', 'map.png', 'cloud.ply',
                 'mesh.ply', 'trajectory.png', 'report.html')
+# What other commands draw from a run's results (`kinect-slam plan`: plan.png from map.bt);
+# removed when another run's results are written over those
+DERIVED_FILES = ('plan.png',)
 REPORT = 'report.html'  # kinect_slam.report.REPORT, its figures in report/ (FIGURE_DIR)
 MAP_FOLDER = 'map'
 # Present while results are written, and after a write that did not finish (lists why).
@@ -460,7 +464,8 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
     rest are not written. `out/INCOMPLETE` exists from the start and is removed only when every
     result was written; otherwise it lists what is missing. Files of an earlier run in `out`
     that this run does not produce are removed then, so a folder without INCOMPLETE holds one
-    run's results only.
+    run's results only; what other commands drew from an earlier run's (DERIVED_FILES) is
+    removed first.
     """
     out.mkdir(parents=True, exist_ok=True)
     problems = []
@@ -469,6 +474,9 @@ def write_results(out: Path, slam: Slam, config: Config, metrics: dict,
                           '(or was, and stopped before it had written all of them)\n')
     except OSError as failure:  # a full disk: the results may still fit, or say why not
         problems.append(f'{INCOMPLETE}: {_reason(failure)}')
+    for name in DERIVED_FILES:  # of the results these replace (and not in this report)
+        with contextlib.suppress(OSError):
+            (out / name).unlink(missing_ok=True)
     trajectory = slam.trajectory()
     groundtruth = sequence.groundtruth if sequence is not None else None
     # (name, write, slow): the small text files take milliseconds and are always written;

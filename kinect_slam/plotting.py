@@ -414,6 +414,10 @@ def plot_comparison(names: list[str], ate_series: list[tuple[np.ndarray, np.ndar
         axes.bar(range(len(names)), values, color=colours)
         axes.set_xticks(range(len(names)), names, rotation=30, ha='right', fontsize='small')
         axes.set_ylabel(label)
+        if max((v for v in values if np.isfinite(v)), default=0.0) <= 0:  # all zero (no lost
+            axes.set_ylim(0.0, 1.0)  # frames): from 0, not matplotlib's -0.05 to 0.05
+            if key == 'lost_frames':
+                axes.set_yticks([0, 1])
         axes.grid(True, axis='y', lw=0.3)
     for axes in (over_time, spread):
         axes.grid(True, lw=0.3)

@@ -52,7 +52,7 @@ FIGURE_DIR = 'report'
 GROUNDTRUTH = 'groundtruth.tum'
 MAX_CLOUD_POINTS = 20000  # the 3D picture samples the cloud down to this (drawn 1.2 pt^2 each)
 # metrics.json keys in the summary table: label and format (interrupted only when true)
-SUMMARY = [('sequence', 'sequence', ''), ('frames', 'frames tracked', ''),
+SUMMARY = [('sequence', 'sequence', ''), ('frames', 'frames processed', ''),
            ('skipped_frames', 'frames skipped', ''), ('lost_frames', 'lost', ''),
            ('weak_frames', 'weak', ''), ('recovered_frames', 'recovered', ''),
            ('keyframes', 'keyframes', ''),
@@ -366,20 +366,24 @@ def map_figures(run: RunFolder, names=None) -> list[ReportFigure]:
 def _errors_figure(run: RunFolder, absolute, relative) -> ReportFigure:
     from kinect_slam.plotting import plot_over_time
     start = run.start_stamp
-    series = []
+    series, what = [], []  # the panels (y label, times, values) and the caption's names
     if absolute is not None:
         series.append(('ATE [m]', absolute.stamps - start, absolute.errors))
+        what.append('ATE')
     if relative is not None:
         series.append(('RPE over 1 s [m]', relative.stamps_i - start, relative.trans_errors))
         series.append(('RPE over 1 s [deg]', relative.stamps_i - start,
                        relative.rot_errors_deg))
+        what.append('RPE (translation and rotation)')
     if run.frames:
         series.append(('inliers [count]', run.frame_times(), run.column('inliers')))
+        what.append('inliers')
     if not series:  # neither ground truth nor frames.csv: the trajectory's speed at least
         steps = np.linalg.norm(np.diff(run.trajectory.positions, axis=0), axis=1)
         series.append(('step [m]', run.trajectory.stamps[1:] - start, steps))
+        what.append('step')
     marks = run.marks()
-    what = ', '.join(label.split(' [')[0] for label, _, _ in series)
+    what = ', '.join(what)
     return ReportFigure(
         'errors', 'Errors and tracking over time',
         f'{what} over time. ATE: position error of each pose after SE(3) alignment; RPE: '
@@ -643,14 +647,22 @@ COMPARED = [('frames', 'frames'), ('lost_frames', 'lost'), ('keyframes', 'keyfra
 @dataclass
 class Comparison:
     rows: list[dict]  # one per run: 'run', 'sequence' and the COMPARED keys
-    png: Path
+    png: Path | None  # the plot, once written
+    # each run's ATE over time (s from its first frame, m), None without ground truth
+    series: list[tuple[np.ndarray, np.ndarray] | None] = field(default_factory=list)
+
+    def plot(self, png: str | Path) -> Path:
+        """Write the comparison plot (ATE over time, the COMPARED figures as bars) into png."""
+        from kinect_slam.plotting import plot_comparison, save_png
+        self.png = save_png(plot_comparison([row['run'] for row in self.rows], self.series,
+                                            self.rows), png, tight=True)
+        return self.png
 
 
-def compare_runs(folders: list[str | Path], png: str | Path) -> Comparison:
+def compare_runs(folders: list[str | Path], png: str | Path | None = None) -> Comparison:
     """A row per run folder (ATE and RPE computed again from trajectory.tum and groundtruth.tum
-    when both are there, else taken from metrics.json) and the comparison plot into png.
-    A warning when the runs are not all of one sequence."""
-    from kinect_slam.plotting import plot_comparison, save_png
+    when both are there, else taken from metrics.json) and, given png, the comparison plot
+    there (Comparison.plot). A warning when the runs are not all of one sequence."""
     # the trajectories, metrics and ground truth only: a damaged map file is no reason not to
     runs = [RunFolder.read(folder, grid=False, map_json=False) for folder in folders]
     names = _short_names([run.path for run in runs])
@@ -674,7 +686,10 @@ def compare_runs(folders: list[str | Path], png: str | Path) -> Comparison:
             row.update(rpe_trans_rmse_m_per_s=relative.trans_rmse,
                        rpe_rot_rmse_deg_per_s=relative.rot_rmse_deg)
         rows.append(row)
-    return Comparison(rows, save_png(plot_comparison(names, series, rows), png, tight=True))
+    comparison = Comparison(rows, None, series)
+    if png is not None:
+        comparison.plot(png)
+    return comparison
 
 
 def format_comparison(rows: list[dict]) -> str:

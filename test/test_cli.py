@@ -367,3 +367,125 @@ def test_synthetic_shake_carries_a_kinect_readout():
     assert (len(sequence), sequence.trajectory_kind) == (150, 'shake')
     assert sequence.intrinsics.readout_s == KINECT_READOUT_S
     assert open_sequence('synthetic').intrinsics.readout_s == 0.0
+
+
+# ------------------------------------------------ what a new user's walk-through found (12-25)
+
+def test_a_negative_coordinate_list_is_an_option_s_value(small_run, capsys):
+    """argparse took `--goal -0.5,-1.5` for an option and said `expected one argument`."""
+    from kinect_slam.cli import build_parser, number_lists_joined
+    args = build_parser().parse_args(number_lists_joined(
+        ['plan', 'run', '--start', '-1.5,0.5', '--goal', '-0.5,-1.5']))
+    assert (args.start, args.goal) == ('-1.5,0.5', '-0.5,-1.5')
+    assert main(['plan', str(small_run), '--start', '1.5,-0.5', '--goal', '-0.5,-1.5']) == 1
+    err = capsys.readouterr().err.strip().splitlines()  # the planner's word on the goal
+    assert len(err) == 1 and err[0].startswith('kinect-slam: error: goal (-0.50, -1.50) is '), err
+
+
+def test_plan_and_compare_check_their_picture_first_and_print_before_drawing(small_run,
+                                                                             tmp_path, capsys):
+    """An unwritable --png named the hidden temporary file (`.79502ea05b36.partial.png`) after
+    the work, and the path or table computed was not printed."""
+    missing = tmp_path / 'no' / 'plan.png'
+    for args in (['plan', str(small_run), '--start', '1.5,-0.5', '--goal', '2.0,0.5'],
+                 ['compare', str(small_run), str(small_run)]):
+        assert main(args + ['--png', str(missing)]) == 1
+        out, err = capsys.readouterr()
+        assert out == '' and err.strip() == (f'kinect-slam: error: --png {missing}: no '
+                                              f'folder {missing.parent}'), err
+    png = tmp_path / 'plan.png'
+    assert main(['plan', str(small_run), '--start', '1.5,-0.5', '--goal', '2.0,0.5',
+                 '--robot-radius', '0.05', '--png', str(png)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith('path length ') and lines[-1] == f'picture: {png}'
+    waypoints = np.loadtxt(lines[1:-1])
+    np.testing.assert_allclose(waypoints[0], [1.5, -0.5], atol=0.05)
+    np.testing.assert_allclose(waypoints[-1], [2.0, 0.5], atol=0.05)
+    assert png.stat().st_size > 1000
+
+
+def test_an_atomic_write_that_cannot_begin_names_the_file(tmp_path):
+    from kinect_slam.files import write_bytes_atomic
+    target = tmp_path / 'no' / 'x.png'
+    with pytest.raises(FileNotFoundError) as caught:
+        write_bytes_atomic(target, b'data')
+    assert caught.value.filename == str(target)
+
+
+def test_eval_of_an_empty_estimate_names_it(small_run, tmp_path, capsys):
+    empty = tmp_path / 'empty.tum'
+    empty.write_text('# no poses\n')
+    assert main(['eval', str(small_run / 'groundtruth.tum'), str(empty)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == f'kinect-slam: error: {empty}: no poses (TUM lines: stamp tx ty tz qx qy qz qw)'
+
+
+def test_a_closed_stdout_ends_the_command_without_an_error_line(small_run):
+    """`kinect-slam plan ... | head -1` printed `kinect-slam: error: Broken pipe`."""
+    import os
+    read, write = os.pipe()
+    os.close(read)
+    done = subprocess.run([sys.executable, '-m', 'kinect_slam', 'eval',
+                           str(small_run / 'groundtruth.tum'), str(small_run / 'trajectory.tum')],
+                          stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
+    os.close(write)
+    assert done.returncode == 141 and 'error' not in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize('command', ['plan', 'compare'])
+def test_with_stdout_closed_plan_and_compare_still_draw_their_picture(small_run, tmp_path,
+                                                                      command):
+    """Printing before drawing (so that a picture that fails loses nothing) must not leave the
+    picture undrawn when what reads stdout has ended (a review found exit 141, no picture)."""
+    import os
+    png = tmp_path / f'{command}.png'
+    args = (['plan', str(small_run), '--start', '1.5,-0.5', '--goal', '2.0,0.5',
+             '--robot-radius', '0.05'] if command == 'plan'
+            else ['compare', str(small_run), str(small_run)])
+    read, write = os.pipe()
+    os.close(read)
+    done = subprocess.run([sys.executable, '-m', 'kinect_slam', *args, '--png', str(png)],
+                          stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
+    os.close(write)
+    assert done.returncode == 141 and 'error' not in done.stderr, done.stderr
+    assert png.stat().st_size > 1000
+
+
+def test_synth_over_a_longer_sequence_leaves_only_its_own_images(tmp_path, capsys):
+    out = tmp_path / 'seq'
+    stray = out / 'rgb' / 'notes.txt'
+    assert main(['synth', str(out), '--frames', '6', '-q']) == 0
+    stray.write_text('mine')
+    assert main(['synth', str(out), '--frames', '3', '-q']) == 0
+    for folder, listing in (('rgb', 'rgb.txt'), ('depth', 'depth.txt')):
+        listed = {line.split()[1] for line in (out / listing).read_text().splitlines()
+                  if not line.startswith('#')}
+        images = {f'{folder}/{p.name}' for p in (out / folder).glob('*.png')}
+        assert len(listed) == 3 and images == listed
+    assert stray.read_text() == 'mine'  # what no listing named stays
+
+
+def test_synth_over_a_recorded_folder_removes_none_of_its_images(tmp_path, capsys):
+    """A review found a recorded TUM folder's images deleted by `synth` into it: only lists
+    this program wrote say which images may go."""
+    out = tmp_path / 'recorded'
+    (out / 'rgb').mkdir(parents=True)
+    names = [f'rgb/1305031102.{k:06d}.png' for k in range(5)]
+    for name in names:
+        (out / name).write_bytes(b'a recorded image')
+    (out / 'rgb.txt').write_text('# color images\n# file: \'rgbd_dataset_freiburg1_xyz.bag\'\n'
+                                 '# timestamp filename\n' + ''.join(
+                                     f'1305031102.{k:06d} {n}\n' for k, n in enumerate(names)))
+    assert main(['synth', str(out), '--frames', '3', '-q']) == 0
+    assert all((out / name).read_bytes() == b'a recorded image' for name in names)
+
+
+def test_a_new_run_removes_the_plan_drawn_from_the_old_map(small_synthetic_folder, tmp_path):
+    out = tmp_path / 'run'
+    arguments = ['run', str(small_synthetic_folder), '--out', str(out), '--intrinsics',
+                 SMALL_INTRINSICS, '--no-loop-closure', '-q', '--max-frames', '8']
+    assert main(arguments) == 0
+    (out / 'plan.png').write_bytes(b'a plan of this map')
+    assert main(arguments) == 0
+    assert not (out / 'plan.png').exists()
+    assert 'plan.png' not in (out / 'report.html').read_text()

@@ -674,6 +674,33 @@ class SyntheticSequence(Sequence):
                          source=f'synthetic frame {i}', depth_stamp=stamp)
 
 
+# the second line of the lists write_tum_folder writes: it removes only the images of those
+WRITTEN_BY = '# written by kinect_slam (a synthetic sequence)'
+
+
+def _listed_images(out: Path) -> set[str]:
+    """The rgb/ and depth/ images that rgb.txt and depth.txt in `out` name, when this module
+    wrote them (WRITTEN_BY; a recorded TUM folder's lists name its recording) and the image
+    folders are folders of their own (not links)."""
+    names = set()
+    for listing, folder in (('rgb.txt', 'rgb'), ('depth.txt', 'depth')):
+        try:
+            lines = (out / listing).read_text(errors='replace').splitlines()
+        except OSError:
+            continue
+        if lines[1:2] != [WRITTEN_BY] or (out / folder).is_symlink():
+            continue
+        for line in lines:
+            fields = line.split()
+            if len(fields) == 2 and not line.startswith('#'):
+                name = fields[1]
+                parts = name.split('/')
+                if len(parts) == 2 and parts[0] == folder and parts[1].endswith('.png') \
+                        and parts[1] not in ('.', '..'):
+                    names.add(name)
+    return names
+
+
 def write_tum_folder(sequence: Sequence, out_dir, depth_scale: float = 5000.0,
                      on_frame: Callable[[RgbdFrame], None] | None = None) -> Path:
     """Write `sequence` in the TUM RGB-D benchmark layout into out_dir (created); returns it.
@@ -681,12 +708,16 @@ def write_tum_folder(sequence: Sequence, out_dir, depth_scale: float = 5000.0,
 
     rgb/<stamp>.png (8-bit colour), depth/<stamp>.png (16-bit, depth * depth_scale, 0 invalid)
     stamped DEPTH_DELAY_S after the colour, rgb.txt, depth.txt and groundtruth.txt (colour stamps).
+    Over an earlier folder written here, the images its lists named and this one does not
+    write are removed (the folder holds one sequence); other files are left alone, and so is
+    every image of a folder these lists did not come from (a recorded sequence's).
     """
     out = prepare_output_folder(out_dir, files=('rgb.txt', 'depth.txt', 'groundtruth.txt'),
                                 folders=('rgb', 'depth'), flag='')
+    earlier = _listed_images(out)
     (out / 'rgb').mkdir(exist_ok=True)
     (out / 'depth').mkdir(exist_ok=True)
-    header = ['# file: ' + sequence.name, '# timestamp filename']
+    header = [WRITTEN_BY, '# file: ' + sequence.name, '# timestamp filename']
     rgb_lines, depth_lines = ['# color images'] + header, ['# depth maps'] + header
     for frame in sequence:
         rgb_name, depth_stamp = f'rgb/{frame.stamp:.6f}.png', frame.stamp + DEPTH_DELAY_S
@@ -704,10 +735,12 @@ def write_tum_folder(sequence: Sequence, out_dir, depth_scale: float = 5000.0,
             on_frame(frame)
     (out / 'rgb.txt').write_text('\n'.join(rgb_lines) + '\n')
     (out / 'depth.txt').write_text('\n'.join(depth_lines) + '\n')
+    for name in earlier - {line.split()[1] for line in rgb_lines[4:] + depth_lines[4:]}:
+        (out / name).unlink(missing_ok=True)
     if sequence.groundtruth is not None:
-        rows = ['# ground truth trajectory', header[0], '# timestamp tx ty tz qx qy qz qw']
+        rows = ['# ground truth trajectory', header[1], '# timestamp tx ty tz qx qy qz qw']
         rows += [f'{s:.6f} ' + ' '.join(f'{v:.9f}' for v in pose_to_tum(T))
                  for s, T in zip(sequence.groundtruth.stamps, sequence.groundtruth.poses)]
         (out / 'groundtruth.txt').write_text('\n'.join(rows) + '\n')
-    log.info('wrote %d frames of %s to %s', len(rgb_lines) - 3, sequence.name, out)
+    log.info('wrote %d frames of %s to %s', len(rgb_lines) - 4, sequence.name, out)
     return out
