@@ -373,16 +373,26 @@ def _scalar_text(value: Any) -> str:
 
 # ------------------------------------------------------------------------------- one task
 
-def run_finished(run_dir: Path) -> bool:
+def run_finished(run_dir: Path, config: Config | None = None) -> bool:
     """Whether run_dir holds a finished run: its metrics.json parses, counts `frames`, says
     `interrupted: false` and records no `error`, and no INCOMPLETE marks the folder (results
     not all written). A partial run (a worker killed while writing, an error, Ctrl-C) is
-    computed again."""
+    computed again. config: the run's config.yaml must hold it too (a SPEC whose values
+    changed since the run: computed again, not credited to the new values)."""
     from kinect_slam.pipeline import INCOMPLETE
     metrics = read_metrics(run_dir)
     return (metrics is not None and not (run_dir / INCOMPLETE).exists()
             and 'frames' in metrics and metrics.get('interrupted') is False
-            and 'error' not in metrics)
+            and 'error' not in metrics and (config is None or ran_with(run_dir, config)))
+
+
+def ran_with(run_dir: Path, config: Config) -> bool:
+    """Whether the run folder's config.yaml is `config` (False when it is missing or not a
+    valid config)."""
+    try:
+        return load_config(run_dir / 'config.yaml').to_dict() == config.to_dict()
+    except KinectSlamError:
+        return False
 
 
 def read_metrics(run_dir: Path) -> dict | None:
@@ -410,7 +420,8 @@ def run_task(task: Task) -> dict:
 
     cv2.setNumThreads(1)
     worker = f'{socket.gethostname()}:{os.getpid()}'
-    if run_finished(task.run_dir):  # finished by an earlier attempt that Dask did not see end
+    # finished by an earlier attempt that Dask did not see end
+    if run_finished(task.run_dir, task.configuration.config):
         return {'status': 'skipped', 'error': None, 'wall_s': _recorded_wall_s(task.run_dir),
                 'worker': worker}
     start = time.perf_counter()
@@ -467,7 +478,7 @@ def run_batch(spec: BatchSpec, *, scheduler: str | None = None, workers: int | N
     outcomes: dict[int, TaskOutcome] = {}
     pending = []
     for index, task in enumerate(tasks):
-        if run_finished(task.run_dir):
+        if run_finished(task.run_dir, task.configuration.config):
             outcomes[index] = TaskOutcome(task, 'skipped', wall_s=_recorded_wall_s(task.run_dir))
         else:
             pending.append(index)
@@ -516,7 +527,7 @@ def _compute(client, tasks: list[Task], pending: list[int], outcomes: dict[int, 
 def _unreported(task: Task) -> TaskOutcome:
     """A task the batch was interrupted before it heard of: a cancelled task that was already
     running may still have finished its run."""
-    if run_finished(task.run_dir):
+    if run_finished(task.run_dir, task.configuration.config):
         return TaskOutcome(task, 'done', wall_s=_recorded_wall_s(task.run_dir))
     return TaskOutcome(task, 'not run')
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+import numpy as np
 import yaml
 
 from kinect_slam.errors import ConfigError, KinectSlamError, first_line
@@ -495,13 +496,24 @@ class Config:
         setattr(section, key, checked_value(dotted, value, fields[key], type(section)))
 
     def validate(self) -> 'Config':
-        """Check every key (also those assigned as attributes) and the rules between keys;
-        returns self. ConfigError names the key, its value and what is allowed."""
+        """Check every key (also those assigned as attributes, which are then of their key's
+        type: a numpy number becomes a Python one) and the rules between keys; returns self.
+        ConfigError names the key, its value and what is allowed, or an attribute assigned
+        that is no key (a misspelt one would otherwise be ignored)."""
+        for name in vars(self):
+            if name not in SECTIONS:
+                raise ConfigError(f'unknown config section {name!r} (assigned as an attribute)')
         for section_field in dataclasses.fields(self):
             section = getattr(self, section_field.name)
+            keys = {f.name for f in dataclasses.fields(section)}
+            for name in vars(section):
+                if name not in keys:
+                    raise ConfigError(f'{_unknown_key(f"{section_field.name}.{name}")} '
+                                      f'(assigned as an attribute)')
             for key_field in dataclasses.fields(section):
                 dotted = f'{section_field.name}.{key_field.name}'
-                checked_value(dotted, getattr(section, key_field.name), key_field, type(section))
+                setattr(section, key_field.name, checked_value(
+                    dotted, getattr(section, key_field.name), key_field, type(section)))
         flat = self.flat()
         for low, high in ORDERED_KEYS:
             if not flat[low] < flat[high]:
@@ -535,6 +547,13 @@ class Config:
                               f'{type(values).__name__}')
         for section_name, section_values in (values or {}).items():
             where = _where(source, lines, str(section_name))
+            if section_name not in SECTIONS and not (isinstance(section_values, dict)
+                                                     and section_values):  # `bogus: {}`
+                raise ConfigError(f'{where}: {_unknown_key(str(section_name))} (a section; '
+                                  f'sections: {", ".join(sorted(SECTIONS))})')  # (a key of
+                # one is named by set() below, as unknown keys of known sections are)
+            if section_values is None:  # `features:` with every key commented out
+                continue
             if not isinstance(section_values, dict):
                 raise ConfigError(f'{where}: section {section_name!r} must be a mapping')
             for key, value in section_values.items():
@@ -573,9 +592,13 @@ def coerce_value(name: str, value: Any, hint: Any) -> Any:
             return None
         hint = next(a for a in args if a is not type(None))
     if hint is bool:
-        if isinstance(value, bool):
-            return value
+        if isinstance(value, (bool, np.bool_)):
+            return bool(value)
         raise ConfigError(f'{name} must be true or false, got {shown(value)}')
+    if isinstance(value, np.integer):  # numpy numbers (a sweep's np.arange) as Python's
+        value = int(value)
+    elif isinstance(value, np.floating):  # float32's 0.05 as 0.05, not 0.0500000007...
+        value = float(str(value)) if value.dtype.itemsize < 8 else float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f'{name} must be an integer, got {shown(value)}')

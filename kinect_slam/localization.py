@@ -78,6 +78,10 @@ class Localizer:
         """rgb: HxWx3 uint8 RGB; depth_m: optional HxW float32 metres registered to it.
         FrameError when they are not."""
         check_image(rgb, depth_m)
+        try:
+            intrinsics.check_size(rgb.shape[1], rgb.shape[0])
+        except DataError as error:
+            raise FrameError(str(error)) from None
         odometry = self.slam.odometry
         frame = RgbdFrame(0.0, rgb, depth_m if depth_m is not None else
                           np.zeros(rgb.shape[:2], np.float32), intrinsics)

@@ -459,7 +459,8 @@ def _cloud_figure(run: RunFolder, positions: np.ndarray) -> ReportFigure | None:
     return ReportFigure(
         'map_3d', '3D map',
         f'cloud.ply ({total} points, {len(points)} drawn) in the map frame with the '
-        f'trajectory (red). Open cloud.ply, mesh.ply or map.bt in a 3D viewer to turn it.',
+        f'trajectory (red). Open cloud.ply, map.bt or (a run with --mesh) mesh.ply in a 3D '
+        f'viewer to turn it.',
         plot_cloud(points, colours, positions, f'{run.name}: coloured map cloud'))
 
 

@@ -26,6 +26,7 @@ from kinect_slam.frontend.odometry import Keyframe, Odometry, PreparedFrame, Tra
 from kinect_slam.io import map_store
 from kinect_slam.io.map_store import MapState
 from kinect_slam.geometry import interpolate_pose, invert
+from kinect_slam.native import display
 from kinect_slam.stats import median
 from kinect_slam.types import RgbdFrame, TrackingStatus, Trajectory
 
@@ -575,7 +576,12 @@ class Slam:
                                            'binary': bool(words['binary'])}))
 
     def save(self, path) -> Path:
-        """Write the map (keyframes, graph, descriptors, state) into the folder `path`."""
+        """Write the map (keyframes, graph, descriptors, state) into the folder `path`.
+        DataError when there is no keyframe yet (a map holds one at least) or the folder
+        cannot be written."""
+        if not self.keyframes:
+            raise DataError(f'{display(path)}: no keyframe to save yet (a map holds at least '
+                            f'one: process frames first)')
         return map_store.save_map(path, self.state())
 
     @classmethod

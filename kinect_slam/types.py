@@ -103,6 +103,19 @@ class Intrinsics:
                             f'{self.width}x{self.height} image')
         return self
 
+    def check_size(self, width: int, height: int, source: str = 'intrinsics') -> None:
+        """DataError naming `source` when these intrinsics are not for a width x height image,
+        as with a resized image and its camera's original intrinsics (a confident, wrong
+        motion): a size they were given (not the default VGA) that is not the image's, or a
+        principal point outside the image's middle half (a lens's is near its centre)."""
+        sized = (self.width, self.height)
+        if sized != (width, height) and (sized != DEFAULT_SIZE or not (
+                width / 4 < self.cx < 3 * width / 4 and height / 4 < self.cy < 3 * height / 4)):
+            raise DataError(f'{source}: image is {width}x{height}, its intrinsics (principal '
+                            f'point {self.cx:g}, {self.cy:g}) are for {sized[0]}x{sized[1]} '
+                            f'(Intrinsics.scaled({width}, {height}) gives that camera at this '
+                            f'size)')
+
     def with_size(self, width: int, height: int) -> 'Intrinsics':
         return Intrinsics(self.fx, self.fy, self.cx, self.cy, int(width), int(height),
                           self.distortion, self.readout_s)
@@ -177,6 +190,7 @@ DEFAULT_INTRINSICS = Intrinsics(525.0, 525.0, 319.5, 239.5)
 CALIBRATED_SIZE = (640, 480)
 
 
+DEFAULT_SIZE = (640, 480)  # Intrinsics' width and height when none is given
 MAX_STAMP_S = 1e12  # seconds; later stamps (year 33658) are garbage, and lose precision
 
 
@@ -207,14 +221,22 @@ class RgbdFrame:
 
     def validate(self) -> 'RgbdFrame':
         """Raise FrameError naming the frame when it cannot be used: a stamp that is not a
-        finite number, colour that is not HxWx3 uint8, depth that is not HxW float32 metres of
-        the same size (finite, >= 0) or has no valid pixel, intrinsics that are not a camera."""
+        finite number (or float32, too coarse for a clock's seconds), colour that is not HxWx3
+        uint8, depth that is not HxW float32 metres of the same size (finite, >= 0) or has no
+        valid pixel, intrinsics that are not a camera of this image's size. A numpy stamp
+        becomes a Python float."""
         name = self.source if isinstance(self.source, str) and self.source else \
             f'frame {self.index}'
-        if (isinstance(self.stamp, bool) or not isinstance(self.stamp, (int, float, np.floating))
+        if isinstance(self.stamp, (np.float16, np.float32)):
+            raise FrameError(f'{name}: stamp is {type(self.stamp).__name__} ({self.stamp!r}): '
+                             f'too coarse for seconds of a clock (a float32 holds a Unix time '
+                             f'to 128 s); give a Python float or float64')
+        if (isinstance(self.stamp, (bool, np.bool_))
+                or not isinstance(self.stamp, (int, float, np.integer, np.floating))
                 or not -MAX_STAMP_S < self.stamp < MAX_STAMP_S):  # NaN fails too
             raise FrameError(f'{name}: stamp must be a finite number of seconds (below '
                              f'{MAX_STAMP_S:g}), got {self.stamp!r}')
+        self.stamp = float(self.stamp)
         for label, array, wanted in (('rgb', self.rgb, 'HxWx3 uint8 colour image'),
                                      ('depth_m', self.depth_m, 'HxW float32 depth in metres')):
             if not isinstance(array, np.ndarray):
@@ -235,6 +257,10 @@ class RgbdFrame:
                              f'{type(self.intrinsics).__name__}')
         try:
             self.intrinsics.validate(name, image_size=False)
+        except DataError as error:
+            raise FrameError(str(error)) from None
+        try:
+            self.intrinsics.check_size(depth.shape[1], depth.shape[0], name)
         except DataError as error:
             raise FrameError(str(error)) from None
         # two reductions instead of three masks (0.7 ms a VGA frame): NaN propagates through

@@ -160,6 +160,34 @@ def test_a_finished_run_is_one_whose_metrics_say_so(tmp_path):
         assert run_finished(tmp_path) is finished, text
 
 
+def test_a_finished_run_of_other_values_is_computed_again(tmp_path):
+    """A user's walk-through: after the SPEC's values changed, the batch reused the runs made
+    with the old ones and tabled them under the new. A run counts as finished for a task only
+    when its config.yaml is the task's configuration (as the run wrote it: the same dict)."""
+    from kinect_slam.batch import run_task
+
+    def tasks(frames, features):
+        return load_spec(write_spec(tmp_path, {
+            'sequences': [{'synthetic': 'sweep', 'frames': 8, 'size': '160x120'}],
+            'set': {'data.max_frames': frames, 'mapping.enabled': False},
+            'configurations': {'few': {'features.max_features': features}},
+            'out': str(tmp_path / 'out')})).tasks()
+
+    [task] = tasks(6, 300)
+    assert run_task(task)['status'] == 'done'
+    assert run_finished(task.run_dir, task.configuration.config)
+    assert run_task(task)['status'] == 'skipped'  # unchanged: not computed again
+    for frames, features in ((5, 300), (6, 400)):
+        [changed] = tasks(frames, features)
+        assert changed.run_dir == task.run_dir and run_finished(changed.run_dir)
+        assert not run_finished(changed.run_dir, changed.configuration.config)
+    [changed] = tasks(5, 300)
+    assert run_task(changed)['status'] == 'done'
+    assert json.loads((changed.run_dir / 'metrics.json').read_text())['frames'] == 5
+    (changed.run_dir / 'config.yaml').unlink()
+    assert not run_finished(changed.run_dir, changed.configuration.config)
+
+
 # ------------------------------------------------------------------------ LocalCluster
 
 @pytest.mark.slow  # 33-123 s on 2 shared cores (load 1-15): 8 tasks, one killed, a re-run

@@ -125,3 +125,38 @@ def test_a_map_of_the_old_format_is_refused_in_one_line(tmp_path):
     (tmp_path / 'map.json').write_text(json.dumps({'format': 'kinect_slam.map', 'version': 1}))
     with pytest.raises(DataError, match='version 1 is not supported .*reads versions 2, 3'):
         Slam.load(tmp_path)
+
+
+def test_numpy_numbers_are_values_and_misspelt_attributes_are_refused(tmp_path):
+    """A sweep's np.int64(500) was refused as `must be an integer, got np.int64(500)`; a key
+    assigned as an attribute with a typo (`c.features.max_featurs = 10`) ran with the
+    default; a YAML section of no keys (`bogus: {}`) was taken."""
+    import numpy as np
+    import yaml
+    config = Config()
+    config.set('features.max_features', np.int64(500))
+    config.set('octree.resolution', np.float32(0.05))
+    config.set('mapping.mesh', np.bool_(True))
+    assert (config.features.max_features, config.octree.resolution, config.mapping.mesh) == \
+        (500, 0.05, True)
+    assert type(config.features.max_features) is int
+    config.gicp.max_iterations = np.int32(20)  # as an attribute: of the key's type after
+    config.validate()
+    assert type(config.gicp.max_iterations) is int
+    yaml.safe_dump(config.to_dict())  # numpy scalars would not dump
+    with pytest.raises(ConfigError, match='must be an integer, got 2.5'):
+        Config().set('features.max_features', np.float64(2.5))
+    misspelt = Config()
+    misspelt.features.max_featurs = 10
+    with pytest.raises(ConfigError, match=r"unknown config key 'features.max_featurs' "
+                                          r"\(assigned as an attribute\)"):
+        misspelt.validate()
+    section = Config()
+    section.featurs = 3
+    with pytest.raises(ConfigError, match="unknown config section 'featurs'"):
+        section.validate()
+    (tmp_path / 'c.yaml').write_text('features:\nbogus: {}\n')
+    with pytest.raises(ConfigError, match=r"c.yaml:2: unknown config key 'bogus' \(a section"):
+        load_config(tmp_path / 'c.yaml')
+    (tmp_path / 'c.yaml').write_text('features:\n# max_features: 10\n')
+    assert load_config(tmp_path / 'c.yaml').features.max_features == Config().features.max_features

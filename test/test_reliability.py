@@ -28,6 +28,7 @@ import pytest
 from conftest import SMALL_INTRINSICS
 from kinect_slam.cli import main
 from kinect_slam.errors import DataError, KinectSlamError
+from kinect_slam.types import Intrinsics
 
 PYTHON = sys.executable
 
@@ -761,6 +762,59 @@ def test_localization_refuses_images_that_are_not_images(small_run):
         localizer.localize(rgb[:, :, 0], camera)
     with pytest.raises(FrameError, match='depth_m must be an HxW float32 array'):
         localizer.localize(rgb, camera, np.zeros((2, 2)))
+
+
+def test_intrinsics_of_another_image_size_are_refused_not_tracked(small_run):
+    """A researcher's walk-through: teddy resized to 320x240 with its 640x480 intrinsics was
+    tracked without a word (ATE 2.0 cm against 0.3), and Localizer.localize returned a pose
+    0.9 m off with confidence 1.0; localize_image refused the same input."""
+    from kinect_slam.errors import FrameError
+    from kinect_slam.localization import Localizer
+    from kinect_slam.slam import Slam
+    from kinect_slam.types import RgbdFrame
+    vga = Intrinsics(535.4, 539.2, 320.1, 247.6, 640, 480)
+    rgb, depth = np.zeros((240, 320, 3), np.uint8), np.ones((240, 320), np.float32)
+    for camera in (vga, Intrinsics(525.0, 525.0, 319.5, 239.5)):  # given 640x480, or default
+        with pytest.raises(FrameError, match=r'frame 0: image is 320x240, its intrinsics '
+                                             r'\(principal point [\d.]+, [\d.]+\) are for '
+                                             r'640x480 \(Intrinsics.scaled\(320, 240\)'):
+            RgbdFrame(1.0, rgb, depth, camera).validate()
+    for camera in (vga.scaled(320, 240), Intrinsics(262.5, 262.5, 159.5, 119.5)):
+        RgbdFrame(1.0, rgb, depth, camera).validate()  # its own size; a centred default
+    localizer = Localizer(Slam.load(small_run))
+    camera = localizer.slam.keyframes[0].intrinsics  # 320x240
+    image = np.zeros((camera.height * 2, camera.width * 2, 3), np.uint8)
+    with pytest.raises(FrameError, match=r'image is 640x480, its intrinsics .* are for 320x240'):
+        localizer.localize(image, camera)
+
+
+def test_numpy_stamps_are_seconds_and_float32_ones_are_refused():
+    """np.int64 stamps were refused as not finite, np.float32 ones compared in float32
+    (`1341841920.000000 is not after the previous 1341841873.473830`)."""
+    from kinect_slam.errors import FrameError
+    from kinect_slam.types import RgbdFrame
+    rgb, depth = np.zeros((240, 320, 3), np.uint8), np.ones((240, 320), np.float32)
+    camera = Intrinsics(262.5, 262.5, 159.5, 119.5, 320, 240)
+    for stamp in (np.int64(1341841874), np.float64(1341841873.5), 7):
+        frame = RgbdFrame(stamp, rgb, depth, camera).validate()
+        assert type(frame.stamp) is float and frame.stamp == float(stamp)
+    with pytest.raises(FrameError, match=r'stamp is float32 .*too coarse for seconds'):
+        RgbdFrame(np.float32(1341841873.47), rgb, depth, camera).validate()
+    with pytest.raises(FrameError, match='stamp must be a finite number'):
+        RgbdFrame(np.bool_(True), rgb, depth, camera).validate()
+
+
+def test_a_map_without_keyframes_or_over_a_file_is_one_line(tmp_path, small_run):
+    """Slam().save wrote a map Slam.load refuses (`expected at least one keyframe`), and a
+    save over a file raised FileExistsError."""
+    from kinect_slam.errors import DataError
+    from kinect_slam.slam import Slam
+    with pytest.raises(DataError, match='empty: no keyframe to save yet'):
+        Slam().save(tmp_path / 'empty')
+    assert not (tmp_path / 'empty').exists()
+    (tmp_path / 'file').write_text('not a folder')
+    with pytest.raises(DataError, match=r'file: exists and is not a folder'):
+        Slam.load(small_run).save(tmp_path / 'file')
 
 
 # ------------------------------------------------------------------------------ noise

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from kinect_slam.errors import DataError, first_line
-from kinect_slam.files import require_regular_file, temporary_name
+from kinect_slam.files import prepare_output_folder, require_regular_file, temporary_name
 from kinect_slam.io.trajectory import MAX_POSITION_M
 
 log = logging.getLogger(__name__)
@@ -58,8 +58,7 @@ def save_map(path: str | Path, state: MapState) -> Path:
     and a vocabulary of an earlier save that this state does not have is removed. No temporary
     file outlives an error.
     """
-    out = Path(path)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_output_folder(path, (ARRAYS, VOCABULARY, DOCUMENT), flag='')  # or one line
     # map.json and keyframes.npz carry the same token: a pair from two saves (one interrupted
     # between its renames) is refused when loading
     token = uuid.uuid4().hex
