@@ -103,9 +103,9 @@ setup(
     entry_points={
         'console_scripts': [
             'kinect-slam = kinect_slam.__main__:program',
-            'rgbd_odometry = kinect_slam_ros.rgbd_odometry:main',
-            'rgbd_slam = kinect_slam_ros.rgbd_slam:main',
-            'rgbd_player = kinect_slam_ros.rgbd_player:main',
+            'rgbd_odometry = kinect_slam_ros.entry:rgbd_odometry',
+            'rgbd_slam = kinect_slam_ros.entry:rgbd_slam',
+            'rgbd_player = kinect_slam_ros.entry:rgbd_player',
         ],
     },
 )

@@ -4,8 +4,9 @@ Nodes: rgbd_odometry, rgbd_slam, rgbd_player (also `python -m kinect_slam_ros.<n
 """
 from __future__ import annotations
 
-import importlib
 import sys
+
+from kinect_slam_ros.entry import start
 
 NODES = ('rgbd_odometry', 'rgbd_slam', 'rgbd_player')
 
@@ -16,8 +17,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f'usage: python -m kinect_slam_ros {{{",".join(NODES)}}} [--ros-args ...]',
               file=sys.stderr)
         sys.exit(2)
-    module = importlib.import_module(f'kinect_slam_ros.{argv[0]}')
-    module.main([f'kinect_slam_ros.{argv[0]}'] + argv[1:])
+    start(argv[0], [f'kinect_slam_ros.{argv[0]}'] + argv[1:])  # quiet on an early Ctrl-C
 
 
 if __name__ == '__main__':

@@ -29,9 +29,11 @@ def pose_from_xyz_quat(values, name: str = 'base_to_camera') -> np.ndarray:
     """4x4 pose from (x, y, z, qx, qy, qz, qw); ConfigError naming `name` if malformed."""
     values = np.asarray(list(values), dtype=float)
     if values.shape != (7,) or not np.all(np.isfinite(values)):
-        raise ConfigError(f'{name} must be 7 numbers x y z qx qy qz qw, got {list(values)}')
+        raise ConfigError(f'{name} must be 7 numbers x y z qx qy qz qw, got '
+                          f'{values.tolist()}')
     if not 0.5 < np.linalg.norm(values[3:]) < 2.0:
-        raise ConfigError(f'{name}: quaternion {list(values[3:])} is not close to unit length')
+        raise ConfigError(f'{name}: quaternion {values[3:].tolist()} is not close to unit '
+                          f'length')
     return make_pose(quat_to_rotation(values[3:]), values[:3])
 
 

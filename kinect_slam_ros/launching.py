@@ -40,7 +40,8 @@ def node_arguments(use_sim_time: str = 'false') -> list[DeclareLaunchArgument]:
                                           'save_on_shutdown: the final optimization and the '
                                           'saves)'),
         *[DeclareLaunchArgument(name, default_value=topic, description=f'{name.split("_")[0]} '
-                                f'topic (image_transport base name for compressed input)')
+                                f'topic' + ('' if name == 'info_topic' else
+                                            ' (image_transport base name for compressed input)'))
           for name, topic in DEFAULT_TOPICS.items()],
     ]
 

@@ -36,6 +36,7 @@ import threading
 import time
 
 from nav_msgs.msg import Odometry
+from rclpy.exceptions import NameValidationException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -46,7 +47,7 @@ from std_msgs.msg import Header
 from kinect_slam.datasets import (SYNTHETIC_KINDS, SYNTHETIC_SOURCES, names_synthetic,
                                   open_configured, synthetic_sequence)
 from kinect_slam.datasets.base import Sequence
-from kinect_slam.errors import ConfigError, DataError
+from kinect_slam.errors import ConfigError, DataError, first_line
 from kinect_slam.pipeline import prefetch
 from kinect_slam.types import Intrinsics, RgbdFrame
 from kinect_slam_ros.messages import (COMPRESSED_FORMATS, DEPTH_ENCODINGS, camera_info_msg,
@@ -75,15 +76,18 @@ class RgbdPlayerNode(Node):
             raise
         qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
         compressed = self.image_transport == 'compressed'
-        self.rgb_pub = self.create_publisher(
-            CompressedImage if compressed else Image,
-            self.topics['rgb_topic'] + ('/compressed' if compressed else ''), qos)
-        self.depth_pub = self.create_publisher(
-            CompressedImage if compressed else Image,
-            self.topics['depth_topic'] + ('/compressedDepth' if compressed else ''), qos)
+        try:
+            self.rgb_pub = self._publisher(CompressedImage if compressed else Image, 'rgb_topic',
+                                           '/compressed' if compressed else '', qos)
+            self.depth_pub = self._publisher(CompressedImage if compressed else Image,
+                                             'depth_topic',
+                                             '/compressedDepth' if compressed else '', qos)
+            self.info_pub = self._publisher(CameraInfo, 'info_topic', '', qos)
+        except BaseException:
+            Node.destroy_node(self)
+            raise
         self.clock_pub = (self.create_publisher(Clock, '/clock', 10) if self.publish_clock
                           else None)
-        self.info_pub = self.create_publisher(CameraInfo, self.topics['info_topic'], qos)
         self._acknowledged: set[tuple[int, int]] = set()
         self._awaited: set[tuple[int, int]] = set()  # published, acknowledgement awaited
         self._ack_condition = threading.Condition()
@@ -97,6 +101,18 @@ class RgbdPlayerNode(Node):
         self._stopping = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f'{node_name}-play', daemon=True)
         self._thread.start()
+
+    def _publisher(self, msg_type, name: str, suffix: str, qos):
+        """The publisher of topic parameter `name` (a transport's subtopic of the remapped
+        base topic, as the tracking nodes subscribe to it); ConfigError in one line naming the
+        parameter when it is no valid topic name."""
+        topic = self.topics[name]
+        try:
+            return self.create_publisher(
+                msg_type, self.resolve_topic_name(topic) + suffix if suffix else topic, qos)
+        except (NameValidationException, RuntimeError) as error:  # rcl's RCLError
+            reason = first_line(error).split(', at /')[0].rstrip(':')
+            raise ConfigError(f'parameter {name}: {topic!r}: {reason}') from None
 
     def _configure(self, sequence: Sequence | None) -> None:
         self.config = declare_config(self, sections=['data'])

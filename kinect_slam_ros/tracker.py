@@ -59,6 +59,7 @@ STALE_AFTER_S = 0.1  # a first pair that waited longer for TF is stale when newe
 # frame until time passes the old one. A single stale pair (another publisher) is only skipped.
 TIME_JUMP_BACK_S = 1.0
 TIME_JUMP_FRAMES = 3
+NO_INPUT_WARN_S = 10.0  # until the first image pair, what arrived is said this often
 
 DEFAULT_TOPICS = {'rgb_topic': 'camera/rgb/image_color', 'depth_topic': 'camera/depth/image',
                   'info_topic': 'camera/rgb/camera_info'}
@@ -172,6 +173,9 @@ class RgbdTrackerNode(Node):
             self._slam_lock = threading.RLock()
             self._info: CameraInfo | None = None
             self._info_event = threading.Event()
+            self._info_deadline: float | None = None  # the first pair's wait for CameraInfo
+            self._received = {'colour': 0, 'depth': 0, 'info': 0}  # messages (the watchdog)
+            self._paired = False
             self._intrinsics_cache: tuple[tuple, Intrinsics] | None = None
             self._last_stamp: float | None = None
             self._jumped_back = 0  # pairs in a row stamped well before the last tracked one
@@ -187,19 +191,27 @@ class RgbdTrackerNode(Node):
             qos = image_qos(self.reliable)
             colour_suffix, colour_type = COLOUR_TRANSPORTS[self.image_transport]
             depth_suffix, depth_type = DEPTH_TRANSPORTS[self.depth_transport]
-            self.subscribed = {'rgb_topic': self.topics['rgb_topic'] + colour_suffix,
-                               'depth_topic': self.topics['depth_topic'] + depth_suffix,
-                               'info_topic': self.topics['info_topic']}
+            suffixes = {'rgb_topic': colour_suffix, 'depth_topic': depth_suffix,
+                        'info_topic': ''}
+            self.subscribed = {}
             for name, msg_type, callback in (
                     ('rgb_topic', colour_type, lambda msg: self._on_image('colour', msg)),
                     ('depth_topic', depth_type, lambda msg: self._on_image('depth', msg)),
                     ('info_topic', CameraInfo, self._on_info)):
                 try:
-                    self.create_subscription(msg_type, self.subscribed[name], callback, qos)
-                except NameValidationException as error:
-                    reason = first_line(error).rstrip(':')
+                    # a transport's subtopic of the base topic as remapped, as image_transport
+                    # does (`-r camera/rgb/image_color:=/foo` is /foo/compressed); the log
+                    # and the messages name what is subscribed to, remaps applied
+                    topic = (self.resolve_topic_name(self.topics[name]) + suffixes[name]
+                             if suffixes[name] else self.topics[name])
+                    subscription = self.create_subscription(msg_type, topic, callback, qos)
+                except (NameValidationException, RuntimeError) as error:  # rcl's RCLError
+                    reason = first_line(error).split(', at /')[0].rstrip(':')
                     raise ConfigError(f'parameter {name}: {self.topics[name]!r}: {reason}'
                                       ) from None
+                self.subscribed[name] = subscription.topic_name
+            self._watchdog = self.create_timer(  # wall time: a /clock may be what is missing
+                NO_INPUT_WARN_S, self._check_input, clock=steady_clock())
         except BaseException:
             if self.queue is not None:
                 self.queue.stop()
@@ -208,8 +220,8 @@ class RgbdTrackerNode(Node):
             raise
         self.get_logger().info(
             f'tracking {self.subscribed["rgb_topic"]} + {self.subscribed["depth_topic"]} '
-            f'({self.topics["info_topic"]}), {"reliable" if self.reliable else "sensor-data"} '
-            f'QoS, queue {self.queue_size}, slop {self.sync.slop:g} s')
+            f'({self.subscribed["info_topic"]}), {"reliable" if self.reliable else "sensor-data"}'
+            f' QoS, queue {self.queue_size}, slop {self.sync.slop:g} s')
 
     # ---- parameters --------------------------------------------------------------------
 
@@ -303,7 +315,9 @@ class RgbdTrackerNode(Node):
     # ---- executor thread ---------------------------------------------------------------
 
     def _on_image(self, stream: str, msg: Image) -> None:
+        self._received[stream] += 1
         pair = self.sync.add(stream, stamp_to_sec(msg.header.stamp), msg)
+        self._paired = self._paired or pair is not None
         if pair is not None and self.queue is not None and not self.queue.put(pair):
             self.get_logger().warning(
                 f'tracking is slower than the input: dropped {self.queue.stats.dropped} of '
@@ -311,8 +325,26 @@ class RgbdTrackerNode(Node):
                 throttle_duration_sec=5.0)
 
     def _on_info(self, msg: CameraInfo) -> None:
+        self._received['info'] += 1
         self._info = msg
         self._info_event.set()
+
+    def _check_input(self) -> None:
+        """Every NO_INPUT_WARN_S until the first image pair: say what has arrived on which
+        topic (a wrong topic or remap was silent: nothing tracked, nothing said)."""
+        if self._paired:
+            self._watchdog.cancel()
+            return
+        counts = (f'{self.subscribed["rgb_topic"]} {self._received["colour"]}, '
+                  f'{self.subscribed["depth_topic"]} {self._received["depth"]}, '
+                  f'{self.subscribed["info_topic"]} {self._received["info"]}')
+        if any(self._received[stream] for stream in ('colour', 'depth')):
+            self.get_logger().warning(f'no colour / depth pair yet; messages so far: {counts} '
+                                      f'(a topic or remap not the camera\'s, or stamps further '
+                                      f'apart than the slop, {self.sync.slop:g} s)')
+        else:
+            self.get_logger().warning(f'no image received yet; messages so far: {counts} '
+                                      f'(`ros2 topic list`: are these the camera\'s topics?)')
 
     # ---- worker thread -----------------------------------------------------------------
 
@@ -434,10 +466,16 @@ class RgbdTrackerNode(Node):
             raise Skip(UNDECODABLE, str(error)) from None
 
     def _intrinsics(self) -> Intrinsics:
-        """Intrinsics of the latest CameraInfo (converted again only when it changes)."""
-        if self._info is None and not self._info_event.wait(self.camera_info_wait):
-            raise Skip(MISSING_CAMERA_INFO, f'no CameraInfo received on '
-                                            f'{self.topics["info_topic"]} yet')
+        """Intrinsics of the latest CameraInfo (converted again only when it changes). Until
+        the first one, the first pair waits up to camera_info_wait and the later ones what is
+        left of that wait (each waiting as long made every pair block, the input dropped
+        while the log blamed tracking's speed)."""
+        if self._info is None:
+            if self._info_deadline is None:
+                self._info_deadline = time.monotonic() + self.camera_info_wait
+            if not self._info_event.wait(max(0.0, self._info_deadline - time.monotonic())):
+                raise Skip(MISSING_CAMERA_INFO, f'no CameraInfo received on '
+                                                f'{self.subscribed["info_topic"]} yet')
         info = self._info
         key = (tuple(info.k), int(info.width), int(info.height), tuple(info.d))
         if self._intrinsics_cache is None or self._intrinsics_cache[0] != key:

@@ -52,10 +52,12 @@ def generate_launch_description() -> LaunchDescription:
         condition=IfCondition(LaunchConfiguration('exit_when_done')))
     # between processes best-effort images can be lost, and lockstep would then wait for them;
     # the player's images are the source's raw ones and its CameraInfo carries their lens
-    # distortion (TUM fr1/fr2), which the CLI applies too
+    # distortion (TUM fr1/fr2), which the CLI applies too. A replay has no robot description
+    # to take the camera mounting from: the first frame does not wait mount_wait for it in TF
+    # (the 2 s of frames the player sent meanwhile were dropped without lockstep)
     return LaunchDescription([
         *arguments, *node_arguments(use_sim_time='true'), *rviz_arguments(),
         tracking_node('rgbd_slam', reliable=True,
                       save_on_shutdown=LaunchConfiguration('save_on_shutdown'),
-                      **{'data.camera_info_distortion': True}),
+                      mount_from_tf=False, **{'data.camera_info_distortion': True}),
         player, shutdown, rviz_node()])

@@ -476,6 +476,63 @@ def test_bad_message_is_logged_once_skipped_and_counted(executor, good_frames, c
     assert all(np.isfinite(m.pose.pose.position.x) for m in received)
 
 
+def test_compressed_input_follows_the_remapped_base_topic(executor):
+    """A ROS user's walk-through: with compressed input the README's remaps (`-r
+    camera/rgb/image_color:=/foo/rgb`) were not applied: the node subscribed to
+    /camera/rgb/image_color/compressed. The subtopic is the remapped base's, as
+    image_transport makes it; the start-up line names the remapped topics."""
+    remaps = ['--ros-args', '-r', 'camera/rgb/image_color:=/foo/rgb', '-r',
+              'camera/depth/image:=/foo/depth', '-r', 'camera/rgb/camera_info:=/foo/info']
+    for transports, colour, depth in (
+            (dict(image_transport='compressed', depth_transport='compressedDepth'),
+             '/foo/rgb/compressed', '/foo/depth/compressedDepth'),
+            ({}, '/foo/rgb', '/foo/depth')):
+        node = make(RgbdOdometryNode, executor, cli_args=remaps,
+                    parameter_overrides=params(**transports))
+        try:
+            # what the subscriptions are on (rcl's names, remaps applied)
+            assert node.subscribed == {'rgb_topic': colour, 'depth_topic': depth,
+                                       'info_topic': '/foo/info'}
+        finally:
+            node.destroy_node()
+
+
+def test_without_camera_info_the_pairs_wait_once_and_the_input_is_named(executor, good_frames,
+                                                                       capfd):
+    """Each pair waited camera_info_wait for the first CameraInfo (so the input was dropped,
+    and the log blamed tracking's speed); a topic that never delivers said nothing after one
+    skip. Now the first pair waits, later ones only what is left of that wait, and until a
+    pair forms the watchdog says what arrived on which topic."""
+    topics = dict(rgb_topic='noinfo/rgb', depth_topic='noinfo/depth', info_topic='noinfo/info')
+    odometry = make(RgbdOdometryNode, executor, parameter_overrides=params(
+        reliable=True, camera_info_wait=2.0, queue_size=8, mount_from_tf=False, **topics))
+    source = rclpy.create_node('noinfo_source', context=executor.ros_context)
+    pubs = {name: source.create_publisher(Image, topic, 10)
+            for name, topic in topics.items() if name != 'info_topic'}
+    with running(executor, odometry, source):
+        wait_for_match(executor, pubs.values())
+        header = Header(stamp=messages.sec_to_stamp(50.0), frame_id='cam')
+        pubs['depth_topic'].publish(messages.depth_image_msg(header, good_frames[0].depth_m))
+        assert spin_until(executor, lambda: odometry._received['depth'] == 1, 10)
+        odometry._check_input()  # what its timer says every NO_INPUT_WARN_S
+        start = time.monotonic()
+        for k, frame in enumerate(good_frames[:4]):
+            header = Header(stamp=messages.sec_to_stamp(100.0 + k / 30), frame_id='cam')
+            pubs['depth_topic'].publish(messages.depth_image_msg(header, frame.depth_m))
+            pubs['rgb_topic'].publish(messages.rgb_image_msg(header, frame.rgb))
+        # the sync gives a pair once the next message shows it is the best match: 3 pairs
+        assert spin_until(executor, lambda: odometry.stats()['processed'] == 3, 20), \
+            odometry.stats()
+        waited = time.monotonic() - start
+        stats = odometry.stats()
+    assert stats['dropped'] == 0 and stats['skipped'] == {tracker.MISSING_CAMERA_INFO: 3}
+    assert waited < 2.0 * 3 - 1.0, (stats, waited)  # one wait, not three
+    err = capfd.readouterr().err
+    assert ('no colour / depth pair yet; messages so far: /noinfo/rgb 0, /noinfo/depth 1, '
+            '/noinfo/info 0') in err, err
+    assert 'no CameraInfo received on /noinfo/info yet' in err
+
+
 def test_time_jump_back_starts_a_new_trajectory(executor, good_frames):
     """The frames again with earlier stamps (a bag played a second time): after
     TIME_JUMP_FRAMES such pairs (the first ones are skipped as out of order, as one stale pair

@@ -153,6 +153,19 @@ def test_invalid_parameter_is_one_line_and_exit_1(ros2_run):
         errors
 
 
+@pytest.mark.parametrize('node', ['rgbd_slam', 'rgbd_player'])
+def test_ctrl_c_during_start_up_ends_the_node_quietly(ros2_run, node):
+    """A ROS user's walk-through: Ctrl-C to `ros2 launch` in a node's first two seconds (its
+    imports) printed a 25-line KeyboardInterrupt traceback and `exit code -2`."""
+    executable, env = ros2_run
+    process = subprocess.Popen([executable(node)], env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True, start_new_session=True)
+    time.sleep(0.6)  # the interpreter is up, the imports (about 2 s here) are not done
+    os.killpg(process.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the process group
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 0 and 'Traceback' not in err, (process.returncode, err)
+
+
 def test_python_dash_m_without_ros2_run(tmp_path):
     """`python -m kinect_slam_ros.<node>` from a plain checkout (pip installs: no lib/ on PATH)."""
     env = dict(os.environ, PYTHONPATH=str(REPO))

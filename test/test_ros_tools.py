@@ -396,12 +396,12 @@ def test_tum_replay_launch_equals_the_cli_tf_octomap_params(workspace, teddy_bag
 
 def _assert_params_round_trip(dump: str, env, tmp_path: Path) -> None:
     """The dump holds config/kinect_slam.yaml's values (tum_replay sets reliable,
-    use_sim_time and save_on_shutdown itself); a node started with the dump as --params-file
-    dumps the same."""
+    use_sim_time, save_on_shutdown and mount_from_tf itself); a node started with the dump as
+    --params-file dumps the same."""
     dumped = yaml.safe_load(dump)['/rgbd_slam']['ros__parameters']
     package = yaml.safe_load((REPO / 'config' / 'kinect_slam.yaml').read_text())
     for key, value in _flat(package['/**/rgbd_slam']['ros__parameters']).items():
-        if key not in ('reliable', 'use_sim_time', 'save_on_shutdown'):
+        if key not in ('reliable', 'use_sim_time', 'save_on_shutdown', 'mount_from_tf'):
             assert _flat(dumped)[key] == value, key
     assert _flat(dumped)['data.depth_scale'] is None  # dumped as null, read back as unset
     path = tmp_path / 'dump.yaml'
