@@ -415,10 +415,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
     start, goal = _point(args.start, '--start'), _point(args.goal, '--goal')
     if len(start) != len(goal):
         raise ConfigError('--start and --goal must both be 2D (x,y) or both 3D (x,y,z)')
-    png = args.png or args.mapdir / 'plan.png'
-    if len(start) == 2:  # a 2D plan is drawn
-        check_output_file(png, '--png' if args.png else 'the picture')
     octree, config = load_run_map(args.mapdir, args.robot_radius)
+    png = args.png or args.mapdir / 'plan.png'
+    if len(start) == 2:  # a 2D plan is drawn: its picture can be written, before planning
+        check_output_file(png, '--png' if args.png else 'the picture')
     result, grid = plan(octree, start, goal, config, args.allow_unknown)
     # the path first: a picture that fails loses nothing computed
     closed = _printed([f'path length {result.length_m:.3f} m, {len(result.path_world)} '

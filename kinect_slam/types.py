@@ -190,7 +190,7 @@ DEFAULT_INTRINSICS = Intrinsics(525.0, 525.0, 319.5, 239.5)
 CALIBRATED_SIZE = (640, 480)
 
 
-DEFAULT_SIZE = (640, 480)  # Intrinsics' width and height when none is given
+DEFAULT_SIZE = (Intrinsics.width, Intrinsics.height)  # when none is given (VGA)
 MAX_STAMP_S = 1e12  # seconds; later stamps (year 33658) are garbage, and lose precision
 
 
@@ -221,13 +221,14 @@ class RgbdFrame:
 
     def validate(self) -> 'RgbdFrame':
         """Raise FrameError naming the frame when it cannot be used: a stamp that is not a
-        finite number (or float32, too coarse for a clock's seconds), colour that is not HxWx3
+        finite number (or a float32 too large to resolve a millisecond), colour that is not HxWx3
         uint8, depth that is not HxW float32 metres of the same size (finite, >= 0) or has no
         valid pixel, intrinsics that are not a camera of this image's size. A numpy stamp
         becomes a Python float."""
         name = self.source if isinstance(self.source, str) and self.source else \
             f'frame {self.index}'
-        if isinstance(self.stamp, (np.float16, np.float32)):
+        if isinstance(self.stamp, (np.float16, np.float32)) and not abs(float(self.stamp)) < (
+                2.0 ** (np.finfo(self.stamp).nmant + 1) * 1e-3):  # a millisecond's resolution
             raise FrameError(f'{name}: stamp is {type(self.stamp).__name__} ({self.stamp!r}): '
                              f'too coarse for seconds of a clock (a float32 holds a Unix time '
                              f'to 128 s); give a Python float or float64')

@@ -795,7 +795,7 @@ def test_numpy_stamps_are_seconds_and_float32_ones_are_refused():
     from kinect_slam.types import RgbdFrame
     rgb, depth = np.zeros((240, 320, 3), np.uint8), np.ones((240, 320), np.float32)
     camera = Intrinsics(262.5, 262.5, 159.5, 119.5, 320, 240)
-    for stamp in (np.int64(1341841874), np.float64(1341841873.5), 7):
+    for stamp in (np.int64(1341841874), np.float64(1341841873.5), 7, np.float32(12.5)):
         frame = RgbdFrame(stamp, rgb, depth, camera).validate()
         assert type(frame.stamp) is float and frame.stamp == float(stamp)
     with pytest.raises(FrameError, match=r'stamp is float32 .*too coarse for seconds'):

@@ -29,6 +29,7 @@ from kinect_slam.io.messages import (camera_info_to_intrinsics, compressed_depth
                                      compressed_to_rgb, encoding_kind, image_to_depth,
                                      image_to_rgb, stamp_to_sec)
 from kinect_slam.io.trajectory import read_tum_trajectory
+from kinect_slam.stats import median
 from kinect_slam.types import Intrinsics, RgbdFrame, Trajectory
 
 log = logging.getLogger(__name__)
@@ -93,8 +94,8 @@ def _unindexed(path: Path, error: Exception) -> str | None:
     if index_pos >= size:
         return (f'it is cut short: its index starts at byte {index_pos}, past its end '
                 f'({size} bytes)')
-    if b'encryptor' in fields and fields[b'encryptor']:
-        return None  # encrypted: rosbags says so
+    if 'index' not in str(error).lower():  # another problem (encryption, a type): rosbags'
+        return None
     return f'its index at byte {index_pos} cannot be read ({error})'
 
 
@@ -189,7 +190,7 @@ class _ImageTopic:
         stamps, received = np.array(self.stamps, float), np.array(self.received, float)
         known = np.isfinite(stamps)
         if known.any() and not known.all():
-            delay = float(np.median(received[known] - stamps[known]))
+            delay = median(received[known] - stamps[known])
             stamps[~known] = received[~known] - delay
         return stamps
 
