@@ -18,7 +18,7 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
 from kinect_slam.config import Config, coerce_value, load_config, read_yaml
-from kinect_slam.errors import ConfigError
+from kinect_slam.errors import ConfigError, first_line
 
 CONFIG_FILE = 'config_file'
 
@@ -160,3 +160,10 @@ def choice(name: str, value: str, choices: Iterable[str]) -> str:
     if value not in choices:
         raise ConfigError(f'parameter {name} must be one of {", ".join(choices)}, got {value!r}')
     return value
+
+
+def topic_error(name: str, topic: str, error: Exception) -> ConfigError:
+    """One line naming topic parameter `name` for rclpy's or rcl's refusal of its value (a
+    NameValidationException, or the RCLError of resolving it: `..., at /project/src/...`)."""
+    reason = first_line(error).split(', at /')[0].rstrip(':')
+    return ConfigError(f'parameter {name}: {topic!r}: {reason}')

@@ -47,14 +47,14 @@ from std_msgs.msg import Header
 from kinect_slam.datasets import (SYNTHETIC_KINDS, SYNTHETIC_SOURCES, names_synthetic,
                                   open_configured, synthetic_sequence)
 from kinect_slam.datasets.base import Sequence
-from kinect_slam.errors import ConfigError, DataError, first_line
+from kinect_slam.errors import ConfigError, DataError
 from kinect_slam.pipeline import prefetch
 from kinect_slam.types import Intrinsics, RgbdFrame
 from kinect_slam_ros.messages import (COMPRESSED_FORMATS, DEPTH_ENCODINGS, camera_info_msg,
                                       compressed_depth_msg, compressed_rgb_msg, depth_image_msg,
                                       rgb_image_msg, sec_to_stamp, stamp_key)
 from kinect_slam_ros.params import (choice, declare_config, node_parameter, positive,
-                                    reject_unknown_overrides)
+                                    reject_unknown_overrides, topic_error)
 from kinect_slam_ros.runner import run_node
 from kinect_slam_ros.tracker import DEFAULT_TOPICS
 
@@ -111,8 +111,7 @@ class RgbdPlayerNode(Node):
             return self.create_publisher(
                 msg_type, self.resolve_topic_name(topic) + suffix if suffix else topic, qos)
         except (NameValidationException, RuntimeError) as error:  # rcl's RCLError
-            reason = first_line(error).split(', at /')[0].rstrip(':')
-            raise ConfigError(f'parameter {name}: {topic!r}: {reason}') from None
+            raise topic_error(name, topic, error) from None
 
     def _configure(self, sequence: Sequence | None) -> None:
         self.config = declare_config(self, sections=['data'])

@@ -22,7 +22,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
 from kinect_slam.config import Config
-from kinect_slam.errors import ConfigError, DataError, FrameError, KinectSlamError, first_line
+from kinect_slam.errors import ConfigError, DataError, FrameError, KinectSlamError
 from kinect_slam.frontend.odometry import TrackingResult
 from kinect_slam.io.messages import (camera_info_to_intrinsics, compressed_depth_to_metres,
                                      compressed_to_rgb, encoding_kind, image_to_depth,
@@ -31,7 +31,7 @@ from kinect_slam.slam import Slam
 from kinect_slam.types import Intrinsics, RgbdFrame
 from kinect_slam_ros.frames import OPTICAL_MOUNT, FrameTree, pose_from_xyz_quat
 from kinect_slam_ros.params import (choice, declare_config, node_parameter, positive,
-                                    reject_unknown_overrides)
+                                    reject_unknown_overrides, topic_error)
 from kinect_slam_ros.sync import ApproximateSync, FrameQueue, SkipLog
 from kinect_slam_ros.tf import TfListener
 
@@ -206,9 +206,7 @@ class RgbdTrackerNode(Node):
                              if suffixes[name] else self.topics[name])
                     subscription = self.create_subscription(msg_type, topic, callback, qos)
                 except (NameValidationException, RuntimeError) as error:  # rcl's RCLError
-                    reason = first_line(error).split(', at /')[0].rstrip(':')
-                    raise ConfigError(f'parameter {name}: {self.topics[name]!r}: {reason}'
-                                      ) from None
+                    raise topic_error(name, self.topics[name], error) from None
                 self.subscribed[name] = subscription.topic_name
             self._watchdog = self.create_timer(  # wall time: a /clock may be what is missing
                 NO_INPUT_WARN_S, self._check_input, clock=steady_clock())

@@ -151,6 +151,13 @@ def test_invalid_parameter_is_one_line_and_exit_1(ros2_run):
     assert rc == 1 and len(errors) == 1, lines
     assert errors[0].startswith("rgbd_odometry: error: parameter rgb_topic: 'bad topic': "), \
         errors
+    # the player's was rclpy's three lines (the name, a caret under it), not naming the parameter
+    rc, lines, _ = _one_line_error([executable('rgbd_player'), '--ros-args', '-p',
+                                    'source:=synthetic', '-p', 'rgb_topic:=bad topic'], env)
+    errors = [line for line in lines if not line.startswith('[INFO]')]
+    assert rc == 1 and len(errors) == 1, lines
+    assert errors[0].startswith("rgbd_player: error: parameter rgb_topic: 'bad topic': Invalid "
+                                "topic name"), errors
 
 
 @pytest.mark.parametrize('node', ['rgbd_slam', 'rgbd_player'])
