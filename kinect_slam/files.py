@@ -35,6 +35,14 @@ def temporary_name(path: Path) -> Path:
     return path.with_name(f'.{uuid.uuid4().hex[:12]}.partial{path.suffix}')
 
 
+def probe_write(path: Path) -> None:
+    """Write and remove an empty temporary beside `path` (OSError when the folder takes no
+    new file: read-only, permissions, a full table of names)."""
+    probe = temporary_name(path)
+    probe.write_bytes(b'')
+    probe.unlink()
+
+
 _writing: set[str] = set()  # the temporaries of this process's atomic_output blocks
 
 
@@ -103,9 +111,7 @@ def check_output_file(path: str | os.PathLike, flag: str) -> Path:
     if not folder.is_dir():
         raise DataError(f'{name}: no folder {display(folder)}')
     try:
-        probe = temporary_name(target)
-        probe.write_bytes(b'')
-        probe.unlink()
+        probe_write(target)
     except OSError as error:
         raise DataError(f'{name}: cannot be written ({error.strerror or error})') from None
     return target
@@ -123,9 +129,7 @@ def prepare_output_folder(folder: str | os.PathLike, files: Iterable[str] = (),
         raise DataError(f'{name}: exists and is not a folder')
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = temporary_name(out / 'probe')
-        probe.write_bytes(b'')
-        probe.unlink()
+        probe_write(out / 'probe')
     except OSError as error:
         raise DataError(f'{name}: cannot write results there '
                         f'({error.strerror or error})') from None

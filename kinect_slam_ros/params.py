@@ -167,3 +167,11 @@ def topic_error(name: str, topic: str, error: Exception) -> ConfigError:
     NameValidationException, or the RCLError of resolving it: `..., at /project/src/...`)."""
     reason = first_line(error).split(', at /')[0].rstrip(':')
     return ConfigError(f'parameter {name}: {topic!r}: {reason}')
+
+
+def transport_topic(node: Node, topic: str, suffix: str) -> str:
+    """The topic of an image_transport transport (`suffix`: '/compressed', '/compressedDepth';
+    '' for raw) of base topic `topic`: the subtopic of the base as the node's remaps resolve
+    it, as image_transport makes it (`-r camera/rgb/image_color:=/foo` gives /foo/compressed).
+    rcl's RCLError (a RuntimeError) when `topic` is no valid name."""
+    return node.resolve_topic_name(topic) + suffix if suffix else topic

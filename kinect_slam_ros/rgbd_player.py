@@ -54,7 +54,8 @@ from kinect_slam_ros.messages import (COMPRESSED_FORMATS, DEPTH_ENCODINGS, camer
                                       compressed_depth_msg, compressed_rgb_msg, depth_image_msg,
                                       rgb_image_msg, sec_to_stamp, stamp_key)
 from kinect_slam_ros.params import (choice, declare_config, node_parameter, positive,
-                                    reject_unknown_overrides, topic_error)
+                                    reject_unknown_overrides, topic_error,
+                                    transport_topic)
 from kinect_slam_ros.runner import run_node
 from kinect_slam_ros.tracker import DEFAULT_TOPICS
 
@@ -108,8 +109,7 @@ class RgbdPlayerNode(Node):
         parameter when it is no valid topic name."""
         topic = self.topics[name]
         try:
-            return self.create_publisher(
-                msg_type, self.resolve_topic_name(topic) + suffix if suffix else topic, qos)
+            return self.create_publisher(msg_type, transport_topic(self, topic, suffix), qos)
         except (NameValidationException, RuntimeError) as error:  # rcl's RCLError
             raise topic_error(name, topic, error) from None
 

@@ -31,7 +31,8 @@ from kinect_slam.slam import Slam
 from kinect_slam.types import Intrinsics, RgbdFrame
 from kinect_slam_ros.frames import OPTICAL_MOUNT, FrameTree, pose_from_xyz_quat
 from kinect_slam_ros.params import (choice, declare_config, node_parameter, positive,
-                                    reject_unknown_overrides, topic_error)
+                                    reject_unknown_overrides, topic_error,
+                                    transport_topic)
 from kinect_slam_ros.sync import ApproximateSync, FrameQueue, SkipLog
 from kinect_slam_ros.tf import TfListener
 
@@ -198,13 +199,10 @@ class RgbdTrackerNode(Node):
                     ('rgb_topic', colour_type, lambda msg: self._on_image('colour', msg)),
                     ('depth_topic', depth_type, lambda msg: self._on_image('depth', msg)),
                     ('info_topic', CameraInfo, self._on_info)):
-                try:
-                    # a transport's subtopic of the base topic as remapped, as image_transport
-                    # does (`-r camera/rgb/image_color:=/foo` is /foo/compressed); the log
-                    # and the messages name what is subscribed to, remaps applied
-                    topic = (self.resolve_topic_name(self.topics[name]) + suffixes[name]
-                             if suffixes[name] else self.topics[name])
-                    subscription = self.create_subscription(msg_type, topic, callback, qos)
+                try:  # the log and the messages name what is subscribed to, remapped
+                    subscription = self.create_subscription(
+                        msg_type, transport_topic(self, self.topics[name], suffixes[name]),
+                        callback, qos)
                 except (NameValidationException, RuntimeError) as error:  # rcl's RCLError
                     raise topic_error(name, self.topics[name], error) from None
                 self.subscribed[name] = subscription.topic_name

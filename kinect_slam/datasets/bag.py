@@ -69,28 +69,16 @@ def _unindexed(path: Path, error: Exception) -> str | None:
     """Why a ROS 1 bag that rosbags could not open (`error`) has no usable index (a recording
     that did not end cleanly, a copy cut short), from its header; None when it is no ROS 1 bag
     or its header cannot be read either."""
-    if not path.is_file():
-        return None
     try:
-        with open(path, 'rb') as handle:
-            head = handle.read(4096 + 13)
-        size = path.stat().st_size
-    except OSError:
+        from kinect_slam.datasets.ros1_scan import index_position
+    except ImportError:  # another rosbags, whose record types are elsewhere (ros1_scan.py)
         return None
-    if not head.startswith(b'#ROSBAG V2.0\n') or len(head) < 17:
+    index_pos = index_position(path) if path.is_file() else None
+    if index_pos is None:
         return None
-    header_end = 17 + int.from_bytes(head[13:17], 'little')
-    fields, at = {}, 17
-    while at + 4 <= min(header_end, len(head)):
-        length = int.from_bytes(head[at:at + 4], 'little')
-        name, _, value = head[at + 4:at + 4 + length].partition(b'=')
-        fields[name] = value
-        at += 4 + length
-    if len(fields.get(b'index_pos', b'')) != 8:
-        return None
-    index_pos = int.from_bytes(fields[b'index_pos'], 'little')
     if index_pos == 0:
         return 'it has no index (its recording did not end cleanly)'
+    size = path.stat().st_size
     if index_pos >= size:
         return (f'it is cut short: its index starts at byte {index_pos}, past its end '
                 f'({size} bytes)')

@@ -43,6 +43,18 @@ log = logging.getLogger(__name__)
 MAGIC = b'#ROSBAG V2.0\n'
 
 
+def index_position(path) -> int | None:
+    """The bag header's index_pos of the ROS 1 bag at `path` (0: not indexed), None when it
+    is no ROS 1 bag or its header cannot be read."""
+    try:
+        with open(path, 'rb') as handle:
+            if handle.read(len(MAGIC)) != MAGIC:
+                return None
+            return Header.read(handle, RecordType.BAGHEADER).get_uint64('index_pos')
+    except (OSError, ReaderError):
+        return None
+
+
 class Scan:
     """What a scan found: connections (without their owner), chunks, indexes, chunk infos,
     and what it could not read."""

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from kinect_slam.datasets.base import Sequence
+from kinect_slam.datasets.tum import read_file_list
 from kinect_slam.errors import ConfigError, DataError
 from kinect_slam.files import prepare_output_folder
 from kinect_slam.geometry import interpolate_pose, invert, make_pose, pose_to_tum, row_times
@@ -685,19 +686,19 @@ def _listed_images(out: Path) -> set[str]:
     names = set()
     for listing, folder in (('rgb.txt', 'rgb'), ('depth.txt', 'depth')):
         try:
-            lines = (out / listing).read_text(errors='replace').splitlines()
-        except OSError:
+            with open(out / listing, encoding='utf-8', errors='replace') as handle:
+                handle.readline()  # '# color images' / '# depth maps'
+                ours = handle.readline().rstrip('\n') == WRITTEN_BY
+            listed = read_file_list(out / listing)[1] if ours else []
+        except (OSError, DataError):  # none, or one damaged since: its images are left
             continue
-        if lines[1:2] != [WRITTEN_BY] or (out / folder).is_symlink():
+        if (out / folder).is_symlink():
             continue
-        for line in lines:
-            fields = line.split()
-            if len(fields) == 2 and not line.startswith('#'):
-                name = fields[1]
-                parts = name.split('/')
-                if len(parts) == 2 and parts[0] == folder and parts[1].endswith('.png') \
-                        and parts[1] not in ('.', '..'):
-                    names.add(name)
+        for name in listed:
+            parts = name.split('/')
+            if len(parts) == 2 and parts[0] == folder and parts[1].endswith('.png') \
+                    and parts[1] not in ('.', '..'):
+                names.add(name)
     return names
 
 
