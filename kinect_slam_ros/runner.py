@@ -79,6 +79,9 @@ def run_node(name: str, factory: Callable[[], Node], args: list[str] | None = No
             executor.spin_once(timeout_sec=SPIN_PERIOD_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except ImportError:  # a Ctrl-C in a native module's initialisation, which pybind11 (GTSAM's,
+        if interrupts.first is None:  # imported as the node is built) turns into this error
+            raise
     finally:
         # a second Ctrl-C (not launch's echo of the first), or launch escalating to SIGTERM
         # while the node shuts down, ends the process at once instead of raising inside the

@@ -173,6 +173,35 @@ def test_ctrl_c_during_start_up_ends_the_node_quietly(ros2_run, node):
     assert process.returncode == 0 and 'Traceback' not in err, (process.returncode, err)
 
 
+RUN_NODE_INTERRUPTED = """
+import os, signal, sys, time
+from kinect_slam_ros.runner import run_node
+
+def factory():  # a Ctrl-C while the node is built, in a native module's initialisation
+    if sys.argv[1] == 'interrupted':
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)  # run_node's handler raises KeyboardInterrupt here
+        except KeyboardInterrupt:
+            pass
+    raise ImportError('initialization failed')  # what pybind11 makes of it
+
+print('exit', run_node('node', factory))
+"""
+
+
+def test_a_ctrl_c_that_a_native_import_turned_into_import_error_stops_the_node(tmp_path):
+    """Under load, the Ctrl-C test above found GTSAM's `ImportError: initialization failed`
+    from Slam() inside run_node (pybind11 reports a KeyboardInterrupt in a module's
+    initialisation so): taken for the Ctrl-C it was; an ImportError without one is raised."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    for case, code, out in (('interrupted', 0, 'exit 0'), ('broken', 1, '')):
+        done = subprocess.run([sys.executable, '-c', RUN_NODE_INTERRUPTED, case], env=env,
+                              capture_output=True, text=True, timeout=60)
+        assert (done.returncode, done.stdout.strip()) == (code, out), done.stderr
+        assert ('ImportError: initialization failed' in done.stderr) is (case == 'broken')
+
+
 def test_python_dash_m_without_ros2_run(tmp_path):
     """`python -m kinect_slam_ros.<node>` from a plain checkout (pip installs: no lib/ on PATH)."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
